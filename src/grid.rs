@@ -1,0 +1,243 @@
+//! The 13x3 neighbour grid and the model inputs of one tick — the training convention, exactly.
+//!
+//! For tick `g` (time `T = g * dt`), a vehicle *takes part* when its track covers every grid time from
+//! `T - history` to `T`. Each taking part vehicle is an ego; its neighbours are the other taking part
+//! vehicles in its lane or the lanes left/right of it with `|dy| < half_range`, put in slot
+//! `(lane_n - lane_e + 1) * cells + floor((dy + half_range) / cell + 0.5)`; the ego's own cell is never
+//! filled; two vehicles in one cell: the one nearest the cell centre wins (ties: smaller dy, then the
+//! smaller id). Everything is relative to the ego's interpolated position at `T`.
+//! `training/deeptrack_train/data.py` is the other implementation; `tests/parity.rs` holds them equal.
+
+use crate::model::{Interface, ModelInput};
+use crate::tracks::Track;
+
+/// A vehicle's resampled state at one tick.
+#[derive(Debug, Clone)]
+pub struct Resampled<'a> {
+    pub id: &'a str,
+    pub lane: i32,
+    /// Positions at `T - (hist_len-1) dt ..= T`, absolute (x, y).
+    pub hist: Vec<(f64, f64)>,
+}
+
+impl Resampled<'_> {
+    pub fn origin(&self) -> (f64, f64) {
+        *self.hist.last().expect("history is never empty")
+    }
+}
+
+/// Why a tracked vehicle has no prediction at a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Skip {
+    /// Its track does not reach the tick time (no sample at or after it yet, or it left).
+    NotAtTick,
+    /// Tracked for less than the model's history.
+    InsufficientHistory,
+}
+
+impl Skip {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Skip::NotAtTick => "no sample around the tick time",
+            Skip::InsufficientHistory => "less than the model's history (3 s) tracked",
+        }
+    }
+}
+
+/// Resamples one track for tick `g`, or says why it does not take part.
+pub fn resample<'a>(
+    id: &'a str,
+    tr: &Track,
+    g: i64,
+    iface: &Interface,
+) -> Result<Resampled<'a>, Skip> {
+    let (ga, gb) = tr
+        .grid_span(iface.dt_s, iface.time_eps_s)
+        .ok_or(Skip::NotAtTick)?;
+    if g < ga || g > gb {
+        return Err(Skip::NotAtTick);
+    }
+    let h = iface.hist_len as i64;
+    if g - (h - 1) < ga {
+        return Err(Skip::InsufficientHistory);
+    }
+    let hist = (g - (h - 1)..=g)
+        .map(|k| tr.position_at(k as f64 * iface.dt_s).expect("covered"))
+        .collect();
+    let lane = tr
+        .lane_at(g as f64 * iface.dt_s, iface.time_eps_s)
+        .expect("non-empty");
+    Ok(Resampled { id, lane, hist })
+}
+
+/// Slot of a neighbour relative to an ego, or None when outside the grid or in the ego's cell.
+pub fn slot_of(dy: f64, dlane: i32, iface: &Interface) -> Option<(usize, f64)> {
+    if dlane.abs() > 1 || !(dy.abs() < iface.half_range_m) {
+        return None;
+    }
+    let cell = ((dy + iface.half_range_m) / iface.cell_m + 0.5).floor() as i64;
+    let slot = (dlane as i64 + 1) * iface.grid_cells as i64 + cell;
+    if slot as usize == iface.ego_slot() {
+        return None;
+    }
+    let centre = cell as f64 * iface.cell_m - iface.half_range_m;
+    Some((slot as usize, (dy - centre).abs()))
+}
+
+/// Model inputs for every vehicle of `parts` (all vehicles taking part in the tick).
+pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInput> {
+    // sort indices by longitudinal position so each ego scans only vehicles within +-half_range
+    let mut by_y: Vec<usize> = (0..parts.len()).collect();
+    let ys: Vec<f64> = parts.iter().map(|p| p.origin().1).collect();
+    by_y.sort_by(|&a, &b| ys[a].total_cmp(&ys[b]));
+    let sorted_y: Vec<f64> = by_y.iter().map(|&i| ys[i]).collect();
+    parts
+        .iter()
+        .map(|ego| {
+            let (ox, oy) = ego.origin();
+            let mut inp = ModelInput::empty(iface);
+            // best candidate per slot: (distance to centre, dy, id, index)
+            let mut best: Vec<Option<(f64, f64, &str, usize)>> = vec![None; iface.n_slots()];
+            let lo = sorted_y.partition_point(|&y| y <= oy - iface.half_range_m);
+            let hi = sorted_y.partition_point(|&y| y < oy + iface.half_range_m);
+            for &j in &by_y[lo..hi] {
+                let n = &parts[j];
+                if std::ptr::eq(n, ego) {
+                    continue;
+                }
+                let dy = n.origin().1 - oy;
+                let Some((slot, dist)) = slot_of(dy, n.lane - ego.lane, iface) else {
+                    continue;
+                };
+                let cand = (dist, dy, n.id, j);
+                let better = match &best[slot] {
+                    None => true,
+                    Some(b) => (cand.0, cand.1, cand.2) < (b.0, b.1, b.2),
+                };
+                if better {
+                    best[slot] = Some(cand);
+                }
+            }
+            for (k, p) in ego.hist.iter().enumerate() {
+                inp.ego[k] = [(p.0 - ox) as f32, (p.1 - oy) as f32];
+            }
+            for (slot, b) in best.iter().enumerate() {
+                let Some((_, _, _, j)) = b else { continue };
+                inp.mask[slot] = 1.0;
+                for (k, p) in parts[*j].hist.iter().enumerate() {
+                    inp.nbr[slot][k] = [(p.0 - ox) as f32, (p.1 - oy) as f32];
+                }
+            }
+            inp
+        })
+        .collect()
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use crate::model::Interface;
+
+    pub(crate) fn iface() -> Interface {
+        Interface {
+            dt_s: 0.2,
+            hist_len: 16,
+            fut_len: 25,
+            grid_lanes: 3,
+            grid_cells: 13,
+            cell_m: 4.572,
+            half_range_m: 27.432,
+            time_eps_s: 1e-6,
+            model_version: "test".into(),
+            training_data_sha256: String::new(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::iface;
+    use super::*;
+    use crate::tracks::Sample;
+
+    fn track(y0: f64, v: f64, lane: i32, t0: f64, t1: f64) -> Track {
+        let mut tr = Track::new(256);
+        let mut k = 0;
+        loop {
+            let t = t0 + k as f64 * 0.1;
+            if t > t1 + 1e-9 {
+                break;
+            }
+            tr.push(
+                Sample {
+                    t,
+                    x: lane as f64 * 3.66 - 1.83,
+                    y: y0 + v * (t - t0),
+                    lane,
+                },
+                100.0,
+            )
+            .unwrap();
+            k += 1;
+        }
+        tr
+    }
+
+    #[test]
+    fn slots_follow_the_convention() {
+        let i = iface();
+        assert_eq!(slot_of(0.0, 0, &i), None, "own cell");
+        assert_eq!(slot_of(0.0, -1, &i).unwrap().0, 6);
+        assert_eq!(slot_of(0.0, 1, &i).unwrap().0, 32);
+        assert_eq!(slot_of(4.572, 0, &i).unwrap().0, 20);
+        assert_eq!(slot_of(-4.572, 0, &i).unwrap().0, 18);
+        // +-90 ft exactly is outside (|dy| < 90 ft)
+        assert_eq!(slot_of(27.432, 0, &i), None);
+        assert_eq!(slot_of(-27.432, 0, &i), None);
+        assert_eq!(slot_of(27.43, 0, &i).unwrap().0, 25);
+        assert_eq!(slot_of(-27.43, 1, &i).unwrap().0, 26);
+        assert_eq!(slot_of(0.0, 2, &i), None, "two lanes away");
+        // cell boundary rounds up (floor(x + 0.5))
+        assert_eq!(slot_of(2.286, 0, &i).unwrap().0, 20);
+    }
+
+    #[test]
+    fn builds_relative_inputs_and_resolves_shared_cells() {
+        let i = iface();
+        let tracks = [
+            ("ego", track(100.0, 20.0, 2, 0.0, 4.0)),
+            ("a", track(110.0, 20.0, 2, 0.0, 4.0)), // dy = 10 m same lane -> cell 8 (slot 21)
+            ("b", track(110.5, 20.0, 2, 0.0, 4.0)), // same cell, farther from centre 9.144
+            ("c", track(95.0, 20.0, 1, 0.0, 4.0)),  // left lane, dy -5 -> cell 5 (slot 5)
+            ("young", track(100.0, 20.0, 3, 2.0, 4.0)), // less than 3 s: not a neighbour
+        ];
+        let g = 20; // T = 4.0
+        let parts: Vec<_> = tracks
+            .iter()
+            .filter_map(|(id, tr)| resample(id, tr, g, &i).ok())
+            .collect();
+        assert_eq!(parts.len(), 4);
+        assert_eq!(
+            resample("young", &tracks[4].1, g, &i).unwrap_err(),
+            Skip::InsufficientHistory
+        );
+        assert_eq!(
+            resample("ego", &tracks[0].1, 21, &i).unwrap_err(),
+            Skip::NotAtTick
+        );
+        let inputs = build_inputs(&parts, &i);
+        let e = &inputs[0];
+        assert_eq!(e.ego[15], [0.0, 0.0]);
+        assert!(
+            (e.ego[0][1] + 60.0).abs() < 1e-4,
+            "3 s at 20 m/s behind: {:?}",
+            e.ego[0]
+        );
+        let filled: Vec<usize> = (0..39).filter(|&s| e.mask[s] == 1.0).collect();
+        assert_eq!(filled, vec![5, 21]);
+        assert!(
+            (e.nbr[21][15][1] - 10.0).abs() < 1e-4,
+            "nearest to the centre wins"
+        );
+        assert!((e.nbr[5][15][0] + 3.66).abs() < 1e-4);
+    }
+}

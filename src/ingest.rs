@@ -1,0 +1,290 @@
+//! Track updates from the tracker: parsing and validation.
+//!
+//! A body is a JSON array of updates, one JSON object, or NDJSON (one update a line). Each element is
+//! checked on its own, so one bad update never costs the valid ones beside it.
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::config::{LaneConfig, Limits};
+
+/// A validated update, in the road frame (metres, seconds).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Update {
+    pub id: String,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lane: i32,
+    pub length: Option<f64>,
+    pub class: Option<String>,
+}
+
+/// The wire form; unknown fields are rejected so that typos (`"lan": 2`) do not pass silently.
+#[derive(Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WireUpdate {
+    pub id: WireId,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    #[serde(default)]
+    pub lane: Option<i64>,
+    #[serde(default)]
+    pub length: Option<f64>,
+    #[serde(default)]
+    pub class: Option<String>,
+}
+
+#[derive(Debug, Deserialize, Serialize, Clone, PartialEq)]
+#[serde(untagged)]
+pub enum WireId {
+    Int(i64),
+    Str(String),
+}
+
+impl WireId {
+    pub fn canonical(&self) -> String {
+        match self {
+            WireId::Int(i) => i.to_string(),
+            WireId::Str(s) => s.clone(),
+        }
+    }
+}
+
+/// Why an update was refused; `label` is the metrics label (a small fixed set).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reject {
+    pub label: &'static str,
+    pub reason: String,
+}
+
+impl Reject {
+    pub fn new(label: &'static str, reason: impl Into<String>) -> Reject {
+        Reject {
+            label,
+            reason: reason.into(),
+        }
+    }
+}
+
+/// A rejected element of a batch, as reported to the client.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Rejected {
+    pub index: usize,
+    pub reason: String,
+}
+
+/// Splits a request body into its elements. Errors mean the whole body is unreadable.
+pub fn split_body(body: &[u8], ndjson: bool, max_batch: usize) -> Result<Vec<Value>, String> {
+    let items: Vec<Value> = if ndjson {
+        let text = std::str::from_utf8(body).map_err(|_| "body is not UTF-8".to_string())?;
+        let mut out = Vec::new();
+        for (n, line) in text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            // a malformed line is kept as a string value: it is rejected alone, with its reason
+            out.push(serde_json::from_str(line).unwrap_or_else(|e| {
+                Value::String(format!("\u{0}malformed JSON on line {}: {e}", n + 1))
+            }));
+        }
+        out
+    } else {
+        match serde_json::from_slice::<Value>(body).map_err(|e| format!("malformed JSON: {e}"))? {
+            Value::Array(a) => a,
+            v @ Value::Object(_) => vec![v],
+            _ => return Err("expected a JSON array of updates or one update object".into()),
+        }
+    };
+    if items.len() > max_batch {
+        return Err(format!(
+            "{} updates in one batch, the limit is {max_batch}",
+            items.len()
+        ));
+    }
+    Ok(items)
+}
+
+/// Checks one element and turns it into an `Update`.
+pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update, Reject> {
+    if let Value::String(s) = &v {
+        if let Some(msg) = s.strip_prefix('\u{0}') {
+            return Err(Reject::new("malformed", msg.to_string()));
+        }
+    }
+    if !v.is_object() {
+        return Err(Reject::new("malformed", "an update must be a JSON object"));
+    }
+    let w: WireUpdate = serde_json::from_value(v).map_err(|e| {
+        let msg = e.to_string();
+        let label = if msg.contains("unknown field") {
+            "unknown_field"
+        } else {
+            "malformed"
+        };
+        Reject::new(label, msg)
+    })?;
+    let id = w.id.canonical();
+    if id.is_empty() || id.len() > limits.max_id_len {
+        return Err(Reject::new(
+            "bad_id",
+            format!("id must be 1..={} characters", limits.max_id_len),
+        ));
+    }
+    if id.chars().any(|c| c.is_control()) {
+        return Err(Reject::new("bad_id", "id contains control characters"));
+    }
+    for (name, val) in [("t", w.t), ("x", w.x), ("y", w.y)] {
+        if !val.is_finite() {
+            return Err(Reject::new(
+                "non_finite",
+                format!("{name} is not a finite number"),
+            ));
+        }
+    }
+    if !(limits.x_min_m..=limits.x_max_m).contains(&w.x) {
+        return Err(Reject::new(
+            "out_of_bounds",
+            format!(
+                "x = {} m outside [{}, {}]",
+                w.x, limits.x_min_m, limits.x_max_m
+            ),
+        ));
+    }
+    if !(limits.y_min_m..=limits.y_max_m).contains(&w.y) {
+        return Err(Reject::new(
+            "out_of_bounds",
+            format!(
+                "y = {} m outside [{}, {}]",
+                w.y, limits.y_min_m, limits.y_max_m
+            ),
+        ));
+    }
+    let lane = match w.lane {
+        Some(l) if (1..=64).contains(&l) => l as i32,
+        Some(l) => {
+            return Err(Reject::new(
+                "out_of_bounds",
+                format!("lane {l} outside 1..=64"),
+            ))
+        }
+        None => lane_from_x(w.x, &lanes.edges_m),
+    };
+    if let Some(len) = w.length {
+        if !len.is_finite() || !(0.0..=40.0).contains(&len) {
+            return Err(Reject::new(
+                "out_of_bounds",
+                "length must be within 0..=40 m",
+            ));
+        }
+    }
+    if let Some(c) = &w.class {
+        if c.len() > 32 {
+            return Err(Reject::new("malformed", "class longer than 32 characters"));
+        }
+    }
+    Ok(Update {
+        id,
+        t: w.t,
+        x: w.x,
+        y: w.y,
+        lane,
+        length: w.length,
+        class: w.class,
+    })
+}
+
+/// Lane (1 = leftmost) from the lateral position and the lane edges; outside the edges: the nearest
+/// outer lane.
+pub fn lane_from_x(x: f64, edges: &[f64]) -> i32 {
+    let n = edges.len() - 1;
+    let k = edges[1..n].partition_point(|&e| e <= x);
+    (k + 1) as i32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn ok(v: Value) -> Result<Update, Reject> {
+        validate(v, &Limits::default(), &LaneConfig::default())
+    }
+
+    #[test]
+    fn accepts_int_and_string_ids_and_derives_lanes() {
+        let u = ok(json!({"id": 7, "t": 1.0, "x": 5.0, "y": 10.0})).unwrap();
+        assert_eq!((u.id.as_str(), u.lane), ("7", 2));
+        let u =
+            ok(json!({"id": "car-1", "t": 1.0, "x": 0.5, "y": 10.0, "lane": 4, "class": "car"}))
+                .unwrap();
+        assert_eq!((u.id.as_str(), u.lane), ("car-1", 4));
+    }
+
+    #[test]
+    fn lane_edges() {
+        let e = LaneConfig::default().edges_m;
+        assert_eq!(lane_from_x(-1.0, &e), 1);
+        assert_eq!(lane_from_x(3.65, &e), 1);
+        assert_eq!(lane_from_x(3.66, &e), 2);
+        assert_eq!(lane_from_x(21.0, &e), 6);
+        assert_eq!(lane_from_x(40.0, &e), 6);
+    }
+
+    #[test]
+    fn rejects_with_reasons() {
+        let cases = [
+            (json!({"id": 1, "t": 1.0, "x": 5.0}), "malformed"),
+            (
+                json!({"id": 1, "t": 1.0, "x": 5.0, "y": 1.0, "speed": 3}),
+                "unknown_field",
+            ),
+            (json!({"id": "", "t": 1.0, "x": 5.0, "y": 1.0}), "bad_id"),
+            (
+                json!({"id": "x".repeat(65), "t": 1.0, "x": 5.0, "y": 1.0}),
+                "bad_id",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "x": 500.0, "y": 1.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "x": 5.0, "y": 1.0, "lane": 0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": "soon", "x": 5.0, "y": 1.0}),
+                "malformed",
+            ),
+            (json!([1, 2]), "malformed"),
+        ];
+        for (v, label) in cases {
+            let r = ok(v.clone()).unwrap_err();
+            assert_eq!(r.label, label, "{v}: {}", r.reason);
+            assert!(!r.reason.is_empty());
+        }
+    }
+
+    #[test]
+    fn splits_bodies() {
+        assert_eq!(
+            split_body(br#"[{"a":1},{"b":2}]"#, false, 10)
+                .unwrap()
+                .len(),
+            2
+        );
+        assert_eq!(split_body(br#"{"a":1}"#, false, 10).unwrap().len(), 1);
+        assert!(split_body(b"[1,", false, 10)
+            .unwrap_err()
+            .contains("malformed"));
+        assert!(split_body(b"[NaN]", false, 10).is_err());
+        assert!(split_body(b"[1,2,3]", false, 2)
+            .unwrap_err()
+            .contains("limit"));
+        let nd = split_body(b"{\"a\":1}\n\n{oops\n{\"b\":2}\n", true, 10).unwrap();
+        assert_eq!(nd.len(), 3);
+        let r = ok(nd[1].clone()).unwrap_err();
+        assert!(r.reason.contains("line 3"), "{}", r.reason);
+    }
+}

@@ -1,0 +1,17 @@
+//! deeptrack: 5 s trajectory predictions for every vehicle on a highway section.
+//!
+//! Data flow: [`ingest`] (validate updates) → [`tracks`] (ring buffers, resampling) → [`grid`]
+//! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`publish`] (latest tick, stream).
+//! [`scene`] holds the tracks and the sensor-time clock; [`api`], [`metrics`] and [`config`] sit beside;
+//! [`server`] wires them up.
+
+pub mod api;
+pub mod config;
+pub mod grid;
+pub mod ingest;
+pub mod metrics;
+pub mod model;
+pub mod publish;
+pub mod scene;
+pub mod server;
+pub mod tracks;

@@ -1,0 +1,151 @@
+//! Prometheus metrics. Names follow Prometheus conventions (base units, `_total` counters); there
+//! are no per-vehicle labels, so the series count stays fixed however many vehicles pass.
+
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry, TextEncoder,
+};
+
+/// Millisecond-scale buckets, in seconds.
+const MS_BUCKETS: &[f64] = &[
+    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0,
+];
+
+pub struct Metrics {
+    pub registry: Registry,
+    pub tick_duration: Histogram,
+    pub inference_duration: Histogram,
+    pub inference_batch_size: Histogram,
+    pub update_to_prediction: Histogram,
+    pub track_updates: IntCounterVec,
+    pub predictions: IntCounter,
+    pub ws_dropped: IntCounter,
+    pub evictions: IntCounterVec,
+    pub ticks_skipped: IntCounter,
+    pub tracked_vehicles: IntGauge,
+    pub ws_clients: IntGauge,
+    pub build_info: IntGaugeVec,
+}
+
+impl Metrics {
+    pub fn new(model_version: &str) -> Metrics {
+        let registry = Registry::new();
+        let h = |name: &str, help: &str, buckets: Vec<f64>| {
+            let m = Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets)).unwrap();
+            registry.register(Box::new(m.clone())).unwrap();
+            m
+        };
+        let tick_duration = h(
+            "deeptrack_tick_duration_seconds",
+            "Whole tick: resampling, grid, inference and publication",
+            MS_BUCKETS.to_vec(),
+        );
+        let inference_duration = h(
+            "deeptrack_inference_duration_seconds",
+            "Model inference per tick",
+            MS_BUCKETS.to_vec(),
+        );
+        let inference_batch_size = h(
+            "deeptrack_inference_batch_size",
+            "Vehicles predicted per tick",
+            vec![1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0],
+        );
+        let update_to_prediction = h(
+            "deeptrack_update_to_prediction_seconds",
+            "From an update's arrival to the publication of the first prediction after it",
+            MS_BUCKETS.to_vec(),
+        );
+        let c = |name: &str, help: &str| {
+            let m = IntCounter::new(name, help).unwrap();
+            registry.register(Box::new(m.clone())).unwrap();
+            m
+        };
+        let cv = |name: &str, help: &str, label: &str| {
+            let m = IntCounterVec::new(Opts::new(name, help), &[label]).unwrap();
+            registry.register(Box::new(m.clone())).unwrap();
+            m
+        };
+        let track_updates = cv(
+            "deeptrack_track_updates_total",
+            "Track updates by result (accepted or reason)",
+            "result",
+        );
+        let evictions = cv(
+            "deeptrack_evictions_total",
+            "Tracks evicted, by reason",
+            "reason",
+        );
+        let predictions = c(
+            "deeptrack_predictions_total",
+            "Vehicle predictions published",
+        );
+        let ws_dropped = c(
+            "deeptrack_ws_dropped_messages_total",
+            "Prediction messages a slow WebSocket client lost",
+        );
+        let ticks_skipped = c(
+            "deeptrack_ticks_skipped_total",
+            "Ticks skipped because the scene clock jumped ahead",
+        );
+        let g = |name: &str, help: &str| {
+            let m = IntGauge::new(name, help).unwrap();
+            registry.register(Box::new(m.clone())).unwrap();
+            m
+        };
+        let tracked_vehicles = g("deeptrack_tracked_vehicles", "Vehicles currently tracked");
+        let ws_clients = g(
+            "deeptrack_ws_clients",
+            "Connected WebSocket clients (ingest and stream)",
+        );
+        let build_info = IntGaugeVec::new(
+            Opts::new("deeptrack_build_info", "Build and model version"),
+            &["version", "model"],
+        )
+        .unwrap();
+        registry.register(Box::new(build_info.clone())).unwrap();
+        build_info
+            .with_label_values(&[env!("CARGO_PKG_VERSION"), model_version])
+            .set(1);
+        // pre-create the label values that exist from the start, so dashboards see zeros
+        for r in [
+            "accepted",
+            "malformed",
+            "unknown_field",
+            "non_finite",
+            "out_of_bounds",
+            "bad_id",
+            "not_newer",
+            "time_jump",
+            "vehicle_cap",
+        ] {
+            track_updates.with_label_values(&[r]);
+        }
+        for r in ["stale", "cap"] {
+            evictions.with_label_values(&[r]);
+        }
+        Metrics {
+            registry,
+            tick_duration,
+            inference_duration,
+            inference_batch_size,
+            update_to_prediction,
+            track_updates,
+            predictions,
+            ws_dropped,
+            evictions,
+            ticks_skipped,
+            tracked_vehicles,
+            ws_clients,
+            build_info,
+        }
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut buf)
+            .expect("encoding metrics");
+        String::from_utf8(buf).expect("metrics are UTF-8")
+    }
+}

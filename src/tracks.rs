@@ -1,0 +1,226 @@
+//! Per-vehicle ring buffers of raw samples and their resampling onto the model's time grid.
+//!
+//! Resampling is linear interpolation between the two samples around a grid time, exactly as the
+//! Python dataset builder (`training/deeptrack_train/data.py::resample`) does it: a track covers grid
+//! time `g * dt` when `ceil((t_first - eps) / dt) <= g <= floor((t_last + eps) / dt)`, and the lane at a
+//! time is the lane of the latest sample at or before it.
+
+use std::collections::VecDeque;
+
+/// One raw observation (road frame, metres, front bumper).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lane: i32,
+}
+
+/// A vehicle's recent samples, oldest first, strictly increasing in time.
+#[derive(Debug, Clone)]
+pub struct Track {
+    samples: VecDeque<Sample>,
+    cap: usize,
+    pub length_m: Option<f64>,
+    pub class: Option<String>,
+}
+
+/// Why a sample was not added to a track.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PushError {
+    /// Its time is not after the track's latest sample.
+    NotNewer,
+}
+
+impl Track {
+    pub fn new(cap: usize) -> Track {
+        Track {
+            samples: VecDeque::with_capacity(cap.min(64)),
+            cap: cap.max(2),
+            length_m: None,
+            class: None,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    pub fn first(&self) -> Option<&Sample> {
+        self.samples.front()
+    }
+
+    pub fn last(&self) -> Option<&Sample> {
+        self.samples.back()
+    }
+
+    pub fn samples(&self) -> impl Iterator<Item = &Sample> {
+        self.samples.iter()
+    }
+
+    /// Appends a sample; `keep_s` seconds before it are kept (plus the one sample just older, which
+    /// brackets the oldest time still needed). A sample not newer than the latest is refused and the
+    /// buffer is left untouched.
+    pub fn push(&mut self, s: Sample, keep_s: f64) -> Result<(), PushError> {
+        if let Some(last) = self.samples.back() {
+            if !(s.t > last.t) {
+                return Err(PushError::NotNewer);
+            }
+        }
+        self.samples.push_back(s);
+        let horizon = s.t - keep_s;
+        while self.samples.len() > 2 && self.samples[1].t <= horizon {
+            self.samples.pop_front();
+        }
+        while self.samples.len() > self.cap {
+            self.samples.pop_front();
+        }
+        Ok(())
+    }
+
+    /// Drops every sample (a vehicle that reappears after a long gap starts afresh).
+    pub fn clear(&mut self) {
+        self.samples.clear();
+    }
+
+    /// First and last grid index covered, if any.
+    pub fn grid_span(&self, dt: f64, eps: f64) -> Option<(i64, i64)> {
+        let (a, b) = (self.samples.front()?, self.samples.back()?);
+        let ga = ((a.t - eps) / dt).ceil() as i64;
+        let gb = ((b.t + eps) / dt).floor() as i64;
+        (gb >= ga).then_some((ga, gb))
+    }
+
+    /// Position at time `tq` by linear interpolation (clamped at the ends like `numpy.interp`).
+    pub fn position_at(&self, tq: f64) -> Option<(f64, f64)> {
+        let n = self.samples.len();
+        let first = self.samples.front()?;
+        let last = self.samples.back()?;
+        if tq <= first.t {
+            return Some((first.x, first.y));
+        }
+        if tq >= last.t {
+            return Some((last.x, last.y));
+        }
+        // the last sample with t <= tq
+        let j = self.partition(tq) - 1;
+        debug_assert!(j + 1 < n);
+        let (a, b) = (&self.samples[j], &self.samples[j + 1]);
+        let w = tq - a.t;
+        let sx = (b.x - a.x) / (b.t - a.t);
+        let sy = (b.y - a.y) / (b.t - a.t);
+        Some((sx * w + a.x, sy * w + a.y))
+    }
+
+    /// Lane of the latest sample at or before `tq + eps` (the first sample's lane before that).
+    pub fn lane_at(&self, tq: f64, eps: f64) -> Option<i32> {
+        if self.samples.is_empty() {
+            return None;
+        }
+        let k = self.partition(tq + eps);
+        Some(self.samples[k.saturating_sub(1)].lane)
+    }
+
+    /// Number of samples with t <= tq.
+    fn partition(&self, tq: f64) -> usize {
+        self.samples.partition_point(|s| s.t <= tq)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn s(t: f64, y: f64) -> Sample {
+        Sample {
+            t,
+            x: 1.0,
+            y,
+            lane: 2,
+        }
+    }
+
+    #[test]
+    fn interpolates_linearly_and_clamps() {
+        let mut tr = Track::new(16);
+        tr.push(s(0.0, 0.0), 10.0).unwrap();
+        tr.push(s(0.5, 10.0), 10.0).unwrap();
+        tr.push(s(1.0, 30.0), 10.0).unwrap();
+        assert_eq!(tr.position_at(0.25).unwrap().1, 5.0);
+        assert!((tr.position_at(0.75).unwrap().1 - 20.0).abs() < 1e-12);
+        assert_eq!(tr.position_at(0.5).unwrap().1, 10.0);
+        assert_eq!(tr.position_at(-1.0).unwrap().1, 0.0);
+        assert_eq!(tr.position_at(2.0).unwrap().1, 30.0);
+    }
+
+    #[test]
+    fn refuses_old_samples_without_touching_the_buffer() {
+        let mut tr = Track::new(16);
+        tr.push(s(1.0, 0.0), 10.0).unwrap();
+        tr.push(s(2.0, 5.0), 10.0).unwrap();
+        assert_eq!(tr.push(s(2.0, 99.0), 10.0), Err(PushError::NotNewer));
+        assert_eq!(tr.push(s(1.5, 99.0), 10.0), Err(PushError::NotNewer));
+        assert_eq!(tr.len(), 2);
+        assert_eq!(tr.last().unwrap().y, 5.0);
+    }
+
+    #[test]
+    fn keeps_a_little_more_than_the_window_and_respects_the_cap() {
+        let mut tr = Track::new(1000);
+        for k in 0..100 {
+            tr.push(s(k as f64 * 0.1, k as f64), 3.0).unwrap();
+        }
+        // latest 9.9: keeps samples >= 6.9 plus the one before
+        let first = tr.first().unwrap().t;
+        assert!(first <= 6.9 + 1e-9 && first > 6.7, "first {first}");
+        let mut small = Track::new(5);
+        for k in 0..20 {
+            small.push(s(k as f64, 0.0), 100.0).unwrap();
+        }
+        assert_eq!(small.len(), 5);
+    }
+
+    #[test]
+    fn grid_span_uses_the_tolerance() {
+        let mut tr = Track::new(16);
+        tr.push(s(0.2000000001, 0.0), 10.0).unwrap();
+        tr.push(s(1.0, 0.0), 10.0).unwrap();
+        assert_eq!(tr.grid_span(0.2, 1e-6), Some((1, 5)));
+        let mut tr = Track::new(16);
+        tr.push(s(0.25, 0.0), 10.0).unwrap();
+        tr.push(s(0.35, 0.0), 10.0).unwrap();
+        assert_eq!(tr.grid_span(0.2, 1e-6), None);
+    }
+
+    #[test]
+    fn lane_is_the_latest_at_or_before() {
+        let mut tr = Track::new(16);
+        tr.push(
+            Sample {
+                t: 0.0,
+                x: 0.0,
+                y: 0.0,
+                lane: 1,
+            },
+            10.0,
+        )
+        .unwrap();
+        tr.push(
+            Sample {
+                t: 0.3,
+                x: 0.0,
+                y: 0.0,
+                lane: 2,
+            },
+            10.0,
+        )
+        .unwrap();
+        assert_eq!(tr.lane_at(0.2, 1e-6), Some(1));
+        assert_eq!(tr.lane_at(0.3, 1e-6), Some(2));
+        assert_eq!(tr.lane_at(-5.0, 1e-6), Some(1));
+    }
+}

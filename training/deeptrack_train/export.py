@@ -1,0 +1,152 @@
+"""ONNX export of the dense DeepTrack form, interface in metadata_props, plus test vectors.
+
+    python -m deeptrack_train.export --ckpt training/runs/deeptrack/best.pt --out models/deeptrack.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from .data import Samples, to_dense
+from .interface import IFACE
+
+INPUTS = ["ego_hist", "nbr_hist", "nbr_mask"]
+OUTPUT = "pred"
+
+
+def data_hash(desc: dict) -> str:
+    """sha256 of the canonical JSON description of the training data."""
+    return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
+
+
+def metadata(model_version: str, data_desc: dict, extra: dict | None = None) -> dict[str, str]:
+    md = IFACE.metadata()
+    md.update({
+        "model_version": model_version,
+        "inputs": ",".join(INPUTS),
+        "outputs": OUTPUT,
+        "ego_hist_shape": f"[B,{IFACE.hist_len},2]",
+        "nbr_hist_shape": f"[B,{IFACE.n_slots},{IFACE.hist_len},2]",
+        "nbr_mask_shape": f"[B,{IFACE.n_slots}]",
+        "pred_shape": f"[B,{IFACE.fut_len},5]",
+        "pred_fields": "mu_x,mu_y,sigma_x,sigma_y,rho",
+        "units": "m",
+        "frame": "x lateral from the left road edge (to the right), y along travel; relative to ego at t0",
+        "slot_order": "slot = lane_offset*13 + cell; lane_offset 0 left, 1 same, 2 right; cell 0 = -90 ft",
+        "position_reference": "front bumper",
+        "lane_numbering": "1 = leftmost",
+        "training_data_sha256": data_hash(data_desc),
+        "training_data": json.dumps(data_desc, sort_keys=True),
+    })  # fmt: skip
+    if extra:
+        md.update({k: str(v) for k, v in extra.items()})
+    return md
+
+
+def export_onnx(model, path: Path, md: dict[str, str], opset: int = 17) -> None:
+    model.eval()
+    B = 2
+    ex = (torch.zeros(B, IFACE.hist_len, 2), torch.zeros(B, IFACE.n_slots, IFACE.hist_len, 2),
+          torch.ones(B, IFACE.n_slots))  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        model, ex, str(path), input_names=INPUTS, output_names=[OUTPUT], opset_version=opset,
+        dynamic_axes={n: {0: "B"} for n in INPUTS + [OUTPUT]}, dynamo=False,
+    )  # fmt: skip
+    m = onnx.load(str(path))
+    del m.metadata_props[:]
+    for k, v in md.items():
+        e = m.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
+
+
+def run_ort(path: Path, ego, nbr, mask) -> np.ndarray:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    return sess.run([OUTPUT], {"ego_hist": ego, "nbr_hist": nbr, "nbr_mask": mask})[0]
+
+
+def run_torch(model, ego, nbr, mask) -> np.ndarray:
+    with torch.no_grad():
+        return model(torch.from_numpy(ego), torch.from_numpy(nbr), torch.from_numpy(mask)).numpy()
+
+
+def random_inputs(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(-(IFACE.hist_len - 1), 1) * IFACE.dt_s
+    v = rng.uniform(0, 30, (n, 1))
+    ego = np.stack([rng.normal(0, 0.2, (n, IFACE.hist_len)), v * t], -1).astype(np.float32)
+    ego[:, -1] = 0
+    mask = (rng.random((n, IFACE.n_slots)) < 0.3).astype(np.float32)
+    nbr = np.zeros((n, IFACE.n_slots, IFACE.hist_len, 2), np.float32)
+    for i in range(n):
+        for s in np.flatnonzero(mask[i]):
+            lane, cell = divmod(s, IFACE.grid_cells)
+            x0 = (lane - 1) * 3.66
+            y0 = cell * IFACE.cell_m - IFACE.half_range_m
+            vn = rng.uniform(0, 30)
+            nbr[i, s, :, 0] = x0 + rng.normal(0, 0.2, IFACE.hist_len)
+            nbr[i, s, :, 1] = y0 + vn * t
+    return ego, nbr, mask
+
+
+def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_real: int = 4) -> dict:
+    """Inputs and expected outputs (torch) for the Rust side; also the ORT-vs-torch difference."""
+    ego, nbr, mask = random_inputs(n_random)
+    if real is not None and len(real):
+        idx = np.argsort(-np.diff(real.ptr))[:n_real]
+        e2, n2, m2 = to_dense(real.take(np.sort(idx)))
+        ego, nbr, mask = (np.concatenate([a, b]) for a, b in ((ego, e2), (nbr, n2), (mask, m2)))
+    want = run_torch(model, ego, nbr, mask)
+    got = run_ort(path, ego, nbr, mask)
+    cases = []
+    for i in range(len(ego)):
+        slots = np.flatnonzero(mask[i])
+        cases.append({
+            "kind": "random" if i < n_random else "real",
+            "ego_hist": ego[i].round(6).tolist(),
+            "nbr": {str(int(s)): nbr[i, s].round(6).tolist() for s in slots},
+            "pred": want[i].tolist(),
+        })  # fmt: skip
+    return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()), "cases": cases}
+
+
+def main(argv=None) -> None:
+    from .train import load_ckpt
+
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--ckpt", default="training/runs/deeptrack/best.pt")
+    p.add_argument("--out", type=Path, default=Path("models/deeptrack.onnx"))
+    p.add_argument("--data", type=Path, default=Path("training/data/cache"))
+    p.add_argument("--version", default="deeptrack-sumo-0.1.0")
+    a = p.parse_args(argv)
+    model, ck = load_ckpt(a.ckpt)
+    desc_path = a.data / "description.json"
+    desc = json.loads(desc_path.read_text()) if desc_path.exists() else {"note": "unknown"}
+    md = metadata(a.version, desc, {"model_config": json.dumps(ck["model_config"])})
+    export_onnx(model, a.out, md)
+    real = Samples.load(a.data / "test.npz") if (a.data / "test.npz").exists() else None
+    if real is not None:
+        real = real.take(np.arange(min(len(real), 5000)))
+    tv = test_vectors(model, a.out, real)
+    a.out.with_name("test_vectors.json").write_text(json.dumps(tv))
+    print(f"[export] {a.out} ({a.out.stat().st_size} bytes), ORT vs torch max |diff| = "
+          f"{tv['max_abs_diff_ort_torch']:.2e} on {len(tv['cases'])} cases")  # fmt: skip
+    if tv["max_abs_diff_ort_torch"] > 1e-5:
+        raise SystemExit("ONNX export does not match torch within 1e-5")
+
+
+if __name__ == "__main__":
+    main()

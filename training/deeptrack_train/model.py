@@ -1,0 +1,317 @@
+"""DeepTrack (Katariya et al., IEEE T-ITS 2022) and the CS-LSTM baseline (Deo & Trivedi, 2018).
+
+Both take an ego history, the histories of the neighbours in the 13x3 grid, and return, for each of the
+25 future steps, a bivariate Gaussian (mu_x, mu_y, sigma_x, sigma_y, rho) relative to the ego at t0.
+
+Two equivalent input forms share one set of weights:
+  * sparse (training): only occupied neighbour slots are encoded, then scattered into the grid;
+  * dense (export): all 39 slots are encoded and multiplied by the occupancy mask.
+`tests/test_model.py` checks that they agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .interface import IFACE
+
+POS_SCALE = 10.0  # metres per model unit: keeps inputs and outputs O(1)
+
+
+@dataclass
+class DeepTrackConfig:
+    features: tuple[int, int, int] = (32, 16, 64)
+    dilation: tuple[int, int, int] = (1, 2, 4)
+    kernel: tuple[int, int, int] = (8, 4, 2)
+    separable: bool = True  # H1/H2 pointwise -> depthwise -> pointwise, else one standard conv
+    activation: str = "relu"  # relu | relu6 | swish
+    attention: bool = True  # additive temporal attention over the encoder's time steps
+    interaction: str = "viac"  # viac (paper text: conv grid + max-pool) | attention (paper code)
+    ego_dense: int = 32
+    soc_conv: tuple[int, int] = (16, 16)
+    decoder_hidden: int = 64
+    name: str = "deeptrack"
+
+
+# The paper's variants as configs. The paper's tables give these as combinations of feature widths,
+# dilations, kernels, separable/normal convolution, activation and attention; DT0* is the full model
+# with normal convolutions. Our reading of them, kept small on purpose:
+VARIANTS: dict[str, DeepTrackConfig] = {
+    "DT0*": DeepTrackConfig(separable=False, name="DT0*"),
+    "DT1": DeepTrackConfig(name="DT1"),
+    "DT2": DeepTrackConfig(activation="relu6", name="DT2"),
+    "DT3": DeepTrackConfig(activation="swish", name="DT3"),
+    "DT4": DeepTrackConfig(attention=False, name="DT4"),
+    "DT5": DeepTrackConfig(features=(32, 32, 64), kernel=(4, 4, 2), name="DT5"),
+    "DT6": DeepTrackConfig(interaction="attention", name="DT6"),
+}
+
+
+def _act(name: str) -> nn.Module:
+    return {"relu": nn.ReLU(), "relu6": nn.ReLU6(), "swish": nn.SiLU()}[name]
+
+
+class CausalConv(nn.Module):
+    """Conv1d with left padding so that the output keeps the input's length (causal)."""
+
+    def __init__(self, cin: int, cout: int, k: int, d: int = 1, groups: int = 1):
+        super().__init__()
+        self.pad = (k - 1) * d
+        self.conv = nn.Conv1d(cin, cout, k, dilation=d, groups=groups)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(F.pad(x, (self.pad, 0)))
+
+
+class TCNBlock(nn.Module):
+    """H1/H2: pointwise -> depthwise (dilated) -> pointwise, BatchNorm, activation, residual."""
+
+    def __init__(self, cin: int, cout: int, k: int, d: int, separable: bool, act: str):
+        super().__init__()
+        if separable:
+            self.body = nn.Sequential(
+                nn.Conv1d(cin, cout, 1), nn.BatchNorm1d(cout), _act(act),
+                CausalConv(cout, cout, k, d, groups=cout), nn.BatchNorm1d(cout), _act(act),
+                nn.Conv1d(cout, cout, 1), nn.BatchNorm1d(cout),
+            )  # fmt: skip
+        else:
+            self.body = nn.Sequential(CausalConv(cin, cout, k, d), nn.BatchNorm1d(cout))
+        self.res = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.act = _act(act)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.body(x) + self.res(x))
+
+
+class TCNEncoder(nn.Module):
+    """[N, T, 2] history -> [N, C] encoding (H0 standard conv, H1, H2, temporal attention)."""
+
+    def __init__(self, cfg: DeepTrackConfig):
+        super().__init__()
+        f, d, k = cfg.features, cfg.dilation, cfg.kernel
+        self.h0 = nn.Sequential(CausalConv(2, f[0], k[0], d[0]), nn.BatchNorm1d(f[0]), _act(cfg.activation))
+        self.h1 = TCNBlock(f[0], f[1], k[1], d[1], cfg.separable, cfg.activation)
+        self.h2 = TCNBlock(f[1], f[2], k[2], d[2], cfg.separable, cfg.activation)
+        self.attention = cfg.attention
+        c = f[2]
+        if cfg.attention:
+            self.att_w = nn.Linear(c, c)
+            self.att_u = nn.Linear(c, c, bias=False)
+            self.att_v = nn.Linear(c, 1, bias=False)
+        self.out_dim = c
+
+    def forward(self, hist: torch.Tensor) -> torch.Tensor:
+        h = self.h2(self.h1(self.h0(hist.transpose(1, 2) / POS_SCALE)))  # [N, C, T]
+        h = h.transpose(1, 2)  # [N, T, C]
+        last = h[:, -1, :]
+        if not self.attention:
+            return last
+        e = self.att_v(torch.tanh(self.att_w(h) + self.att_u(last).unsqueeze(1)))  # [N, T, 1]
+        a = torch.softmax(e, dim=1)
+        return (a * h).sum(1)
+
+
+class LSTMEncoder(nn.Module):
+    """CS-LSTM's encoder: linear embedding 2->32, LeakyReLU, LSTM 64, last hidden state."""
+
+    def __init__(self, emb: int = 32, hidden: int = 64):
+        super().__init__()
+        self.ip = nn.Linear(2, emb)
+        self.lstm = nn.LSTM(emb, hidden, batch_first=True)
+        self.out_dim = hidden
+
+    def forward(self, hist: torch.Tensor) -> torch.Tensor:
+        _, (h, _) = self.lstm(F.leaky_relu(self.ip(hist / POS_SCALE), 0.1))
+        return h[-1]
+
+
+class VIAC(nn.Module):
+    """Interaction module from the paper's text: neighbour grid -> 2 convs -> max-pool; ego dense."""
+
+    def __init__(self, enc: int, ego_dense: int, soc: tuple[int, int]):
+        super().__init__()
+        self.conv1 = nn.Conv2d(enc, soc[0], 3)
+        self.conv2 = nn.Conv2d(soc[0], soc[1], (3, 1))
+        self.pool = nn.MaxPool2d((2, 1), padding=(1, 0))
+        self.ego = nn.Linear(enc, ego_dense)
+        self.out_dim = ego_dense + soc[1] * 5
+
+    def forward(self, ego: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        B, S, C = grid.shape
+        g = grid.view(B, IFACE.grid_lanes, IFACE.grid_cells, C).permute(0, 3, 2, 1)  # [B, C, 13, 3]
+        g = F.leaky_relu(self.conv1(g), 0.1)
+        g = F.leaky_relu(self.conv2(g), 0.1)
+        g = self.pool(g).flatten(1)
+        return torch.cat([F.leaky_relu(self.ego(ego), 0.1), g], 1)
+
+
+class SlotAttention(nn.Module):
+    """Interaction as in the paper's public code: attention of the ego over itself and the 39 slots."""
+
+    def __init__(self, enc: int, ego_dense: int):
+        super().__init__()
+        self.q = nn.Linear(enc, enc)
+        self.k = nn.Linear(enc, enc)
+        self.v = nn.Linear(enc, enc)
+        self.ego = nn.Linear(enc, ego_dense)
+        self.out_dim = ego_dense + enc
+
+    def forward(self, ego: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        keys = torch.cat([ego.unsqueeze(1), grid], 1)  # [B, 40, C]
+        valid = torch.cat([torch.ones_like(mask[:, :1]), mask], 1)
+        s = (self.k(keys) @ self.q(ego).unsqueeze(2)).squeeze(2) / keys.shape[-1] ** 0.5
+        s = s - (1.0 - valid) * 1e4
+        a = torch.softmax(s, 1).unsqueeze(2)
+        ctx = (a * self.v(keys)).sum(1)
+        return torch.cat([F.leaky_relu(self.ego(ego), 0.1), ctx], 1)
+
+
+class Decoder(nn.Module):
+    """LSTM over 25 steps fed the same context, then a linear layer to the Gaussian parameters."""
+
+    def __init__(self, din: int, hidden: int):
+        super().__init__()
+        self.lstm = nn.LSTM(din, hidden, batch_first=True)
+        self.op = nn.Linear(hidden, 5)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        # torch.stack rather than expand/repeat: tract's optimiser trips on the latter (DEVELOPERS.md)
+        seq = torch.stack([z] * IFACE.fut_len, 1)
+        h0 = torch.zeros(1, z.shape[0], self.lstm.hidden_size, dtype=z.dtype, device=z.device)
+        out, _ = self.lstm(seq, (h0, h0 * 0.0))  # distinct h0/c0 values: tract LSTM pitfall
+        return output_activation(self.op(out))
+
+
+def output_activation(o: torch.Tensor) -> torch.Tensor:
+    """[.., 5] raw -> (mu_x, mu_y) metres, (sigma_x, sigma_y) metres > 0, rho in (-1, 1)."""
+    mu = o[..., 0:2] * POS_SCALE
+    sig = torch.exp(o[..., 2:4].clamp(-8.0, 6.0)) * POS_SCALE
+    rho = torch.tanh(o[..., 4:5]) * 0.999
+    return torch.cat([mu, sig, rho], -1)
+
+
+class TrajectoryModel(nn.Module):
+    """Shared frame: ego encoder, neighbour encoder, interaction, decoder."""
+
+    def __init__(self, ego_enc: nn.Module, nbr_enc: nn.Module, inter: nn.Module, dec_hidden: int):
+        super().__init__()
+        self.ego_enc = ego_enc
+        self.nbr_enc = nbr_enc
+        self.inter = inter
+        self.dec = Decoder(inter.out_dim, dec_hidden)
+
+    def forward_sparse(self, ego: torch.Tensor, nbr: torch.Tensor, nbr_index: torch.Tensor) -> torch.Tensor:
+        B = ego.shape[0]
+        e = self.ego_enc(ego)
+        C = e.shape[1]
+        grid = torch.zeros(B * IFACE.n_slots, C, dtype=e.dtype)
+        mask = torch.zeros(B * IFACE.n_slots, dtype=e.dtype)
+        if nbr.shape[0]:
+            grid = grid.index_copy(0, nbr_index, self.nbr_enc(nbr))
+            mask = mask.index_fill(0, nbr_index, 1.0)
+        return self.dec(self.inter(e, grid.view(B, IFACE.n_slots, C), mask.view(B, IFACE.n_slots)))
+
+    def forward(self, ego: torch.Tensor, nbr: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Dense form: ego [B,16,2], nbr [B,39,16,2], mask [B,39] -> [B,25,5]."""
+        B = ego.shape[0]
+        e = self.ego_enc(ego)
+        n = self.nbr_enc(nbr.reshape(B * IFACE.n_slots, IFACE.hist_len, 2))
+        grid = n.view(B, IFACE.n_slots, -1) * mask.unsqueeze(2)
+        return self.dec(self.inter(e, grid, mask))
+
+
+@dataclass
+class CSLSTMConfig:
+    emb: int = 32
+    enc: int = 64
+    dyn: int = 32
+    soc_conv: tuple[int, int] = (16, 16)
+    decoder_hidden: int = 128
+    name: str = "cslstm"
+    extra: dict = field(default_factory=dict)
+
+
+def build_deeptrack(cfg: DeepTrackConfig) -> TrajectoryModel:
+    ego, nbr = TCNEncoder(cfg), TCNEncoder(cfg)
+    if cfg.interaction == "viac":
+        inter = VIAC(ego.out_dim, cfg.ego_dense, cfg.soc_conv)
+    elif cfg.interaction == "attention":
+        inter = SlotAttention(ego.out_dim, cfg.ego_dense)
+    else:
+        raise ValueError(f"unknown interaction {cfg.interaction!r}")
+    m = TrajectoryModel(ego, nbr, inter, cfg.decoder_hidden)
+    m.config = asdict(cfg)
+    return m
+
+
+def build_cslstm(cfg: CSLSTMConfig) -> TrajectoryModel:
+    """CS-LSTM without manoeuvre classes: one shared LSTM encoder for ego and neighbours."""
+    enc = LSTMEncoder(cfg.emb, cfg.enc)
+    inter = VIAC(cfg.enc, cfg.dyn, cfg.soc_conv)
+    m = TrajectoryModel(enc, enc, inter, cfg.decoder_hidden)
+    m.config = asdict(cfg)
+    return m
+
+
+def build(kind: str, **kw) -> TrajectoryModel:
+    if kind == "cslstm":
+        return build_cslstm(CSLSTMConfig(**kw))
+    if kind in VARIANTS:
+        return build_deeptrack(VARIANTS[kind])
+    return build_deeptrack(DeepTrackConfig(**kw))
+
+
+def n_params(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def count_macs(m: TrajectoryModel) -> int:
+    """Multiply-accumulates of one dense forward (batch 1, all 39 slots encoded) via forward hooks."""
+    total = [0]
+
+    def conv(mod, inp, out):
+        k = mod.weight.shape[1] * mod.weight[0, 0].numel()
+        total[0] += out.numel() * k
+
+    def lin(mod, inp, out):
+        total[0] += out.numel() * mod.in_features
+
+    def lstm(mod, inp, out):
+        x = inp[0]
+        T, B = x.shape[1], x.shape[0]
+        H = mod.hidden_size
+        total[0] += B * T * 4 * H * (mod.input_size + H)
+
+    hooks = []
+    for mod in m.modules():
+        if isinstance(mod, (nn.Conv1d, nn.Conv2d)):
+            hooks.append(mod.register_forward_hook(conv))
+        elif isinstance(mod, nn.Linear):
+            hooks.append(mod.register_forward_hook(lin))
+        elif isinstance(mod, nn.LSTM):
+            hooks.append(mod.register_forward_hook(lstm))
+    m.eval()
+    with torch.no_grad():
+        m(torch.zeros(1, IFACE.hist_len, 2), torch.zeros(1, IFACE.n_slots, IFACE.hist_len, 2),
+          torch.ones(1, IFACE.n_slots))  # fmt: skip
+    for h in hooks:
+        h.remove()
+    return total[0]
+
+
+def nll_loss(pred: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+    """Bivariate Gaussian negative log-likelihood per point (nats), mean over batch and steps."""
+    mux, muy, sx, sy, rho = pred.unbind(-1)
+    dx, dy = fut[..., 0] - mux, fut[..., 1] - muy
+    z = (dx / sx) ** 2 + (dy / sy) ** 2 - 2 * rho * dx * dy / (sx * sy)
+    omr = 1 - rho**2
+    nll = z / (2 * omr) + torch.log(sx * sy) + 0.5 * torch.log(omr) + torch.log(torch.tensor(2 * torch.pi))
+    return nll.mean()
+
+
+def mse_loss(pred: torch.Tensor, fut: torch.Tensor) -> torch.Tensor:
+    return ((pred[..., :2] - fut) ** 2).sum(-1).mean()
