@@ -12,6 +12,7 @@ pub mod ingest;
 pub mod metrics;
 pub mod model;
 pub mod publish;
+pub mod recording;
 pub mod scene;
 pub mod server;
 pub mod tracks;

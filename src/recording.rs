@@ -1,0 +1,239 @@
+//! Recorded trajectories in NGSIM formats, converted to the daemon's road frame (metres, seconds).
+//!
+//! The same conventions as the Python readers (`training/deeptrack_train/ngsim.py`):
+//! * raw NGSIM, 18 columns (feet), whitespace or comma separated, optional header (our SUMO scenes
+//!   are written in this format);
+//! * the per-vehicle metric CSV directory (metres, no Lane_ID: lane = floor(x / 3.66 m) + 1, 1..=8);
+//! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds.
+
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+
+pub const M_PER_FT: f64 = 0.3048;
+pub const LANE_W_M: f64 = 3.66;
+
+/// One observation of a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub id: i64,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lane: i32,
+    pub length: Option<f64>,
+    pub class: Option<&'static str>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Ngsim,
+    NgsimMetricDir,
+}
+
+impl std::str::FromStr for Format {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Format> {
+        match s {
+            "ngsim" => Ok(Format::Ngsim),
+            "ngsim-metric-dir" => Ok(Format::NgsimMetricDir),
+            _ => bail!("unknown format {s:?} (ngsim, ngsim-metric-dir, auto)"),
+        }
+    }
+}
+
+/// A recording: rows sorted by (t, id).
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub rows: Vec<Row>,
+    pub format: Format,
+    /// Global_Time (ms) of t = 0.
+    pub t0_ms: i64,
+}
+
+/// Detects the format: a directory is the metric per-vehicle format; a file with 18 columns raw NGSIM.
+pub fn detect(path: &Path) -> Result<Format> {
+    if path.is_dir() {
+        return Ok(Format::NgsimMetricDir);
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let first_data = text
+        .lines()
+        .find(|l| !l.trim().is_empty() && !l.chars().any(|c| c.is_ascii_alphabetic()));
+    let Some(line) = first_data else {
+        bail!("{}: no data rows", path.display())
+    };
+    let n = split(line).count();
+    ensure!(
+        n == 18,
+        "{}: {n} columns; a raw NGSIM file has 18",
+        path.display()
+    );
+    Ok(Format::Ngsim)
+}
+
+fn split(line: &str) -> impl Iterator<Item = &str> {
+    let comma = line.contains(',');
+    line.split(move |c: char| if comma { c == ',' } else { c.is_whitespace() })
+        .filter(move |s| comma || !s.is_empty())
+}
+
+fn num(field: Option<&str>, what: &str, line_no: usize) -> Result<f64> {
+    let f = field
+        .with_context(|| format!("line {line_no}: missing {what}"))?
+        .trim();
+    f.parse::<f64>()
+        .with_context(|| format!("line {line_no}: {what} {f:?} is not a number"))
+}
+
+/// Reads a recording in the given (or detected) format.
+pub fn read(path: &Path, format: Option<Format>) -> Result<Recording> {
+    let format = match format {
+        Some(f) => f,
+        None => detect(path)?,
+    };
+    let mut raw = match format {
+        Format::Ngsim => read_ngsim_file(path)?,
+        Format::NgsimMetricDir => read_metric_dir(path)?,
+    };
+    ensure!(!raw.is_empty(), "{}: no rows", path.display());
+    let t0_ms = raw.iter().map(|r| r.1).min().unwrap();
+    let mut rows: Vec<Row> = raw
+        .drain(..)
+        .map(|(mut r, gt)| {
+            r.t = (gt - t0_ms) as f64 / 1000.0;
+            r
+        })
+        .collect();
+    rows.sort_by(|a, b| a.t.total_cmp(&b.t).then(a.id.cmp(&b.id)));
+    Ok(Recording {
+        rows,
+        format,
+        t0_ms,
+    })
+}
+
+fn class_name(c: f64) -> Option<&'static str> {
+    match c as i64 {
+        1 => Some("motorcycle"),
+        2 => Some("car"),
+        3 => Some("truck"),
+        _ => None,
+    }
+}
+
+fn read_ngsim_file(path: &Path) -> Result<Vec<(Row, i64)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() || line.chars().any(|c| c.is_ascii_alphabetic()) {
+            continue; // header
+        }
+        let f: Vec<&str> = split(line).collect();
+        ensure!(
+            f.len() == 18,
+            "{} line {}: {} columns, expected 18",
+            path.display(),
+            i + 1,
+            f.len()
+        );
+        let g = |k: usize, what: &str| num(f.get(k).copied(), what, i + 1);
+        out.push((
+            Row {
+                id: g(0, "Vehicle_ID")? as i64,
+                t: 0.0,
+                x: g(4, "Local_X")? * M_PER_FT,
+                y: g(5, "Local_Y")? * M_PER_FT,
+                lane: g(13, "Lane_ID")? as i32,
+                length: Some(g(8, "v_Length")? * M_PER_FT),
+                class: class_name(g(10, "v_Class")?),
+            },
+            g(3, "Global_Time")? as i64,
+        ));
+    }
+    Ok(out)
+}
+
+fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
+    let mut files: Vec<_> = std::fs::read_dir(path)
+        .with_context(|| format!("reading directory {}", path.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "csv"))
+        .collect();
+    files.sort();
+    ensure!(!files.is_empty(), "{}: no .csv files", path.display());
+    let mut out = Vec::new();
+    for file in files {
+        let text = std::fs::read_to_string(&file)
+            .with_context(|| format!("reading {}", file.display()))?;
+        for (i, line) in text.lines().enumerate() {
+            if line.trim().is_empty() || line.chars().any(|c| c.is_ascii_alphabetic()) {
+                continue;
+            }
+            let f: Vec<&str> = line.split(',').collect();
+            let g = |k: usize, what: &str| {
+                num(f.get(k).copied(), what, i + 1).with_context(|| format!("{}", file.display()))
+            };
+            let x = g(4, "local_x")?;
+            out.push((
+                Row {
+                    id: g(0, "Vehicle_ID")? as i64,
+                    t: 0.0,
+                    x,
+                    y: g(5, "local_y")?,
+                    lane: ((x / LANE_W_M).floor() as i32 + 1).clamp(1, 8),
+                    length: None,
+                    class: None,
+                },
+                g(3, "Global_Time")? as i64,
+            ));
+        }
+    }
+    // Vehicle_ID repeats across recording periods: split ids whose rows are > 10 s apart
+    out.sort_by_key(|(r, gt)| (r.id, *gt));
+    let mut seg = vec![0i64; out.len()];
+    let mut n_seg = 0;
+    for k in 0..out.len() {
+        if k > 0 && (out[k].0.id != out[k - 1].0.id || out[k].1 - out[k - 1].1 > 10_000) {
+            n_seg += 1;
+        }
+        seg[k] = n_seg;
+    }
+    let mut ids: Vec<i64> = out.iter().map(|r| r.0.id).collect();
+    ids.dedup();
+    if (n_seg + 1) as usize != ids.len() {
+        for (k, r) in out.iter_mut().enumerate() {
+            r.0.id = r.0.id * 1000 + seg[k];
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_raw_ngsim_whitespace_and_comma() {
+        let dir = std::env::temp_dir().join(format!("dt-rec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ws = dir.join("a.txt");
+        std::fs::write(
+            &ws,
+            "1 10 2 1000 6.0 100.0 0 0 15 6 2 30 0 1 0 0 0 0\n1 11 2 1100 6.0 103.0 0 0 15 6 2 30 0 1 0 0 0 0\n",
+        )
+        .unwrap();
+        let r = read(&ws, None).unwrap();
+        assert_eq!(r.format, Format::Ngsim);
+        assert_eq!(r.rows.len(), 2);
+        assert!((r.rows[1].t - 0.1).abs() < 1e-12);
+        assert!((r.rows[0].x - 6.0 * 0.3048).abs() < 1e-12);
+        assert_eq!(r.rows[0].class, Some("car"));
+        let bad = dir.join("b.csv");
+        std::fs::write(&bad, "1,2,3\n").unwrap();
+        assert!(read(&bad, None).unwrap_err().to_string().contains("18"));
+        assert!(read(&dir.join("missing.csv"), None).is_err());
+    }
+}

@@ -1,0 +1,86 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use deeptrack::config::Config;
+use deeptrack::recording::{self, Recording};
+use serde_json::Value;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn model_path() -> PathBuf {
+    root().join("models/deeptrack.onnx")
+}
+
+pub fn fixture() -> Value {
+    let text =
+        std::fs::read_to_string(root().join("tests/fixtures/parity.json")).expect("parity fixture");
+    serde_json::from_str(&text).unwrap()
+}
+
+pub fn scene() -> Recording {
+    recording::read(&root().join("tests/fixtures/parity_scene.csv"), None).expect("parity scene")
+}
+
+/// The rows grouped into frames (same t), each as a JSON array of updates.
+pub fn frames(rec: &Recording) -> Vec<(f64, Value)> {
+    let mut out: Vec<(f64, Vec<Value>)> = Vec::new();
+    for r in &rec.rows {
+        let u = serde_json::json!({"id": r.id, "t": r.t, "x": r.x, "y": r.y, "lane": r.lane});
+        match out.last_mut() {
+            Some((t, v)) if *t == r.t => v.push(u),
+            _ => out.push((r.t, vec![u])),
+        }
+    }
+    out.into_iter().map(|(t, v)| (t, Value::Array(v))).collect()
+}
+
+pub fn as_f32s(v: &Value) -> Vec<f32> {
+    fn walk(v: &Value, out: &mut Vec<f32>) {
+        match v {
+            Value::Array(a) => a.iter().for_each(|x| walk(x, out)),
+            Value::Number(n) => out.push(n.as_f64().unwrap() as f32),
+            _ => panic!("not numeric: {v}"),
+        }
+    }
+    let mut out = Vec::new();
+    walk(v, &mut out);
+    out
+}
+
+/// Fixture pairs keyed by (tick, id).
+pub fn pairs(fx: &Value) -> HashMap<(i64, String), Value> {
+    fx["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                (
+                    p["tick"].as_i64().unwrap(),
+                    p["id"].as_str().unwrap().to_string(),
+                ),
+                p.clone(),
+            )
+        })
+        .collect()
+}
+
+pub fn test_config() -> Config {
+    let mut cfg = Config::default();
+    cfg.listen = "127.0.0.1:0".into();
+    cfg.model = model_path();
+    cfg
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}

@@ -1,0 +1,174 @@
+//! Train/serve parity: the daemon's resampler and grid builder reproduce the Python builder's inputs
+//! from the same NGSIM rows, and tract reproduces the model outputs (tests/fixtures/parity.json).
+
+mod common;
+
+use std::collections::{BTreeMap, HashMap};
+use std::time::Instant;
+
+use common::*;
+use deeptrack::ingest::{self, Update};
+use deeptrack::model::Model;
+use deeptrack::scene::{Scene, TickJob};
+
+fn run_scene(model: &Model) -> BTreeMap<i64, TickJob> {
+    let cfg = test_config();
+    let mut sc = Scene::new(&cfg, model.iface.clone());
+    let mut jobs = BTreeMap::new();
+    let now = Instant::now();
+    for r in &scene().rows {
+        let u = Update {
+            id: r.id.to_string(),
+            t: r.t,
+            x: r.x,
+            y: r.y,
+            lane: r.lane,
+            length: None,
+            class: None,
+        };
+        sc.apply(&u, now).unwrap();
+        for j in sc.due_ticks() {
+            jobs.insert(j.g, j);
+        }
+    }
+    jobs
+}
+
+#[test]
+fn fixture_interface_matches_the_model() {
+    let fx = fixture();
+    let model = Model::load(&model_path(), &[1]).unwrap();
+    let i = &fx["interface"];
+    assert_eq!(
+        i["dt_s"].as_str().unwrap().parse::<f64>().unwrap(),
+        model.iface.dt_s
+    );
+    assert_eq!(
+        i["hist_len"].as_str().unwrap().parse::<usize>().unwrap(),
+        model.iface.hist_len
+    );
+    assert_eq!(
+        i["cell_m"].as_str().unwrap().parse::<f64>().unwrap(),
+        model.iface.cell_m
+    );
+    let sha = sha256_hex(&std::fs::read(model_path()).unwrap());
+    assert_eq!(
+        fx["model_sha256"].as_str().unwrap(),
+        sha,
+        "fixture was made with another model"
+    );
+}
+
+#[test]
+fn daemon_predicts_exactly_the_vehicles_python_would() {
+    let fx = fixture();
+    let model = Model::load(&model_path(), &[1]).unwrap();
+    let jobs = run_scene(&model);
+    let parts: HashMap<String, (i64, i64)> = fx["participants"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(id, r)| (id.clone(), (r[0].as_i64().unwrap(), r[1].as_i64().unwrap())))
+        .collect();
+    let mut checked = 0;
+    for (g, job) in &jobs {
+        let mut want: Vec<&str> = parts
+            .iter()
+            .filter(|(_, (a, b))| a <= g && g <= b)
+            .map(|(id, _)| id.as_str())
+            .collect();
+        want.sort_unstable();
+        let mut got: Vec<&str> = job.ids.iter().map(|s| s.as_str()).collect();
+        got.sort_unstable();
+        assert_eq!(got, want, "tick {g}");
+        checked += got.len();
+    }
+    assert!(checked > 500, "only {checked} vehicle-ticks compared");
+}
+
+#[test]
+fn daemon_inputs_equal_the_python_builder() {
+    let fx = fixture();
+    let model = Model::load(&model_path(), &[1]).unwrap();
+    let jobs = run_scene(&model);
+    let mut n = 0;
+    for ((g, id), p) in pairs(&fx) {
+        let job = jobs.get(&g).unwrap_or_else(|| panic!("tick {g} never ran"));
+        let k = job
+            .ids
+            .iter()
+            .position(|x| *x == id)
+            .unwrap_or_else(|| panic!("{id} not predicted at {g}"));
+        let inp = &job.inputs[k];
+        let ego: Vec<f32> = inp.ego.iter().flatten().copied().collect();
+        assert!(
+            max_abs_diff(&ego, &as_f32s(&p["ego_hist"])) < 1e-4,
+            "ego of {id} at {g}"
+        );
+        let origin = as_f32s(&p["origin"]);
+        assert!(
+            (job.origins[k].0 as f32 - origin[0]).abs() < 1e-4
+                && (job.origins[k].1 as f32 - origin[1]).abs() < 1e-4
+        );
+        let slots: Vec<usize> = (0..inp.mask.len())
+            .filter(|&s| inp.mask[s] == 1.0)
+            .collect();
+        let mut want: Vec<usize> = p["nbr"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.parse().unwrap())
+            .collect();
+        want.sort_unstable();
+        assert_eq!(slots, want, "occupied slots of {id} at {g}");
+        for s in slots {
+            let got: Vec<f32> = inp.nbr[s].iter().flatten().copied().collect();
+            assert!(
+                max_abs_diff(&got, &as_f32s(&p["nbr"][s.to_string()])) < 1e-4,
+                "slot {s} of {id} at {g}"
+            );
+        }
+        n += 1;
+    }
+    assert!(n >= 20, "only {n} pairs");
+}
+
+#[test]
+fn tract_outputs_equal_the_fixture() {
+    let fx = fixture();
+    let model = Model::load(&model_path(), &[1, 8, 32]).unwrap();
+    let jobs = run_scene(&model);
+    let mut inputs = Vec::new();
+    let mut want = Vec::new();
+    for ((g, id), p) in pairs(&fx) {
+        let job = &jobs[&g];
+        let k = job.ids.iter().position(|x| *x == id).unwrap();
+        inputs.push(job.inputs[k].clone());
+        want.extend(as_f32s(&p["pred"]));
+    }
+    let out = model.predict(&inputs).unwrap();
+    let got: Vec<f32> = out
+        .iter()
+        .flatten()
+        .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+        .collect();
+    let d = max_abs_diff(&got, &want);
+    assert!(d < 1e-4, "tract vs fixture: max |diff| {d}");
+}
+
+#[test]
+fn lane_derivation_matches_the_python_reader() {
+    // the metric directory has no Lane_ID: both sides use floor(x / 3.66) + 1
+    let e = deeptrack::config::LaneConfig::default().edges_m;
+    for (x, lane) in [(0.7, 1), (3.7, 2), (12.0, 4), (20.0, 6)] {
+        assert_eq!(ingest::lane_from_x(x, &e), lane);
+    }
+}
+
+fn sha256_hex(data: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(data)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}

@@ -1,0 +1,35 @@
+import json
+
+import numpy as np
+import onnx
+import torch
+
+from deeptrack_train.export import export_onnx, metadata, random_inputs, run_ort, run_torch
+from deeptrack_train.model import DeepTrackConfig, build_deeptrack
+
+
+def test_export_parity_on_a_small_model(tmp_path):
+    cfg = DeepTrackConfig(features=(8, 8, 16), decoder_hidden=16, ego_dense=8, soc_conv=(4, 4))
+    m = build_deeptrack(cfg).eval()
+    for mod in m.modules():  # non-trivial BatchNorm statistics
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            mod.running_mean.uniform_(-0.2, 0.2)
+            mod.running_var.uniform_(0.5, 2.0)
+    path = tmp_path / "tiny.onnx"
+    export_onnx(m, path, metadata("tiny", {"x": 1}))
+    for B in (1, 3, 7):
+        ego, nbr, mask = random_inputs(B, seed=B)
+        d = np.abs(run_ort(path, ego, nbr, mask) - run_torch(m, ego, nbr, mask)).max()
+        assert d <= 1e-5, (B, d)
+    md = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert md["dt_s"] == "0.2" and md["hist_len"] == "16" and md["cell_m"] == "4.572"
+    assert md["inputs"] == "ego_hist,nbr_hist,nbr_mask" and len(md["training_data_sha256"]) == 64
+    assert json.loads(md["training_data"]) == {"x": 1}
+
+
+def test_shipped_model_is_small_and_described(root):
+    path = root / "models" / "deeptrack.onnx"
+    assert path.stat().st_size <= 1_000_000
+    md = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert md["interface_version"] == "deeptrack-interface/1"
+    assert md["units"] == "m"

@@ -1,0 +1,48 @@
+import torch
+
+from deeptrack_train.interface import IFACE
+from deeptrack_train.model import VARIANTS, build, count_macs, n_params, nll_loss
+
+
+def inputs(B=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ego = torch.randn(B, 16, 2, generator=g) * 5
+    nbr = torch.randn(B, 39, 16, 2, generator=g) * 5
+    mask = (torch.rand(B, 39, generator=g) < 0.3).float()
+    return ego, nbr * mask[..., None, None], mask
+
+
+def test_output_shapes_and_valid_ranges():
+    for kind in ["deeptrack", "cslstm", *VARIANTS]:
+        m = build(kind).eval()
+        out = m(*inputs())
+        assert out.shape == (5, IFACE.fut_len, 5)
+        assert torch.isfinite(out).all()
+        assert (out[..., 2:4] > 0).all(), kind
+        assert (out[..., 4].abs() < 1).all(), kind
+
+
+def test_sparse_and_dense_forms_agree():
+    for kind in ["deeptrack", "cslstm", "DT6"]:
+        m = build(kind).eval()
+        ego, nbr, mask = inputs()
+        idx = mask.flatten().nonzero().squeeze(1)
+        dense = m(ego, nbr, mask)
+        sparse = m.forward_sparse(ego, nbr.reshape(-1, 16, 2)[idx], idx)
+        assert (dense - sparse).abs().max() < 1e-5, kind
+
+
+def test_size_against_the_paper_and_cslstm():
+    dt, cs = build("deeptrack"), build("cslstm")
+    assert n_params(dt) <= 0.6 * n_params(cs)
+    assert 50_000 < n_params(dt) < 150_000  # paper: 109,099
+    assert count_macs(dt) > 1_000_000
+
+
+def test_nll_is_lower_for_the_truth_than_for_a_miss():
+    fut = torch.zeros(1, 25, 2)
+    pred = torch.zeros(1, 25, 5)
+    pred[..., 2:4] = 1.0
+    miss = pred.clone()
+    miss[..., 0] = 3.0
+    assert nll_loss(pred, fut) < nll_loss(miss, fut)
