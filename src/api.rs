@@ -372,6 +372,7 @@ async fn get_status(State(state): State<Arc<AppState>>) -> Response {
     Json(json!({
         "version": env!("CARGO_PKG_VERSION"),
         "model_version": i.model_version,
+        "interface_version": crate::model::INTERFACE_VERSION,
         "clock_s": clock,
         "tracked": tracked,
         "next_tick": next_tick,

@@ -3,7 +3,7 @@
 //! Data flow: [`ingest`] (validate updates) → [`tracks`] (ring buffers, resampling) → [`grid`]
 //! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`publish`] (latest tick, stream).
 //! [`scene`] holds the tracks and the sensor-time clock; [`api`], [`metrics`] and [`config`] sit beside;
-//! [`server`] wires them up.
+//! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
 pub mod api;
 pub mod config;
@@ -13,6 +13,7 @@ pub mod metrics;
 pub mod model;
 pub mod publish;
 pub mod recording;
+pub mod replay;
 pub mod scene;
 pub mod server;
 pub mod tracks;

@@ -21,6 +21,37 @@ struct Cli {
 enum Cmd {
     /// Serve predictions over HTTP/WebSocket (the default).
     Serve(ServeArgs),
+    /// Stream a recording through a running daemon and score its predictions.
+    Replay(ReplayCli),
+    /// Exit 0 when the daemon answers its health check (for Docker's HEALTHCHECK).
+    Healthcheck {
+        #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
+        url: String,
+    },
+}
+
+#[derive(clap::Args)]
+struct ReplayCli {
+    /// Recording: raw NGSIM file (also our SUMO scenes) or a per-vehicle metric CSV directory.
+    path: PathBuf,
+    /// ngsim | ngsim-metric-dir | auto
+    #[arg(long, default_value = "auto")]
+    format: String,
+    /// The daemon's base URL.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    url: String,
+    /// Real-time multiple (1, 10, ...) or max.
+    #[arg(long, default_value = "max")]
+    speed: String,
+    /// Start of the replayed window, seconds from the recording's start.
+    #[arg(long, default_value_t = 0.0)]
+    from_s: f64,
+    /// Length of the replayed window, seconds (default: to the end).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Also write the figures as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Default)]
@@ -91,5 +122,33 @@ fn main() -> Result<()> {
                 Ok(())
             })
         }
+        Cmd::Replay(a) => {
+            init_logs(false);
+            let args = deeptrack::replay::ReplayArgs {
+                path: a.path,
+                format: if a.format == "auto" { None } else { Some(a.format.parse()?) },
+                url: a.url,
+                speed: deeptrack::replay::parse_speed(&a.speed)?,
+                from_s: a.from_s,
+                duration_s: a.duration_s,
+                progress: true,
+            };
+            let report = rt.block_on(deeptrack::replay::run(&args))?;
+            print!("{}", deeptrack::replay::table(&report));
+            if let Some(p) = a.json {
+                std::fs::write(&p, serde_json::to_string_pretty(&report)? + "\n")?;
+            }
+            Ok(())
+        }
+        Cmd::Healthcheck { url } => rt.block_on(async move {
+            let r = reqwest::Client::builder()
+                .timeout(std::time::Duration::from_secs(2))
+                .build()?
+                .get(&url)
+                .send()
+                .await?;
+            anyhow::ensure!(r.status().is_success(), "{url}: {}", r.status());
+            Ok(())
+        }),
     }
 }

@@ -78,7 +78,15 @@ def build_fixture(scene_csv: Path, onnx_path: Path, out_json: Path, n_pairs: int
             "future": sub.fut[k].round(5).tolist(),
             "pred": pred[k].round(6).tolist(),
         })  # fmt: skip
+    # offline evaluation of the shipped model on every sample of the scene (no synthetic noise): the
+    # replay of this scene through the daemon must score the same
+    from .evaluate import gaussian_nll, metrics
+
+    e_all, n_all, m_all = to_dense(s)
+    p_all = run_ort(onnx_path, e_all, n_all, m_all).astype(np.float64)
+    off = metrics(p_all[..., :2], s.fut.astype(np.float64), gaussian_nll(p_all, s.fut.astype(np.float64)))
     fx = {
+        "offline_eval": {"n_samples": int(len(s)), **off},
         "description": "parity fixture: see training/deeptrack_train/fixture.py",
         "scene_csv": scene_csv.name,
         "time_origin": "t = (Global_Time - min Global_Time of the file) / 1000 s",

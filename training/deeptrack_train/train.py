@@ -27,7 +27,8 @@ class TrainConfig:
     epochs_mse: int = 4
     epochs_nll: int = 4
     batch: int = 128
-    lr: float = 2e-3
+    lr: float = 1e-3
+    lr_decay: float = 0.7  # multiplies the learning rate after every epoch (per phase)
     max_train: int = 0  # 0 = all training samples
     max_val: int = 20_000
     patience: int = 2
@@ -100,9 +101,10 @@ def train(cfg: TrainConfig) -> dict:
         if n_ep == 0:
             continue
         best_score, bad = float("inf"), 0
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr if phase == "mse" else cfg.lr * 0.5
+        lr0 = cfg.lr if phase == "mse" else cfg.lr * 0.5
         for ep in range(n_ep):
+            for g in opt.param_groups:
+                g["lr"] = lr0 * cfg.lr_decay**ep
             perm = rng.permutation(len(tr))
             nb = len(perm) // cfg.batch
             bar = tqdm(range(nb), desc=f"{cfg.model} {phase} ep{ep}", mininterval=10, ncols=100)

@@ -1,0 +1,25 @@
+# deeptrack: multi-stage build. The runtime image holds the binary, the shipped model and the default
+# config, runs as a non-root user and listens on 8080.
+#   docker build -t deeptrack .
+#   docker build --build-arg RUSTFLAGS="-C target-cpu=native" -t deeptrack:native .   # opt-in
+FROM rust:1-slim-bookworm AS build
+ARG RUSTFLAGS=""
+ENV RUSTFLAGS=${RUSTFLAGS}
+WORKDIR /src
+COPY Cargo.toml Cargo.lock ./
+COPY src ./src
+COPY benches ./benches
+RUN cargo build --release --locked --bin deeptrack
+
+FROM debian:bookworm-slim
+RUN useradd --system --uid 10001 --home /app deeptrack
+WORKDIR /app
+COPY --from=build /src/target/release/deeptrack /usr/local/bin/deeptrack
+COPY models/deeptrack.onnx models/deeptrack.onnx
+COPY config/default.toml config/default.toml
+USER deeptrack
+EXPOSE 8080
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+  CMD ["/usr/local/bin/deeptrack", "healthcheck", "--url", "http://127.0.0.1:8080/healthz"]
+ENTRYPOINT ["/usr/local/bin/deeptrack"]
+CMD ["serve"]

@@ -1,0 +1,374 @@
+//! `deeptrack replay`: stream a recording through a running daemon and score its predictions online.
+//!
+//! The recording is converted to the ingest schema (metres, road frame), sent over `/v1/ingest` one
+//! frame (rows of equal time) per message, in time order, at the chosen speed; the prediction stream
+//! is scored against the recording's own trajectories. Sensor times are shifted by a whole multiple of
+//! 1000 s past the daemon's clock, so a replay never collides with earlier data and keeps the daemon's
+//! tick grid; at `--speed max` the daemon ticks on sensor time only, so scores are reproducible.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context, Result};
+use futures::{SinkExt, StreamExt};
+use serde::Serialize;
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+use crate::model::INTERFACE_VERSION;
+use crate::publish::TickResult;
+use crate::recording::{self, Format, Recording, Row};
+
+#[derive(Debug, Clone)]
+pub struct ReplayArgs {
+    pub path: PathBuf,
+    pub format: Option<Format>,
+    pub url: String,
+    /// Real-time multiple; None = as fast as the daemon takes it.
+    pub speed: Option<f64>,
+    pub from_s: f64,
+    pub duration_s: Option<f64>,
+    pub progress: bool,
+}
+
+/// The figures of a replay (`--json` writes this).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Report {
+    pub file: String,
+    pub format: String,
+    pub n_updates: usize,
+    pub n_rejected: usize,
+    pub n_ticks: usize,
+    pub n_predictions: usize,
+    pub n_scored: usize,
+    pub n_eligible: usize,
+    pub coverage: f64,
+    pub rmse_m: Vec<f64>,
+    pub ade_m: f64,
+    pub fde_m: f64,
+    pub nll: f64,
+    /// Timing fields (differ between runs).
+    pub updates_per_s: f64,
+    pub latency_ms: Latency,
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq, Default)]
+pub struct Latency {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// Per-vehicle ground truth, for interpolation at arbitrary times.
+struct Truth {
+    tracks: HashMap<String, Vec<(f64, f64, f64)>>,
+}
+
+impl Truth {
+    fn new(rows: &[Row]) -> Truth {
+        let mut tracks: HashMap<String, Vec<(f64, f64, f64)>> = HashMap::new();
+        for r in rows {
+            tracks.entry(r.id.to_string()).or_default().push((r.t, r.x, r.y));
+        }
+        for v in tracks.values_mut() {
+            v.sort_by(|a, b| a.0.total_cmp(&b.0));
+            v.dedup_by(|b, a| b.0 == a.0);
+        }
+        Truth { tracks }
+    }
+
+    /// Grid span covered by a vehicle (same rule as the daemon and the Python builder).
+    fn span(&self, id: &str, dt: f64, eps: f64) -> Option<(i64, i64)> {
+        let v = self.tracks.get(id)?;
+        let ga = ((v.first()?.0 - eps) / dt).ceil() as i64;
+        let gb = ((v.last()?.0 + eps) / dt).floor() as i64;
+        (gb >= ga).then_some((ga, gb))
+    }
+
+    fn at(&self, id: &str, t: f64) -> Option<(f64, f64)> {
+        let v = self.tracks.get(id)?;
+        let j = v.partition_point(|s| s.0 <= t);
+        if j == 0 {
+            return Some((v[0].1, v[0].2));
+        }
+        if j == v.len() {
+            let l = v[v.len() - 1];
+            return Some((l.1, l.2));
+        }
+        let (a, b) = (v[j - 1], v[j]);
+        let w = t - a.0;
+        Some(((b.1 - a.1) / (b.0 - a.0) * w + a.1, (b.2 - a.2) / (b.0 - a.0) * w + a.2))
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let k = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[k]
+}
+
+fn round6(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+fn ws_url(http: &str, path: &str) -> String {
+    let base = http.trim_end_matches('/');
+    let base = base.strip_prefix("http://").map(|r| format!("ws://{r}")).unwrap_or_else(|| {
+        base.strip_prefix("https://").map(|r| format!("wss://{r}")).unwrap_or_else(|| base.to_string())
+    });
+    format!("{base}{path}")
+}
+
+/// Reads the recording and keeps the rows of the requested window.
+pub fn load(args: &ReplayArgs) -> Result<Recording> {
+    ensure!(args.path.exists(), "{} does not exist", args.path.display());
+    let mut rec = recording::read(&args.path, args.format)?;
+    let to = args.duration_s.map_or(f64::INFINITY, |d| args.from_s + d);
+    rec.rows.retain(|r| r.t >= args.from_s && r.t < to);
+    ensure!(!rec.rows.is_empty(), "no rows between {} s and {} s", args.from_s, to);
+    Ok(rec)
+}
+
+/// Runs a replay against a daemon and scores it.
+pub async fn run(args: &ReplayArgs) -> Result<Report> {
+    let rec = load(args)?;
+    let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).build()?;
+    let status: Value = http
+        .get(format!("{}/v1/status", args.url.trim_end_matches('/')))
+        .send()
+        .await
+        .with_context(|| format!("daemon not reachable at {}", args.url))?
+        .error_for_status()
+        .context("daemon status")?
+        .json()
+        .await
+        .context("daemon status is not JSON")?;
+    let iface = &status["interface"];
+    let version = status["interface_version"].as_str().unwrap_or("");
+    ensure!(version == INTERFACE_VERSION, "the daemon serves model interface {version:?}, not {INTERFACE_VERSION:?}");
+    let dt = iface["dt_s"].as_f64().context("status lacks interface.dt_s")?;
+    let fut_len = iface["fut_len"].as_u64().context("status lacks interface.fut_len")? as usize;
+    let hist_len = iface["hist_len"].as_u64().context("status lacks interface.hist_len")? as i64;
+    let steps_per_s = (1.0 / dt).round() as usize;
+    ensure!(
+        dt > 0.0 && ((1.0 / dt) - steps_per_s as f64).abs() < 1e-9 && fut_len >= 5 * steps_per_s,
+        "model interface (dt {dt} s, {fut_len} future steps) does not fit scoring at 1..5 s"
+    );
+    let delay = status["tick_delay_s"].as_f64().unwrap_or(0.1);
+    let eps = 1e-6;
+    let base = match status["clock_s"].as_f64() {
+        Some(c) => ((c / 1000.0).ceil() + 1.0) * 1000.0,
+        None => 0.0,
+    };
+
+    // frames: rows of equal time, in order
+    let mut frames: Vec<(f64, Vec<Value>)> = Vec::new();
+    for r in &rec.rows {
+        let u = json!({"id": r.id, "t": r.t + base, "x": r.x, "y": r.y, "lane": r.lane});
+        match frames.last_mut() {
+            Some((t, v)) if *t == r.t => v.push(u),
+            _ => frames.push((r.t, vec![u])),
+        }
+    }
+    let t_last = frames.last().unwrap().0;
+    let last_tick = (((t_last + base) - delay + eps) / dt).floor() as i64;
+    let first_tick = (((frames[0].0 + base) - eps) / dt).ceil() as i64;
+
+    let (stream, _) = tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/predictions/stream"))
+        .await
+        .context("connecting to the prediction stream")?;
+    let (ingest, _) =
+        tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/ingest")).await.context("connecting to ingest")?;
+    let (mut tx, mut acks) = ingest.split();
+    let (_stream_tx, mut stream_rx) = stream.split();
+
+    // collect ticks until the last one this replay makes due
+    let collector = tokio::spawn(async move {
+        let mut out: Vec<(Instant, TickResult)> = Vec::new();
+        while let Some(msg) = stream_rx.next().await {
+            let Ok(Message::Text(t)) = msg else { continue };
+            let Ok(tick) = serde_json::from_str::<TickResult>(&t) else { continue };
+            if tick.tick < first_tick {
+                continue; // the daemon catching up from earlier data
+            }
+            let done = tick.tick >= last_tick;
+            out.push((Instant::now(), tick));
+            if done {
+                break;
+            }
+        }
+        out
+    });
+    let ack_reader = tokio::spawn(async move {
+        let (mut accepted, mut rejected) = (0usize, 0usize);
+        let mut first_error: Option<String> = None;
+        while let Some(Ok(Message::Text(t))) = acks.next().await {
+            if let Ok(v) = serde_json::from_str::<Value>(&t) {
+                accepted += v["accepted"].as_u64().unwrap_or(0) as usize;
+                let r = v["rejected"].as_array().map_or(0, |a| a.len());
+                rejected += r;
+                if first_error.is_none() {
+                    first_error = v["error"].as_str().map(str::to_string).or_else(|| {
+                        v["rejected"].get(0).and_then(|x| x["reason"].as_str()).map(str::to_string)
+                    });
+                }
+            }
+        }
+        (accepted, rejected, first_error)
+    });
+
+    let bar = if args.progress {
+        let b = indicatif::ProgressBar::new(frames.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}")
+                .unwrap(),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let start = Instant::now();
+    let t_first = frames[0].0;
+    let n_updates = rec.rows.len();
+    let mut sent_at: Vec<(f64, Instant)> = Vec::with_capacity(frames.len());
+    for (t, batch) in frames {
+        if let Some(s) = args.speed {
+            let due = start + Duration::from_secs_f64((t - t_first) / s);
+            tokio::time::sleep_until(due.into()).await;
+        }
+        tx.send(Message::Text(Value::Array(batch).to_string().into())).await.context("sending updates")?;
+        sent_at.push((t + base, Instant::now()));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let send_s = start.elapsed().as_secs_f64();
+    let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
+        Ok(r) => r?,
+        Err(_) => bail!("the daemon did not publish tick {last_tick} within 120 s after the last update"),
+    };
+    let wall_s = start.elapsed().as_secs_f64();
+    let _ = tx.send(Message::Close(None)).await;
+    let (_accepted, n_rejected, first_error) =
+        tokio::time::timeout(Duration::from_secs(5), ack_reader).await.unwrap_or(Ok((0, 0, None)))?;
+    if let Some(e) = &first_error {
+        tracing::warn!(first = %e, n_rejected, "the daemon rejected updates");
+    }
+
+    // scoring
+    let truth = Truth::new(&rec.rows);
+    let base_tick = (base / dt).round() as i64;
+    let h = hist_len - 1;
+    let f = fut_len as i64;
+    let mut eligible = 0usize;
+    for id in truth.tracks.keys() {
+        if let Some((ga, gb)) = truth.span(id, dt, eps) {
+            let lo = (ga + h).max(first_tick - base_tick);
+            let hi = (gb - f).min(last_tick - base_tick);
+            if hi >= lo {
+                eligible += (hi - lo + 1) as usize;
+            }
+        }
+    }
+    let horizons: Vec<usize> = (1..=5).map(|s| s * steps_per_s - 1).collect();
+    let mut se = vec![0.0; 5];
+    let (mut ade, mut fde, mut nll, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let mut latencies = Vec::new();
+    let mut n_predictions = 0;
+    for (recv, tick) in &ticks {
+        // latency: from sending the frame that made this tick due to receiving the tick
+        let trigger = tick.t0 + delay - eps;
+        let k = sent_at.partition_point(|(t, _)| *t < trigger);
+        if let Some((_, s)) = sent_at.get(k) {
+            latencies.push(recv.duration_since(*s).as_secs_f64() * 1e3);
+        }
+        let g = tick.tick - base_tick;
+        for p in &tick.predictions {
+            n_predictions += 1;
+            let Some((ga, gb)) = truth.span(&p.id, dt, eps) else { continue };
+            if g < ga + h || g > gb - f || p.points.len() < fut_len {
+                continue; // no full 5 s future in the recording
+            }
+            let mut d_sum = 0.0;
+            for (k, pt) in p.points.iter().enumerate().take(fut_len) {
+                let tt = (g + k as i64 + 1) as f64 * dt;
+                let (tx_, ty) = truth.at(&p.id, tt).unwrap();
+                let (dx, dy) = (tx_ - pt.x, ty - pt.y);
+                let d2 = dx * dx + dy * dy;
+                d_sum += d2.sqrt();
+                if let Some(i) = horizons.iter().position(|&hk| hk == k) {
+                    se[i] += d2;
+                }
+                if k == fut_len - 1 {
+                    fde += d2.sqrt();
+                }
+                let (sx, sy, r) = (pt.sigma_x, pt.sigma_y, pt.rho);
+                let omr = 1.0 - r * r;
+                let z = (dx / sx).powi(2) + (dy / sy).powi(2) - 2.0 * r * dx * dy / (sx * sy);
+                nll += z / (2.0 * omr) + (sx * sy).ln() + 0.5 * omr.ln() + (2.0 * std::f64::consts::PI).ln();
+            }
+            ade += d_sum / fut_len as f64;
+            n += 1;
+        }
+    }
+    latencies.sort_by(f64::total_cmp);
+    let nf = n.max(1) as f64;
+    Ok(Report {
+        file: args.path.display().to_string(),
+        format: format!("{:?}", rec.format),
+        n_updates,
+        n_rejected,
+        n_ticks: ticks.len(),
+        n_predictions,
+        n_scored: n,
+        n_eligible: eligible,
+        coverage: round6(n as f64 / eligible.max(1) as f64),
+        rmse_m: se.iter().map(|s| round6((s / nf).sqrt())).collect(),
+        ade_m: round6(ade / nf),
+        fde_m: round6(fde / nf),
+        nll: round6(nll / (nf * fut_len as f64)),
+        updates_per_s: n_updates as f64 / send_s.max(1e-9),
+        latency_ms: Latency {
+            p50: percentile(&latencies, 0.5),
+            p99: percentile(&latencies, 0.99),
+            max: latencies.last().copied().unwrap_or(0.0),
+        },
+        wall_s,
+    })
+}
+
+/// The final table.
+pub fn table(r: &Report) -> String {
+    let mut s = String::new();
+    s += &format!("replay of {} ({})\n", r.file, r.format);
+    s += &format!(
+        "  updates sent {} ({} rejected), ticks {}, predictions {}, scored {} of {} eligible (coverage {:.3})\n",
+        r.n_updates, r.n_rejected, r.n_ticks, r.n_predictions, r.n_scored, r.n_eligible, r.coverage
+    );
+    s += "  | RMSE 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE | NLL |\n  |---|---|---|---|---|---|---|---|\n";
+    s += &format!(
+        "  | {} | {:.3} | {:.3} | {:.3} |\n",
+        r.rmse_m.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" | "),
+        r.ade_m,
+        r.fde_m,
+        r.nll
+    );
+    s += &format!(
+        "  client: {:.0} updates/s, update-to-prediction latency p50 {:.1} ms, p99 {:.1} ms; wall {:.1} s\n",
+        r.updates_per_s, r.latency_ms.p50, r.latency_ms.p99, r.wall_s
+    );
+    s
+}
+
+/// Parses `--speed`: a positive number or `max`.
+pub fn parse_speed(s: &str) -> Result<Option<f64>> {
+    if s == "max" {
+        return Ok(None);
+    }
+    let v: f64 = s.parse().with_context(|| format!("--speed {s:?}: a number or max"))?;
+    ensure!(v > 0.0 && v.is_finite(), "--speed must be > 0");
+    Ok(Some(v))
+}

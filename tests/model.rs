@@ -1,0 +1,88 @@
+//! The shipped model in tract: loads, matches the exported test vectors, refuses what does not fit.
+
+mod common;
+
+use std::collections::HashMap;
+
+use common::*;
+use deeptrack::model::{read_metadata, Interface, Model, ModelInput};
+use serde_json::Value;
+
+#[test]
+fn shipped_model_is_small_and_matches_the_test_vectors() {
+    assert!(std::fs::metadata(model_path()).unwrap().len() <= 1_000_000, "model over 1 MB");
+    let model = Model::load(&model_path(), &[1, 8]).unwrap();
+    let tv: Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("models/test_vectors.json")).unwrap()).unwrap();
+    let cases = tv["cases"].as_array().unwrap();
+    assert!(cases.len() >= 8);
+    assert!(cases.iter().any(|c| c["kind"] == "real") && cases.iter().any(|c| c["kind"] == "random"));
+    let mut inputs = Vec::new();
+    for c in cases {
+        let mut inp = ModelInput::empty(&model.iface);
+        for (k, p) in as_f32s(&c["ego_hist"]).chunks(2).enumerate() {
+            inp.ego[k] = [p[0], p[1]];
+        }
+        for (slot, h) in c["nbr"].as_object().unwrap() {
+            let s: usize = slot.parse().unwrap();
+            inp.mask[s] = 1.0;
+            for (k, p) in as_f32s(h).chunks(2).enumerate() {
+                inp.nbr[s][k] = [p[0], p[1]];
+            }
+        }
+        inputs.push(inp);
+    }
+    // one by one (batch 1) and all together (batch 8 with padding) give the same answers
+    for chunk in [1, inputs.len()] {
+        let mut got = Vec::new();
+        for part in inputs.chunks(chunk) {
+            for steps in model.predict(part).unwrap() {
+                got.extend(steps.iter().flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]));
+            }
+        }
+        let want: Vec<f32> = cases.iter().flat_map(|c| as_f32s(&c["pred"])).collect();
+        let d = max_abs_diff(&got, &want);
+        assert!(d < 1e-4, "tract vs torch, chunks of {chunk}: max |diff| {d}");
+    }
+}
+
+#[test]
+fn metadata_describes_the_interface() {
+    let md = read_metadata(&model_path()).unwrap();
+    let i = Interface::from_metadata(&md).unwrap();
+    assert_eq!((i.dt_s, i.hist_len, i.fut_len, i.n_slots(), i.ego_slot()), (0.2, 16, 25, 39, 19));
+    assert!((i.cell_m - 4.572).abs() < 1e-12 && (i.half_range_m - 27.432).abs() < 1e-12);
+    assert_eq!(i.training_data_sha256.len(), 64);
+}
+
+#[test]
+fn interfaces_that_do_not_fit_are_refused_with_a_reason() {
+    let md = read_metadata(&model_path()).unwrap();
+    let broken = |k: &str, v: Option<&str>| {
+        let mut m: HashMap<String, String> = md.clone();
+        match v {
+            Some(v) => m.insert(k.into(), v.into()),
+            None => m.remove(k),
+        };
+        Interface::from_metadata(&m).unwrap_err().to_string()
+    };
+    assert!(broken("units", Some("ft")).contains("metres"));
+    assert!(broken("dt_s", None).contains("dt_s"));
+    assert!(broken("interface_version", Some("other/9")).contains("interface"));
+    assert!(broken("grid_lanes", Some("5")).contains("grid_lanes"));
+    assert!(broken("pred_fields", Some("mu_x,mu_y")).contains("output"));
+    // a config whose tick disagrees with the model's dt
+    let mut cfg = test_config();
+    cfg.scene.tick_period_s = 0.1;
+    let i = Interface::from_metadata(&md).unwrap();
+    assert!(deeptrack::server::check_compatible(&cfg, &i).unwrap_err().to_string().contains("0.2"));
+}
+
+#[test]
+fn missing_or_invalid_model_files_fail_clearly() {
+    let e = Model::load(&root().join("models/nope.onnx"), &[1]).err().unwrap().to_string();
+    assert!(e.contains("does not exist"), "{e}");
+    let not_onnx = std::env::temp_dir().join(format!("dt-not-onnx-{}.onnx", std::process::id()));
+    std::fs::write(&not_onnx, b"hello").unwrap();
+    assert!(Model::load(&not_onnx, &[1]).is_err());
+}
