@@ -1,3 +1,6 @@
+// `!(a > b)` is used on purpose: it is also true when a value is NaN, which must fail validation.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 //! deeptrack: 5 s trajectory predictions for every vehicle on a highway section.
 //!
 //! Data flow: [`ingest`] (validate updates) → [`tracks`] (ring buffers, resampling) → [`grid`]
@@ -16,4 +19,5 @@ pub mod recording;
 pub mod replay;
 pub mod scene;
 pub mod server;
+pub mod synth;
 pub mod tracks;

@@ -73,7 +73,7 @@ struct ServeArgs {
 fn load_config(a: &ServeArgs) -> Result<Config> {
     let mut cfg = if a.config.exists() {
         Config::from_file(&a.config)?
-    } else if a.config == PathBuf::from("config/default.toml") {
+    } else if a.config == std::path::Path::new("config/default.toml") {
         Config::default()
     } else {
         anyhow::bail!("config file {} does not exist", a.config.display());
@@ -126,7 +126,11 @@ fn main() -> Result<()> {
             init_logs(false);
             let args = deeptrack::replay::ReplayArgs {
                 path: a.path,
-                format: if a.format == "auto" { None } else { Some(a.format.parse()?) },
+                format: if a.format == "auto" {
+                    None
+                } else {
+                    Some(a.format.parse()?)
+                },
                 url: a.url,
                 speed: deeptrack::replay::parse_speed(&a.speed)?,
                 from_s: a.from_s,

@@ -62,7 +62,7 @@ pub fn detect(path: &Path) -> Result<Format> {
         .lines()
         .find(|l| !l.trim().is_empty() && !l.chars().any(|c| c.is_ascii_alphabetic()));
     let Some(line) = first_data else {
-        bail!("{}: no data rows", path.display())
+        bail!("{}: not a recording (no numeric rows)", path.display())
     };
     let n = split(line).count();
     ensure!(

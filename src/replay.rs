@@ -70,7 +70,10 @@ impl Truth {
     fn new(rows: &[Row]) -> Truth {
         let mut tracks: HashMap<String, Vec<(f64, f64, f64)>> = HashMap::new();
         for r in rows {
-            tracks.entry(r.id.to_string()).or_default().push((r.t, r.x, r.y));
+            tracks
+                .entry(r.id.to_string())
+                .or_default()
+                .push((r.t, r.x, r.y));
         }
         for v in tracks.values_mut() {
             v.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -99,7 +102,10 @@ impl Truth {
         }
         let (a, b) = (v[j - 1], v[j]);
         let w = t - a.0;
-        Some(((b.1 - a.1) / (b.0 - a.0) * w + a.1, (b.2 - a.2) / (b.0 - a.0) * w + a.2))
+        Some((
+            (b.1 - a.1) / (b.0 - a.0) * w + a.1,
+            (b.2 - a.2) / (b.0 - a.0) * w + a.2,
+        ))
     }
 }
 
@@ -117,9 +123,14 @@ fn round6(x: f64) -> f64 {
 
 fn ws_url(http: &str, path: &str) -> String {
     let base = http.trim_end_matches('/');
-    let base = base.strip_prefix("http://").map(|r| format!("ws://{r}")).unwrap_or_else(|| {
-        base.strip_prefix("https://").map(|r| format!("wss://{r}")).unwrap_or_else(|| base.to_string())
-    });
+    let base = base
+        .strip_prefix("http://")
+        .map(|r| format!("ws://{r}"))
+        .unwrap_or_else(|| {
+            base.strip_prefix("https://")
+                .map(|r| format!("wss://{r}"))
+                .unwrap_or_else(|| base.to_string())
+        });
     format!("{base}{path}")
 }
 
@@ -129,14 +140,21 @@ pub fn load(args: &ReplayArgs) -> Result<Recording> {
     let mut rec = recording::read(&args.path, args.format)?;
     let to = args.duration_s.map_or(f64::INFINITY, |d| args.from_s + d);
     rec.rows.retain(|r| r.t >= args.from_s && r.t < to);
-    ensure!(!rec.rows.is_empty(), "no rows between {} s and {} s", args.from_s, to);
+    ensure!(
+        !rec.rows.is_empty(),
+        "no rows between {} s and {} s",
+        args.from_s,
+        to
+    );
     Ok(rec)
 }
 
 /// Runs a replay against a daemon and scores it.
 pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let rec = load(args)?;
-    let http = reqwest::Client::builder().timeout(Duration::from_secs(10)).build()?;
+    let http = reqwest::Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()?;
     let status: Value = http
         .get(format!("{}/v1/status", args.url.trim_end_matches('/')))
         .send()
@@ -149,10 +167,19 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         .context("daemon status is not JSON")?;
     let iface = &status["interface"];
     let version = status["interface_version"].as_str().unwrap_or("");
-    ensure!(version == INTERFACE_VERSION, "the daemon serves model interface {version:?}, not {INTERFACE_VERSION:?}");
-    let dt = iface["dt_s"].as_f64().context("status lacks interface.dt_s")?;
-    let fut_len = iface["fut_len"].as_u64().context("status lacks interface.fut_len")? as usize;
-    let hist_len = iface["hist_len"].as_u64().context("status lacks interface.hist_len")? as i64;
+    ensure!(
+        version == INTERFACE_VERSION,
+        "the daemon serves model interface {version:?}, not {INTERFACE_VERSION:?}"
+    );
+    let dt = iface["dt_s"]
+        .as_f64()
+        .context("status lacks interface.dt_s")?;
+    let fut_len = iface["fut_len"]
+        .as_u64()
+        .context("status lacks interface.fut_len")? as usize;
+    let hist_len = iface["hist_len"]
+        .as_u64()
+        .context("status lacks interface.hist_len")? as i64;
     let steps_per_s = (1.0 / dt).round() as usize;
     ensure!(
         dt > 0.0 && ((1.0 / dt) - steps_per_s as f64).abs() < 1e-9 && fut_len >= 5 * steps_per_s,
@@ -181,8 +208,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let (stream, _) = tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/predictions/stream"))
         .await
         .context("connecting to the prediction stream")?;
-    let (ingest, _) =
-        tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/ingest")).await.context("connecting to ingest")?;
+    let (ingest, _) = tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/ingest"))
+        .await
+        .context("connecting to ingest")?;
     let (mut tx, mut acks) = ingest.split();
     let (_stream_tx, mut stream_rx) = stream.split();
 
@@ -191,7 +219,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         let mut out: Vec<(Instant, TickResult)> = Vec::new();
         while let Some(msg) = stream_rx.next().await {
             let Ok(Message::Text(t)) = msg else { continue };
-            let Ok(tick) = serde_json::from_str::<TickResult>(&t) else { continue };
+            let Ok(tick) = serde_json::from_str::<TickResult>(&t) else {
+                continue;
+            };
             if tick.tick < first_tick {
                 continue; // the daemon catching up from earlier data
             }
@@ -213,7 +243,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 rejected += r;
                 if first_error.is_none() {
                     first_error = v["error"].as_str().map(str::to_string).or_else(|| {
-                        v["rejected"].get(0).and_then(|x| x["reason"].as_str()).map(str::to_string)
+                        v["rejected"]
+                            .get(0)
+                            .and_then(|x| x["reason"].as_str())
+                            .map(str::to_string)
                     });
                 }
             }
@@ -224,8 +257,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let bar = if args.progress {
         let b = indicatif::ProgressBar::new(frames.len() as u64);
         b.set_style(
-            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}")
-                .unwrap(),
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}",
+            )
+            .unwrap(),
         );
         b
     } else {
@@ -240,7 +275,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
             let due = start + Duration::from_secs_f64((t - t_first) / s);
             tokio::time::sleep_until(due.into()).await;
         }
-        tx.send(Message::Text(Value::Array(batch).to_string().into())).await.context("sending updates")?;
+        tx.send(Message::Text(Value::Array(batch).to_string().into()))
+            .await
+            .context("sending updates")?;
         sent_at.push((t + base, Instant::now()));
         bar.inc(1);
     }
@@ -248,12 +285,16 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let send_s = start.elapsed().as_secs_f64();
     let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
         Ok(r) => r?,
-        Err(_) => bail!("the daemon did not publish tick {last_tick} within 120 s after the last update"),
+        Err(_) => {
+            bail!("the daemon did not publish tick {last_tick} within 120 s after the last update")
+        }
     };
     let wall_s = start.elapsed().as_secs_f64();
     let _ = tx.send(Message::Close(None)).await;
     let (_accepted, n_rejected, first_error) =
-        tokio::time::timeout(Duration::from_secs(5), ack_reader).await.unwrap_or(Ok((0, 0, None)))?;
+        tokio::time::timeout(Duration::from_secs(5), ack_reader)
+            .await
+            .unwrap_or(Ok((0, 0, None)))?;
     if let Some(e) = &first_error {
         tracing::warn!(first = %e, n_rejected, "the daemon rejected updates");
     }
@@ -274,7 +315,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         }
     }
     let horizons: Vec<usize> = (1..=5).map(|s| s * steps_per_s - 1).collect();
-    let mut se = vec![0.0; 5];
+    let mut se = [0.0; 5];
     let (mut ade, mut fde, mut nll, mut n) = (0.0, 0.0, 0.0, 0usize);
     let mut latencies = Vec::new();
     let mut n_predictions = 0;
@@ -288,7 +329,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         let g = tick.tick - base_tick;
         for p in &tick.predictions {
             n_predictions += 1;
-            let Some((ga, gb)) = truth.span(&p.id, dt, eps) else { continue };
+            let Some((ga, gb)) = truth.span(&p.id, dt, eps) else {
+                continue;
+            };
             if g < ga + h || g > gb - f || p.points.len() < fut_len {
                 continue; // no full 5 s future in the recording
             }
@@ -308,7 +351,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 let (sx, sy, r) = (pt.sigma_x, pt.sigma_y, pt.rho);
                 let omr = 1.0 - r * r;
                 let z = (dx / sx).powi(2) + (dy / sy).powi(2) - 2.0 * r * dx * dy / (sx * sy);
-                nll += z / (2.0 * omr) + (sx * sy).ln() + 0.5 * omr.ln() + (2.0 * std::f64::consts::PI).ln();
+                nll += z / (2.0 * omr)
+                    + (sx * sy).ln()
+                    + 0.5 * omr.ln()
+                    + (2.0 * std::f64::consts::PI).ln();
             }
             ade += d_sum / fut_len as f64;
             n += 1;
@@ -351,7 +397,11 @@ pub fn table(r: &Report) -> String {
     s += "  | RMSE 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE | NLL |\n  |---|---|---|---|---|---|---|---|\n";
     s += &format!(
         "  | {} | {:.3} | {:.3} | {:.3} |\n",
-        r.rmse_m.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>().join(" | "),
+        r.rmse_m
+            .iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(" | "),
         r.ade_m,
         r.fde_m,
         r.nll
@@ -368,7 +418,9 @@ pub fn parse_speed(s: &str) -> Result<Option<f64>> {
     if s == "max" {
         return Ok(None);
     }
-    let v: f64 = s.parse().with_context(|| format!("--speed {s:?}: a number or max"))?;
+    let v: f64 = s
+        .parse()
+        .with_context(|| format!("--speed {s:?}: a number or max"))?;
     ensure!(v > 0.0 && v.is_finite(), "--speed must be > 0");
     Ok(Some(v))
 }

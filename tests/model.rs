@@ -10,13 +10,20 @@ use serde_json::Value;
 
 #[test]
 fn shipped_model_is_small_and_matches_the_test_vectors() {
-    assert!(std::fs::metadata(model_path()).unwrap().len() <= 1_000_000, "model over 1 MB");
+    assert!(
+        std::fs::metadata(model_path()).unwrap().len() <= 1_000_000,
+        "model over 1 MB"
+    );
     let model = Model::load(&model_path(), &[1, 8]).unwrap();
-    let tv: Value =
-        serde_json::from_str(&std::fs::read_to_string(root().join("models/test_vectors.json")).unwrap()).unwrap();
+    let tv: Value = serde_json::from_str(
+        &std::fs::read_to_string(root().join("models/test_vectors.json")).unwrap(),
+    )
+    .unwrap();
     let cases = tv["cases"].as_array().unwrap();
     assert!(cases.len() >= 8);
-    assert!(cases.iter().any(|c| c["kind"] == "real") && cases.iter().any(|c| c["kind"] == "random"));
+    assert!(
+        cases.iter().any(|c| c["kind"] == "real") && cases.iter().any(|c| c["kind"] == "random")
+    );
     let mut inputs = Vec::new();
     for c in cases {
         let mut inp = ModelInput::empty(&model.iface);
@@ -37,12 +44,19 @@ fn shipped_model_is_small_and_matches_the_test_vectors() {
         let mut got = Vec::new();
         for part in inputs.chunks(chunk) {
             for steps in model.predict(part).unwrap() {
-                got.extend(steps.iter().flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]));
+                got.extend(
+                    steps
+                        .iter()
+                        .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]),
+                );
             }
         }
         let want: Vec<f32> = cases.iter().flat_map(|c| as_f32s(&c["pred"])).collect();
         let d = max_abs_diff(&got, &want);
-        assert!(d < 1e-4, "tract vs torch, chunks of {chunk}: max |diff| {d}");
+        assert!(
+            d < 1e-4,
+            "tract vs torch, chunks of {chunk}: max |diff| {d}"
+        );
     }
 }
 
@@ -50,7 +64,10 @@ fn shipped_model_is_small_and_matches_the_test_vectors() {
 fn metadata_describes_the_interface() {
     let md = read_metadata(&model_path()).unwrap();
     let i = Interface::from_metadata(&md).unwrap();
-    assert_eq!((i.dt_s, i.hist_len, i.fut_len, i.n_slots(), i.ego_slot()), (0.2, 16, 25, 39, 19));
+    assert_eq!(
+        (i.dt_s, i.hist_len, i.fut_len, i.n_slots(), i.ego_slot()),
+        (0.2, 16, 25, 39, 19)
+    );
     assert!((i.cell_m - 4.572).abs() < 1e-12 && (i.half_range_m - 27.432).abs() < 1e-12);
     assert_eq!(i.training_data_sha256.len(), 64);
 }
@@ -75,12 +92,18 @@ fn interfaces_that_do_not_fit_are_refused_with_a_reason() {
     let mut cfg = test_config();
     cfg.scene.tick_period_s = 0.1;
     let i = Interface::from_metadata(&md).unwrap();
-    assert!(deeptrack::server::check_compatible(&cfg, &i).unwrap_err().to_string().contains("0.2"));
+    assert!(deeptrack::server::check_compatible(&cfg, &i)
+        .unwrap_err()
+        .to_string()
+        .contains("0.2"));
 }
 
 #[test]
 fn missing_or_invalid_model_files_fail_clearly() {
-    let e = Model::load(&root().join("models/nope.onnx"), &[1]).err().unwrap().to_string();
+    let e = Model::load(&root().join("models/nope.onnx"), &[1])
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("does not exist"), "{e}");
     let not_onnx = std::env::temp_dir().join(format!("dt-not-onnx-{}.onnx", std::process::id()));
     std::fs::write(&not_onnx, b"hello").unwrap();

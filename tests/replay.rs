@@ -29,7 +29,12 @@ fn args(url: &str) -> ReplayArgs {
 }
 
 fn untimed(r: &Report) -> Report {
-    Report { updates_per_s: 0.0, latency_ms: Default::default(), wall_s: 0.0, ..r.clone() }
+    Report {
+        updates_per_s: 0.0,
+        latency_ms: Default::default(),
+        wall_s: 0.0,
+        ..r.clone()
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -37,16 +42,30 @@ async fn replay_scores_equal_the_offline_evaluation_and_repeat_exactly() {
     let (url, _stop) = daemon().await;
     let first = replay::run(&args(&url)).await.unwrap();
     let off = &fixture()["offline_eval"];
-    assert_eq!(first.n_scored as u64, off["n_samples"].as_u64().unwrap(), "{first:?}");
+    assert_eq!(
+        first.n_scored as u64,
+        off["n_samples"].as_u64().unwrap(),
+        "{first:?}"
+    );
     assert_eq!(first.coverage, 1.0);
     assert_eq!(first.n_rejected, 0);
     for (k, want) in off["rmse_m"].as_array().unwrap().iter().enumerate() {
         let want = want.as_f64().unwrap();
         let got = first.rmse_m[k];
-        assert!((got - want).abs() <= 0.02 * want, "RMSE at {} s: replay {got}, offline {want}", k + 1);
+        assert!(
+            (got - want).abs() <= 0.02 * want,
+            "RMSE at {} s: replay {got}, offline {want}",
+            k + 1
+        );
     }
-    assert!((first.fde_m - off["fde_m"].as_f64().unwrap()).abs() < 0.02 * off["fde_m"].as_f64().unwrap());
-    assert!((first.nll - off["nll"].as_f64().unwrap()).abs() < 0.02 * off["nll"].as_f64().unwrap().abs() + 1e-3);
+    assert!(
+        (first.fde_m - off["fde_m"].as_f64().unwrap()).abs()
+            < 0.02 * off["fde_m"].as_f64().unwrap()
+    );
+    assert!(
+        (first.nll - off["nll"].as_f64().unwrap()).abs()
+            < 0.02 * off["nll"].as_f64().unwrap().abs() + 1e-3
+    );
     // the same daemon again: the replay shifts its clock past the first run
     let second = replay::run(&args(&url)).await.unwrap();
     assert_eq!(untimed(&first), untimed(&second));

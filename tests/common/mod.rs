@@ -71,10 +71,11 @@ pub fn pairs(fx: &Value) -> HashMap<(i64, String), Value> {
 }
 
 pub fn test_config() -> Config {
-    let mut cfg = Config::default();
-    cfg.listen = "127.0.0.1:0".into();
-    cfg.model = model_path();
-    cfg
+    Config {
+        listen: "127.0.0.1:0".into(),
+        model: model_path(),
+        ..Default::default()
+    }
 }
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

@@ -15,7 +15,7 @@ import torch
 from .data import NoiseModel, Samples, build_samples, to_batch
 from .interface import IFACE
 from .model import count_macs, n_params
-from .ngsim import read_ngsim_raw, read_metric_dir
+from .ngsim import read_metric_dir, read_ngsim_raw
 
 HORIZON_IDX = [int(round(s / IFACE.dt_s)) - 1 for s in (1, 2, 3, 4, 5)]  # 4, 9, 14, 19, 24
 

@@ -106,10 +106,10 @@ def main(argv=None) -> None:
     p.add_argument("--scene", type=Path, default=Path("training/data/sumo/sumo_run006.csv"))
     p.add_argument("--onnx", type=Path, default=Path("models/deeptrack.onnx"))
     p.add_argument("--out", type=Path, default=Path("tests/fixtures"))
-    p.add_argument("--from-s", type=float, default=500.0)
+    p.add_argument("--from-s", type=float, default=750.0)
     p.add_argument("--duration-s", type=float, default=30.0)
     p.add_argument("--y-lo-ft", type=float, default=650.0)
-    p.add_argument("--y-hi-ft", type=float, default=1050.0)
+    p.add_argument("--y-hi-ft", type=float, default=1000.0)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     csv = a.out / "parity_scene.csv"

@@ -235,7 +235,7 @@ def fcd_to_ngsim(fcd: Path, rou: Path, out_csv: Path, section_x0: float = UPSTRE
     ids: dict[str, int] = {}
     rows = []
     t_prev = None
-    for ev, el in ET.iterparse(fcd, events=("end",)):
+    for _ev, el in ET.iterparse(fcd, events=("end",)):
         if el.tag != "timestep":
             continue
         t = float(el.get("time"))

@@ -1,0 +1,104 @@
+//! Load generator: drives N synthetic vehicles at 10 Hz over the ingest WebSocket of a running daemon
+//! and prints the achieved update rate and the update-to-prediction latency seen by a stream client.
+//!   cargo run --release --example load -- --url ws://127.0.0.1:8080 --vehicles 200 --seconds 20
+//! Traffic goes only to the given address (loopback by default); the run stops by itself.
+
+use std::time::{Duration, Instant};
+
+use futures::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+        .unwrap_or_else(|| default.into())
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let url = arg("--url", "ws://127.0.0.1:8080");
+    let n: usize = arg("--vehicles", "200").parse()?;
+    let seconds: f64 = arg("--seconds", "20").parse()?;
+    let (stream, _) =
+        tokio_tungstenite::connect_async(format!("{url}/v1/predictions/stream")).await?;
+    let (ingest, _) = tokio_tungstenite::connect_async(format!("{url}/v1/ingest")).await?;
+    let (mut tx, mut acks) = ingest.split();
+    tokio::spawn(async move { while acks.next().await.is_some() {} });
+    // sensor time starts after whatever the daemon saw before (a whole multiple of 1000 s)
+    let http = url.replacen("ws://", "http://", 1);
+    let status: Value = reqwest::get(format!("{http}/v1/status"))
+        .await?
+        .json()
+        .await?;
+    let base = status["clock_s"]
+        .as_f64()
+        .map_or(0.0, |c| ((c / 1000.0).ceil() + 1.0) * 1000.0);
+    let start = Instant::now();
+    let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
+    let sent2 = sent.clone();
+    let reader = tokio::spawn(async move {
+        let (_, mut rx) = stream.split();
+        let mut lat = Vec::new();
+        let mut preds = 0usize;
+        while let Ok(Some(Ok(Message::Text(t)))) =
+            tokio::time::timeout(Duration::from_secs(3), rx.next()).await
+        {
+            let v: Value = serde_json::from_str(&t).unwrap();
+            let t0 = v["t0"].as_f64().unwrap();
+            let n_p = v["predictions"].as_array().map_or(0, |a| a.len());
+            preds += n_p;
+            if n_p == 0 {
+                continue;
+            }
+            let s = sent2.lock().unwrap();
+            // the frame that made the tick due: first one at or after t0 + 0.1 s
+            if let Some((_, at)) = s.iter().find(|(ts, _)| *ts >= t0 + 0.1 - 1e-6) {
+                lat.push(at.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        (lat, preds)
+    });
+    let mut frames = 0usize;
+    let mut k = 0usize;
+    loop {
+        let t_rel = k as f64 * 0.1;
+        if t_rel > seconds {
+            break;
+        }
+        tokio::time::sleep_until((start + Duration::from_secs_f64(t_rel)).into()).await;
+        let t = base + t_rel;
+        let batch: Vec<Value> = (0..n)
+            .map(|v| {
+                let u = deeptrack::synth::update(v, n, 6, t_rel);
+                json!({"id": u.id, "t": t, "x": u.x, "y": u.y, "lane": u.lane})
+            })
+            .collect();
+        tx.send(Message::Text(Value::Array(batch).to_string().into()))
+            .await?;
+        sent.lock().unwrap().push((t, Instant::now()));
+        frames += 1;
+        k += 1;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let (mut lat, preds) = reader.await?;
+    lat.sort_by(f64::total_cmp);
+    let pct = |q: f64| {
+        if lat.is_empty() {
+            f64::NAN
+        } else {
+            lat[((lat.len() - 1) as f64 * q).round() as usize]
+        }
+    };
+    println!(
+        "vehicles {n}: {:.0} updates/s over {elapsed:.1} s ({frames} frames), {preds} predictions, \
+         update-to-prediction p50 {:.1} ms, p99 {:.1} ms ({} ticks)",
+        (frames * n) as f64 / elapsed,
+        pct(0.5),
+        pct(0.99),
+        lat.len()
+    );
+    Ok(())
+}
