@@ -55,6 +55,7 @@ pub struct Limits {
 #[serde(deny_unknown_fields, default)]
 pub struct InferenceConfig {
     pub batch_buckets: Vec<usize>,
+    pub occupied_slots_only: bool,
 }
 
 impl Default for Config {
@@ -112,6 +113,7 @@ impl Default for InferenceConfig {
     fn default() -> Self {
         InferenceConfig {
             batch_buckets: vec![1, 8, 32, 64],
+            occupied_slots_only: true,
         }
     }
 }

@@ -136,11 +136,106 @@ pub struct Gaussian {
     pub rho: f32,
 }
 
-/// The loaded model: one optimized fixed-batch plan per bucket size.
+type Plan = Arc<TypedRunnableModel>;
+
+/// The loaded model: one optimized fixed-batch plan per bucket size, and — when the split graphs
+/// exported beside the model are present — plans for them, so that only occupied neighbour slots are
+/// encoded (about 5 of 39 in dense traffic). Both paths compute the same function (`tests/model.rs`).
 pub struct Model {
     pub iface: Interface,
     pub metadata: HashMap<String, String>,
-    plans: Vec<(usize, Arc<TypedRunnableModel>)>,
+    plans: Vec<(usize, Plan)>,
+    parts: Option<Parts>,
+}
+
+/// Plans of the split graphs: ego and neighbour encoders ([N,16,2] -> [N,C]) and the head.
+struct Parts {
+    ego: Vec<(usize, Plan)>,
+    nbr: Vec<(usize, Plan)>,
+    head: Vec<(usize, Plan)>,
+    enc_dim: usize,
+}
+
+/// Batch sizes compiled for the encoders (a tick encodes every ego and every occupied slot).
+const ENCODER_BUCKETS: &[usize] = &[1, 16, 64, 256];
+
+fn load_part(
+    path: &Path,
+    dense_md: &HashMap<String, String>,
+    part: &str,
+) -> Result<(InferenceModel, usize)> {
+    let onnx = tract_onnx::onnx().with_ignore_value_info(true);
+    let proto = onnx
+        .proto_model_for_path(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let md: HashMap<String, String> = proto
+        .metadata_props
+        .iter()
+        .map(|e| (e.key.clone(), e.value.clone()))
+        .collect();
+    ensure!(
+        md.get("part").map(String::as_str) == Some(part),
+        "{} is not the {part} part",
+        path.display()
+    );
+    for k in ["model_version", "training_data_sha256", "model_config"] {
+        ensure!(
+            md.get(k) == dense_md.get(k),
+            "{} was exported from another model ({k} differs)",
+            path.display()
+        );
+    }
+    let c: usize = md
+        .get("encoding_dim")
+        .context("part lacks encoding_dim")?
+        .parse()?;
+    Ok((onnx.model_for_proto_model(&proto)?, c))
+}
+
+fn plans_for(
+    model: &InferenceModel,
+    buckets: &[usize],
+    facts: impl Fn(usize) -> Vec<Vec<usize>>,
+) -> Result<Vec<(usize, Plan)>> {
+    let mut out = Vec::new();
+    for &b in buckets {
+        let mut m = model.clone();
+        for (i, shape) in facts(b).into_iter().enumerate() {
+            m = m.with_input_fact(i, f32::fact(shape).into())?;
+        }
+        out.push((
+            b,
+            m.into_optimized()
+                .with_context(|| format!("optimizing for batch {b}"))?
+                .into_runnable()?,
+        ));
+    }
+    Ok(out)
+}
+
+/// Runs `n` rows through fixed-batch plans, padding the last chunk; `inputs(start, len, bucket)`
+/// builds the input tensors of one chunk; returns the concatenated first output, `out_row` floats a row.
+fn run_chunked(
+    plans: &[(usize, Plan)],
+    n: usize,
+    out_row: usize,
+    inputs: impl Fn(usize, usize, usize) -> Result<TVec<TValue>>,
+) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(n * out_row);
+    let mut start = 0;
+    while start < n {
+        let rest = n - start;
+        let (b, plan) = plans
+            .iter()
+            .find(|(b, _)| *b >= rest)
+            .unwrap_or_else(|| plans.last().unwrap());
+        let len = rest.min(*b);
+        let res = plan.run(inputs(start, len, *b)?)?;
+        let view = res[0].try_as_plain_ram()?;
+        out.extend_from_slice(&view.as_slice::<f32>()?[..len * out_row]);
+        start += len;
+    }
+    Ok(out)
 }
 
 /// Reads only the metadata of an ONNX file (fast; used by `replay` and at start).
@@ -202,11 +297,51 @@ impl Model {
             }
             plans.push((b, m.into_runnable()?));
         }
+        let parts = Self::load_parts(path, &metadata, &iface, &buckets)?;
         Ok(Model {
             iface,
             metadata,
             plans,
+            parts,
         })
+    }
+
+    /// Loads `<stem>.{ego_encoder,nbr_encoder,head}.onnx` when all three are beside the model.
+    fn load_parts(
+        path: &Path,
+        md: &HashMap<String, String>,
+        iface: &Interface,
+        buckets: &[usize],
+    ) -> Result<Option<Parts>> {
+        let stem = path.with_extension("");
+        let p = |name: &str| std::path::PathBuf::from(format!("{}.{name}.onnx", stem.display()));
+        let (pe, pn, ph) = (p("ego_encoder"), p("nbr_encoder"), p("head"));
+        if !(pe.exists() && pn.exists() && ph.exists()) {
+            return Ok(None);
+        }
+        let (h, s) = (iface.hist_len, iface.n_slots());
+        let (ego, c) = load_part(&pe, md, "ego_encoder")?;
+        let (nbr, _) = load_part(&pn, md, "nbr_encoder")?;
+        let (head, _) = load_part(&ph, md, "head")?;
+        Ok(Some(Parts {
+            ego: plans_for(&ego, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
+            nbr: plans_for(&nbr, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
+            head: plans_for(&head, buckets, |b| {
+                vec![vec![b, c], vec![b, s, c], vec![b, s]]
+            })?,
+            enc_dim: c,
+        }))
+    }
+
+    /// Whether the split (occupied slots only) path is in use.
+    pub fn is_split(&self) -> bool {
+        self.parts.is_some()
+    }
+
+    /// Drops the split graphs: every tick then runs the dense graph (for comparisons).
+    pub fn dense_only(mut self) -> Model {
+        self.parts = None;
+        self
     }
 
     /// Largest compiled batch size.
@@ -214,8 +349,77 @@ impl Model {
         self.plans.last().map(|p| p.0).unwrap_or(1)
     }
 
-    /// Predicts every input; splits into chunks of the bucket sizes, padding the last chunk.
+    /// Predicts every input (split path when available, else the dense graph).
     pub fn predict(&self, inputs: &[ModelInput]) -> Result<Vec<Vec<Gaussian>>> {
+        match &self.parts {
+            Some(p) => self.predict_split(p, inputs),
+            None => self.predict_dense(inputs),
+        }
+    }
+
+    /// Encodes the egos and only the occupied neighbour slots, scatters them into the grid, runs the head.
+    fn predict_split(&self, p: &Parts, inputs: &[ModelInput]) -> Result<Vec<Vec<Gaussian>>> {
+        let (h, s, c, f) = (
+            self.iface.hist_len,
+            self.iface.n_slots(),
+            p.enc_dim,
+            self.iface.fut_len,
+        );
+        let b = inputs.len();
+        let hist_rows = |rows: &[&[[f32; 2]]],
+                         start: usize,
+                         len: usize,
+                         bucket: usize|
+         -> Result<TVec<TValue>> {
+            let mut data = vec![0f32; bucket * h * 2];
+            for (i, r) in rows[start..start + len].iter().enumerate() {
+                for (k, pt) in r.iter().enumerate() {
+                    data[(i * h + k) * 2..(i * h + k) * 2 + 2].copy_from_slice(pt);
+                }
+            }
+            Ok(tvec!(Tensor::from_shape(&[bucket, h, 2], &data)?.into()))
+        };
+        let egos: Vec<&[[f32; 2]]> = inputs.iter().map(|i| i.ego.as_slice()).collect();
+        let ego_enc = run_chunked(&p.ego, b, c, |st, len, bk| hist_rows(&egos, st, len, bk))?;
+        let mut owners = Vec::new();
+        let mut nbrs: Vec<&[[f32; 2]]> = Vec::new();
+        for (i, inp) in inputs.iter().enumerate() {
+            for (j, m) in inp.mask.iter().enumerate() {
+                if *m != 0.0 {
+                    owners.push(i * s + j);
+                    nbrs.push(inp.nbr[j].as_slice());
+                }
+            }
+        }
+        let nbr_enc = run_chunked(&p.nbr, nbrs.len(), c, |st, len, bk| {
+            hist_rows(&nbrs, st, len, bk)
+        })?;
+        let mut grid = vec![0f32; b * s * c];
+        for (k, &o) in owners.iter().enumerate() {
+            grid[o * c..(o + 1) * c].copy_from_slice(&nbr_enc[k * c..(k + 1) * c]);
+        }
+        let mask: Vec<f32> = inputs.iter().flat_map(|i| i.mask.iter().copied()).collect();
+        let out = run_chunked(&p.head, b, f * 5, |st, len, bk| {
+            let mut e = vec![0f32; bk * c];
+            e[..len * c].copy_from_slice(&ego_enc[st * c..(st + len) * c]);
+            let mut g = vec![0f32; bk * s * c];
+            g[..len * s * c].copy_from_slice(&grid[st * s * c..(st + len) * s * c]);
+            let mut m = vec![0f32; bk * s];
+            m[..len * s].copy_from_slice(&mask[st * s..(st + len) * s]);
+            Ok(tvec!(
+                Tensor::from_shape(&[bk, c], &e)?.into(),
+                Tensor::from_shape(&[bk, s, c], &g)?.into(),
+                Tensor::from_shape(&[bk, s], &m)?.into(),
+            ))
+        })?;
+        Ok(out
+            .chunks(f * 5)
+            .map(|row| row.chunks(5).map(gaussian).collect())
+            .collect())
+    }
+
+    /// The dense graph: all 39 slots encoded, chunks of the bucket sizes, the last one padded.
+    fn predict_dense(&self, inputs: &[ModelInput]) -> Result<Vec<Vec<Gaussian>>> {
         let mut out = Vec::with_capacity(inputs.len());
         let mut rest = inputs;
         while !rest.is_empty() {
@@ -274,21 +478,19 @@ impl Model {
         let view = result[0].try_as_plain_ram()?;
         let flat = view.as_slice::<f32>()?;
         let f = self.iface.fut_len;
-        Ok((0..inputs.len())
-            .map(|i| {
-                (0..f)
-                    .map(|k| {
-                        let o = &flat[(i * f + k) * 5..(i * f + k) * 5 + 5];
-                        Gaussian {
-                            mu_x: o[0],
-                            mu_y: o[1],
-                            sigma_x: o[2],
-                            sigma_y: o[3],
-                            rho: o[4],
-                        }
-                    })
-                    .collect()
-            })
+        Ok(flat[..inputs.len() * f * 5]
+            .chunks(f * 5)
+            .map(|row| row.chunks(5).map(gaussian).collect())
             .collect())
+    }
+}
+
+fn gaussian(o: &[f32]) -> Gaussian {
+    Gaussian {
+        mu_x: o[0],
+        mu_y: o[1],
+        sigma_x: o[2],
+        sigma_y: o[3],
+        rho: o[4],
     }
 }

@@ -51,10 +51,15 @@ pub async fn start(
     let t = std::time::Instant::now();
     let path = cfg.model.clone();
     let buckets = cfg.inference.batch_buckets.clone();
-    let model = tokio::task::spawn_blocking(move || Model::load(&path, &buckets)).await??;
+    let split = cfg.inference.occupied_slots_only;
+    let model = tokio::task::spawn_blocking(move || {
+        Model::load(&path, &buckets).map(|m| if split { m } else { m.dense_only() })
+    })
+    .await??;
     check_compatible(&cfg, &model.iface)?;
     tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
-        load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets, "model loaded");
+        load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
+        occupied_slots_only = model.is_split(), "model loaded");
     let metrics = Arc::new(Metrics::new(&model.iface.model_version));
     let (jobs_tx, jobs_rx) = mpsc::channel(JOB_QUEUE);
     let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);

@@ -61,6 +61,45 @@ fn shipped_model_is_small_and_matches_the_test_vectors() {
 }
 
 #[test]
+fn split_graphs_compute_the_dense_function() {
+    let split = Model::load(&model_path(), &[1, 8, 32]).unwrap();
+    assert!(
+        split.is_split(),
+        "the split graphs are shipped beside the model"
+    );
+    let dense = Model::load(&model_path(), &[1, 8, 32])
+        .unwrap()
+        .dense_only();
+    // every pair of the parity fixture, in one batch (mixed neighbour counts, padding)
+    let fx = fixture();
+    let mut inputs = Vec::new();
+    for p in fx["pairs"].as_array().unwrap() {
+        let mut inp = ModelInput::empty(&split.iface);
+        for (k, q) in as_f32s(&p["ego_hist"]).chunks(2).enumerate() {
+            inp.ego[k] = [q[0], q[1]];
+        }
+        for (slot, h) in p["nbr"].as_object().unwrap() {
+            let s: usize = slot.parse().unwrap();
+            inp.mask[s] = 1.0;
+            for (k, q) in as_f32s(h).chunks(2).enumerate() {
+                inp.nbr[s][k] = [q[0], q[1]];
+            }
+        }
+        inputs.push(inp);
+    }
+    let flat = |m: &Model| -> Vec<f32> {
+        m.predict(&inputs)
+            .unwrap()
+            .iter()
+            .flatten()
+            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+            .collect()
+    };
+    let d = max_abs_diff(&flat(&split), &flat(&dense));
+    assert!(d < 1e-4, "split vs dense: max |diff| {d}");
+}
+
+#[test]
 fn metadata_describes_the_interface() {
     let md = read_metadata(&model_path()).unwrap();
     let i = Interface::from_metadata(&md).unwrap();

@@ -69,6 +69,74 @@ def export_onnx(model, path: Path, md: dict[str, str], opset: int = 17) -> None:
     onnx.save(m, str(path))
 
 
+class _Encoder(torch.nn.Module):
+    def __init__(self, enc):
+        super().__init__()
+        self.enc = enc
+
+    def forward(self, hist):
+        return self.enc(hist)
+
+
+class _Head(torch.nn.Module):
+    """Interaction + decoder: what follows the encoders in the dense graph."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.inter, self.dec = model.inter, model.dec
+
+    def forward(self, ego_enc, grid, mask):
+        return self.dec(self.inter(ego_enc, grid * mask.unsqueeze(2), mask))
+
+
+def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17) -> list[Path]:
+    """The same model in three graphs, so that the daemon encodes only occupied neighbour slots:
+    `<stem>.ego_encoder.onnx` and `<stem>.nbr_encoder.onnx` ([N,16,2] -> [N,C]) and `<stem>.head.onnx`
+    (ego encoding [B,C], grid [B,39,C], mask [B,39] -> pred [B,25,5]). Same weights, same function."""
+    model.eval()
+    c = model.ego_enc.out_dim
+    stem = dense_path.with_suffix("")
+    parts = [
+        (_Encoder(model.ego_enc), "ego_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
+        (_Encoder(model.nbr_enc), "nbr_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
+        (_Head(model), "head", (torch.zeros(2, c), torch.zeros(2, IFACE.n_slots, c), torch.ones(2, IFACE.n_slots)),
+         ["ego_enc", "grid", "mask"], [OUTPUT]),
+    ]  # fmt: skip
+    out = []
+    for mod, name, ex, ins, outs in parts:
+        mod.eval()  # a new wrapper is in training mode; the exporter would restore that on the shared layers
+        path = Path(f"{stem}.{name}.onnx")
+        torch.onnx.export(mod, ex, str(path), input_names=ins, output_names=outs, opset_version=opset,
+                          dynamic_axes={n: {0: "N"} for n in ins + outs}, dynamo=False)  # fmt: skip
+        m = onnx.load(str(path))
+        del m.metadata_props[:]
+        for k, v in {**md, "part": name, "encoding_dim": str(c)}.items():
+            e = m.metadata_props.add()
+            e.key, e.value = k, v
+        onnx.checker.check_model(m)
+        onnx.save(m, str(path))
+        out.append(path)
+    model.eval()
+    return out
+
+
+def run_parts_ort(dense_path: Path, ego, nbr, mask) -> np.ndarray:
+    """Runs the three parts like the daemon does: encode occupied slots only, scatter, head."""
+    import onnxruntime as ort
+
+    stem = dense_path.with_suffix("")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
+            for k in ("ego_encoder", "nbr_encoder", "head")}  # fmt: skip
+    e = sess["ego_encoder"].run(None, {"hist": ego})[0]
+    b, s = np.nonzero(mask)
+    grid = np.zeros((len(ego), IFACE.n_slots, e.shape[1]), np.float32)
+    if len(b):
+        grid[b, s] = sess["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(nbr[b, s])})[0]
+    return sess["head"].run(None, {"ego_enc": e, "grid": grid, "mask": mask})[0]
+
+
 def run_ort(path: Path, ego, nbr, mask) -> np.ndarray:
     import onnxruntime as ort
 
@@ -137,6 +205,7 @@ def main(argv=None) -> None:
     desc = json.loads(desc_path.read_text()) if desc_path.exists() else {"note": "unknown"}
     md = metadata(a.version, desc, {"model_config": json.dumps(ck["model_config"])})
     export_onnx(model, a.out, md)
+    export_parts(model, a.out, md)
     real = Samples.load(a.data / "test.npz") if (a.data / "test.npz").exists() else None
     if real is not None:
         real = real.take(np.arange(min(len(real), 5000)))
@@ -146,6 +215,11 @@ def main(argv=None) -> None:
           f"{tv['max_abs_diff_ort_torch']:.2e} on {len(tv['cases'])} cases")  # fmt: skip
     if tv["max_abs_diff_ort_torch"] > 1e-5:
         raise SystemExit("ONNX export does not match torch within 1e-5")
+    ego, nbr, mask = random_inputs(16, seed=3)
+    d = float(np.abs(run_parts_ort(a.out, ego, nbr, mask) - run_ort(a.out, ego, nbr, mask)).max())
+    print(f"[export] split graphs vs dense graph max |diff| = {d:.2e}")
+    if d > 1e-5:
+        raise SystemExit("split graphs do not match the dense graph within 1e-5")
 
 
 if __name__ == "__main__":

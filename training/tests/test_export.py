@@ -4,7 +4,15 @@ import numpy as np
 import onnx
 import torch
 
-from deeptrack_train.export import export_onnx, metadata, random_inputs, run_ort, run_torch
+from deeptrack_train.export import (
+    export_onnx,
+    export_parts,
+    metadata,
+    random_inputs,
+    run_ort,
+    run_parts_ort,
+    run_torch,
+)
 from deeptrack_train.model import DeepTrackConfig, build_deeptrack
 
 
@@ -21,6 +29,10 @@ def test_export_parity_on_a_small_model(tmp_path):
         ego, nbr, mask = random_inputs(B, seed=B)
         d = np.abs(run_ort(path, ego, nbr, mask) - run_torch(m, ego, nbr, mask)).max()
         assert d <= 1e-5, (B, d)
+    # the split graphs (occupied slots only) compute the same function
+    export_parts(m, path, metadata("tiny", {"x": 1}))
+    ego, nbr, mask = random_inputs(9, seed=11)
+    assert np.abs(run_parts_ort(path, ego, nbr, mask) - run_ort(path, ego, nbr, mask)).max() <= 1e-5
     md = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     assert md["dt_s"] == "0.2" and md["hist_len"] == "16" and md["cell_m"] == "4.572"
     assert md["inputs"] == "ego_hist,nbr_hist,nbr_mask" and len(md["training_data_sha256"]) == 64
