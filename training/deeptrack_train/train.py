@@ -38,6 +38,33 @@ class TrainConfig:
     noise_x: float = 0.15
     noise_y: float = 0.30
     init: str = ""  # checkpoint to start from (fine-tuning)
+    bn_recal_batches: int = 100  # batches of 512 used to re-estimate BatchNorm statistics (see recalibrate_bn)
+
+
+def recalibrate_bn(model, s: Samples, noise: NoiseModel, n_batches: int = 100, batch: int = 512,
+                   seed: int = 99) -> None:  # fmt: skip
+    """Re-estimates BatchNorm population statistics from training batches (cumulative average).
+
+    With Adam moving the weights quickly, the default exponential running statistics lag behind and
+    make eval-mode outputs noisy (measured here: val RMSE jumping 2.6 -> 3.5 m between epochs while
+    batch-statistics RMSE stayed at 2.6-2.8 m). A pass without gradients fixes the estimate.
+    """
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    if not bns:
+        return
+    rng = np.random.default_rng(seed)
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average
+    model.train()
+    with torch.no_grad():
+        for _ in range(n_batches):
+            b = to_batch(s.take(np.sort(rng.choice(len(s), min(batch, len(s)), replace=False))), noise, rng)
+            model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"])
+    for m, mom in zip(bns, saved, strict=True):
+        m.momentum = mom
+    model.eval()
 
 
 def evaluate_loss(model, s: Samples, noise: NoiseModel, batch: int = 512, seed: int = 1234) -> dict:
@@ -96,6 +123,7 @@ def train(cfg: TrainConfig) -> dict:
     hist = []
     t_start = time.time()
     best = {"phase": None, "score": float("inf")}
+    model.train()
     for phase in ("mse", "nll"):
         n_ep = cfg.epochs_mse if phase == "mse" else cfg.epochs_nll
         if n_ep == 0:
@@ -120,6 +148,7 @@ def train(cfg: TrainConfig) -> dict:
                 run = 0.98 * run + 0.02 * loss.item() if j else loss.item()
                 if j % 50 == 0:
                     bar.set_postfix(loss=f"{run:.3f}")
+            recalibrate_bn(model, tr, noise, cfg.bn_recal_batches)
             v = evaluate_loss(model, va, noise)
             elapsed = (time.time() - t_start) / 60
             rec = {"phase": phase, "epoch": ep, "train_loss": run, **{f"val_{k}": x for k, x in v.items()},
@@ -136,12 +165,14 @@ def train(cfg: TrainConfig) -> dict:
                 break
         # continue the next phase from this phase's best weights
         model.load_state_dict(torch.load(out / f"best_{phase}.pt", weights_only=False)["state_dict"])
+        model.train()
         best = {"phase": phase, "score": best_score}
         if (time.time() - t_start) / 60 > cfg.budget_min and phase == "mse" and cfg.epochs_nll:
             # out of time: still give the uncertainty head one short NLL epoch
             cfg.epochs_nll = 1
     final = out / f"best_{best['phase']}.pt"
     model.load_state_dict(torch.load(final, weights_only=False)["state_dict"])
+    recalibrate_bn(model, tr, noise, 2 * cfg.bn_recal_batches)
     save_ckpt(out / "best.pt", model, cfg, {"history": hist})
     (out / "history.json").write_text(json.dumps(hist, indent=1))
     return {"checkpoint": str(out / "best.pt"), "history": hist, "minutes": (time.time() - t_start) / 60}

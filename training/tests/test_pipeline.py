@@ -36,7 +36,7 @@ def test_tiny_training_run_learns(tmp_path):
     for name, ids in sp.items():
         build_samples(sc, anchor_stride=1, vids=ids).save(tmp_path / f"{name}.npz")
     cfg = TrainConfig(model="deeptrack", data=str(tmp_path), out=str(tmp_path / "run"), epochs_mse=3,
-                      epochs_nll=1, batch=32, lr=3e-3, max_val=500, patience=5)  # fmt: skip
+                      epochs_nll=1, batch=32, lr=3e-3, max_val=500, patience=5, bn_recal_batches=3)  # fmt: skip
     r = train(cfg)
     hist = r["history"]
     assert hist[0]["phase"] == "mse" and hist[-1]["phase"] == "nll"

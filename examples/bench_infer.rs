@@ -1,0 +1,130 @@
+//! Inference and tick timings on one core, for docs/benchmarks.md (run by scripts/bench.sh):
+//! tract with the dense graph and with the split graphs per batch size, and the daemon's full tick
+//! (resample + grid + inference + publication) for 50/200/500 vehicles. Writes the inputs it used so
+//! that onnxruntime and torch are timed on the very same ones (training/deeptrack_train/bench.py).
+//!   cargo run --release --example bench_infer -- --inputs /tmp/bench_inputs.bin > /tmp/tract.jsonl
+
+use std::io::Write;
+use std::time::Instant;
+
+use deeptrack::config::Config;
+use deeptrack::model::{Model, ModelInput};
+use deeptrack::publish::run_job;
+use deeptrack::scene::Scene;
+use deeptrack::synth;
+
+fn arg(name: &str, default: &str) -> String {
+    let a: Vec<String> = std::env::args().collect();
+    a.iter()
+        .position(|x| x == name)
+        .and_then(|i| a.get(i + 1).cloned())
+        .unwrap_or_else(|| default.into())
+}
+
+/// Median seconds of `f` over repeated runs (at least 5, about `budget` seconds in all).
+fn median(budget: f64, mut f: impl FnMut()) -> f64 {
+    f(); // warm-up
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < 5 || (start.elapsed().as_secs_f64() < budget && times.len() < 500) {
+        let t = Instant::now();
+        f();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn scene(n: usize, model: &Model) -> (Scene, i64) {
+    let mut sc = Scene::new(&Config::default(), model.iface.clone());
+    let now = Instant::now();
+    let mut last = 0;
+    for u in synth::scene(n, 6, 0.0, 4.0) {
+        sc.apply(&u, now).unwrap();
+        if let Some(j) = sc.due_ticks().last() {
+            last = j.g;
+        }
+    }
+    (sc, last)
+}
+
+fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    f.write_all(&(inputs.len() as u32).to_le_bytes())?;
+    for i in inputs {
+        for p in &i.ego {
+            f.write_all(&p[0].to_le_bytes())?;
+            f.write_all(&p[1].to_le_bytes())?;
+        }
+    }
+    for i in inputs {
+        for h in &i.nbr {
+            for p in h {
+                f.write_all(&p[0].to_le_bytes())?;
+                f.write_all(&p[1].to_le_bytes())?;
+            }
+        }
+    }
+    for i in inputs {
+        for m in &i.mask {
+            f.write_all(&m.to_le_bytes())?;
+        }
+    }
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let path = std::path::PathBuf::from(arg("--model", "models/deeptrack.onnx"));
+    let batches: Vec<usize> = arg("--batches", "1,8,32,64,256")
+        .split(',')
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let budget: f64 = arg("--seconds", "2").parse()?;
+    let split = Model::load(&path, &batches)?;
+    anyhow::ensure!(
+        split.is_split(),
+        "the split graphs are missing beside {}",
+        path.display()
+    );
+    let dense = Model::load(&path, &batches)?.dense_only();
+    let (mut sc, g) = scene(500, &split);
+    let job = sc.snapshot(g);
+    let max_b = *batches.iter().max().unwrap();
+    let inputs: Vec<ModelInput> = job.inputs.iter().cycle().take(max_b).cloned().collect();
+    let occ = inputs
+        .iter()
+        .map(|i| i.mask.iter().filter(|m| **m != 0.0).count())
+        .sum::<usize>() as f64
+        / max_b as f64;
+    write_inputs(&arg("--inputs", "/tmp/bench_inputs.bin"), &inputs)?;
+    println!("{{\"kind\": \"meta\", \"occupied_slots_per_vehicle\": {occ:.2}}}");
+    for &b in &batches {
+        for (name, m) in [("tract_dense", &dense), ("tract_split", &split)] {
+            let t = median(budget, || {
+                m.predict(&inputs[..b]).unwrap();
+            });
+            println!("{{\"kind\": \"infer\", \"engine\": \"{name}\", \"batch\": {b}, \"us_per_vehicle\": {:.1}}}", t * 1e6 / b as f64);
+        }
+    }
+    for n in [50, 200, 500] {
+        for (name, m) in [("dense", &dense), ("split", &split)] {
+            let (mut sc, g) = scene(n, m);
+            let mut n_pred = 0;
+            let t = median(budget, || {
+                let job = sc.snapshot(g);
+                n_pred = job.inputs.len();
+                let r = run_job(m, &job).unwrap();
+                std::hint::black_box(serde_json::to_string(&r).unwrap());
+            });
+            let t_grid = median(budget / 2.0, || {
+                std::hint::black_box(sc.snapshot(g));
+            });
+            println!(
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}}}",
+                t * 1e3,
+                t_grid * 1e3
+            );
+        }
+    }
+    Ok(())
+}
