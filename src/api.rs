@@ -94,7 +94,6 @@ pub async fn ingest_items(state: &AppState, items: Vec<Value>) -> IngestResponse
                             .with_label_values(&["cap"])
                             .inc_by(a.evicted_cap as u64);
                     }
-                    jobs.extend(sc.due_ticks());
                 }
                 Err(rej) => {
                     state
@@ -109,6 +108,9 @@ pub async fn ingest_items(state: &AppState, items: Vec<Value>) -> IngestResponse
                 }
             }
         }
+        // ticks are taken once the whole batch is in: a batch may hold several vehicles' histories in
+        // any order, and every vehicle it covers must be in the ticks it makes due
+        jobs.extend(sc.due_ticks());
         let (stale, skipped) = sc.take_counters();
         state
             .metrics

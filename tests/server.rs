@@ -282,6 +282,25 @@ async fn synthetic_scene_gives_sane_predictions() {
     );
 }
 
+/// The same 4 s posted as one batch ordered by vehicle: every vehicle is in the last tick.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_batch_in_any_order_predicts_every_vehicle() {
+    let d = start(test_config()).await;
+    let mut batch = Vec::new();
+    for v in 0..8 {
+        for k in 0..=40 {
+            let u = deeptrack::synth::update(v, 8, 4, k as f64 * 0.1);
+            batch.push(json!({"id": u.id, "t": u.t, "x": u.x, "y": u.y, "lane": u.lane}));
+        }
+    }
+    let (status, r) = post(&d, Value::Array(batch).to_string(), "application/json").await;
+    assert_eq!(status, 200, "{r}");
+    settle(&d).await;
+    let (_, tick) = get(&d, "/v1/predictions").await;
+    assert!((tick["t0"].as_f64().unwrap() - 3.8).abs() < 1e-9);
+    assert_eq!(tick["predictions"].as_array().unwrap().len(), 8, "{}", tick["not_predicted"]);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
     let mut cfg = test_config();
