@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -179,6 +180,10 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
         ego, nbr, mask = (np.concatenate([a, b]) for a, b in ((ego, e2), (nbr, n2), (mask, m2)))
     want = run_torch(model, ego, nbr, mask)
     got = run_ort(path, ego, nbr, mask)
+    # float32 rounding of the model itself: torch in float32 vs float64 on the same inputs
+    m64 = copy.deepcopy(model).double()
+    with torch.no_grad():
+        ref = m64(*(torch.from_numpy(x).double() for x in (ego, nbr, mask))).numpy()
     cases = []
     for i in range(len(ego)):
         slots = np.flatnonzero(mask[i])
@@ -188,7 +193,8 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
             "nbr": {str(int(s)): nbr[i, s].round(6).tolist() for s in slots},
             "pred": want[i].tolist(),
         })  # fmt: skip
-    return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()), "cases": cases}
+    return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()),
+            "max_abs_diff_torch32_torch64": float(np.abs(want - ref).max()), "cases": cases}  # fmt: skip
 
 
 def main(argv=None) -> None:
@@ -212,9 +218,13 @@ def main(argv=None) -> None:
     tv = test_vectors(model, a.out, real)
     a.out.with_name("test_vectors.json").write_text(json.dumps(tv))
     print(f"[export] {a.out} ({a.out.stat().st_size} bytes), ORT vs torch max |diff| = "
-          f"{tv['max_abs_diff_ort_torch']:.2e} on {len(tv['cases'])} cases")  # fmt: skip
-    if tv["max_abs_diff_ort_torch"] > 1e-5:
-        raise SystemExit("ONNX export does not match torch within 1e-5")
+          f"{tv['max_abs_diff_ort_torch']:.2e} m on {len(tv['cases'])} cases; torch float32 vs float64 "
+          f"{tv['max_abs_diff_torch32_torch64']:.2e} m")  # fmt: skip
+    # 1e-5, or the model's own float32 rounding where that is larger (outputs reach ~150 m, where one
+    # float32 ulp is 1.5e-5 m)
+    tol = max(1e-5, 2 * tv["max_abs_diff_torch32_torch64"])
+    if tv["max_abs_diff_ort_torch"] > tol:
+        raise SystemExit(f"ONNX export does not match torch within {tol:.1e}")
     ego, nbr, mask = random_inputs(16, seed=3)
     d = float(np.abs(run_parts_ort(a.out, ego, nbr, mask) - run_ort(a.out, ego, nbr, mask)).max())
     print(f"[export] split graphs vs dense graph max |diff| = {d:.2e}")

@@ -109,7 +109,7 @@ def main(argv=None) -> None:
     p.add_argument("--from-s", type=float, default=750.0)
     p.add_argument("--duration-s", type=float, default=30.0)
     p.add_argument("--y-lo-ft", type=float, default=650.0)
-    p.add_argument("--y-hi-ft", type=float, default=1000.0)
+    p.add_argument("--y-hi-ft", type=float, default=900.0)
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     csv = a.out / "parity_scene.csv"

@@ -38,6 +38,7 @@ class TrainConfig:
     noise_x: float = 0.15
     noise_y: float = 0.30
     init: str = ""  # checkpoint to start from (fine-tuning)
+    nll_head_only: bool = False  # NLL phase trains only the output layer's sigma/rho rows (means frozen)
     bn_recal_batches: int = 100  # batches of 512 used to re-estimate BatchNorm statistics (see recalibrate_bn)
 
 
@@ -130,6 +131,15 @@ def train(cfg: TrainConfig) -> dict:
             continue
         best_score, bad = float("inf"), 0
         lr0 = cfg.lr if phase == "mse" else cfg.lr * 0.5
+        head_only = phase == "nll" and cfg.nll_head_only
+        if head_only:
+            # uncertainty without touching the means: only the output layer learns, and only through
+            # sigma and rho (mu is detached in the loss); BatchNorm statistics stay as they are
+            for p_ in model.parameters():
+                p_.requires_grad_(False)
+            for p_ in model.dec.op.parameters():
+                p_.requires_grad_(True)
+            opt = torch.optim.Adam(model.dec.op.parameters(), lr=lr0)
         for ep in range(n_ep):
             for g in opt.param_groups:
                 g["lr"] = lr0 * cfg.lr_decay**ep
@@ -137,9 +147,13 @@ def train(cfg: TrainConfig) -> dict:
             nb = len(perm) // cfg.batch
             bar = tqdm(range(nb), desc=f"{cfg.model} {phase} ep{ep}", mininterval=10, ncols=100)
             run = 0.0
+            if head_only:
+                model.eval()
             for j in bar:
                 b = to_batch(tr.take(np.sort(perm[j * cfg.batch:(j + 1) * cfg.batch])), noise, rng)
                 p = model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"])
+                if head_only:
+                    p = torch.cat([p[..., :2].detach(), p[..., 2:]], -1)
                 loss = mse_loss(p, b["fut"]) if phase == "mse" else nll_loss(p, b["fut"])
                 opt.zero_grad()
                 loss.backward()
@@ -148,7 +162,8 @@ def train(cfg: TrainConfig) -> dict:
                 run = 0.98 * run + 0.02 * loss.item() if j else loss.item()
                 if j % 50 == 0:
                     bar.set_postfix(loss=f"{run:.3f}")
-            recalibrate_bn(model, tr, noise, cfg.bn_recal_batches)
+            if not head_only:
+                recalibrate_bn(model, tr, noise, cfg.bn_recal_batches)
             v = evaluate_loss(model, va, noise)
             elapsed = (time.time() - t_start) / 60
             rec = {"phase": phase, "epoch": ep, "train_loss": run, **{f"val_{k}": x for k, x in v.items()},
@@ -172,7 +187,8 @@ def train(cfg: TrainConfig) -> dict:
             cfg.epochs_nll = 1
     final = out / f"best_{best['phase']}.pt"
     model.load_state_dict(torch.load(final, weights_only=False)["state_dict"])
-    recalibrate_bn(model, tr, noise, 2 * cfg.bn_recal_batches)
+    if not cfg.nll_head_only:
+        recalibrate_bn(model, tr, noise, 2 * cfg.bn_recal_batches)
     save_ckpt(out / "best.pt", model, cfg, {"history": hist})
     (out / "history.json").write_text(json.dumps(hist, indent=1))
     return {"checkpoint": str(out / "best.pt"), "history": hist, "minutes": (time.time() - t_start) / 60}
@@ -181,7 +197,9 @@ def train(cfg: TrainConfig) -> dict:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     for f in fields(TrainConfig):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+        kind = type(f.default)
+        conv = (lambda v: v.lower() in ("1", "true", "yes")) if kind is bool else kind
+        p.add_argument("--" + f.name.replace("_", "-"), type=conv, default=f.default)
     a = p.parse_args(argv)
     r = train(TrainConfig(**vars(a)))
     print(f"[train] done in {r['minutes']:.1f} min -> {r['checkpoint']}")
