@@ -62,7 +62,10 @@ pub fn resample<'a>(
         return Err(Skip::InsufficientHistory);
     }
     let hist = (g - (h - 1)..=g)
-        .map(|k| tr.position_at(k as f64 * iface.dt_s).expect("covered"))
+        .map(|k| {
+            tr.position_at(k as f64 * iface.dt_s, iface.time_eps_s)
+                .expect("covered")
+        })
         .collect();
     let lane = tr
         .lane_at(g as f64 * iface.dt_s, iface.time_eps_s)

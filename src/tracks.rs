@@ -95,21 +95,27 @@ impl Track {
         (gb >= ga).then_some((ga, gb))
     }
 
-    /// Position at time `tq` by linear interpolation (clamped at the ends like `numpy.interp`).
-    pub fn position_at(&self, tq: f64) -> Option<(f64, f64)> {
-        let n = self.samples.len();
+    /// Position at time `tq` by linear interpolation (clamped at the ends like `numpy.interp`). A
+    /// sample within `eps` of `tq` is returned exactly, so that the result does not depend on how the
+    /// sensor clock is offset (a tick time and a sample time that should coincide may differ by an ulp).
+    pub fn position_at(&self, tq: f64, eps: f64) -> Option<(f64, f64)> {
         let first = self.samples.front()?;
         let last = self.samples.back()?;
-        if tq <= first.t {
+        if tq <= first.t + eps {
             return Some((first.x, first.y));
         }
-        if tq >= last.t {
+        if tq >= last.t - eps {
             return Some((last.x, last.y));
         }
-        // the last sample with t <= tq
+        // the last sample with t <= tq, and the next one
         let j = self.partition(tq) - 1;
-        debug_assert!(j + 1 < n);
         let (a, b) = (&self.samples[j], &self.samples[j + 1]);
+        if tq - a.t <= eps {
+            return Some((a.x, a.y));
+        }
+        if b.t - tq <= eps {
+            return Some((b.x, b.y));
+        }
         let w = tq - a.t;
         let sx = (b.x - a.x) / (b.t - a.t);
         let sy = (b.y - a.y) / (b.t - a.t);
@@ -150,11 +156,14 @@ mod tests {
         tr.push(s(0.0, 0.0), 10.0).unwrap();
         tr.push(s(0.5, 10.0), 10.0).unwrap();
         tr.push(s(1.0, 30.0), 10.0).unwrap();
-        assert_eq!(tr.position_at(0.25).unwrap().1, 5.0);
-        assert!((tr.position_at(0.75).unwrap().1 - 20.0).abs() < 1e-12);
-        assert_eq!(tr.position_at(0.5).unwrap().1, 10.0);
-        assert_eq!(tr.position_at(-1.0).unwrap().1, 0.0);
-        assert_eq!(tr.position_at(2.0).unwrap().1, 30.0);
+        assert_eq!(tr.position_at(0.25, 1e-6).unwrap().1, 5.0);
+        assert!((tr.position_at(0.75, 1e-6).unwrap().1 - 20.0).abs() < 1e-12);
+        assert_eq!(tr.position_at(0.5, 1e-6).unwrap().1, 10.0);
+        assert_eq!(tr.position_at(-1.0, 1e-6).unwrap().1, 0.0);
+        assert_eq!(tr.position_at(2.0, 1e-6).unwrap().1, 30.0);
+        // a time an ulp away from a sample gives the sample itself
+        assert_eq!(tr.position_at(0.5 + 1e-12, 1e-6).unwrap().1, 10.0);
+        assert_eq!(tr.position_at(0.5 - 1e-12, 1e-6).unwrap().1, 10.0);
     }
 
     #[test]

@@ -298,7 +298,12 @@ async fn one_batch_in_any_order_predicts_every_vehicle() {
     settle(&d).await;
     let (_, tick) = get(&d, "/v1/predictions").await;
     assert!((tick["t0"].as_f64().unwrap() - 3.8).abs() < 1e-9);
-    assert_eq!(tick["predictions"].as_array().unwrap().len(), 8, "{}", tick["not_predicted"]);
+    assert_eq!(
+        tick["predictions"].as_array().unwrap().len(),
+        8,
+        "{}",
+        tick["not_predicted"]
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -66,6 +66,12 @@ def resample(scene: Scene, iface: Interface = IFACE) -> Resampled:
         tq = g * dt
         xq = np.interp(tq, t, x)
         yq = np.interp(tq, t, y)
+        # a sample within eps of a grid time is taken exactly (the daemon does the same, so that an
+        # ulp between a tick time and a sample time never moves a vehicle across a cell boundary)
+        j = np.clip(np.searchsorted(t, tq), 0, len(t) - 1)
+        for k in (j, np.clip(j - 1, 0, len(t) - 1)):
+            hit = np.abs(t[k] - tq) <= eps
+            xq[hit], yq[hit] = x[k][hit], y[k][hit]
         li = np.clip(np.searchsorted(t, tq + eps, side="right") - 1, 0, len(t) - 1)
         vids.append(vid)
         g0s.append(ga)
