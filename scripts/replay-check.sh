@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The larger replay runs of the model card: starts the release daemon on a loopback port, replays the
+# real US-101 files and a 300 s window of a held-out SUMO scene (seed 101, not used in training) at
+# --speed max, twice for the SUMO window, and evaluates the same window offline in Python.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-/tmp/replay}
+mkdir -p "$OUT"
+PY=training/.venv/bin/python
+HOLDOUT=training/data/sumo_holdout/sumo_run101.csv
+[ -f "$HOLDOUT" ] || $PY -m deeptrack_train.sumo_scenes --runs 1 --first-seed 101 --duration-s 900 --out training/data/sumo_holdout
+cargo build --release --bin deeptrack
+BIN=target/release/deeptrack
+$BIN serve --listen 127.0.0.1:18080 > "$OUT/daemon.log" 2>&1 &
+PID=$!
+trap 'kill $PID 2>/dev/null || true' EXIT
+for _ in $(seq 50); do curl -sf 127.0.0.1:18080/readyz >/dev/null && break; sleep 0.2; done
+URL=http://127.0.0.1:18080
+$BIN replay "$HOLDOUT" --url $URL --speed max --from-s 300 --duration-s 300 --json "$OUT/sumo_a.json"
+$BIN replay "$HOLDOUT" --url $URL --speed max --from-s 300 --duration-s 300 --json "$OUT/sumo_b.json"
+$PY -m deeptrack_train.offline_scene "$HOLDOUT" --from-s 300 --duration-s 300 --json "$OUT/sumo_offline.json" > /dev/null
+$BIN replay ../shared/data/ngsim-real/us101-0805-0835 --url $URL --speed max --json "$OUT/us101.json"
+$PY - "$OUT" <<'PYEOF'
+import json, sys
+o = sys.argv[1]
+a, b, off = (json.load(open(f"{o}/{n}.json")) for n in ("sumo_a", "sumo_b", "sumo_offline"))
+timing = {"updates_per_s", "latency_ms", "wall_s"}
+same = {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
+print("two runs identical apart from timing:", same)
+print("replay  n", a["n_scored"], "rmse", a["rmse_m"])
+print("offline n", off["n_samples"], "rmse", [round(x, 6) for x in off["deeptrack"]["rmse_m"]])
+print("relative diff %:", [round(100 * (x - y) / y, 4) for x, y in zip(a["rmse_m"], off["deeptrack"]["rmse_m"])])
+PYEOF
