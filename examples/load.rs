@@ -39,12 +39,14 @@ async fn main() -> anyhow::Result<()> {
     let start = Instant::now();
     let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
     let sent2 = sent.clone();
+    let deadline = tokio::time::Instant::from_std(start + Duration::from_secs_f64(seconds + 3.0));
+    let deadline = tokio::time::Instant::from_std(start + Duration::from_secs_f64(seconds + 3.0));
     let reader = tokio::spawn(async move {
         let (_, mut rx) = stream.split();
         let mut lat = Vec::new();
         let mut preds = 0usize;
         while let Ok(Some(Ok(Message::Text(t)))) =
-            tokio::time::timeout(Duration::from_secs(3), rx.next()).await
+            tokio::time::timeout_at(deadline, rx.next()).await
         {
             let v: Value = serde_json::from_str(&t).unwrap();
             let t0 = v["t0"].as_f64().unwrap();

@@ -15,19 +15,23 @@ import numpy as np
 
 from .data import build_samples, to_dense
 from .evaluate import constant_velocity, gaussian_nll, metrics
-from .export import run_ort
 from .ngsim import read_any
 
 
-def evaluate_window(path: Path, onnx: Path, from_s: float, duration_s: float | None, batch: int = 4096) -> dict:
+def evaluate_window(path: Path, onnx: Path, from_s: float, duration_s: float | None, batch: int = 256) -> dict:
     sc = read_any(path)
     to = np.inf if duration_s is None else from_s + duration_s
     sc = sc.subset((sc.t >= from_s) & (sc.t < to))
     s = build_samples(sc, anchor_stride=1)
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = ort.InferenceSession(str(onnx), so, providers=["CPUExecutionProvider"])
     preds = []
     for i in range(0, len(s), batch):
         e, n, m = to_dense(s.take(np.arange(i, min(i + batch, len(s)))))
-        preds.append(run_ort(onnx, e, n, m))
+        preds.append(sess.run(None, {"ego_hist": e, "nbr_hist": n, "nbr_mask": m})[0])
     p = np.concatenate(preds).astype(np.float64)
     fut = s.fut.astype(np.float64)
     out = {"file": str(path), "from_s": from_s, "duration_s": duration_s, "n_samples": int(len(s)),
