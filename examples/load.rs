@@ -40,7 +40,6 @@ async fn main() -> anyhow::Result<()> {
     let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
     let sent2 = sent.clone();
     let deadline = tokio::time::Instant::from_std(start + Duration::from_secs_f64(seconds + 3.0));
-    let deadline = tokio::time::Instant::from_std(start + Duration::from_secs_f64(seconds + 3.0));
     let reader = tokio::spawn(async move {
         let (_, mut rx) = stream.split();
         let mut lat = Vec::new();
