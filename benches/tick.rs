@@ -2,37 +2,20 @@
 //! (resample + grid + inference + publish) for 50/200/500 vehicles.
 //!   cargo bench --bench tick
 
-use std::time::Instant;
-
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use deeptrack::config::Config;
 use deeptrack::model::Model;
 use deeptrack::publish::run_job;
-use deeptrack::scene::Scene;
 use deeptrack::synth;
 
 fn model_path() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx")
 }
 
-/// A scene with `n` vehicles and 4 s of history; returns it and the grid index of its last due tick.
-fn scene(n: usize, model: &Model) -> (Scene, i64) {
-    let mut sc = Scene::new(&Config::default(), model.iface.clone());
-    let now = Instant::now();
-    let mut last = 0;
-    for u in synth::scene(n, 6, 0.0, 4.0) {
-        sc.apply(&u, now).unwrap();
-        if let Some(j) = sc.due_ticks().last() {
-            last = j.g;
-        }
-    }
-    (sc, last)
-}
-
 fn benches(c: &mut Criterion) {
     let cfg = Config::default();
     let model = Model::load(&model_path(), &cfg.inference.batch_buckets).expect("model");
-    let (mut sc, g) = scene(200, &model);
+    let (mut sc, g) = synth::loaded_scene(200, &model.iface);
     c.bench_function("resample_grid_200", |b| b.iter(|| sc.snapshot(g)));
     let job = sc.snapshot(g);
     let mut grp = c.benchmark_group("inference");
@@ -46,7 +29,7 @@ fn benches(c: &mut Criterion) {
     let mut grp = c.benchmark_group("full_tick");
     grp.sample_size(20);
     for n in [50, 200, 500] {
-        let (mut sc, g) = scene(n, &model);
+        let (mut sc, g) = synth::loaded_scene(n, &model.iface);
         grp.bench_function(BenchmarkId::from_parameter(n), |b| {
             b.iter(|| {
                 let job = sc.snapshot(g);

@@ -7,10 +7,8 @@
 use std::io::Write;
 use std::time::Instant;
 
-use deeptrack::config::Config;
 use deeptrack::model::{Model, ModelInput};
 use deeptrack::publish::run_job;
-use deeptrack::scene::Scene;
 use deeptrack::synth;
 
 fn arg(name: &str, default: &str) -> String {
@@ -33,19 +31,6 @@ fn median(budget: f64, mut f: impl FnMut()) -> f64 {
     }
     times.sort_by(f64::total_cmp);
     times[times.len() / 2]
-}
-
-fn scene(n: usize, model: &Model) -> (Scene, i64) {
-    let mut sc = Scene::new(&Config::default(), model.iface.clone());
-    let now = Instant::now();
-    let mut last = 0;
-    for u in synth::scene(n, 6, 0.0, 4.0) {
-        sc.apply(&u, now).unwrap();
-        if let Some(j) = sc.due_ticks().last() {
-            last = j.g;
-        }
-    }
-    (sc, last)
 }
 
 fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
@@ -87,7 +72,7 @@ fn main() -> anyhow::Result<()> {
         path.display()
     );
     let dense = Model::load(&path, &batches)?.dense_only();
-    let (mut sc, g) = scene(500, &split);
+    let (mut sc, g) = synth::loaded_scene(500, &split.iface);
     let job = sc.snapshot(g);
     let max_b = *batches.iter().max().unwrap();
     let inputs: Vec<ModelInput> = job.inputs.iter().cycle().take(max_b).cloned().collect();
@@ -108,7 +93,7 @@ fn main() -> anyhow::Result<()> {
     }
     for n in [50, 200, 500] {
         for (name, m) in [("dense", &dense), ("split", &split)] {
-            let (mut sc, g) = scene(n, m);
+            let (mut sc, g) = synth::loaded_scene(n, &m.iface);
             let mut n_pred = 0;
             let t = median(budget, || {
                 let job = sc.snapshot(g);

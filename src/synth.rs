@@ -35,3 +35,18 @@ pub fn scene(n: usize, lanes: usize, t0: f64, t1: f64) -> Vec<Update> {
         .flat_map(|s| (0..n).map(move |k| update(k, n, lanes, t0 + s as f64 * 0.1)))
         .collect()
 }
+
+/// A scene fed `n` synthetic vehicles over 6 lanes for 4 s (ticks taken after every update, as a
+/// tracker streaming in time order would make them), and the grid index of its last due tick.
+pub fn loaded_scene(n: usize, iface: &crate::model::Interface) -> (crate::scene::Scene, i64) {
+    let mut sc = crate::scene::Scene::new(&crate::config::Config::default(), iface.clone());
+    let now = std::time::Instant::now();
+    let mut last = 0;
+    for u in scene(n, 6, 0.0, 4.0) {
+        sc.apply(&u, now).expect("synthetic updates are valid");
+        if let Some(j) = sc.due_ticks().last() {
+            last = j.g;
+        }
+    }
+    (sc, last)
+}
