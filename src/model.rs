@@ -159,20 +159,26 @@ struct Parts {
 /// Batch sizes compiled for the encoders (a tick encodes every ego and every occupied slot).
 const ENCODER_BUCKETS: &[usize] = &[1, 16, 64, 256];
 
+/// Reads an ONNX file's protobuf and its `metadata_props` as a map.
+fn read_proto(path: &Path) -> Result<(tract_onnx::pb::ModelProto, HashMap<String, String>)> {
+    let proto = tract_onnx::onnx()
+        .proto_model_for_path(path)
+        .with_context(|| format!("reading ONNX model {}", path.display()))?;
+    let md = proto
+        .metadata_props
+        .iter()
+        .map(|e| (e.key.clone(), e.value.clone()))
+        .collect();
+    Ok((proto, md))
+}
+
 fn load_part(
     path: &Path,
     dense_md: &HashMap<String, String>,
     part: &str,
 ) -> Result<(InferenceModel, usize)> {
     let onnx = tract_onnx::onnx().with_ignore_value_info(true);
-    let proto = onnx
-        .proto_model_for_path(path)
-        .with_context(|| format!("reading {}", path.display()))?;
-    let md: HashMap<String, String> = proto
-        .metadata_props
-        .iter()
-        .map(|e| (e.key.clone(), e.value.clone()))
-        .collect();
+    let (proto, md) = read_proto(path)?;
     ensure!(
         md.get("part").map(String::as_str) == Some(part),
         "{} is not the {part} part",
@@ -240,14 +246,7 @@ fn run_chunked(
 
 /// Reads only the metadata of an ONNX file (fast; used by `replay` and at start).
 pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    let proto = tract_onnx::onnx()
-        .proto_model_for_path(path)
-        .with_context(|| format!("reading ONNX model {}", path.display()))?;
-    Ok(proto
-        .metadata_props
-        .iter()
-        .map(|e| (e.key.clone(), e.value.clone()))
-        .collect())
+    Ok(read_proto(path)?.1)
 }
 
 impl Model {
@@ -259,14 +258,7 @@ impl Model {
             path.display()
         );
         let onnx = tract_onnx::onnx().with_ignore_value_info(true);
-        let proto = onnx
-            .proto_model_for_path(path)
-            .with_context(|| format!("reading ONNX model {}", path.display()))?;
-        let metadata: HashMap<String, String> = proto
-            .metadata_props
-            .iter()
-            .map(|e| (e.key.clone(), e.value.clone()))
-            .collect();
+        let (proto, metadata) = read_proto(path)?;
         let iface = Interface::from_metadata(&metadata)
             .with_context(|| format!("model {} does not fit this daemon", path.display()))?;
         let inference = onnx

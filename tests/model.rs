@@ -5,7 +5,7 @@ mod common;
 use std::collections::HashMap;
 
 use common::*;
-use deeptrack::model::{read_metadata, Interface, Model, ModelInput};
+use deeptrack::model::{read_metadata, Interface, Model};
 use serde_json::Value;
 
 #[test]
@@ -24,21 +24,10 @@ fn shipped_model_is_small_and_matches_the_test_vectors() {
     assert!(
         cases.iter().any(|c| c["kind"] == "real") && cases.iter().any(|c| c["kind"] == "random")
     );
-    let mut inputs = Vec::new();
-    for c in cases {
-        let mut inp = ModelInput::empty(&model.iface);
-        for (k, p) in as_f32s(&c["ego_hist"]).chunks(2).enumerate() {
-            inp.ego[k] = [p[0], p[1]];
-        }
-        for (slot, h) in c["nbr"].as_object().unwrap() {
-            let s: usize = slot.parse().unwrap();
-            inp.mask[s] = 1.0;
-            for (k, p) in as_f32s(h).chunks(2).enumerate() {
-                inp.nbr[s][k] = [p[0], p[1]];
-            }
-        }
-        inputs.push(inp);
-    }
+    let inputs: Vec<_> = cases
+        .iter()
+        .map(|c| input_from_json(&model.iface, &c["ego_hist"], &c["nbr"]))
+        .collect();
     // one by one (batch 1) and all together (batch 8 with padding) give the same answers
     for chunk in [1, inputs.len()] {
         let mut got = Vec::new();
@@ -72,21 +61,12 @@ fn split_graphs_compute_the_dense_function() {
         .dense_only();
     // every pair of the parity fixture, in one batch (mixed neighbour counts, padding)
     let fx = fixture();
-    let mut inputs = Vec::new();
-    for p in fx["pairs"].as_array().unwrap() {
-        let mut inp = ModelInput::empty(&split.iface);
-        for (k, q) in as_f32s(&p["ego_hist"]).chunks(2).enumerate() {
-            inp.ego[k] = [q[0], q[1]];
-        }
-        for (slot, h) in p["nbr"].as_object().unwrap() {
-            let s: usize = slot.parse().unwrap();
-            inp.mask[s] = 1.0;
-            for (k, q) in as_f32s(h).chunks(2).enumerate() {
-                inp.nbr[s][k] = [q[0], q[1]];
-            }
-        }
-        inputs.push(inp);
-    }
+    let inputs: Vec<_> = fx["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| input_from_json(&split.iface, &p["ego_hist"], &p["nbr"]))
+        .collect();
     let flat = |m: &Model| -> Vec<f32> {
         m.predict(&inputs)
             .unwrap()

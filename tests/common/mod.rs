@@ -85,3 +85,23 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f32::max)
 }
+
+/// A model input from the JSON form of the fixture and the test vectors (`ego_hist`, `nbr`: slot -> history).
+pub fn input_from_json(
+    iface: &deeptrack::model::Interface,
+    ego_hist: &Value,
+    nbr: &Value,
+) -> deeptrack::model::ModelInput {
+    let mut inp = deeptrack::model::ModelInput::empty(iface);
+    for (k, p) in as_f32s(ego_hist).chunks(2).enumerate() {
+        inp.ego[k] = [p[0], p[1]];
+    }
+    for (slot, h) in nbr.as_object().unwrap() {
+        let s: usize = slot.parse().unwrap();
+        inp.mask[s] = 1.0;
+        for (k, p) in as_f32s(h).chunks(2).enumerate() {
+            inp.nbr[s][k] = [p[0], p[1]];
+        }
+    }
+    inp
+}
