@@ -2,6 +2,8 @@
 # config, runs as a non-root user and listens on 8080.
 #   docker build -t deeptrack .
 #   docker build --build-arg RUSTFLAGS="-C target-cpu=native" -t deeptrack:native .   # opt-in
+# (target-cpu=native runs the model 1.3-1.9x faster on the build machine's CPU, docs/benchmarks.md,
+# but the image then needs that CPU; x86-64-v3 is the portable middle: AVX2, Haswell and later)
 FROM rust:1-slim-bookworm AS build
 ARG RUSTFLAGS=""
 ENV RUSTFLAGS=${RUSTFLAGS}
@@ -15,7 +17,8 @@ FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 --home /app deeptrack
 WORKDIR /app
 COPY --from=build /src/target/release/deeptrack /usr/local/bin/deeptrack
-COPY models/deeptrack.onnx models/deeptrack.onnx
+# the dense graph and the split graphs beside it (the daemon runs the split ones when present)
+COPY models/deeptrack*.onnx models/
 COPY config/default.toml config/default.toml
 USER deeptrack
 EXPOSE 8080

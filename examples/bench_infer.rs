@@ -55,6 +55,12 @@ fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
             f.write_all(&m.to_le_bytes())?;
         }
     }
+    // the scene-level model's source indices (-1: none), so that onnxruntime shares encodings alike
+    for i in inputs {
+        for k in &i.nbr_src {
+            f.write_all(&k.map(|k| k as i32).unwrap_or(-1).to_le_bytes())?;
+        }
+    }
     Ok(())
 }
 
@@ -104,10 +110,20 @@ fn main() -> anyhow::Result<()> {
             let t_grid = median(budget / 2.0, || {
                 std::hint::black_box(sc.snapshot(g));
             });
+            let job = sc.snapshot(g);
+            let t_infer = median(budget / 2.0, || {
+                std::hint::black_box(m.predict(&job.inputs).unwrap());
+            });
+            let r = run_job(m, &job).unwrap();
+            let t_json = median(budget / 2.0, || {
+                std::hint::black_box(serde_json::to_string(&r).unwrap());
+            });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}}}",
                 t * 1e3,
-                t_grid * 1e3
+                t_grid * 1e3,
+                t_infer * 1e3,
+                t_json * 1e3
             );
         }
     }

@@ -1,9 +1,27 @@
 #!/usr/bin/env bash
-# One table: tract (dense and split graphs) vs onnxruntime vs torch per batch size on the same ONNX
-# and inputs, and the daemon's full tick for 50/200/500 vehicles; all pinned to one core.
+# The tables of docs/benchmarks.md, everything pinned to one core (CORE, default 1):
+#  1. each shipped graph alone, tract vs onnxruntime per batch size on the same inputs;
+#  2. model inference per vehicle (dense graph, split graphs as the daemon runs them), tract vs
+#     onnxruntime vs torch on the same inputs (a synthetic 500-vehicle jam);
+#  3. the daemon's full tick (resample + grid + inference + JSON) for 50/200/500 vehicles.
+# With REFERENCE=1 (needs the checkpoint) the model is also exported as trained, without the serving
+# rewrites of training/deeptrack_train/fast.py, and its graphs are timed beside the shipped ones.
+# RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=target/native scripts/bench.sh: the opt-in build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --example bench_infer
 CORE=${CORE:-1}
-taskset -c "$CORE" target/release/examples/bench_infer --inputs /tmp/bench_inputs.bin > /tmp/tract.jsonl
-taskset -c "$CORE" training/.venv/bin/python -m deeptrack_train.bench --inputs /tmp/bench_inputs.bin --tract /tmp/tract.jsonl
+PY=training/.venv/bin/python
+CKPT=${CKPT:-training/runs/deeptrack/shipped.pt}
+TARGET=${CARGO_TARGET_DIR:-target}
+cargo build --release --example bench_infer --example time_graph
+OUT=$(mktemp -d)
+taskset -c "$CORE" "$TARGET/release/examples/bench_infer" --inputs "$OUT/inputs.bin" > "$OUT/tract.jsonl"
+GRAPHS="models/deeptrack.ego_encoder.onnx models/deeptrack.nbr_encoder.onnx models/deeptrack.head.onnx models/deeptrack.onnx"
+if [ "${REFERENCE:-0}" = 1 ]; then
+  $PY -m deeptrack_train.export --ckpt "$CKPT" --form reference --out "$OUT/reference/deeptrack.onnx" > /dev/null
+  GRAPHS="$GRAPHS $OUT/reference/deeptrack.ego_encoder.onnx $OUT/reference/deeptrack.nbr_encoder.onnx $OUT/reference/deeptrack.head.onnx"
+fi
+for g in $GRAPHS; do
+  taskset -c "$CORE" "$TARGET/release/examples/time_graph" "$g" 1,64,256 --json >> "$OUT/tract.jsonl"
+done
+taskset -c "$CORE" $PY -m deeptrack_train.bench --inputs "$OUT/inputs.bin" --tract "$OUT/tract.jsonl" --ckpt "$CKPT"

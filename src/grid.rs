@@ -127,6 +127,7 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
             for (slot, b) in best.iter().enumerate() {
                 let Some((_, _, _, j)) = b else { continue };
                 inp.mask[slot] = 1.0;
+                inp.nbr_src[slot] = Some(*j as u32);
                 for (k, p) in parts[*j].hist.iter().enumerate() {
                     inp.nbr[slot][k] = [(p.0 - ox) as f32, (p.1 - oy) as f32];
                 }

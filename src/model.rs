@@ -114,6 +114,11 @@ pub struct ModelInput {
     pub ego: Vec<[f32; 2]>,
     pub nbr: Vec<Vec<[f32; 2]>>,
     pub mask: Vec<f32>,
+    /// Per slot, the index (in the slice given to [`Model::predict`]) of the input whose ego is this
+    /// neighbour, when known (`grid::build_inputs` sets it). A scene-level model (`nbr_frame = own`)
+    /// then encodes each vehicle once per tick instead of once per (ego, slot) pair; an index whose
+    /// input's history is not this neighbour's is ignored (the pair is then encoded on its own).
+    pub nbr_src: Vec<Option<u32>>,
 }
 
 impl ModelInput {
@@ -122,6 +127,7 @@ impl ModelInput {
             ego: vec![[0.0; 2]; iface.hist_len],
             nbr: vec![vec![[0.0; 2]; iface.hist_len]; iface.n_slots()],
             mask: vec![0.0; iface.n_slots()],
+            nbr_src: vec![None; iface.n_slots()],
         }
     }
 }
@@ -154,10 +160,15 @@ struct Parts {
     nbr: Vec<(usize, Plan)>,
     head: Vec<(usize, Plan)>,
     enc_dim: usize,
+    /// Scene-level variant: the neighbour encoder takes histories in their own frame and the head a
+    /// fourth input, each neighbour's t0 offset from the ego ([B, n_slots, 2]).
+    own_frame: bool,
 }
 
-/// Batch sizes compiled for the encoders (a tick encodes every ego and every occupied slot).
-const ENCODER_BUCKETS: &[usize] = &[1, 16, 64, 256];
+/// Batch sizes compiled for the encoders (a tick encodes every ego and every occupied slot). Larger
+/// plans run slower per row on this model: at 256 rows the activations outgrow the core's L2 cache
+/// (measured 2-3x more time per row than at 64, docs/benchmarks.md), so big batches run as chunks of 64.
+const ENCODER_BUCKETS: &[usize] = &[1, 8, 32, 64];
 
 /// Reads an ONNX file's protobuf and its `metadata_props` as a map.
 fn read_proto(path: &Path) -> Result<(tract_onnx::pb::ModelProto, HashMap<String, String>)> {
@@ -176,7 +187,7 @@ fn load_part(
     path: &Path,
     dense_md: &HashMap<String, String>,
     part: &str,
-) -> Result<(InferenceModel, usize)> {
+) -> Result<(InferenceModel, usize, bool)> {
     let onnx = tract_onnx::onnx().with_ignore_value_info(true);
     let (proto, md) = read_proto(path)?;
     ensure!(
@@ -195,7 +206,12 @@ fn load_part(
         .get("encoding_dim")
         .context("part lacks encoding_dim")?
         .parse()?;
-    Ok((onnx.model_for_proto_model(&proto)?, c))
+    let own = match md.get("nbr_frame").map(String::as_str) {
+        None | Some("ego") => false,
+        Some("own") => true,
+        Some(other) => bail!("{}: unknown nbr_frame {other:?}", path.display()),
+    };
+    Ok((onnx.model_for_proto_model(&proto)?, c, own))
 }
 
 fn plans_for(
@@ -312,16 +328,21 @@ impl Model {
             return Ok(None);
         }
         let (h, s) = (iface.hist_len, iface.n_slots());
-        let (ego, c) = load_part(&pe, md, "ego_encoder")?;
-        let (nbr, _) = load_part(&pn, md, "nbr_encoder")?;
-        let (head, _) = load_part(&ph, md, "head")?;
+        let (ego, c, _) = load_part(&pe, md, "ego_encoder")?;
+        let (nbr, _, _) = load_part(&pn, md, "nbr_encoder")?;
+        let (head, _, own) = load_part(&ph, md, "head")?;
         Ok(Some(Parts {
             ego: plans_for(&ego, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
             nbr: plans_for(&nbr, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
             head: plans_for(&head, buckets, |b| {
-                vec![vec![b, c], vec![b, s, c], vec![b, s]]
+                let mut f = vec![vec![b, c], vec![b, s, c], vec![b, s]];
+                if own {
+                    f.push(vec![b, s, 2]);
+                }
+                f
             })?,
             enc_dim: c,
+            own_frame: own,
         }))
     }
 
@@ -349,7 +370,8 @@ impl Model {
         }
     }
 
-    /// Encodes the egos and only the occupied neighbour slots, scatters them into the grid, runs the head.
+    /// Encodes the egos and only the occupied neighbour slots, scatters them into the grid, runs the
+    /// head. With a scene-level model each neighbour is encoded once, from its own input's ego history.
     fn predict_split(&self, p: &Parts, inputs: &[ModelInput]) -> Result<Vec<Vec<Gaussian>>> {
         let (h, s, c, f) = (
             self.iface.hist_len,
@@ -358,6 +380,12 @@ impl Model {
             self.iface.fut_len,
         );
         let b = inputs.len();
+        for inp in inputs {
+            ensure!(
+                inp.ego.len() == h && inp.nbr.len() == s && inp.mask.len() == s,
+                "bad input shape"
+            );
+        }
         let hist_rows = |rows: &[&[[f32; 2]]],
                          start: usize,
                          len: usize,
@@ -373,36 +401,32 @@ impl Model {
         };
         let egos: Vec<&[[f32; 2]]> = inputs.iter().map(|i| i.ego.as_slice()).collect();
         let ego_enc = run_chunked(&p.ego, b, c, |st, len, bk| hist_rows(&egos, st, len, bk))?;
-        let mut owners = Vec::new();
-        let mut nbrs: Vec<&[[f32; 2]]> = Vec::new();
-        for (i, inp) in inputs.iter().enumerate() {
-            for (j, m) in inp.mask.iter().enumerate() {
-                if *m != 0.0 {
-                    owners.push(i * s + j);
-                    nbrs.push(inp.nbr[j].as_slice());
-                }
-            }
-        }
-        let nbr_enc = run_chunked(&p.nbr, nbrs.len(), c, |st, len, bk| {
-            hist_rows(&nbrs, st, len, bk)
+        let er = encoder_rows(inputs, s, p.own_frame)?;
+        let rows: Vec<&[[f32; 2]]> = er.rows.iter().map(|r| &**r).collect();
+        let nbr_enc = run_chunked(&p.nbr, rows.len(), c, |st, len, bk| {
+            hist_rows(&rows, st, len, bk)
         })?;
         let mut grid = vec![0f32; b * s * c];
-        for (k, &o) in owners.iter().enumerate() {
+        for &(o, k) in &er.occupied {
             grid[o * c..(o + 1) * c].copy_from_slice(&nbr_enc[k * c..(k + 1) * c]);
         }
+        let offset = er.offset;
         let mask: Vec<f32> = inputs.iter().flat_map(|i| i.mask.iter().copied()).collect();
+        let pad = |src: &[f32], st: usize, len: usize, bk: usize, w: usize| {
+            let mut v = vec![0f32; bk * w];
+            v[..len * w].copy_from_slice(&src[st * w..(st + len) * w]);
+            v
+        };
         let out = run_chunked(&p.head, b, f * 5, |st, len, bk| {
-            let mut e = vec![0f32; bk * c];
-            e[..len * c].copy_from_slice(&ego_enc[st * c..(st + len) * c]);
-            let mut g = vec![0f32; bk * s * c];
-            g[..len * s * c].copy_from_slice(&grid[st * s * c..(st + len) * s * c]);
-            let mut m = vec![0f32; bk * s];
-            m[..len * s].copy_from_slice(&mask[st * s..(st + len) * s]);
-            Ok(tvec!(
-                Tensor::from_shape(&[bk, c], &e)?.into(),
-                Tensor::from_shape(&[bk, s, c], &g)?.into(),
-                Tensor::from_shape(&[bk, s], &m)?.into(),
-            ))
+            let mut t: TVec<TValue> = tvec!(
+                Tensor::from_shape(&[bk, c], &pad(&ego_enc, st, len, bk, c))?.into(),
+                Tensor::from_shape(&[bk, s, c], &pad(&grid, st, len, bk, s * c))?.into(),
+                Tensor::from_shape(&[bk, s], &pad(&mask, st, len, bk, s))?.into(),
+            );
+            if p.own_frame {
+                t.push(Tensor::from_shape(&[bk, s, 2], &pad(&offset, st, len, bk, s * 2))?.into());
+            }
+            Ok(t)
         })?;
         Ok(out
             .chunks(f * 5)
@@ -477,6 +501,81 @@ impl Model {
     }
 }
 
+/// What the neighbour encoder runs on for one batch of inputs.
+struct EncoderRows<'a> {
+    /// Histories to encode, each once.
+    rows: Vec<std::borrow::Cow<'a, [[f32; 2]]>>,
+    /// For every occupied slot (`ego * n_slots + slot`), the row holding its encoding.
+    occupied: Vec<(usize, usize)>,
+    /// Own frame only: each occupied slot's t0 offset from the ego, [B * n_slots * 2] (else empty).
+    offset: Vec<f32>,
+}
+
+/// Whether `own` (a history relative to its own t0 position) is `pair` (the same history relative to
+/// some ego) shifted by `last`, the pair's t0 point: guards the scene-level path against a source index
+/// that does not belong to the slice it was given.
+fn same_track(own: &[[f32; 2]], pair: &[[f32; 2]], last: [f32; 2]) -> bool {
+    own.len() == pair.len()
+        && own.iter().zip(pair).all(|(p, q)| {
+            (p[0] - (q[0] - last[0])).abs() < 1e-3 && (p[1] - (q[1] - last[1])).abs() < 1e-3
+        })
+}
+
+/// Plans the neighbour encoder's rows. Ego frame: one row per occupied (ego, slot) pair. Own frame
+/// (scene-level model): a neighbour whose source input is known is the ego history of that input —
+/// its history relative to its own t0 position — so it is encoded once however many egos see it;
+/// a neighbour without a source gets its own-frame history computed from the pair.
+fn encoder_rows(inputs: &[ModelInput], s: usize, own: bool) -> Result<EncoderRows<'_>> {
+    use std::borrow::Cow;
+    let b = inputs.len();
+    let mut rows: Vec<Cow<'_, [[f32; 2]]>> = Vec::new();
+    let mut occupied = Vec::new();
+    let mut offset = vec![0f32; if own { b * s * 2 } else { 0 }];
+    let mut row_of_src: Vec<Option<usize>> = vec![None; if own { b } else { 0 }];
+    for (i, inp) in inputs.iter().enumerate() {
+        for (j, m) in inp.mask.iter().enumerate() {
+            if *m == 0.0 {
+                continue;
+            }
+            let o = i * s + j;
+            if !own {
+                occupied.push((o, rows.len()));
+                rows.push(Cow::Borrowed(inp.nbr[j].as_slice()));
+                continue;
+            }
+            let last = *inp.nbr[j].last().context("empty history")?;
+            offset[o * 2..o * 2 + 2].copy_from_slice(&last);
+            let src = inp
+                .nbr_src
+                .get(j)
+                .copied()
+                .flatten()
+                .map(|k| k as usize)
+                .filter(|&k| k < b && same_track(&inputs[k].ego, &inp.nbr[j], last));
+            let r = match src {
+                Some(k) => *row_of_src[k].get_or_insert_with(|| {
+                    rows.push(Cow::Borrowed(inputs[k].ego.as_slice()));
+                    rows.len() - 1
+                }),
+                None => {
+                    let hist = inp.nbr[j]
+                        .iter()
+                        .map(|q| [q[0] - last[0], q[1] - last[1]])
+                        .collect::<Vec<_>>();
+                    rows.push(Cow::Owned(hist));
+                    rows.len() - 1
+                }
+            };
+            occupied.push((o, r));
+        }
+    }
+    Ok(EncoderRows {
+        rows,
+        occupied,
+        offset,
+    })
+}
+
 fn gaussian(o: &[f32]) -> Gaussian {
     Gaussian {
         mu_x: o[0],
@@ -484,5 +583,84 @@ fn gaussian(o: &[f32]) -> Gaussian {
         sigma_x: o[2],
         sigma_y: o[3],
         rho: o[4],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::{build_inputs, Resampled};
+
+    /// Three vehicles side by side in three lanes at constant speed: each is the others' neighbour.
+    fn three(iface: &Interface) -> Vec<ModelInput> {
+        let ids = ["a", "b", "c"];
+        let parts: Vec<Resampled<'_>> = ids
+            .iter()
+            .enumerate()
+            .map(|(k, id)| Resampled {
+                id,
+                lane: k as i32 + 1,
+                hist: (0..iface.hist_len)
+                    .map(|t| {
+                        (
+                            3.7 * k as f64 + 1.85,
+                            100.0 + 5.0 * k as f64 + (4.0 + k as f64) * t as f64,
+                        )
+                    })
+                    .collect(),
+            })
+            .collect();
+        build_inputs(&parts, iface)
+    }
+
+    #[test]
+    fn own_frame_encodes_each_neighbour_once_from_its_ego_history() {
+        let iface = crate::grid::tests_support::iface();
+        let inputs = three(&iface);
+        let s = iface.n_slots();
+        // a sees b, b sees a and c, c sees b: 4 pairs
+        let pairs: usize = inputs
+            .iter()
+            .map(|i| i.mask.iter().filter(|m| **m != 0.0).count())
+            .sum();
+        assert_eq!(pairs, 4);
+        let ego = encoder_rows(&inputs, s, false).unwrap();
+        assert_eq!((ego.rows.len(), ego.occupied.len()), (4, 4));
+        assert!(ego.offset.is_empty());
+        let own = encoder_rows(&inputs, s, true).unwrap();
+        assert_eq!(own.rows.len(), 3, "a, b and c once each");
+        assert_eq!(own.occupied.len(), 4);
+        for &(o, r) in &own.occupied {
+            let (i, j) = (o / s, o % s);
+            let n = &inputs[i].nbr[j];
+            let last = n[n.len() - 1];
+            // the encoded row is the neighbour's history relative to its own t0 position ...
+            for (p, q) in own.rows[r].iter().zip(n) {
+                assert!(
+                    (p[0] - (q[0] - last[0])).abs() < 1e-4
+                        && (p[1] - (q[1] - last[1])).abs() < 1e-4
+                );
+            }
+            // ... and the offset its t0 position relative to the ego
+            assert_eq!(&own.offset[o * 2..o * 2 + 2], &last);
+        }
+        // without sources (inputs built elsewhere) every pair is encoded, with the same rows
+        let mut bare = inputs.clone();
+        for i in &mut bare {
+            i.nbr_src.iter_mut().for_each(|x| *x = None);
+        }
+        let fallback = encoder_rows(&bare, s, true).unwrap();
+        // a source that is not the neighbour (a sub-slice of a tick's inputs) is not trusted
+        let mut wrong = inputs.clone();
+        wrong[0].nbr_src.iter_mut().flatten().for_each(|k| *k = 0);
+        assert_eq!(encoder_rows(&wrong, s, true).unwrap().rows.len(), 4);
+        assert_eq!(fallback.rows.len(), 4);
+        assert_eq!(fallback.offset, own.offset);
+        for (&(o1, r1), &(o2, r2)) in own.occupied.iter().zip(&fallback.occupied) {
+            assert_eq!(o1, o2);
+            for (p, q) in own.rows[r1].iter().zip(fallback.rows[r2].iter()) {
+                assert!((p[0] - q[0]).abs() < 1e-4 && (p[1] - q[1]).abs() < 1e-4);
+            }
+        }
     }
 }

@@ -128,3 +128,43 @@ fn missing_or_invalid_model_files_fail_clearly() {
     std::fs::write(&not_onnx, b"hello").unwrap();
     assert!(Model::load(&not_onnx, &[1]).is_err());
 }
+
+#[test]
+fn a_whole_tick_through_the_split_graphs_equals_the_dense_graph() {
+    // a tick's inputs as the daemon builds them (with each neighbour's source input, which a
+    // scene-level model uses to encode every vehicle once) against the dense graph on the same inputs
+    let split = Model::load(&model_path(), &[1, 8, 32]).unwrap();
+    let dense = Model::load(&model_path(), &[1, 8, 32])
+        .unwrap()
+        .dense_only();
+    let (mut sc, g) = deeptrack::synth::loaded_scene(60, &split.iface);
+    let job = sc.snapshot(g);
+    assert_eq!(job.inputs.len(), 60);
+    let occupied: usize = job
+        .inputs
+        .iter()
+        .map(|i| i.mask.iter().filter(|m| **m != 0.0).count())
+        .sum();
+    assert!(occupied >= 100, "a busy scene: {occupied} occupied slots");
+    let flat = |m: &Model, inputs: &[deeptrack::model::ModelInput]| -> Vec<f32> {
+        m.predict(inputs)
+            .unwrap()
+            .iter()
+            .flatten()
+            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+            .collect()
+    };
+    let want = flat(&dense, &job.inputs);
+    let d = max_abs_diff(&flat(&split, &job.inputs), &want);
+    assert!(
+        d < 1e-3,
+        "split (shared encodings) vs dense: max |diff| {d}"
+    );
+    // the same inputs without sources: every pair encoded on its own, same answers
+    let mut bare = job.inputs.clone();
+    for i in &mut bare {
+        i.nbr_src.iter_mut().for_each(|x| *x = None);
+    }
+    let d = max_abs_diff(&flat(&split, &bare), &want);
+    assert!(d < 1e-3, "split (per pair) vs dense: max |diff| {d}");
+}

@@ -1,6 +1,9 @@
-"""onnxruntime and torch on the inputs tract was timed on; prints the table of docs/benchmarks.md.
+"""onnxruntime and torch on the inputs tract was timed on; prints the tables of docs/benchmarks.md.
 
     python -m deeptrack_train.bench --inputs /tmp/bench_inputs.bin --tract /tmp/tract.jsonl
+
+`--tract` holds the lines of examples/bench_infer.rs (model inference per vehicle, ticks) and of
+examples/time_graph.rs --json (one graph per batch size, on inputs regenerated here the same way).
 """
 
 from __future__ import annotations
@@ -21,13 +24,49 @@ from .interface import IFACE
 def read_inputs(path: Path):
     raw = path.read_bytes()
     n = int(np.frombuffer(raw[:4], "<u4")[0])
-    a = np.frombuffer(raw[4:], "<f4")
     h, s = IFACE.hist_len, IFACE.n_slots
-    k1, k2 = n * h * 2, n * s * h * 2
+    k1, k2, k3 = n * h * 2, n * s * h * 2, n * s
+    a = np.frombuffer(raw[4:4 + 4 * (k1 + k2 + k3)], "<f4")
     ego = a[:k1].reshape(n, h, 2).copy()
     nbr = a[k1:k1 + k2].reshape(n, s, h, 2).copy()
-    mask = a[k1 + k2:k1 + k2 + n * s].reshape(n, s).copy()
-    return ego, nbr, mask
+    mask = a[k1 + k2:k1 + k2 + k3].reshape(n, s).copy()
+    src = np.frombuffer(raw[4 + 4 * (k1 + k2 + k3):], "<i4").reshape(n, s).copy()
+    return ego, nbr, mask, src
+
+
+def graph_inputs(sess, batch: int) -> dict:
+    """The inputs examples/time_graph.rs feeds a graph: element k = ((k * 7919) % 1000) / 500 - 1."""
+    feed = {}
+    for i in sess.get_inputs():
+        shape = [batch if not isinstance(d, int) else d for d in i.shape]
+        k = np.arange(int(np.prod(shape)), dtype=np.int64)
+        feed[i.name] = (((k * 7919) % 1000) / 500.0 - 1.0).astype(np.float32).reshape(shape)
+    return feed
+
+
+def split_rows(ego, nbr, mask, src, own: bool):
+    """The neighbour encoder's rows as the daemon plans them (src/model.rs, encoder_rows)."""
+    b, s = np.nonzero(mask)
+    pairs = nbr[b, s]
+    if not own:
+        return pairs, np.arange(len(b)), b, s, None
+    last = pairs[:, -1]
+    offset = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
+    offset[b, s] = last
+    own_hist = pairs - last[:, None, :]
+    rows, row_of = [], {}
+    idx = np.empty(len(b), np.int64)
+    for k, (i, j) in enumerate(zip(b, s, strict=True)):
+        q = int(src[i, j])
+        if 0 <= q < len(ego) and np.abs(ego[q] - own_hist[k]).max() < 1e-3:
+            if q not in row_of:
+                row_of[q] = len(rows)
+                rows.append(ego[q])
+            idx[k] = row_of[q]
+        else:
+            idx[k] = len(rows)
+            rows.append(own_hist[k])
+    return np.array(rows, np.float32).reshape(-1, IFACE.hist_len, 2), idx, b, s, offset
 
 
 def median(budget: float, f) -> float:
@@ -53,9 +92,10 @@ def main(argv=None) -> None:
     p.add_argument("--seconds", type=float, default=2.0)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    ego, nbr, mask = read_inputs(a.inputs)
+    ego, nbr, mask, src = read_inputs(a.inputs)
     rows = [json.loads(x) for x in a.tract.read_text().splitlines() if x.strip()]
     tract = {(r["engine"], r["batch"]): r["us_per_vehicle"] for r in rows if r["kind"] == "infer"}
+    graphs = [r for r in rows if r["kind"] == "graph"]
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
@@ -64,25 +104,46 @@ def main(argv=None) -> None:
     parts = {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
              for k in ("ego_encoder", "nbr_encoder", "head")}  # fmt: skip
 
-    def ort_split(e, n, m):
+    own = [i.name for i in parts["head"].get_inputs()][-1] == "nbr_offset"
+
+    def ort_split(e, n, m, sr):
         enc = parts["ego_encoder"].run(None, {"hist": e})[0]
-        b, s = np.nonzero(m)
+        hist, idx, b, s, offset = split_rows(e, n, m, sr, own)
         grid = np.zeros((len(e), IFACE.n_slots, enc.shape[1]), np.float32)
         if len(b):
-            grid[b, s] = parts["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(n[b, s])})[0]
-        return parts["head"].run(None, {"ego_enc": enc, "grid": grid, "mask": m})[0]
+            grid[b, s] = parts["nbr_encoder"].run(None, {"hist": hist})[0][idx]
+        feed = {"ego_enc": enc, "grid": grid, "mask": m}
+        if own:
+            feed["nbr_offset"] = offset
+        return parts["head"].run(None, feed)[0]
 
     model = load_ckpt(a.ckpt)[0] if a.ckpt.exists() else None
     batches = sorted({b for (_, b) in tract})
     print(f"machine: {platform.processor() or platform.machine()}, one thread each; "
-          f"occupied slots per vehicle {rows[0].get('occupied_slots_per_vehicle')}\n")  # fmt: skip
+          f"occupied slots per vehicle {rows[0].get('occupied_slots_per_vehicle')}; "
+          f"neighbour frame {'own (scene-level)' if own else 'ego'}\n")  # fmt: skip
+    if graphs:
+        print("| graph | batch | tract per row | onnxruntime per row | tract / onnxruntime |")
+        print("|---|---|---|---|---|")
+        for r in graphs:
+            sess = ort.InferenceSession(r["graph"], so, providers=["CPUExecutionProvider"])
+            feed = graph_inputs(sess, r["batch"])
+            o = median(a.seconds, lambda sess=sess, feed=feed: sess.run(None, feed)) * 1e6
+            t = r["us_per_run"]
+            label = f"{Path(r['graph']).parent.name}/{Path(r['graph']).name}"
+            print(f"| {label} | {r['batch']} | {t / r['batch']:.1f} µs | {o / r['batch']:.1f} µs | "
+                  f"{t / o:.2f}x |")  # fmt: skip
+        print()
     print("| batch | tract dense | tract split | onnxruntime dense | onnxruntime split | torch dense | tract split / ort split | tract dense / ort dense |")  # noqa: E501
     print("|---|---|---|---|---|---|---|---|")
+    e, n, m = ego[:64], nbr[:64], mask[:64]
+    check = np.abs(ort_split(e, n, m, src[:64]) - dense.run(None, {"ego_hist": e, "nbr_hist": n, "nbr_mask": m})[0])
+    print(f"(onnxruntime split path vs dense graph on these inputs: max |diff| {check.max():.1e})\n")
     for b in batches:
         e, n, m = ego[:b], nbr[:b], mask[:b]
         feed = {"ego_hist": e, "nbr_hist": n, "nbr_mask": m}
         o_d = median(a.seconds, lambda feed=feed: dense.run(None, feed)) * 1e6 / b
-        o_s = median(a.seconds, lambda x=(e, n, m): ort_split(*x)) * 1e6 / b
+        o_s = median(a.seconds, lambda x=(e, n, m, src[:b]): ort_split(*x)) * 1e6 / b
         t_d = float("nan")
         if model is not None:
             t_d = median(a.seconds, lambda x=(e, n, m): run_torch(model, *x)) * 1e6 / b

@@ -1,6 +1,11 @@
-"""ONNX export of the dense DeepTrack form, interface in metadata_props, plus test vectors.
+"""ONNX export of the dense DeepTrack form and its split graphs, interface in metadata_props, plus
+test vectors.
 
     python -m deeptrack_train.export --ckpt training/runs/deeptrack/best.pt --out models/deeptrack.onnx
+
+The graphs are the serving forms of `fast.py` (BatchNorm folded, channels-last products, decoder input
+projected once) unless `--form reference`, which exports model.py's modules as they are (for
+comparisons); both compute the same function.
 """
 
 from __future__ import annotations
@@ -51,8 +56,20 @@ def metadata(model_version: str, data_desc: dict, extra: dict | None = None) -> 
     return md
 
 
-def export_onnx(model, path: Path, md: dict[str, str], opset: int = 17) -> None:
+def serving(model, form: str):
+    """The module exported for `form`: "fast" (fast.py's serving forms) or "reference" (as trained)."""
+    if form == "reference":
+        return model
+    if form == "fast":
+        from .fast import FastModel
+
+        return FastModel(model).eval()
+    raise ValueError(f"unknown form {form!r}")
+
+
+def export_onnx(model, path: Path, md: dict[str, str], opset: int = 17, form: str = "fast") -> None:
     model.eval()
+    model = serving(model, form)
     B = 2
     ex = (torch.zeros(B, IFACE.hist_len, 2), torch.zeros(B, IFACE.n_slots, IFACE.hist_len, 2),
           torch.ones(B, IFACE.n_slots))  # fmt: skip
@@ -90,18 +107,47 @@ class _Head(torch.nn.Module):
         return self.dec(self.inter(ego_enc, grid * mask.unsqueeze(2), mask))
 
 
-def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17) -> list[Path]:
+class _OwnHead(torch.nn.Module):
+    """Reference head of the scene-level variant: own-frame encodings + offsets -> pred."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.inter, self.dec, self.off = model.inter, model.dec, model.nbr_offset
+
+    def forward(self, ego_enc, grid, mask, nbr_offset):
+        g = (grid + self.off(nbr_offset)) * mask.unsqueeze(2)
+        return self.dec(self.inter(ego_enc, g, mask))
+
+
+def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, form: str = "fast") -> list[Path]:
     """The same model in three graphs, so that the daemon encodes only occupied neighbour slots:
     `<stem>.ego_encoder.onnx` and `<stem>.nbr_encoder.onnx` ([N,16,2] -> [N,C]) and `<stem>.head.onnx`
-    (ego encoding [B,C], grid [B,39,C], mask [B,39] -> pred [B,25,5]). Same weights, same function."""
+    (ego encoding [B,C], grid [B,39,C], mask [B,39] -> pred [B,25,5]). Same weights, same function.
+
+    With `nbr_frame = own` (the scene-level variant) the neighbour encoder takes a history relative to
+    its own position at t0 — so the daemon encodes each vehicle once per tick, whatever the number of
+    egos it neighbours — and the head takes a fourth input, `nbr_offset` [B,39,2]: each neighbour's
+    position at t0 relative to the ego."""
     model.eval()
     c = model.ego_enc.out_dim
+    own = model.nbr_offset is not None
     stem = dense_path.with_suffix("")
+    if form == "fast":
+        from .fast import FastEncoder, FastHead
+
+        ego_enc, nbr_enc = FastEncoder(model.ego_enc, model.config), FastEncoder(model.nbr_enc, model.config)
+        head = FastHead(model)
+    else:
+        ego_enc, nbr_enc = _Encoder(model.ego_enc), _Encoder(model.nbr_enc)
+        head = _OwnHead(model) if own else _Head(model)
+    head_ex = (torch.zeros(2, c), torch.zeros(2, IFACE.n_slots, c), torch.ones(2, IFACE.n_slots))
+    head_in = ["ego_enc", "grid", "mask"]
+    if own:
+        head_ex, head_in = head_ex + (torch.zeros(2, IFACE.n_slots, 2),), head_in + ["nbr_offset"]
     parts = [
-        (_Encoder(model.ego_enc), "ego_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
-        (_Encoder(model.nbr_enc), "nbr_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
-        (_Head(model), "head", (torch.zeros(2, c), torch.zeros(2, IFACE.n_slots, c), torch.ones(2, IFACE.n_slots)),
-         ["ego_enc", "grid", "mask"], [OUTPUT]),
+        (ego_enc, "ego_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
+        (nbr_enc, "nbr_encoder", (torch.zeros(3, IFACE.hist_len, 2),), ["hist"], ["enc"]),
+        (head, "head", head_ex, head_in, [OUTPUT]),
     ]  # fmt: skip
     out = []
     for mod, name, ex, ins, outs in parts:
@@ -111,7 +157,7 @@ def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17) -
                           dynamic_axes={n: {0: "N"} for n in ins + outs}, dynamo=False)  # fmt: skip
         m = onnx.load(str(path))
         del m.metadata_props[:]
-        for k, v in {**md, "part": name, "encoding_dim": str(c)}.items():
+        for k, v in {**md, "part": name, "encoding_dim": str(c), "nbr_frame": model.nbr_frame}.items():
             e = m.metadata_props.add()
             e.key, e.value = k, v
         onnx.checker.check_model(m)
@@ -133,9 +179,18 @@ def run_parts_ort(dense_path: Path, ego, nbr, mask) -> np.ndarray:
     e = sess["ego_encoder"].run(None, {"hist": ego})[0]
     b, s = np.nonzero(mask)
     grid = np.zeros((len(ego), IFACE.n_slots, e.shape[1]), np.float32)
+    own = [i.name for i in sess["head"].get_inputs()][-1] == "nbr_offset"
+    h = nbr[b, s]
+    off = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
+    if own:
+        off[b, s] = h[:, -1]
+        h = h - h[:, -1:]
     if len(b):
-        grid[b, s] = sess["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(nbr[b, s])})[0]
-    return sess["head"].run(None, {"ego_enc": e, "grid": grid, "mask": mask})[0]
+        grid[b, s] = sess["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(h)})[0]
+    feed = {"ego_enc": e, "grid": grid, "mask": mask}
+    if own:
+        feed["nbr_offset"] = off
+    return sess["head"].run(None, feed)[0]
 
 
 def run_ort(path: Path, ego, nbr, mask) -> np.ndarray:
@@ -184,6 +239,7 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
     m64 = copy.deepcopy(model).double()
     with torch.no_grad():
         ref = m64(*(torch.from_numpy(x).double() for x in (ego, nbr, mask))).numpy()
+    ort_err = float(np.abs(got - ref).max())
     cases = []
     for i in range(len(ego)):
         slots = np.flatnonzero(mask[i])
@@ -194,7 +250,8 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
             "pred": want[i].tolist(),
         })  # fmt: skip
     return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()),
-            "max_abs_diff_torch32_torch64": float(np.abs(want - ref).max()), "cases": cases}  # fmt: skip
+            "max_abs_diff_torch32_torch64": float(np.abs(want - ref).max()),
+            "max_abs_diff_ort_torch64": ort_err, "cases": cases}  # fmt: skip
 
 
 def main(argv=None) -> None:
@@ -205,26 +262,28 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, default=Path("models/deeptrack.onnx"))
     p.add_argument("--data", type=Path, default=Path("training/data/cache"))
     p.add_argument("--version", default="deeptrack-sumo-0.1.0")
+    p.add_argument("--form", default="fast", choices=["fast", "reference"])
     a = p.parse_args(argv)
     model, ck = load_ckpt(a.ckpt)
     desc_path = a.data / "description.json"
     desc = json.loads(desc_path.read_text()) if desc_path.exists() else {"note": "unknown"}
-    md = metadata(a.version, desc, {"model_config": json.dumps(ck["model_config"])})
-    export_onnx(model, a.out, md)
-    export_parts(model, a.out, md)
+    md = metadata(a.version, desc, {"model_config": json.dumps(ck["model_config"]), "graph_form": a.form,
+                                    "nbr_frame": model.nbr_frame})  # fmt: skip
+    export_onnx(model, a.out, md, form=a.form)
+    export_parts(model, a.out, md, form=a.form)
     real = Samples.load(a.data / "test.npz") if (a.data / "test.npz").exists() else None
     if real is not None:
         real = real.take(np.arange(min(len(real), 5000)))
     tv = test_vectors(model, a.out, real)
     a.out.with_name("test_vectors.json").write_text(json.dumps(tv))
-    print(f"[export] {a.out} ({a.out.stat().st_size} bytes), ORT vs torch max |diff| = "
-          f"{tv['max_abs_diff_ort_torch']:.2e} m on {len(tv['cases'])} cases; torch float32 vs float64 "
-          f"{tv['max_abs_diff_torch32_torch64']:.2e} m")  # fmt: skip
-    # 1e-5, or the model's own float32 rounding where that is larger (outputs reach ~150 m, where one
-    # float32 ulp is 1.5e-5 m)
+    print(f"[export] {a.out} ({a.out.stat().st_size} bytes), {len(tv['cases'])} cases, max |diff| in m: "
+          f"ORT vs torch {tv['max_abs_diff_ort_torch']:.2e}; against torch float64: ORT "
+          f"{tv['max_abs_diff_ort_torch64']:.2e}, torch float32 {tv['max_abs_diff_torch32_torch64']:.2e}")  # fmt: skip
+    # The export must be as exact as torch's own float32 run: within 2x torch's float32 error of the
+    # float64 result (or 1e-5 m where that is larger; outputs reach ~150 m, where one ulp is 1.5e-5 m)
     tol = max(1e-5, 2 * tv["max_abs_diff_torch32_torch64"])
-    if tv["max_abs_diff_ort_torch"] > tol:
-        raise SystemExit(f"ONNX export does not match torch within {tol:.1e}")
+    if tv["max_abs_diff_ort_torch64"] > tol:
+        raise SystemExit(f"ONNX export does not match torch float64 within {tol:.1e}")
     ego, nbr, mask = random_inputs(16, seed=3)
     d = float(np.abs(run_parts_ort(a.out, ego, nbr, mask) - run_ort(a.out, ego, nbr, mask)).max())
     print(f"[export] split graphs vs dense graph max |diff| = {d:.2e}")

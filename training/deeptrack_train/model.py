@@ -34,6 +34,10 @@ class DeepTrackConfig:
     ego_dense: int = 32
     soc_conv: tuple[int, int] = (16, 16)
     decoder_hidden: int = 64
+    # "ego": neighbour histories are encoded relative to the ego at t0 (the paper); "own": each history
+    # relative to its own position at t0, the offset to the ego added after the encoder (scene-level
+    # variant: the daemon then encodes every vehicle once per tick instead of once per (ego, slot) pair)
+    nbr_frame: str = "ego"
     name: str = "deeptrack"
 
 
@@ -194,15 +198,41 @@ def output_activation(o: torch.Tensor) -> torch.Tensor:
     return torch.cat([mu, sig, rho], -1)
 
 
+class OffsetEmbedding(nn.Module):
+    """Scene-level variant: a neighbour's position relative to the ego at t0 -> a term added to its
+    own-frame encoding. Zero-initialised so that a warm start from an ego-frame model begins smoothly."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.lin = nn.Linear(2, c)
+        nn.init.zeros_(self.lin.weight)
+        nn.init.zeros_(self.lin.bias)
+
+    def forward(self, offset: torch.Tensor) -> torch.Tensor:
+        return self.lin(offset / POS_SCALE)
+
+
 class TrajectoryModel(nn.Module):
     """Shared frame: ego encoder, neighbour encoder, interaction, decoder."""
 
-    def __init__(self, ego_enc: nn.Module, nbr_enc: nn.Module, inter: nn.Module, dec_hidden: int):
+    def __init__(self, ego_enc: nn.Module, nbr_enc: nn.Module, inter: nn.Module, dec_hidden: int,
+                 nbr_frame: str = "ego"):  # fmt: skip
         super().__init__()
         self.ego_enc = ego_enc
         self.nbr_enc = nbr_enc
         self.inter = inter
         self.dec = Decoder(inter.out_dim, dec_hidden)
+        if nbr_frame not in ("ego", "own"):
+            raise ValueError(f"unknown nbr_frame {nbr_frame!r}")
+        self.nbr_frame = nbr_frame
+        self.nbr_offset = OffsetEmbedding(nbr_enc.out_dim) if nbr_frame == "own" else None
+
+    def encode_nbr(self, nbr: torch.Tensor) -> torch.Tensor:
+        """[N,16,2] neighbour histories relative to the ego at t0 -> [N,C] grid entries."""
+        if self.nbr_offset is None:
+            return self.nbr_enc(nbr)
+        off = nbr[:, -1, :]
+        return self.nbr_enc(nbr - off.unsqueeze(1)) + self.nbr_offset(off)
 
     def forward_sparse(self, ego: torch.Tensor, nbr: torch.Tensor, nbr_index: torch.Tensor) -> torch.Tensor:
         B = ego.shape[0]
@@ -211,7 +241,7 @@ class TrajectoryModel(nn.Module):
         grid = torch.zeros(B * IFACE.n_slots, C, dtype=e.dtype)
         mask = torch.zeros(B * IFACE.n_slots, dtype=e.dtype)
         if nbr.shape[0]:
-            grid = grid.index_copy(0, nbr_index, self.nbr_enc(nbr))
+            grid = grid.index_copy(0, nbr_index, self.encode_nbr(nbr))
             mask = mask.index_fill(0, nbr_index, 1.0)
         return self.dec(self.inter(e, grid.view(B, IFACE.n_slots, C), mask.view(B, IFACE.n_slots)))
 
@@ -219,7 +249,7 @@ class TrajectoryModel(nn.Module):
         """Dense form: ego [B,16,2], nbr [B,39,16,2], mask [B,39] -> [B,25,5]."""
         B = ego.shape[0]
         e = self.ego_enc(ego)
-        n = self.nbr_enc(nbr.reshape(B * IFACE.n_slots, IFACE.hist_len, 2))
+        n = self.encode_nbr(nbr.reshape(B * IFACE.n_slots, IFACE.hist_len, 2))
         grid = n.view(B, IFACE.n_slots, -1) * mask.unsqueeze(2)
         return self.dec(self.inter(e, grid, mask))
 
@@ -243,7 +273,7 @@ def build_deeptrack(cfg: DeepTrackConfig) -> TrajectoryModel:
         inter = SlotAttention(ego.out_dim, cfg.ego_dense)
     else:
         raise ValueError(f"unknown interaction {cfg.interaction!r}")
-    m = TrajectoryModel(ego, nbr, inter, cfg.decoder_hidden)
+    m = TrajectoryModel(ego, nbr, inter, cfg.decoder_hidden, cfg.nbr_frame)
     m.config = asdict(cfg)
     return m
 

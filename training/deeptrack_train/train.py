@@ -38,6 +38,7 @@ class TrainConfig:
     noise_x: float = 0.15
     noise_y: float = 0.30
     init: str = ""  # checkpoint to start from (fine-tuning)
+    nbr_frame: str = ""  # with init: switch the model's neighbour frame (ego | own), keeping the weights
     nll_head_only: bool = False  # NLL phase trains only the output layer's sigma/rho rows (means frozen)
     bn_recal_batches: int = 100  # batches of 512 used to re-estimate BatchNorm statistics (see recalibrate_bn)
 
@@ -115,7 +116,13 @@ def train(cfg: TrainConfig) -> dict:
         va = va.take(np.sort(np.random.default_rng(7).choice(len(va), cfg.max_val, replace=False)))
     noise = NoiseModel(cfg.noise_x, cfg.noise_y)
     if cfg.init:
-        model, _ = load_ckpt(cfg.init)
+        model, ck = load_ckpt(cfg.init)
+        if cfg.nbr_frame and cfg.nbr_frame != model.config.get("nbr_frame", "ego"):
+            mc = {**ck["model_config"], "nbr_frame": cfg.nbr_frame}
+            warm = build("deeptrack", **{k: v for k, v in mc.items() if k != "extra"})
+            missing, unexpected = warm.load_state_dict(model.state_dict(), strict=False)
+            assert not unexpected and all(k.startswith("nbr_offset.") for k in missing), (missing, unexpected)
+            model = warm
         model.train()
     else:
         model = build(cfg.model)
