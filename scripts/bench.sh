@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 CORE=${CORE:-1}
 PY=training/.venv/bin/python
-CKPT=${CKPT:-training/runs/deeptrack/shipped.pt}
+CKPT=${CKPT:-training/runs/dt_own/best.pt}
 TARGET=${CARGO_TARGET_DIR:-target}
 cargo build --release --example bench_infer --example time_graph
 OUT=$(mktemp -d)

@@ -351,6 +351,11 @@ impl Model {
         self.parts.is_some()
     }
 
+    /// Whether the split path encodes each vehicle once per tick (a model with `nbr_frame = own`).
+    pub fn is_scene_level(&self) -> bool {
+        self.parts.as_ref().is_some_and(|p| p.own_frame)
+    }
+
     /// Drops the split graphs: every tick then runs the dense graph (for comparisons).
     pub fn dense_only(mut self) -> Model {
         self.parts = None;

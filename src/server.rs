@@ -59,7 +59,7 @@ pub async fn start(
     check_compatible(&cfg, &model.iface)?;
     tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
         load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
-        occupied_slots_only = model.is_split(), "model loaded");
+        occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(), "model loaded");
     let metrics = Arc::new(Metrics::new(&model.iface.model_version));
     let (jobs_tx, jobs_rx) = mpsc::channel(JOB_QUEUE);
     let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);

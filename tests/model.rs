@@ -8,15 +8,15 @@ use common::*;
 use deeptrack::model::{read_metadata, Interface, Model};
 use serde_json::Value;
 
-#[test]
-fn shipped_model_is_small_and_matches_the_test_vectors() {
+/// Loads `path` and checks it against the test vectors exported beside it, one by one and batched.
+fn matches_its_test_vectors(path: &std::path::Path) -> Model {
     assert!(
-        std::fs::metadata(model_path()).unwrap().len() <= 1_000_000,
+        std::fs::metadata(path).unwrap().len() <= 1_000_000,
         "model over 1 MB"
     );
-    let model = Model::load(&model_path(), &[1, 8]).unwrap();
+    let model = Model::load(path, &[1, 8]).unwrap();
     let tv: Value = serde_json::from_str(
-        &std::fs::read_to_string(root().join("models/test_vectors.json")).unwrap(),
+        &std::fs::read_to_string(path.with_file_name("test_vectors.json")).unwrap(),
     )
     .unwrap();
     let cases = tv["cases"].as_array().unwrap();
@@ -28,25 +28,46 @@ fn shipped_model_is_small_and_matches_the_test_vectors() {
         .iter()
         .map(|c| input_from_json(&model.iface, &c["ego_hist"], &c["nbr"]))
         .collect();
-    // one by one (batch 1) and all together (batch 8 with padding) give the same answers
-    for chunk in [1, inputs.len()] {
-        let mut got = Vec::new();
-        for part in inputs.chunks(chunk) {
-            for steps in model.predict(part).unwrap() {
-                got.extend(
-                    steps
-                        .iter()
-                        .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]),
-                );
+    // one by one (batch 1) and all together (batch 8 with padding) give the same answers, on the
+    // split graphs (as served) and on the dense graph
+    let want: Vec<f32> = cases.iter().flat_map(|c| as_f32s(&c["pred"])).collect();
+    let dense = Model::load(path, &[1, 8]).unwrap().dense_only();
+    for m in [&model, &dense] {
+        for chunk in [1, inputs.len()] {
+            let mut got = Vec::new();
+            for part in inputs.chunks(chunk) {
+                for steps in m.predict(part).unwrap() {
+                    got.extend(
+                        steps
+                            .iter()
+                            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]),
+                    );
+                }
             }
+            let d = max_abs_diff(&got, &want);
+            assert!(
+                d < 1e-4,
+                "tract vs torch, chunks of {chunk}, split {}: max |diff| {d}",
+                m.is_split()
+            );
         }
-        let want: Vec<f32> = cases.iter().flat_map(|c| as_f32s(&c["pred"])).collect();
-        let d = max_abs_diff(&got, &want);
-        assert!(
-            d < 1e-4,
-            "tract vs torch, chunks of {chunk}: max |diff| {d}"
-        );
     }
+    model
+}
+
+#[test]
+fn shipped_model_is_small_and_matches_the_test_vectors() {
+    let m = matches_its_test_vectors(&model_path());
+    assert!(
+        m.is_split() && m.is_scene_level(),
+        "the default model is the scene-level variant"
+    );
+}
+
+#[test]
+fn faithful_model_is_shipped_too_and_matches_its_test_vectors() {
+    let m = matches_its_test_vectors(&faithful_model_path());
+    assert!(m.is_split() && !m.is_scene_level());
 }
 
 #[test]
@@ -131,12 +152,16 @@ fn missing_or_invalid_model_files_fail_clearly() {
 
 #[test]
 fn a_whole_tick_through_the_split_graphs_equals_the_dense_graph() {
-    // a tick's inputs as the daemon builds them (with each neighbour's source input, which a
-    // scene-level model uses to encode every vehicle once) against the dense graph on the same inputs
-    let split = Model::load(&model_path(), &[1, 8, 32]).unwrap();
-    let dense = Model::load(&model_path(), &[1, 8, 32])
-        .unwrap()
-        .dense_only();
+    for path in [model_path(), faithful_model_path()] {
+        whole_tick_split_equals_dense(&path);
+    }
+}
+
+/// A tick's inputs as the daemon builds them (with each neighbour's source input, which a scene-level
+/// model uses to encode every vehicle once) against the dense graph on the same inputs.
+fn whole_tick_split_equals_dense(path: &std::path::Path) {
+    let split = Model::load(path, &[1, 8, 32]).unwrap();
+    let dense = Model::load(path, &[1, 8, 32]).unwrap().dense_only();
     let (mut sc, g) = deeptrack::synth::loaded_scene(60, &split.iface);
     let job = sc.snapshot(g);
     assert_eq!(job.inputs.len(), 60);

@@ -16,6 +16,12 @@ pub fn model_path() -> PathBuf {
     root().join("models/deeptrack.onnx")
 }
 
+/// The faithful (paper) form of the model, neighbours in the ego's frame, shipped beside the default.
+#[allow(dead_code)]
+pub fn faithful_model_path() -> PathBuf {
+    root().join("models/faithful/deeptrack.onnx")
+}
+
 pub fn fixture() -> Value {
     let text =
         std::fs::read_to_string(root().join("tests/fixtures/parity.json")).expect("parity fixture");

@@ -287,8 +287,8 @@ def main(argv=None) -> None:
     ego, nbr, mask = random_inputs(16, seed=3)
     d = float(np.abs(run_parts_ort(a.out, ego, nbr, mask) - run_ort(a.out, ego, nbr, mask)).max())
     print(f"[export] split graphs vs dense graph max |diff| = {d:.2e}")
-    if d > 1e-5:
-        raise SystemExit("split graphs do not match the dense graph within 1e-5")
+    if d > tol:
+        raise SystemExit(f"split graphs do not match the dense graph within {tol:.1e}")
 
 
 if __name__ == "__main__":

@@ -39,9 +39,16 @@ def test_export_parity_on_a_small_model(tmp_path):
     assert json.loads(md["training_data"]) == {"x": 1}
 
 
-def test_shipped_model_is_small_and_described(root):
-    path = root / "models" / "deeptrack.onnx"
-    assert path.stat().st_size <= 1_000_000
-    md = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
-    assert md["interface_version"] == "deeptrack-interface/1"
-    assert md["units"] == "m"
+def test_shipped_models_are_small_and_described(root):
+    for path, frame in ((root / "models" / "deeptrack.onnx", "own"),
+                        (root / "models" / "faithful" / "deeptrack.onnx", "ego")):  # fmt: skip
+        assert path.stat().st_size <= 1_000_000
+        md = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        assert md["interface_version"] == "deeptrack-interface/1"
+        assert md["units"] == "m"
+        assert md["graph_form"] == "fast" and md["nbr_frame"] == frame
+        assert json.loads(md["model_config"])["nbr_frame"] == frame
+        for part in ("ego_encoder", "nbr_encoder", "head"):
+            pm = {p.key: p.value for p in onnx.load(str(path.with_suffix(f".{part}.onnx"))).metadata_props}
+            assert pm["part"] == part and pm["nbr_frame"] == frame
+            assert pm["model_version"] == md["model_version"]

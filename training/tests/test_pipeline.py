@@ -4,7 +4,8 @@ import json
 
 import numpy as np
 
-from deeptrack_train.data import Samples, build_samples, split_vids
+from deeptrack_train.compare import compare, markdown
+from deeptrack_train.data import NoiseModel, Samples, build_samples, split_vids
 from deeptrack_train.ngsim import read_ngsim_raw
 from deeptrack_train.sumo_scenes import generate
 from deeptrack_train.train import TrainConfig, load_ckpt, train
@@ -46,3 +47,18 @@ def test_tiny_training_run_learns(tmp_path):
     assert ck["kind"] == "deeptrack"
     json.dumps(ck["train_config"])
     assert len(Samples.load(tmp_path / "val.npz")) > 0
+    # the scene-level variant from the same weights (train --nbr-frame own), then both side by side
+    own = TrainConfig(model="deeptrack", data=str(tmp_path), out=str(tmp_path / "own"), epochs_mse=1,
+                      epochs_nll=0, batch=32, lr=1e-3, max_val=500, bn_recal_batches=3,
+                      init=str(tmp_path / "run" / "best.pt"), nbr_frame="own")  # fmt: skip
+    train(own)
+    m2, _ = load_ckpt(tmp_path / "own" / "best.pt")
+    assert m2.nbr_frame == "own" and m.nbr_frame == "ego"
+    shared = {k: v for k, v in m.state_dict().items() if not k.startswith("nbr_offset")}
+    assert set(m2.state_dict()) - set(shared) == {"nbr_offset.lin.weight", "nbr_offset.lin.bias"}
+    res = compare({"faithful": str(tmp_path / "run" / "best.pt"), "own": str(tmp_path / "own" / "best.pt")},
+                  tmp_path, None, NoiseModel())  # fmt: skip
+    d = res["datasets"]["sumo_test"]["models"]
+    assert d["faithful"]["rmse_change_pct"] == [0.0] * 5
+    assert d["own"]["rmse_m"] != d["faithful"]["rmse_m"] and np.isfinite(d["own"]["rmse_change_pct"]).all()
+    assert "| sumo_test | own |" in markdown(res)
