@@ -2,7 +2,7 @@
 # config, runs as a non-root user and listens on 8080.
 #   docker build -t deeptrack .
 #   docker build --build-arg RUSTFLAGS="-C target-cpu=native" -t deeptrack:native .   # opt-in
-# (target-cpu=native ran the encoders 1.6-2.1x and a 200-vehicle tick 1.1-1.3x faster on the build
+# (target-cpu=native ran the encoders 1.6-2.2x and a 200-vehicle tick 1.1-1.3x faster on the build
 # machine, docs/benchmarks.md, but the image then needs that CPU; x86-64-v3 is a wider middle ground:
 # AVX2, Haswell and later)
 FROM rust:1-slim-bookworm AS build

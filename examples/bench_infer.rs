@@ -111,6 +111,12 @@ fn main() -> anyhow::Result<()> {
                 std::hint::black_box(sc.snapshot(g));
             });
             let job = sc.snapshot(g);
+            let occ = job
+                .inputs
+                .iter()
+                .map(|i| i.mask.iter().filter(|m| **m != 0.0).count())
+                .sum::<usize>() as f64
+                / job.inputs.len().max(1) as f64;
             let t_infer = median(budget / 2.0, || {
                 std::hint::black_box(m.predict(&job.inputs).unwrap());
             });
@@ -119,7 +125,7 @@ fn main() -> anyhow::Result<()> {
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"occupied_slots_per_vehicle\": {occ:.2}}}",
                 t * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,

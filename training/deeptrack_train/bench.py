@@ -150,12 +150,14 @@ def main(argv=None) -> None:
         td, ts = tract[("tract_dense", b)], tract[("tract_split", b)]
         print(f"| {b} | {td:.0f} µs | {ts:.0f} µs | {o_d:.0f} µs | {o_s:.0f} µs | {t_d:.0f} µs | "
               f"{ts / o_s:.2f}x | {td / o_d:.2f}x |")  # fmt: skip
-    print("\n| vehicles | graph | predicted | full tick p50 | of which resample + grid |")
-    print("|---|---|---|---|---|")
+    print("\n| vehicles | occupied slots per vehicle | graph | predicted | full tick p50 | of which resample + grid |"
+          " of which inference |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         if r["kind"] == "tick":
-            print(f"| {r['vehicles']} | {r['graph']} | {r['predicted']} | {r['tick_ms']:.1f} ms | "
-                  f"{r['resample_grid_ms']:.2f} ms |")  # fmt: skip
+            print(f"| {r['vehicles']} | {r.get('occupied_slots_per_vehicle', float('nan')):.1f} | {r['graph']} | "
+                  f"{r['predicted']} | {r['tick_ms']:.1f} ms | {r['resample_grid_ms']:.2f} ms | "
+                  f"{r.get('inference_ms', float('nan')):.1f} ms |")  # fmt: skip
 
 
 if __name__ == "__main__":
