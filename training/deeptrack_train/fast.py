@@ -12,8 +12,8 @@ function (tests/test_fast.py checks equality), into graphs made of channels-last
     input is the same at every step), and the LSTM unrolled with gates reordered (i, f, o | g) so
     one sigmoid and one tanh cover them.
 
-Measured reasons are in docs/benchmarks.md (tract profiles bias adds, transposes and the per-step
-input projection of the naive export).
+docs/benchmarks.md times these graphs against the reference export (`export.py --form reference`)
+in tract and onnxruntime, and says how the forms were chosen.
 """
 
 from __future__ import annotations
