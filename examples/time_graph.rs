@@ -3,6 +3,8 @@
 //! Used to compare graph forms and engines (docs/benchmarks.md). The inputs are deterministic,
 //! element k of each input being ((k * 7919) % 1000) / 500 - 1, so that `deeptrack_train.bench` can
 //! time onnxruntime on the very same ones; prints microseconds per run and per row.
+//! `TRACT_MODE=declutter` times the decluttered, unoptimized plan instead (to see what tract's
+//! optimizer buys on a graph form).
 
 use std::time::Instant;
 

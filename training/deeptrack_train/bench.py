@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .export import run_torch
+from .export import load_parts_ort, run_parts, run_torch
 from .interface import IFACE
 
 
@@ -42,31 +42,6 @@ def graph_inputs(sess, batch: int) -> dict:
         k = np.arange(int(np.prod(shape)), dtype=np.int64)
         feed[i.name] = (((k * 7919) % 1000) / 500.0 - 1.0).astype(np.float32).reshape(shape)
     return feed
-
-
-def split_rows(ego, nbr, mask, src, own: bool):
-    """The neighbour encoder's rows as the daemon plans them (src/model.rs, encoder_rows)."""
-    b, s = np.nonzero(mask)
-    pairs = nbr[b, s]
-    if not own:
-        return pairs, np.arange(len(b)), b, s, None
-    last = pairs[:, -1]
-    offset = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
-    offset[b, s] = last
-    own_hist = pairs - last[:, None, :]
-    rows, row_of = [], {}
-    idx = np.empty(len(b), np.int64)
-    for k, (i, j) in enumerate(zip(b, s, strict=True)):
-        q = int(src[i, j])
-        if 0 <= q < len(ego) and np.abs(ego[q] - own_hist[k]).max() < 1e-3:
-            if q not in row_of:
-                row_of[q] = len(rows)
-                rows.append(ego[q])
-            idx[k] = row_of[q]
-        else:
-            idx[k] = len(rows)
-            rows.append(own_hist[k])
-    return np.array(rows, np.float32).reshape(-1, IFACE.hist_len, 2), idx, b, s, offset
 
 
 def median(budget: float, f) -> float:
@@ -100,22 +75,11 @@ def main(argv=None) -> None:
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
     dense = ort.InferenceSession(str(a.onnx), so, providers=["CPUExecutionProvider"])
-    stem = a.onnx.with_suffix("")
-    parts = {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
-             for k in ("ego_encoder", "nbr_encoder", "head")}  # fmt: skip
-
+    parts = load_parts_ort(a.onnx)
     own = [i.name for i in parts["head"].get_inputs()][-1] == "nbr_offset"
 
     def ort_split(e, n, m, sr):
-        enc = parts["ego_encoder"].run(None, {"hist": e})[0]
-        hist, idx, b, s, offset = split_rows(e, n, m, sr, own)
-        grid = np.zeros((len(e), IFACE.n_slots, enc.shape[1]), np.float32)
-        if len(b):
-            grid[b, s] = parts["nbr_encoder"].run(None, {"hist": hist})[0][idx]
-        feed = {"ego_enc": enc, "grid": grid, "mask": m}
-        if own:
-            feed["nbr_offset"] = offset
-        return parts["head"].run(None, feed)[0]
+        return run_parts(parts, e, n, m, sr)
 
     model = load_ckpt(a.ckpt)[0] if a.ckpt.exists() else None
     batches = sorted({b for (_, b) in tract})
@@ -134,11 +98,11 @@ def main(argv=None) -> None:
             print(f"| {label} | {r['batch']} | {t / r['batch']:.1f} µs | {o / r['batch']:.1f} µs | "
                   f"{t / o:.2f}x |")  # fmt: skip
         print()
-    print("| batch | tract dense | tract split | onnxruntime dense | onnxruntime split | torch dense | tract split / ort split | tract dense / ort dense |")  # noqa: E501
-    print("|---|---|---|---|---|---|---|---|")
     e, n, m = ego[:64], nbr[:64], mask[:64]
     check = np.abs(ort_split(e, n, m, src[:64]) - dense.run(None, {"ego_hist": e, "nbr_hist": n, "nbr_mask": m})[0])
     print(f"(onnxruntime split path vs dense graph on these inputs: max |diff| {check.max():.1e})\n")
+    print("| batch | tract dense | tract split | onnxruntime dense | onnxruntime split | torch dense | tract split / ort split | tract dense / ort dense |")  # noqa: E501
+    print("|---|---|---|---|---|---|---|---|")
     for b in batches:
         e, n, m = ego[:b], nbr[:b], mask[:b]
         feed = {"ego_hist": e, "nbr_hist": n, "nbr_mask": m}

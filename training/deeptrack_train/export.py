@@ -167,30 +167,62 @@ def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, f
     return out
 
 
-def run_parts_ort(dense_path: Path, ego, nbr, mask) -> np.ndarray:
-    """Runs the three parts like the daemon does: encode occupied slots only, scatter, head."""
+def load_parts_ort(dense_path: Path) -> dict:
+    """onnxruntime sessions (one thread) for the three split graphs beside `dense_path`."""
     import onnxruntime as ort
 
     stem = dense_path.with_suffix("")
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
-    sess = {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
+    so.inter_op_num_threads = 1
+    return {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
             for k in ("ego_encoder", "nbr_encoder", "head")}  # fmt: skip
-    e = sess["ego_encoder"].run(None, {"hist": ego})[0]
+
+
+def nbr_rows(ego, nbr, mask, own: bool, src=None):
+    """The neighbour encoder's rows as the daemon plans them (src/model.rs, `encoder_rows`): one per
+    occupied slot; for a scene-level model (`own`) a history relative to its own t0 position, shared
+    through `src` [B, 39] (index of the input whose ego is that neighbour, -1: none) when the source's
+    ego history is that history. Returns (rows, row of each occupied slot, b, s, offsets or None)."""
     b, s = np.nonzero(mask)
-    grid = np.zeros((len(ego), IFACE.n_slots, e.shape[1]), np.float32)
+    pairs = nbr[b, s]
+    if not own:
+        return pairs, np.arange(len(b)), b, s, None
+    last = pairs[:, -1]
+    offset = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
+    offset[b, s] = last
+    own_hist = pairs - last[:, None, :]
+    rows, row_of = [], {}
+    idx = np.empty(len(b), np.int64)
+    for k, (i, j) in enumerate(zip(b, s, strict=True)):
+        q = -1 if src is None else int(src[i, j])
+        if 0 <= q < len(ego) and np.abs(ego[q] - own_hist[k]).max() < 1e-3:
+            if q not in row_of:
+                row_of[q] = len(rows)
+                rows.append(ego[q])
+            idx[k] = row_of[q]
+        else:
+            idx[k] = len(rows)
+            rows.append(own_hist[k])
+    return np.array(rows, np.float32).reshape(-1, IFACE.hist_len, 2), idx, b, s, offset
+
+
+def run_parts(sess: dict, ego, nbr, mask, src=None) -> np.ndarray:
+    """Runs the three parts like the daemon does: encode occupied slots only, scatter, head."""
+    e = sess["ego_encoder"].run(None, {"hist": ego})[0]
     own = [i.name for i in sess["head"].get_inputs()][-1] == "nbr_offset"
-    h = nbr[b, s]
-    off = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
-    if own:
-        off[b, s] = h[:, -1]
-        h = h - h[:, -1:]
+    hist, idx, b, s, offset = nbr_rows(ego, nbr, mask, own, src)
+    grid = np.zeros((len(ego), IFACE.n_slots, e.shape[1]), np.float32)
     if len(b):
-        grid[b, s] = sess["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(h)})[0]
+        grid[b, s] = sess["nbr_encoder"].run(None, {"hist": np.ascontiguousarray(hist)})[0][idx]
     feed = {"ego_enc": e, "grid": grid, "mask": mask}
     if own:
-        feed["nbr_offset"] = off
+        feed["nbr_offset"] = offset
     return sess["head"].run(None, feed)[0]
+
+
+def run_parts_ort(dense_path: Path, ego, nbr, mask) -> np.ndarray:
+    return run_parts(load_parts_ort(dense_path), ego, nbr, mask)
 
 
 def run_ort(path: Path, ego, nbr, mask) -> np.ndarray:
