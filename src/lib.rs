@@ -5,10 +5,10 @@
 //!
 //! Data flow: [`ingest`] (validate updates) → [`tracks`] (ring buffers, resampling) → [`grid`]
 //! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`publish`] (latest tick, stream).
-//! [`scene`] holds the tracks and the sensor-time clock; [`api`], [`metrics`] and [`config`] sit beside;
+//! [`scene`] holds the tracks and the sensor-time clock; [`http`], [`metrics`] and [`config`] sit beside;
 //! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
-pub mod api;
+pub mod http;
 pub mod config;
 pub mod grid;
 pub mod ingest;

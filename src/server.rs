@@ -9,7 +9,7 @@ use anyhow::{ensure, Context, Result};
 use tokio::net::TcpListener;
 use tokio::sync::{broadcast, mpsc};
 
-use crate::api::{self, AppState};
+use crate::http::routes::{self as api, AppState};
 use crate::config::Config;
 use crate::metrics::Metrics;
 use crate::model::{Interface, Model};

@@ -1,0 +1,3 @@
+//! The HTTP side: routes (handlers), and soon authentication and connection handling.
+
+pub mod routes;
