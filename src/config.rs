@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+pub use crate::scene::clock::ClockMode;
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -18,6 +20,9 @@ pub struct Config {
     pub lanes: LaneConfig,
     pub limits: Limits,
     pub inference: InferenceConfig,
+    pub server: ServerConfig,
+    pub auth: AuthConfig,
+    pub tls: TlsConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -30,6 +35,8 @@ pub struct SceneConfig {
     pub max_vehicles: usize,
     pub max_samples_per_vehicle: usize,
     pub quiet_fallback_s: f64,
+    pub clock: ClockMode,
+    pub max_lead_s: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -49,6 +56,50 @@ pub struct Limits {
     pub max_batch: usize,
     pub max_body_bytes: usize,
     pub ws_client_queue: usize,
+    pub t_min_s: f64,
+    pub t_max_s: f64,
+    pub max_speed_mps: f64,
+    pub jump_tolerance_m: f64,
+    pub max_json_depth: usize,
+    pub max_vehicles_per_source: usize,
+    pub updates_per_s_per_source: f64,
+    pub update_burst_per_source: f64,
+}
+
+/// Connections: caps and timeouts (the accept loop in `http::conn`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    pub max_connections: usize,
+    pub header_read_timeout_s: f64,
+    pub body_read_timeout_s: f64,
+    pub tls_handshake_timeout_s: f64,
+    pub max_ws_clients: usize,
+    pub ws_ping_interval_s: f64,
+    pub ws_pong_timeout_s: f64,
+    pub ws_send_timeout_s: f64,
+    pub stream_max_lag_ticks: usize,
+    pub shutdown_drain_s: f64,
+    pub worker_stall_s: f64,
+    pub unhealthy_after_s: f64,
+}
+
+/// Bearer tokens and browser origins (`http::auth`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct AuthConfig {
+    pub tokens_file: String,
+    pub tokens: String,
+    pub allowed_origins: Vec<String>,
+    pub reload_interval_s: f64,
+}
+
+/// Certificate and key (PEM); both empty: plain HTTP.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TlsConfig {
+    pub cert_file: String,
+    pub key_file: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -68,6 +119,12 @@ impl Default for Config {
             lanes: LaneConfig::default(),
             limits: Limits::default(),
             inference: InferenceConfig::default(),
+            server: ServerConfig::default(),
+            auth: AuthConfig {
+                reload_interval_s: 2.0,
+                ..Default::default()
+            },
+            tls: TlsConfig::default(),
         }
     }
 }
@@ -82,6 +139,8 @@ impl Default for SceneConfig {
             max_vehicles: 1000,
             max_samples_per_vehicle: 128,
             quiet_fallback_s: 1.0,
+            clock: ClockMode::Live,
+            max_lead_s: 5.0,
         }
     }
 }
@@ -105,6 +164,33 @@ impl Default for Limits {
             max_batch: 5000,
             max_body_bytes: 2 * 1024 * 1024,
             ws_client_queue: 16,
+            t_min_s: 0.0,
+            t_max_s: 4.0e9,
+            max_speed_mps: 90.0,
+            jump_tolerance_m: 3.0,
+            max_json_depth: 8,
+            max_vehicles_per_source: 1000,
+            updates_per_s_per_source: 20000.0,
+            update_burst_per_source: 20000.0,
+        }
+    }
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            max_connections: 4096,
+            header_read_timeout_s: 10.0,
+            body_read_timeout_s: 10.0,
+            tls_handshake_timeout_s: 10.0,
+            max_ws_clients: 256,
+            ws_ping_interval_s: 10.0,
+            ws_pong_timeout_s: 30.0,
+            ws_send_timeout_s: 5.0,
+            stream_max_lag_ticks: 16,
+            shutdown_drain_s: 5.0,
+            worker_stall_s: 10.0,
+            unhealthy_after_s: 30.0,
         }
     }
 }
@@ -144,32 +230,124 @@ impl Config {
         Ok(())
     }
 
-    /// Checks values that would make the daemon misbehave.
+    /// Checks values that would make the daemon misbehave: every number finite and in its range.
     pub fn validate(&self) -> Result<()> {
+        fn range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+            if !(v >= lo && v <= hi) {
+                bail!("{name} = {v} must be a finite number in [{lo}, {hi}]");
+            }
+            Ok(())
+        }
+        fn count(name: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
+            if !(lo..=hi).contains(&v) {
+                bail!("{name} = {v} must be in {lo}..={hi}");
+            }
+            Ok(())
+        }
         let s = &self.scene;
-        if !(s.tick_period_s > 0.0) || !(s.history_s > 0.0) || !(s.stale_timeout_s > 0.0) {
-            bail!("scene: tick_period_s, history_s and stale_timeout_s must be > 0");
-        }
-        if !(s.tick_delay_s >= 0.0) || s.tick_delay_s > 5.0 {
-            bail!("scene.tick_delay_s must be in [0, 5]");
-        }
-        if s.max_vehicles == 0 || s.max_samples_per_vehicle < 4 {
-            bail!("scene: max_vehicles >= 1 and max_samples_per_vehicle >= 4 required");
-        }
+        range("scene.tick_period_s", s.tick_period_s, 0.01, 10.0)?;
+        range("scene.history_s", s.history_s, 0.01, 600.0)?;
+        range("scene.tick_delay_s", s.tick_delay_s, 0.0, 5.0)?;
+        range("scene.stale_timeout_s", s.stale_timeout_s, 0.05, 3600.0)?;
+        range("scene.quiet_fallback_s", s.quiet_fallback_s, 0.1, 3600.0)?;
+        range("scene.max_lead_s", s.max_lead_s, 0.0, 3600.0)?;
+        count("scene.max_vehicles", s.max_vehicles, 1, 1_000_000)?;
+        count(
+            "scene.max_samples_per_vehicle",
+            s.max_samples_per_vehicle,
+            4,
+            100_000,
+        )?;
         let e = &self.lanes.edges_m;
-        if e.len() < 2 || e.windows(2).any(|w| !(w[1] > w[0])) {
-            bail!("lanes.edges_m must hold at least 2 increasing values");
+        if e.len() < 2 || e.len() > 65 || e.iter().any(|x| !x.is_finite()) {
+            bail!("lanes.edges_m must hold 2..=65 finite values");
+        }
+        if e.windows(2).any(|w| !(w[1] > w[0])) {
+            bail!("lanes.edges_m must be increasing");
         }
         let l = &self.limits;
+        for (n, v) in [
+            ("limits.x_min_m", l.x_min_m),
+            ("limits.x_max_m", l.x_max_m),
+            ("limits.y_min_m", l.y_min_m),
+            ("limits.y_max_m", l.y_max_m),
+        ] {
+            range(n, v, -1e7, 1e7)?;
+        }
         if !(l.x_max_m > l.x_min_m) || !(l.y_max_m > l.y_min_m) {
             bail!("limits: min must be below max");
         }
-        if l.max_batch == 0 || l.max_body_bytes < 1024 || l.ws_client_queue == 0 {
-            bail!("limits: max_batch, ws_client_queue >= 1 and max_body_bytes >= 1024 required");
+        // above 4e9 s an f64 no longer resolves the model's time tolerance (1e-6 s)
+        range("limits.t_min_s", l.t_min_s, -4.0e9, 4.0e9)?;
+        range("limits.t_max_s", l.t_max_s, -4.0e9, 4.0e9)?;
+        if !(l.t_max_s > l.t_min_s) {
+            bail!("limits.t_min_s must be below limits.t_max_s");
         }
+        range("limits.max_speed_mps", l.max_speed_mps, 1.0, 1000.0)?;
+        range("limits.jump_tolerance_m", l.jump_tolerance_m, 0.0, 1000.0)?;
+        count("limits.max_id_len", l.max_id_len, 1, 1024)?;
+        count("limits.max_batch", l.max_batch, 1, 1_000_000)?;
+        count("limits.max_body_bytes", l.max_body_bytes, 1024, 1 << 30)?;
+        count("limits.ws_client_queue", l.ws_client_queue, 1, 4096)?;
+        count("limits.max_json_depth", l.max_json_depth, 2, 128)?;
+        count(
+            "limits.max_vehicles_per_source",
+            l.max_vehicles_per_source,
+            1,
+            1_000_000,
+        )?;
+        range(
+            "limits.updates_per_s_per_source",
+            l.updates_per_s_per_source,
+            1.0,
+            1e9,
+        )?;
+        range(
+            "limits.update_burst_per_source",
+            l.update_burst_per_source,
+            1.0,
+            1e9,
+        )?;
         let b = &self.inference.batch_buckets;
         if b.is_empty() || b.iter().any(|&x| x == 0 || x > 4096) {
             bail!("inference.batch_buckets must be 1..=4096");
+        }
+        let v = &self.server;
+        count("server.max_connections", v.max_connections, 16, 1_000_000)?;
+        count("server.max_ws_clients", v.max_ws_clients, 1, 100_000)?;
+        count(
+            "server.stream_max_lag_ticks",
+            v.stream_max_lag_ticks,
+            1,
+            4096,
+        )?;
+        for (n, x) in [
+            ("server.header_read_timeout_s", v.header_read_timeout_s),
+            ("server.body_read_timeout_s", v.body_read_timeout_s),
+            ("server.tls_handshake_timeout_s", v.tls_handshake_timeout_s),
+            ("server.ws_ping_interval_s", v.ws_ping_interval_s),
+            ("server.ws_pong_timeout_s", v.ws_pong_timeout_s),
+            ("server.ws_send_timeout_s", v.ws_send_timeout_s),
+            ("server.shutdown_drain_s", v.shutdown_drain_s),
+            ("server.worker_stall_s", v.worker_stall_s),
+            ("server.unhealthy_after_s", v.unhealthy_after_s),
+        ] {
+            range(n, x, 0.05, 86_400.0)?;
+        }
+        if v.stream_max_lag_ticks > self.limits.ws_client_queue {
+            bail!("server.stream_max_lag_ticks must not exceed limits.ws_client_queue");
+        }
+        if !(v.ws_pong_timeout_s > v.ws_ping_interval_s) {
+            bail!("server.ws_pong_timeout_s must exceed server.ws_ping_interval_s");
+        }
+        range(
+            "auth.reload_interval_s",
+            self.auth.reload_interval_s,
+            0.1,
+            3600.0,
+        )?;
+        if self.tls.cert_file.is_empty() != self.tls.key_file.is_empty() {
+            bail!("tls.cert_file and tls.key_file go together");
         }
         Ok(())
     }
@@ -253,6 +431,35 @@ mod tests {
         assert!(c.validate().is_err());
         let mut c = Config::default();
         c.scene.tick_period_s = 0.0;
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn validate_refuses_non_finite_and_out_of_range_values() {
+        let cases: Vec<Box<dyn Fn(&mut Config)>> = vec![
+            Box::new(|c| c.scene.quiet_fallback_s = f64::NAN),
+            Box::new(|c| c.scene.stale_timeout_s = f64::INFINITY),
+            Box::new(|c| c.scene.max_lead_s = -1.0),
+            Box::new(|c| c.limits.t_max_s = 1e300),
+            Box::new(|c| c.limits.x_min_m = f64::NEG_INFINITY),
+            Box::new(|c| c.limits.max_speed_mps = 0.0),
+            Box::new(|c| c.lanes.edges_m = vec![0.0, f64::NAN]),
+            Box::new(|c| c.server.header_read_timeout_s = 0.0),
+            Box::new(|c| c.server.ws_pong_timeout_s = 1.0),
+            Box::new(|c| c.tls.cert_file = "cert.pem".into()),
+        ];
+        for (k, f) in cases.iter().enumerate() {
+            let mut c = Config::default();
+            f(&mut c);
+            assert!(c.validate().is_err(), "case {k} passed validation");
+        }
+        // the same through the environment: parsed, then refused
+        let mut c = Config::default();
+        c.apply_env(vec![(
+            "DEEPTRACK_SCENE_QUIET_FALLBACK_S".into(),
+            "nan".into(),
+        )])
+        .unwrap();
         assert!(c.validate().is_err());
     }
 

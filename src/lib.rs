@@ -8,9 +8,9 @@
 //! [`scene`] holds the tracks and the sensor-time clock; [`http`], [`metrics`] and [`config`] sit beside;
 //! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
-pub mod http;
 pub mod config;
 pub mod grid;
+pub mod http;
 pub mod ingest;
 pub mod metrics;
 pub mod model;

@@ -52,6 +52,9 @@ struct ReplayCli {
     /// Also write the figures as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Bearer token with the ingest and read roles (for an authenticated daemon).
+    #[arg(long, env = "DEEPTRACK_TOKEN")]
+    token: Option<String>,
 }
 
 #[derive(clap::Args, Default)]
@@ -118,6 +121,21 @@ fn main() -> Result<()> {
             rt.block_on(async move {
                 let running =
                     deeptrack::server::start(cfg, deeptrack::server::shutdown_signal()).await?;
+                // a dead or stuck inference worker ends the process after the grace period, so that
+                // the supervisor (Docker's restart policy, systemd) starts a fresh one
+                let state = running.state.clone();
+                tokio::spawn(async move {
+                    loop {
+                        tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                        if !state.healthy() {
+                            tracing::error!(
+                                after_s = state.cfg.server.unhealthy_after_s,
+                                "inference worker dead or stuck; exiting so the supervisor restarts the daemon"
+                            );
+                            std::process::exit(70);
+                        }
+                    }
+                });
                 running.handle.await??;
                 Ok(())
             })
@@ -136,6 +154,7 @@ fn main() -> Result<()> {
                 from_s: a.from_s,
                 duration_s: a.duration_s,
                 progress: true,
+                token: a.token,
             };
             let report = rt.block_on(deeptrack::replay::run(&args))?;
             print!("{}", deeptrack::replay::table(&report));

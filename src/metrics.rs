@@ -25,6 +25,14 @@ pub struct Metrics {
     pub tracked_vehicles: IntGauge,
     pub ws_clients: IntGauge,
     pub build_info: IntGaugeVec,
+    pub connections: IntGauge,
+    pub connections_closed: IntCounterVec,
+    pub http_refusals: IntCounterVec,
+    pub ws_clients_dropped: IntCounterVec,
+    pub clock_reanchors: IntCounter,
+    pub track_restarts: IntCounter,
+    pub reloads: IntCounterVec,
+    pub ws_message_bytes: Histogram,
 }
 
 impl Metrics {
@@ -81,7 +89,7 @@ impl Metrics {
         );
         let ws_dropped = c(
             "deeptrack_ws_dropped_messages_total",
-            "Prediction messages a slow WebSocket client lost",
+            "Prediction-stream messages lost by clients (lagging, disconnected for lagging)",
         );
         let ticks_skipped = c(
             "deeptrack_ticks_skipped_total",
@@ -106,6 +114,79 @@ impl Metrics {
         build_info
             .with_label_values(&[env!("CARGO_PKG_VERSION"), model_version])
             .set(1);
+        let connections = g(
+            "deeptrack_connections",
+            "Open HTTP connections (not counting upgraded WebSockets)",
+        );
+        let connections_closed = cv(
+            "deeptrack_connections_closed_total",
+            "Connections the daemon closed or refused, by reason",
+            "reason",
+        );
+        let http_refusals = cv(
+            "deeptrack_http_refusals_total",
+            "Requests refused as a whole, by reason code",
+            "code",
+        );
+        let ws_clients_dropped = cv(
+            "deeptrack_ws_clients_dropped_total",
+            "WebSocket clients the daemon disconnected, by reason",
+            "reason",
+        );
+        let clock_reanchors = c(
+            "deeptrack_clock_reanchors_total",
+            "Times the scene clock moved to the timeline most vehicles agree on",
+        );
+        let track_restarts = c(
+            "deeptrack_track_restarts_total",
+            "Tracks restarted after an implausible jump confirmed by the next sample (id switch)",
+        );
+        let reloads = IntCounterVec::new(
+            Opts::new(
+                "deeptrack_reloads_total",
+                "Reloads of tokens and TLS certificates, by what and result",
+            ),
+            &["what", "result"],
+        )
+        .unwrap();
+        registry.register(Box::new(reloads.clone())).unwrap();
+        let ws_message_bytes = h(
+            "deeptrack_stream_message_bytes",
+            "Size of each published prediction-stream message (unfiltered)",
+            vec![1e3, 1e4, 1e5, 3e5, 1e6, 3e6, 1e7],
+        );
+        for r in [
+            "evicted_idle",
+            "evicted_slow",
+            "refused_full",
+            "accept_error",
+            "tls_handshake",
+        ] {
+            connections_closed.with_label_values(&[r]);
+        }
+        for r in [
+            "unauthenticated",
+            "forbidden",
+            "origin_not_allowed",
+            "malformed",
+            "too_deep",
+            "batch_too_large",
+            "body_too_large",
+            "body_timeout",
+            "unsupported_media_type",
+            "rate_limited",
+            "too_many_ws_clients",
+        ] {
+            http_refusals.with_label_values(&[r]);
+        }
+        for r in ["lagging", "send_timeout", "dead_peer", "shutdown"] {
+            ws_clients_dropped.with_label_values(&[r]);
+        }
+        for w in ["tokens", "tls"] {
+            for r in ["ok", "error"] {
+                reloads.with_label_values(&[w, r]);
+            }
+        }
         // pre-create the label values that exist from the start, so dashboards see zeros
         for r in [
             "accepted",
@@ -115,12 +196,16 @@ impl Metrics {
             "out_of_bounds",
             "bad_id",
             "not_newer",
-            "time_jump",
+            "time_ahead",
+            "time_behind",
             "vehicle_cap",
+            "source_cap",
+            "implausible_motion",
+            "too_deep",
         ] {
             track_updates.with_label_values(&[r]);
         }
-        for r in ["stale", "cap"] {
+        for r in ["stale", "cap", "reanchor"] {
             evictions.with_label_values(&[r]);
         }
         Metrics {
@@ -137,6 +222,14 @@ impl Metrics {
             tracked_vehicles,
             ws_clients,
             build_info,
+            connections,
+            connections_closed,
+            http_refusals,
+            ws_clients_dropped,
+            clock_reanchors,
+            track_restarts,
+            reloads,
+            ws_message_bytes,
         }
     }
 

@@ -6,8 +6,11 @@
 //! client lags and loses messages (counted) instead of delaying the tick.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
+
+use axum::extract::ws::Utf8Bytes;
 
 use serde::Serialize;
 use tokio::sync::{broadcast, mpsc};
@@ -67,6 +70,80 @@ pub struct Latest {
 
 pub type Shared<T> = Arc<Mutex<T>>;
 
+/// One tick as the stream sends it: serialized once, shared by every client (a clone is a reference
+/// count, not a copy of megabytes); filtered subscriptions read `tick`.
+#[derive(Debug)]
+pub struct Published {
+    pub tick: Arc<TickResult>,
+    pub text: Utf8Bytes,
+}
+
+/// The inference worker's heartbeat, read by `/readyz` and `/healthz`.
+#[derive(Debug)]
+pub struct Health {
+    origin: Instant,
+    alive: AtomicBool,
+    /// ms since `origin` + 1 when the job in hand started; 0 when idle.
+    busy_since: AtomicU64,
+    /// ms since `origin` + 1 when the worker was first seen not ready; 0 while ready.
+    unready_since: AtomicU64,
+}
+
+impl Default for Health {
+    fn default() -> Self {
+        Health {
+            origin: Instant::now(),
+            alive: AtomicBool::new(true),
+            busy_since: AtomicU64::new(0),
+            unready_since: AtomicU64::new(0),
+        }
+    }
+}
+
+impl Health {
+    fn now_ms(&self) -> u64 {
+        self.origin.elapsed().as_millis() as u64 + 1
+    }
+
+    pub fn set_busy(&self, busy: bool) {
+        let v = if busy { self.now_ms() } else { 0 };
+        self.busy_since.store(v, Ordering::SeqCst);
+    }
+
+    pub fn set_dead(&self) {
+        self.alive.store(false, Ordering::SeqCst);
+    }
+
+    /// The worker runs and no job has held it for longer than `stall`.
+    pub fn worker_ok(&self, stall: Duration) -> bool {
+        let since = self.busy_since.load(Ordering::SeqCst);
+        let stuck = since != 0 && self.now_ms().saturating_sub(since) > stall.as_millis() as u64;
+        self.alive.load(Ordering::SeqCst) && !stuck
+    }
+
+    /// Readiness, remembering since when it is lost; returns (ready, seconds not ready).
+    pub fn observe(&self, stall: Duration) -> (bool, f64) {
+        if self.worker_ok(stall) {
+            self.unready_since.store(0, Ordering::SeqCst);
+            return (true, 0.0);
+        }
+        let now = self.now_ms();
+        let _ = self
+            .unready_since
+            .compare_exchange(0, now, Ordering::SeqCst, Ordering::SeqCst);
+        let since = self.unready_since.load(Ordering::SeqCst);
+        (false, now.saturating_sub(since) as f64 / 1000.0)
+    }
+}
+
+/// Clears `alive` when the worker thread ends, also by a panic.
+struct AliveGuard(Arc<Health>);
+impl Drop for AliveGuard {
+    fn drop(&mut self) {
+        self.0.set_dead();
+    }
+}
+
 /// Runs the model for one job and builds the published result.
 pub fn run_job(model: &Model, job: &TickJob) -> anyhow::Result<TickResult> {
     let preds = model.predict(&job.inputs)?;
@@ -117,15 +194,20 @@ pub fn spawn_worker(
     model: Arc<Model>,
     mut jobs: mpsc::Receiver<TickJob>,
     latest: Shared<Latest>,
-    stream: broadcast::Sender<Arc<str>>,
+    stream: broadcast::Sender<Arc<Published>>,
     metrics: Arc<Metrics>,
+    health: Arc<Health>,
 ) -> std::thread::JoinHandle<()> {
     std::thread::Builder::new()
         .name("inference".into())
         .spawn(move || {
+            let _alive = AliveGuard(health.clone());
             while let Some(job) = jobs.blocking_recv() {
                 let t_inf = Instant::now();
-                let result = match run_job(&model, &job) {
+                health.set_busy(true);
+                let result = run_job(&model, &job);
+                health.set_busy(false);
+                let result = match result {
                     Ok(r) => r,
                     Err(e) => {
                         tracing::error!(tick = job.g, error = %e, "inference failed; tick dropped");
@@ -141,7 +223,8 @@ pub fn spawn_worker(
                         .observe(job.inputs.len() as f64);
                 }
                 metrics.predictions.inc_by(result.predictions.len() as u64);
-                let text: Arc<str> = serde_json::to_string(&result).expect("serializable").into();
+                let text = serde_json::to_string(&result).expect("serializable");
+                metrics.ws_message_bytes.observe(text.len() as f64);
                 let index = result
                     .predictions
                     .iter()
@@ -149,16 +232,20 @@ pub fn spawn_worker(
                     .map(|(i, p)| (p.id.clone(), i))
                     .collect();
                 let skipped = job.skipped.iter().cloned().collect();
+                let tick = Arc::new(result);
                 {
-                    let mut l = latest.lock().unwrap();
+                    let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
                     *l = Latest {
-                        tick: Arc::new(result),
+                        tick: tick.clone(),
                         index,
                         skipped,
                     };
                 }
                 // no receivers is fine: nobody is streaming
-                let _ = stream.send(text);
+                let _ = stream.send(Arc::new(Published {
+                    tick,
+                    text: text.into(),
+                }));
                 let now = Instant::now();
                 for a in &job.arrivals {
                     metrics

@@ -30,6 +30,8 @@ pub struct ReplayArgs {
     pub from_s: f64,
     pub duration_s: Option<f64>,
     pub progress: bool,
+    /// Bearer token (ingest + read roles) of an authenticated daemon.
+    pub token: Option<String>,
 }
 
 /// The figures of a replay (`--json` writes this).
@@ -155,16 +157,33 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let http = reqwest::Client::builder()
         .timeout(Duration::from_secs(10))
         .build()?;
-    let status: Value = http
-        .get(format!("{}/v1/status", args.url.trim_end_matches('/')))
-        .send()
-        .await
-        .with_context(|| format!("daemon not reachable at {}", args.url))?
-        .error_for_status()
-        .context("daemon status")?
-        .json()
-        .await
-        .context("daemon status is not JSON")?;
+    let get_status = || async {
+        let mut req = http.get(format!("{}/v1/status", args.url.trim_end_matches('/')));
+        if let Some(t) = &args.token {
+            req = req.bearer_auth(t);
+        }
+        req.send()
+            .await
+            .with_context(|| format!("daemon not reachable at {}", args.url))?
+            .error_for_status()
+            .context("daemon status")?
+            .json::<Value>()
+            .await
+            .context("daemon status is not JSON")
+    };
+    // a replay starts on an empty scene: the vehicles of an earlier run would outvote its first
+    // frames on the scene clock (the daemon's quiet fallback evicts them within seconds)
+    let mut status = get_status().await?;
+    let wait_until = Instant::now() + Duration::from_secs(30);
+    while status["tracked"].as_u64().unwrap_or(0) > 0 && Instant::now() < wait_until {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        status = get_status().await?;
+    }
+    if status["tracked"].as_u64().unwrap_or(0) > 0 {
+        tracing::warn!(tracked = %status["tracked"], "the daemon still tracks vehicles; replaying beside them");
+    }
+    // ids come back as `source/id` from an authenticated daemon
+    let namespaced = status["authenticated"].as_bool().unwrap_or(false);
     let iface = &status["interface"];
     let version = status["interface_version"].as_str().unwrap_or("");
     ensure!(
@@ -187,8 +206,18 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     );
     let delay = status["tick_delay_s"].as_f64().unwrap_or(0.1);
     let eps = 1e-6;
+    // the recording is shifted to start 1-2 s after the daemon's clock (whole seconds keep the tick
+    // grid's phase): the daemon refuses updates more than max_lead_s ahead of its clock
+    let r0 = rec.rows.first().map_or(0.0, |r| r.t);
     let base = match status["clock_s"].as_f64() {
-        Some(c) => ((c / 1000.0).ceil() + 1.0) * 1000.0,
+        Some(c) => {
+            let lead = status["max_lead_s"].as_f64().unwrap_or(f64::INFINITY);
+            ensure!(
+                lead >= 2.0,
+                "the daemon's scene.max_lead_s is {lead} s; a replay on a warm daemon needs >= 2 s"
+            );
+            ((c - r0).ceil() + 1.0).max(0.0)
+        }
         None => 0.0,
     };
 
@@ -205,10 +234,19 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let last_tick = (((t_last + base) - delay + eps) / dt).floor() as i64;
     let first_tick = (((frames[0].0 + base) - eps) / dt).ceil() as i64;
 
-    let (stream, _) = tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/predictions/stream"))
+    let ws_request = |path: &str| -> Result<_> {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut req = ws_url(&args.url, path).into_client_request()?;
+        if let Some(t) = &args.token {
+            req.headers_mut()
+                .insert("authorization", format!("Bearer {t}").parse()?);
+        }
+        Ok(req)
+    };
+    let (stream, _) = tokio_tungstenite::connect_async(ws_request("/v1/predictions/stream")?)
         .await
         .context("connecting to the prediction stream")?;
-    let (ingest, _) = tokio_tungstenite::connect_async(ws_url(&args.url, "/v1/ingest"))
+    let (ingest, _) = tokio_tungstenite::connect_async(ws_request("/v1/ingest")?)
         .await
         .context("connecting to ingest")?;
     let (mut tx, mut acks) = ingest.split();
@@ -329,7 +367,12 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         let g = tick.tick - base_tick;
         for p in &tick.predictions {
             n_predictions += 1;
-            let Some((ga, gb)) = truth.span(&p.id, dt, eps) else {
+            let id = if namespaced {
+                p.id.split_once('/').map_or(p.id.as_str(), |(_, i)| i)
+            } else {
+                p.id.as_str()
+            };
+            let Some((ga, gb)) = truth.span(id, dt, eps) else {
                 continue;
             };
             if g < ga + h || g > gb - f || p.points.len() < fut_len {
@@ -338,7 +381,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
             let mut d_sum = 0.0;
             for (k, pt) in p.points.iter().enumerate().take(fut_len) {
                 let tt = (g + k as i64 + 1) as f64 * dt;
-                let (tx_, ty) = truth.at(&p.id, tt).unwrap();
+                let (tx_, ty) = truth.at(id, tt).unwrap();
                 let (dx, dy) = (tx_ - pt.x, ty - pt.y);
                 let d2 = dx * dx + dy * dy;
                 d_sum += d2.sqrt();

@@ -1,22 +1,32 @@
-//! Start-up: load the model, check it against the config, wire the worker, serve until shutdown.
+//! Start-up: bind, load the model, check it against the config, wire the worker, serve until shutdown.
+//!
+//! The port is bound *before* the model loads (seconds), so a port in use is reported at once.
+//! Without any token the daemon serves loopback only, whatever `listen` says, and logs so: an open
+//! roadside network must never reach an unauthenticated ingest.
 
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use anyhow::{ensure, Context, Result};
 use tokio::net::TcpListener;
-use tokio::sync::{broadcast, mpsc};
+use tokio::sync::{broadcast, mpsc, watch};
 
-use crate::http::routes::{self as api, AppState};
 use crate::config::Config;
+use crate::http::auth::Auth;
+use crate::http::conn::{self, ConnConfig, Table};
+use crate::http::routes::{self as api, AppState, Parts};
+use crate::http::tls::Tls;
 use crate::metrics::Metrics;
 use crate::model::{Interface, Model};
-use crate::publish::{self, Latest};
+use crate::publish::{self, Health, Latest};
 
 /// Tick jobs waiting for the inference worker; when full, ingest waits (backpressure).
 const JOB_QUEUE: usize = 8;
+/// File descriptors kept free of connections (model files, logs, WebSockets beyond the table).
+const FD_HEADROOM: u64 = 128;
 
 /// Refuses a config whose timing disagrees with the model's interface.
 pub fn check_compatible(cfg: &Config, iface: &Interface) -> Result<()> {
@@ -39,15 +49,123 @@ pub fn check_compatible(cfg: &Config, iface: &Interface) -> Result<()> {
 pub struct Running {
     pub addr: SocketAddr,
     pub state: Arc<AppState>,
+    pub connections: Arc<Table>,
     pub handle: tokio::task::JoinHandle<Result<()>>,
 }
 
-/// Loads the model, binds the listener and serves in a task until `shutdown` resolves.
+/// The address to bind: `listen`, or its loopback twin when no token is configured.
+async fn bind_addr(listen: &str, authenticated: bool) -> Result<SocketAddr> {
+    let addrs: Vec<SocketAddr> = tokio::net::lookup_host(listen)
+        .await
+        .with_context(|| format!("listen address {listen:?}"))?
+        .collect();
+    let addr = *addrs
+        .first()
+        .context("listen address resolves to nothing")?;
+    if authenticated || addr.ip().is_loopback() {
+        return Ok(addr);
+    }
+    let lo: SocketAddr = if addr.is_ipv6() {
+        SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, addr.port()))
+    } else {
+        SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, addr.port()))
+    };
+    tracing::warn!(listen, bound = %lo,
+        "no auth token configured: serving loopback only (set auth.tokens_file or DEEPTRACK_AUTH_TOKENS to listen on the network)");
+    Ok(lo)
+}
+
+/// Re-reads tokens and certificates when their files change (and at once on SIGHUP).
+async fn reload_loop(state: Arc<AppState>, tls: Option<Arc<Tls>>) {
+    let every = Duration::from_secs_f64(state.cfg.auth.reload_interval_s);
+    #[cfg(unix)]
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    loop {
+        #[cfg(unix)]
+        let forced = match hup.as_mut() {
+            Some(h) => tokio::select! {
+                _ = h.recv() => true,
+                _ = tokio::time::sleep(every) => false,
+            },
+            None => {
+                tokio::time::sleep(every).await;
+                false
+            }
+        };
+        #[cfg(not(unix))]
+        let forced = {
+            tokio::time::sleep(every).await;
+            false
+        };
+        let m = &state.metrics;
+        if let Some(r) = state.auth.reload(forced) {
+            match r {
+                Ok(n) => {
+                    m.reloads.with_label_values(&["tokens", "ok"]).inc();
+                    tracing::info!(tokens = n, "tokens reloaded");
+                }
+                Err(e) => {
+                    m.reloads.with_label_values(&["tokens", "error"]).inc();
+                    tracing::error!(error = %format!("{e:#}"), "tokens file not reloaded; the previous tokens stay in force");
+                }
+            }
+        }
+        if let Some(r) = tls.as_ref().and_then(|t| t.reload(forced)) {
+            match r {
+                Ok(()) => {
+                    m.reloads.with_label_values(&["tls", "ok"]).inc();
+                    tracing::info!("TLS certificate reloaded");
+                }
+                Err(e) => {
+                    m.reloads.with_label_values(&["tls", "error"]).inc();
+                    tracing::error!(error = %format!("{e:#}"), "TLS certificate not reloaded; the previous one stays in force");
+                }
+            }
+        }
+    }
+}
+
+/// Hands freed heap back after floods of connections or vehicles (glibc keeps it otherwise).
+async fn trim_loop(table: Arc<Table>) {
+    let mut peak = 0usize;
+    loop {
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let n = table.len();
+        peak = peak.max(n);
+        if peak > n + 256 || peak > 4 * n.max(64) {
+            conn::trim_heap();
+            peak = n;
+        }
+    }
+}
+
+/// Binds, loads the model and serves in a task until `shutdown` resolves.
 pub async fn start(
     cfg: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<Running> {
     cfg.validate()?;
+    let auth = Arc::new(Auth::new(&cfg.auth)?);
+    let tls = if cfg.tls.cert_file.is_empty() {
+        None
+    } else {
+        Some(Arc::new(Tls::load(
+            cfg.tls.cert_file.as_ref(),
+            cfg.tls.key_file.as_ref(),
+        )?))
+    };
+    let addr = bind_addr(&cfg.listen, auth.required).await?;
+    let listener = TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding {addr}"))?;
+    let addr = listener.local_addr()?;
+    let fd_limit = conn::raise_fd_limit();
+    let max_connections = match fd_limit {
+        Some(n) => (cfg.server.max_connections as u64)
+            .min(n.saturating_sub(FD_HEADROOM + cfg.server.max_ws_clients as u64))
+            .max(16) as usize,
+        None => cfg.server.max_connections,
+    };
     let t = std::time::Instant::now();
     let path = cfg.model.clone();
     let buckets = cfg.inference.batch_buckets.clone();
@@ -64,34 +182,67 @@ pub async fn start(
     let (jobs_tx, jobs_rx) = mpsc::channel(JOB_QUEUE);
     let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);
     let latest = Arc::new(Mutex::new(Latest::default()));
-    let iface = model.iface.clone();
-    let listener = TcpListener::bind(&cfg.listen)
-        .await
-        .with_context(|| format!("binding {}", cfg.listen))?;
-    let addr = listener.local_addr()?;
-    let state = api::new_state(
+    let health = Arc::new(Health::default());
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let conn_cfg = ConnConfig {
+        max_connections,
+        header_read_timeout: Duration::from_secs_f64(cfg.server.header_read_timeout_s),
+        tls_handshake_timeout: Duration::from_secs_f64(cfg.server.tls_handshake_timeout_s),
+        shutdown_drain: Duration::from_secs_f64(cfg.server.shutdown_drain_s),
+    };
+    let state = api::new_state(Parts {
         cfg,
-        iface,
-        jobs_tx,
-        latest.clone(),
-        stream_tx.clone(),
+        iface: model.iface.clone(),
+        jobs: jobs_tx,
+        latest: latest.clone(),
+        stream: stream_tx.clone(),
+        metrics: metrics.clone(),
+        health: health.clone(),
+        auth,
+        shutdown: stop_rx.clone(),
+    });
+    let _worker = publish::spawn_worker(
+        Arc::new(model),
+        jobs_rx,
+        latest,
+        stream_tx,
         metrics.clone(),
+        health,
     );
-    let _worker = publish::spawn_worker(Arc::new(model), jobs_rx, latest, stream_tx, metrics);
     state.ready.store(true, Ordering::SeqCst);
-    let clock = tokio::spawn(api::quiet_clock(state.clone()));
+    let table = Arc::new(Table::default());
+    let background = [
+        tokio::spawn(api::quiet_clock(state.clone())),
+        tokio::spawn(reload_loop(state.clone(), tls.clone())),
+        tokio::spawn(trim_loop(table.clone())),
+    ];
+    tokio::spawn(async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    });
     let app = api::router(state.clone());
-    tracing::info!(%addr, "serving");
+    tracing::info!(%addr, tls = tls.is_some(), authenticated = state.auth.required, max_connections,
+        fd_limit = ?fd_limit, clock = ?state.cfg.scene.clock, "serving");
+    let handle = tokio::spawn(conn::serve(
+        listener,
+        app,
+        tls,
+        conn_cfg,
+        table.clone(),
+        metrics,
+        stop_rx,
+    ));
     let handle = tokio::spawn(async move {
-        let r = axum::serve(listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await;
-        clock.abort();
+        let r = handle.await.context("server task")?;
+        for b in background {
+            b.abort();
+        }
         r.context("server")
     });
     Ok(Running {
         addr,
         state,
+        connections: table,
         handle,
     })
 }

@@ -43,7 +43,7 @@ pub fn loaded_scene(n: usize, iface: &crate::model::Interface) -> (crate::scene:
     let now = std::time::Instant::now();
     let mut last = 0;
     for u in scene(n, 6, 0.0, 4.0) {
-        sc.apply(&u, now).expect("synthetic updates are valid");
+        sc.apply_one(&u, now).expect("synthetic updates are valid");
         if let Some(j) = sc.due_ticks().last() {
             last = j.g;
         }

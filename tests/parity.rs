@@ -26,7 +26,7 @@ fn run_scene(model: &Model) -> BTreeMap<i64, TickJob> {
             length: None,
             class: None,
         };
-        sc.apply(&u, now).unwrap();
+        sc.apply_one(&u, now).unwrap();
         for j in sc.due_ticks() {
             jobs.insert(j.g, j);
         }

@@ -25,6 +25,7 @@ fn args(url: &str) -> ReplayArgs {
         from_s: 0.0,
         duration_s: None,
         progress: false,
+        token: None,
     }
 }
 

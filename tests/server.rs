@@ -41,7 +41,10 @@ async fn post(d: &Daemon, body: impl Into<reqwest::Body>, ctype: &str) -> (u16, 
         .await
         .unwrap();
     let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
+    let text = r.text().await.unwrap();
+    let v = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("answer {status} is not JSON ({e}): {text:?}"));
+    (status, v)
 }
 
 async fn get(d: &Daemon, path: &str) -> (u16, Value) {
@@ -317,18 +320,23 @@ async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
     let (s, r) = post(&d, "[{\"id\": 1, \"t\": ", "application/json").await;
     assert_eq!(s, 400);
     assert!(r["error"].as_str().unwrap().contains("malformed"), "{r}");
-    // NaN is not JSON
+    // NaN is not JSON: that element alone is refused, the valid one beside it is kept
     let (s, r) = post(
         &d,
-        "[{\"id\": 1, \"t\": NaN, \"x\": 1, \"y\": 1}]",
+        "[{\"id\": 1, \"t\": NaN, \"x\": 1, \"y\": 1}, {\"id\": \"n\", \"t\": 0.5, \"x\": 1, \"y\": 1}]",
         "application/json",
     )
     .await;
-    assert_eq!(s, 400, "{r}");
+    assert_eq!((s, r["accepted"].as_u64()), (422, Some(1)), "{r}");
+    assert_eq!(r["rejected"][0]["code"], "malformed", "{r}");
     // oversize body
     let big = Value::Array((0..200).map(|k| ok("big", k as f64)).collect()).to_string();
-    let (s, _) = post(&d, big, "application/json").await;
-    assert_eq!(s, 413);
+    let (s, r) = post(&d, big, "application/json").await;
+    assert_eq!(
+        (s, r["code"].as_str()),
+        (413, Some("body_too_large")),
+        "{r}"
+    );
     // wrong content type
     let (s, r) = post(&d, "x", "text/plain").await;
     assert_eq!(s, 415, "{r}");
@@ -386,7 +394,11 @@ async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
         "application/json",
     )
     .await;
-    assert_eq!(s, 400, "{r}");
+    assert_eq!(
+        (s, r["rejected"][0]["code"].as_str()),
+        (422, Some("malformed")),
+        "{r}"
+    );
     // over the vehicle cap (3): a, b, c are current, so d is refused and the others stay
     let (s, r) = post(
         &d,
@@ -412,10 +424,19 @@ async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
         ("out_of_bounds", 1.0),
         ("bad_id", 1.0),
         ("vehicle_cap", 1.0),
-        ("malformed", 3.0),
+        ("malformed", 2.0),
     ] {
         let line = format!("deeptrack_track_updates_total{{result=\"{label}\"}}");
         assert!(metric(&m, &line) >= min, "{label}");
+    }
+    // whole bodies refused: malformed JSON, the oversize body, the wrong content type
+    for (code, n) in [
+        ("malformed", 1.0),
+        ("body_too_large", 1.0),
+        ("unsupported_media_type", 1.0),
+    ] {
+        let line = format!("deeptrack_http_refusals_total{{code=\"{code}\"}}");
+        assert_eq!(metric(&m, &line), n, "{code}");
     }
     let (s, _) = get(&d, "/v1/vehicles/nobody").await;
     assert_eq!(s, 404);

@@ -1,3 +1,7 @@
-//! The HTTP side: routes (handlers), and soon authentication and connection handling.
+//! The HTTP side: [`routes`] (handlers and the shared state), [`auth`] (tokens, roles, origins),
+//! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown) and [`tls`].
 
+pub mod auth;
+pub mod conn;
 pub mod routes;
+pub mod tls;

@@ -1,7 +1,10 @@
 //! Track updates from the tracker: parsing and validation.
 //!
-//! A body is a JSON array of updates, one JSON object, or NDJSON (one update a line). Each element is
-//! checked on its own, so one bad update never costs the valid ones beside it.
+//! A body is a JSON array of updates, one JSON object, or NDJSON (one update a line), split by
+//! [`split`] so that each element is parsed and checked on its own: one bad update never costs the
+//! valid ones beside it. Every refusal carries a stable reason code (the metrics label).
+
+pub mod split;
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -72,47 +75,13 @@ impl Reject {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Rejected {
     pub index: usize,
+    /// Stable reason code (`malformed`, `time_ahead`, ...; the metrics label).
+    pub code: String,
     pub reason: String,
-}
-
-/// Splits a request body into its elements. Errors mean the whole body is unreadable.
-pub fn split_body(body: &[u8], ndjson: bool, max_batch: usize) -> Result<Vec<Value>, String> {
-    let items: Vec<Value> = if ndjson {
-        let text = std::str::from_utf8(body).map_err(|_| "body is not UTF-8".to_string())?;
-        let mut out = Vec::new();
-        for (n, line) in text.lines().enumerate() {
-            if line.trim().is_empty() {
-                continue;
-            }
-            // a malformed line is kept as a string value: it is rejected alone, with its reason
-            out.push(serde_json::from_str(line).unwrap_or_else(|e| {
-                Value::String(format!("\u{0}malformed JSON on line {}: {e}", n + 1))
-            }));
-        }
-        out
-    } else {
-        match serde_json::from_slice::<Value>(body).map_err(|e| format!("malformed JSON: {e}"))? {
-            Value::Array(a) => a,
-            v @ Value::Object(_) => vec![v],
-            _ => return Err("expected a JSON array of updates or one update object".into()),
-        }
-    };
-    if items.len() > max_batch {
-        return Err(format!(
-            "{} updates in one batch, the limit is {max_batch}",
-            items.len()
-        ));
-    }
-    Ok(items)
 }
 
 /// Checks one element and turns it into an `Update`.
 pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update, Reject> {
-    if let Value::String(s) = &v {
-        if let Some(msg) = s.strip_prefix('\u{0}') {
-            return Err(Reject::new("malformed", msg.to_string()));
-        }
-    }
     if !v.is_object() {
         return Err(Reject::new("malformed", "an update must be a JSON object"));
     }
@@ -142,6 +111,15 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
                 format!("{name} is not a finite number"),
             ));
         }
+    }
+    if !(limits.t_min_s..=limits.t_max_s).contains(&w.t) {
+        return Err(Reject::new(
+            "out_of_bounds",
+            format!(
+                "t = {} s outside [{}, {}] (limits.t_min_s, limits.t_max_s)",
+                w.t, limits.t_min_s, limits.t_max_s
+            ),
+        ));
     }
     if !(limits.x_min_m..=limits.x_max_m).contains(&w.x) {
         return Err(Reject::new(
@@ -267,24 +245,11 @@ mod tests {
     }
 
     #[test]
-    fn splits_bodies() {
-        assert_eq!(
-            split_body(br#"[{"a":1},{"b":2}]"#, false, 10)
-                .unwrap()
-                .len(),
-            2
-        );
-        assert_eq!(split_body(br#"{"a":1}"#, false, 10).unwrap().len(), 1);
-        assert!(split_body(b"[1,", false, 10)
-            .unwrap_err()
-            .contains("malformed"));
-        assert!(split_body(b"[NaN]", false, 10).is_err());
-        assert!(split_body(b"[1,2,3]", false, 2)
-            .unwrap_err()
-            .contains("limit"));
-        let nd = split_body(b"{\"a\":1}\n\n{oops\n{\"b\":2}\n", true, 10).unwrap();
-        assert_eq!(nd.len(), 3);
-        let r = ok(nd[1].clone()).unwrap_err();
-        assert!(r.reason.contains("line 3"), "{}", r.reason);
+    fn absurd_times_are_out_of_bounds() {
+        for t in [1e300, -1e300, -0.5, 4.1e9] {
+            let r = ok(json!({"id": 1, "t": t, "x": 5.0, "y": 1.0})).unwrap_err();
+            assert_eq!(r.label, "out_of_bounds", "t = {t}");
+        }
+        assert!(ok(json!({"id": 1, "t": 1.7e9, "x": 5.0, "y": 1.0})).is_ok());
     }
 }

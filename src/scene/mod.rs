@@ -1,29 +1,36 @@
-//! Scene state: all tracks, the sensor-time scene clock, and the tick snapshots.
+//! Scene state: all tracks, the scene clock ([`clock`]), and the tick snapshots.
 //!
-//! **Clock semantics.** The scene clock is the latest sensor time `t` of any accepted update. Ticks
-//! are the grid times `T = g * tick_period`; tick `T` runs as soon as the clock reaches
-//! `T + tick_delay` (so every vehicle's sample at `T` has arrived from a tracker that sends in time
-//! order). Its inputs are built right then, inside the ingest call that moved the clock, so a replay
-//! at any speed yields the same ticks and predictions. When no update arrives for `quiet_fallback_s`
-//! of wall time, the clock follows the wall clock, so ticks and evictions go on while the road is
-//! quiet. If the clock jumps more than `MAX_CATCHUP` ticks, the ticks in between are skipped (counted).
+//! **Clock semantics.** Ticks are the grid times `T = g * tick_period`; tick `T` runs as soon as the
+//! scene clock reaches `T + tick_delay` (so every vehicle's sample at `T` has arrived from a tracker
+//! that sends in time order). Its inputs are built right then, at the end of the ingest call that
+//! moved the clock, so a replay at any speed yields the same ticks and predictions. How the clock
+//! follows the updates, and why no client can break it, is [`clock`]'s documentation.
+//!
+//! **Sources.** Every update comes from a source (an ingest token's name; `""` without tokens). The
+//! vehicle key is `source/id` (just `id` for `""`), so one source can never write another's vehicles,
+//! and each source holds at most `limits.max_vehicles_per_source` of the scene.
+//!
+//! **Plausibility.** A sample that implies more than `limits.max_speed_mps` (plus
+//! `limits.jump_tolerance_m` of sensor noise) from the vehicle's last one is refused; a second refused
+//! sample that is plausible from the first means the tracker gave the id to another object: the track
+//! restarts from those two (counted).
 //!
 //! The state lives behind a `std::sync::Mutex`; every section is short and never awaits.
 
+pub mod clock;
+
 use std::collections::HashMap;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::config::Config;
 use crate::grid::{self, Skip};
 use crate::ingest::{Reject, Update};
 use crate::model::{Interface, ModelInput};
 use crate::tracks::{PushError, Sample, Track};
+use clock::{ClockConfig, SceneClock, Window};
 
-/// At most this many ticks are run to catch up with a jump of the clock.
-pub const MAX_CATCHUP: i64 = 10;
-/// Updates more than this far ahead of the scene clock are refused (a sensor glitch would otherwise
-/// stop every tick until real time caught up).
-pub const MAX_TIME_JUMP_S: f64 = 3600.0;
+pub use clock::MAX_CATCHUP;
+
 /// Bound on the arrival instants remembered between two ticks (latency metric only).
 const MAX_ARRIVALS: usize = 20_000;
 
@@ -33,6 +40,14 @@ pub struct Vehicle {
     pub track: Track,
     pub class: Option<String>,
     pub length: Option<f64>,
+    pub source: String,
+    /// From a source that drives the clock.
+    pub drives_clock: bool,
+    /// Wall time of its latest accepted update (who counts for the live clock and against a
+    /// re-anchor).
+    pub last_wall: Instant,
+    /// The latest refused implausible sample (a possible id switch).
+    pending: Option<Sample>,
 }
 
 /// Everything the inference worker needs for one tick.
@@ -53,61 +68,119 @@ pub struct TickJob {
 #[derive(Debug, Default)]
 pub struct Applied {
     pub evicted_cap: usize,
+    /// The track restarted (an implausible jump confirmed by the next sample).
+    pub restarted: bool,
+}
+
+/// One ingest call: the admission window is fixed when it starts.
+#[derive(Debug)]
+pub struct Call {
+    window: Window,
+    earliest: Option<f64>,
+    latest: Option<f64>,
+    arrival: Instant,
+}
+
+/// Counters since the last [`Scene::take_counters`].
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Counters {
+    pub evicted_stale: u64,
+    pub evicted_reanchor: u64,
+    pub ticks_skipped: u64,
+    pub reanchors: u64,
+}
+
+/// Who sent an update.
+#[derive(Debug, Clone, Copy)]
+pub struct Source<'a> {
+    /// Namespace of its vehicle ids (`""`: none).
+    pub name: &'a str,
+    /// Its vehicles count for the clock (the `clock` role).
+    pub drives_clock: bool,
+}
+
+impl Source<'static> {
+    /// The single source of a daemon without tokens.
+    pub const ANONYMOUS: Source<'static> = Source {
+        name: "",
+        drives_clock: true,
+    };
+}
+
+/// The vehicle key of `id` from `source`.
+pub fn vehicle_key(source: &str, id: &str) -> String {
+    if source.is_empty() {
+        id.to_string()
+    } else {
+        format!("{source}/{id}")
+    }
 }
 
 pub struct Scene {
     pub iface: Interface,
     tick_period: f64,
-    tick_delay: f64,
     stale_timeout: f64,
     max_vehicles: usize,
+    max_per_source: usize,
     max_samples: usize,
+    max_speed: f64,
+    jump_tolerance: f64,
     keep_s: f64,
     vehicles: HashMap<String, Vehicle>,
-    clock: Option<f64>,
-    next_tick: Option<i64>,
+    per_source: HashMap<String, usize>,
+    clock: SceneClock,
     arrivals: Vec<Instant>,
+    fresh_scratch: Vec<f64>,
     pub last_update_wall: Instant,
-    pub evicted_stale: u64,
-    pub ticks_skipped: u64,
+    counters: Counters,
 }
 
 impl Scene {
     pub fn new(cfg: &Config, iface: Interface) -> Scene {
         let s = &cfg.scene;
+        let clock = SceneClock::new(ClockConfig {
+            mode: s.clock,
+            tick_period: s.tick_period_s,
+            tick_delay: s.tick_delay_s,
+            eps: iface.time_eps_s,
+            max_lead: s.max_lead_s,
+            stale_timeout: s.stale_timeout_s,
+        });
         Scene {
             keep_s: iface.history_s() + s.tick_delay_s + 2.0 * iface.dt_s,
             iface,
             tick_period: s.tick_period_s,
-            tick_delay: s.tick_delay_s,
             stale_timeout: s.stale_timeout_s,
             max_vehicles: s.max_vehicles,
+            max_per_source: cfg.limits.max_vehicles_per_source,
             max_samples: s.max_samples_per_vehicle,
+            max_speed: cfg.limits.max_speed_mps,
+            jump_tolerance: cfg.limits.jump_tolerance_m,
             vehicles: HashMap::new(),
-            clock: None,
-            next_tick: None,
+            per_source: HashMap::new(),
+            clock,
             arrivals: Vec::new(),
+            fresh_scratch: Vec::new(),
             last_update_wall: Instant::now(),
-            evicted_stale: 0,
-            ticks_skipped: 0,
+            counters: Counters::default(),
         }
     }
 
     pub fn clock(&self) -> Option<f64> {
-        self.clock
+        self.clock.now()
     }
 
     /// Grid index of the next tick to run.
     pub fn next_tick(&self) -> Option<i64> {
-        self.next_tick
+        self.clock.next_tick()
     }
 
-    /// (stale evictions, skipped ticks) since the last call.
-    pub fn take_counters(&mut self) -> (u64, u64) {
-        (
-            std::mem::take(&mut self.evicted_stale),
-            std::mem::take(&mut self.ticks_skipped),
-        )
+    /// Counters since the last call.
+    pub fn take_counters(&mut self) -> Counters {
+        let mut c = std::mem::take(&mut self.counters);
+        c.ticks_skipped = std::mem::take(&mut self.clock.ticks_skipped);
+        c.reanchors = std::mem::take(&mut self.clock.reanchors);
+        c
     }
 
     pub fn len(&self) -> usize {
@@ -118,78 +191,180 @@ impl Scene {
         self.vehicles.is_empty()
     }
 
-    pub fn vehicle(&self, id: &str) -> Option<&Vehicle> {
-        self.vehicles.get(id)
+    pub fn vehicle(&self, key: &str) -> Option<&Vehicle> {
+        self.vehicles.get(key)
     }
 
-    fn eps(&self) -> f64 {
-        self.iface.time_eps_s
+    /// Vehicles of one source.
+    pub fn source_len(&self, source: &str) -> usize {
+        self.per_source.get(source).copied().unwrap_or(0)
     }
 
-    /// Adds one validated update. The buffer of its vehicle is never corrupted by a refused one.
-    pub fn apply(&mut self, u: &Update, arrival: Instant) -> Result<Applied, Reject> {
-        if let Some(c) = self.clock {
-            if u.t > c + MAX_TIME_JUMP_S {
-                return Err(Reject::new(
-                    "time_jump",
-                    format!(
-                        "t = {} s is more than {MAX_TIME_JUMP_S} s ahead of the scene clock {c} s",
-                        u.t
-                    ),
-                ));
+    fn remove(&mut self, key: &str) -> Option<Vehicle> {
+        let v = self.vehicles.remove(key)?;
+        if let Some(n) = self.per_source.get_mut(&v.source) {
+            *n -= 1;
+            if *n == 0 {
+                self.per_source.remove(&v.source);
             }
         }
+        Some(v)
+    }
+
+    fn fresh_count(&self, wall: Instant) -> usize {
+        let fresh = Duration::from_secs_f64(self.stale_timeout);
+        self.vehicles
+            .values()
+            .filter(|v| v.drives_clock && wall.saturating_duration_since(v.last_wall) <= fresh)
+            .count()
+    }
+
+    /// Starts an ingest call.
+    pub fn begin(&self, arrival: Instant) -> Call {
+        Call {
+            window: self.clock.window(),
+            earliest: None,
+            latest: None,
+            arrival,
+        }
+    }
+
+    /// One update on its own (tests, benchmarks): a whole call.
+    pub fn apply_one(&mut self, u: &Update, arrival: Instant) -> Result<Applied, Reject> {
+        let mut call = self.begin(arrival);
+        let r = self.apply(&mut call, u, Source::ANONYMOUS);
+        self.finish(call);
+        r
+    }
+
+    fn implausible(&self, from: &Sample, t: f64, x: f64, y: f64) -> bool {
+        let dt = t - from.t;
+        let d = (x - from.x).hypot(y - from.y);
+        !(d <= self.max_speed * dt + self.jump_tolerance)
+    }
+
+    /// Adds one validated update of `source` (its id not yet namespaced). The buffer of its vehicle is
+    /// never changed by a refused one.
+    pub fn apply(&mut self, call: &mut Call, u: &Update, src: Source) -> Result<Applied, Reject> {
+        let source = src.name;
+        if let Err(r) = call.window.check(u.t) {
+            let fresh = self.fresh_count(call.arrival);
+            if src.drives_clock
+                && self
+                    .clock
+                    .note_refused(&vehicle_key(source, &u.id), u.t, fresh, call.arrival)
+            {
+                let old: Vec<String> = self.vehicles.keys().cloned().collect();
+                for k in &old {
+                    self.remove(k);
+                }
+                self.counters.evicted_reanchor += old.len() as u64;
+                self.clock.reanchor();
+                // the rest of this call is on the new timeline
+                call.window = self.clock.window();
+                tracing::warn!(
+                    t = u.t,
+                    "scene clock re-anchored: most vehicles agree on another time"
+                );
+            }
+            return Err(r);
+        }
+        let key = vehicle_key(source, &u.id);
         let mut applied = Applied::default();
-        if !self.vehicles.contains_key(&u.id) && self.vehicles.len() >= self.max_vehicles {
-            // evict the stalest vehicle, unless even it was updated within the last tick period
-            let (sid, st) = self
-                .vehicles
-                .iter()
-                .map(|(k, v)| (k, v.track.last().map(|s| s.t).unwrap_or(f64::NEG_INFINITY)))
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|(k, t)| (k.clone(), t))
-                .expect("cap >= 1");
-            if st > u.t.max(self.clock.unwrap_or(u.t)) - self.tick_period {
+        if !self.vehicles.contains_key(&key) {
+            if self.source_len(source) >= self.max_per_source {
                 return Err(Reject::new(
-                    "vehicle_cap",
+                    "source_cap",
                     format!(
-                        "vehicle cap reached ({} tracked, all current)",
-                        self.max_vehicles
+                        "this source already has {} vehicles tracked (limits.max_vehicles_per_source)",
+                        self.max_per_source
                     ),
                 ));
             }
-            self.vehicles.remove(&sid);
-            applied.evicted_cap += 1;
-        }
-        let max_samples = self.max_samples;
-        let v = self
-            .vehicles
-            .entry(u.id.clone())
-            .or_insert_with(|| Vehicle {
-                track: Track::new(max_samples),
-                class: None,
-                length: None,
-            });
-        if let Some(last) = v.track.last() {
-            if u.t > last.t + self.stale_timeout {
-                v.track.clear(); // reappeared after a gap longer than the stale timeout
+            if self.vehicles.len() >= self.max_vehicles {
+                // evict the stalest vehicle, unless even it was updated within the last tick period
+                let (sid, st) = self
+                    .vehicles
+                    .iter()
+                    .map(|(k, v)| (k, v.track.last().map(|s| s.t).unwrap_or(f64::NEG_INFINITY)))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(k, t)| (k.clone(), t))
+                    .expect("cap >= 1");
+                let now = self.clock.now().unwrap_or(u.t).max(u.t);
+                if st > now - self.tick_period {
+                    return Err(Reject::new(
+                        "vehicle_cap",
+                        format!(
+                            "vehicle cap reached ({} tracked, all current)",
+                            self.max_vehicles
+                        ),
+                    ));
+                }
+                self.remove(&sid);
+                applied.evicted_cap += 1;
             }
         }
-        let keep = self.keep_s;
-        match v.track.push(
-            Sample {
-                t: u.t,
-                x: u.x,
-                y: u.y,
-                lane: u.lane,
-            },
-            keep,
-        ) {
+        let sample = Sample {
+            t: u.t,
+            x: u.x,
+            y: u.y,
+            lane: u.lane,
+        };
+        let (max_samples, keep, stale) = (self.max_samples, self.keep_s, self.stale_timeout);
+        let restart = match self
+            .vehicles
+            .get(&key)
+            .and_then(|v| v.track.last().map(|l| (v, *l)))
+        {
+            Some((_, last)) if u.t > last.t + stale => true, // reappeared after a long gap
+            Some((v, last)) if u.t > last.t && self.implausible(&last, u.t, u.x, u.y) => {
+                // an id switch shows as a jump confirmed by the next sample
+                let confirmed = v
+                    .pending
+                    .is_some_and(|p| u.t > p.t && !self.implausible(&p, u.t, u.x, u.y));
+                if !confirmed {
+                    self.vehicles.get_mut(&key).expect("present").pending = Some(sample);
+                    return Err(Reject::new(
+                        "implausible_motion",
+                        format!(
+                            "a jump of {:.1} m in {:.3} s from this vehicle's last sample (limits.max_speed_mps = {})",
+                            (u.x - last.x).hypot(u.y - last.y),
+                            u.t - last.t,
+                            self.max_speed
+                        ),
+                    ));
+                }
+                applied.restarted = true;
+                true
+            }
+            _ => false,
+        };
+        if !self.vehicles.contains_key(&key) {
+            *self.per_source.entry(source.to_string()).or_insert(0) += 1;
+        }
+        let v = self.vehicles.entry(key.clone()).or_insert_with(|| Vehicle {
+            track: Track::new(max_samples),
+            class: None,
+            length: None,
+            source: source.to_string(),
+            drives_clock: src.drives_clock,
+            last_wall: call.arrival,
+            pending: None,
+        });
+        if restart {
+            v.track.clear();
+            if applied.restarted {
+                if let Some(p) = v.pending.take() {
+                    let _ = v.track.push(p, keep);
+                }
+            }
+        }
+        match v.track.push(sample, keep) {
             Ok(()) => {}
             Err(PushError::NotNewer) => {
                 let last = v.track.last().map(|s| s.t).unwrap_or(f64::NAN);
                 if v.track.is_empty() {
-                    self.vehicles.remove(&u.id);
+                    self.remove(&key);
                 }
                 return Err(Reject::new(
                     "not_newer",
@@ -200,61 +375,75 @@ impl Scene {
                 ));
             }
         }
+        v.pending = None;
+        v.last_wall = call.arrival;
         if u.class.is_some() {
             v.class = u.class.clone();
         }
         if u.length.is_some() {
             v.length = u.length;
         }
-        self.clock = Some(self.clock.map_or(u.t, |c| c.max(u.t)));
-        if self.next_tick.is_none() {
-            self.next_tick = Some(((u.t - self.eps()) / self.tick_period).ceil() as i64);
+        if src.drives_clock {
+            call.latest = Some(call.latest.map_or(u.t, |c| c.max(u.t)));
+            call.earliest = Some(call.earliest.map_or(u.t, |c| c.min(u.t)));
         }
         if self.arrivals.len() < MAX_ARRIVALS {
-            self.arrivals.push(arrival);
+            self.arrivals.push(call.arrival);
         }
-        self.last_update_wall = arrival;
+        self.last_update_wall = call.arrival;
         Ok(applied)
     }
 
-    /// Moves the clock forward without data (the wall-clock fallback).
-    pub fn advance_clock(&mut self, to: f64) {
-        if let Some(c) = self.clock {
-            if to > c {
-                self.clock = Some(to);
-            }
+    /// Ends an ingest call: the clock moves (see [`clock`]).
+    pub fn finish(&mut self, call: Call) {
+        if call.latest.is_none() && self.clock.now().is_some() {
+            return;
         }
+        // vehicles not heard for the stale timeout of wall time (a tracker that lost most of its
+        // tracks at once) do not count: else they would hold the clock until their own eviction,
+        // which needs the clock to move
+        let fresh = Duration::from_secs_f64(self.stale_timeout);
+        let mut scratch = std::mem::take(&mut self.fresh_scratch);
+        scratch.clear();
+        scratch.extend(
+            self.vehicles
+                .values()
+                .filter(|v| {
+                    v.drives_clock && call.arrival.saturating_duration_since(v.last_wall) <= fresh
+                })
+                .filter_map(|v| v.track.last().map(|s| s.t)),
+        );
+        self.clock.settle(call.earliest, call.latest, &mut scratch);
+        self.fresh_scratch = scratch;
+    }
+
+    /// The wall-clock fallback: moves the clock by `step` seconds without data.
+    pub fn advance_quiet(&mut self, step: f64) {
+        self.clock.advance_quiet(step);
     }
 
     /// Builds the jobs of every tick that is due, in order, evicting stale vehicles first.
     pub fn due_ticks(&mut self) -> Vec<TickJob> {
-        let (Some(clock), Some(mut next)) = (self.clock, self.next_tick) else {
-            return Vec::new();
-        };
-        let last_due = ((clock - self.tick_delay + self.eps()) / self.tick_period).floor() as i64;
-        if last_due < next {
-            return Vec::new();
-        }
-        if last_due - next + 1 > MAX_CATCHUP {
-            let skip = last_due - next + 1 - MAX_CATCHUP;
-            self.ticks_skipped += skip as u64;
-            next += skip;
-        }
         let mut jobs = Vec::new();
-        for g in next..=last_due {
+        for g in self.clock.take_due() {
             self.evict_stale(g as f64 * self.tick_period);
             jobs.push(self.snapshot(g));
         }
-        self.next_tick = Some(last_due + 1);
         jobs
     }
 
     fn evict_stale(&mut self, now: f64) {
         let limit = now - self.stale_timeout;
-        let before = self.vehicles.len();
-        self.vehicles
-            .retain(|_, v| v.track.last().is_some_and(|s| s.t >= limit));
-        self.evicted_stale += (before - self.vehicles.len()) as u64;
+        let gone: Vec<String> = self
+            .vehicles
+            .iter()
+            .filter(|(_, v)| !v.track.last().is_some_and(|s| s.t >= limit))
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in &gone {
+            self.remove(k);
+        }
+        self.counters.evicted_stale += gone.len() as u64;
     }
 
     /// Resamples every track for tick `g` and builds the model inputs.
@@ -313,16 +502,17 @@ mod tests {
     fn ticks_fire_on_sensor_time_after_the_delay() {
         let mut s = scene(10);
         let now = Instant::now();
-        s.apply(&upd("a", 0.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 0.0, 0.0), now).unwrap();
         assert_eq!(s.due_ticks().len(), 0, "tick 0 needs t >= 0.1");
-        s.apply(&upd("a", 0.1, 1.0), now).unwrap();
+        s.apply_one(&upd("a", 0.1, 1.0), now).unwrap();
         let j = s.due_ticks();
         assert_eq!(j.iter().map(|j| j.g).collect::<Vec<_>>(), vec![0]);
         assert_eq!(j[0].skipped.len(), 1, "no history yet: not predicted");
         // the ingest path: ticks are taken after every update
         let mut j = Vec::new();
         for k in 2..=40 {
-            s.apply(&upd("a", k as f64 * 0.1, k as f64), now).unwrap();
+            s.apply_one(&upd("a", k as f64 * 0.1, k as f64), now)
+                .unwrap();
             j.extend(s.due_ticks());
         }
         assert_eq!(j.first().unwrap().g, 1);
@@ -343,9 +533,9 @@ mod tests {
     fn old_samples_are_refused_and_buffers_stay_intact() {
         let mut s = scene(10);
         let now = Instant::now();
-        s.apply(&upd("a", 1.0, 0.0), now).unwrap();
-        s.apply(&upd("a", 2.0, 5.0), now).unwrap();
-        let r = s.apply(&upd("a", 1.5, 99.0), now).unwrap_err();
+        s.apply_one(&upd("a", 1.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 2.0, 5.0), now).unwrap();
+        let r = s.apply_one(&upd("a", 1.5, 99.0), now).unwrap_err();
         assert_eq!(r.label, "not_newer");
         assert_eq!(s.vehicle("a").unwrap().track.last().unwrap().y, 5.0);
         assert_eq!(s.vehicle("a").unwrap().track.len(), 2);
@@ -355,12 +545,12 @@ mod tests {
     fn cap_evicts_the_stalest_or_refuses_when_all_are_current() {
         let mut s = scene(2);
         let now = Instant::now();
-        s.apply(&upd("a", 0.0, 0.0), now).unwrap();
-        s.apply(&upd("b", 1.0, 0.0), now).unwrap();
-        let r = s.apply(&upd("c", 1.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 0.0, 0.0), now).unwrap();
+        s.apply_one(&upd("b", 1.0, 0.0), now).unwrap();
+        let r = s.apply_one(&upd("c", 1.0, 0.0), now).unwrap();
         assert_eq!(r.evicted_cap, 1);
         assert!(s.vehicle("a").is_none() && s.vehicle("c").is_some());
-        let r = s.apply(&upd("d", 1.05, 0.0), now).unwrap_err();
+        let r = s.apply_one(&upd("d", 1.05, 0.0), now).unwrap_err();
         assert_eq!(r.label, "vehicle_cap");
         assert_eq!(s.len(), 2);
     }
@@ -369,29 +559,161 @@ mod tests {
     fn stale_vehicles_are_evicted_and_jumps_refused() {
         let mut s = scene(10);
         let now = Instant::now();
-        s.apply(&upd("a", 0.0, 0.0), now).unwrap();
-        s.apply(&upd("b", 0.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 0.0, 0.0), now).unwrap();
+        s.apply_one(&upd("b", 0.0, 0.0), now).unwrap();
         for k in 1..=30 {
-            s.apply(&upd("b", k as f64 * 0.1, 0.0), now).unwrap();
+            s.apply_one(&upd("b", k as f64 * 0.1, 0.0), now).unwrap();
         }
         s.due_ticks();
         assert!(s.vehicle("a").is_none(), "unseen for > 2 s");
-        assert_eq!(s.evicted_stale, 1);
+        assert_eq!(s.take_counters().evicted_stale, 1);
         assert_eq!(
-            s.apply(&upd("b", 1e9, 0.0), now).unwrap_err().label,
-            "time_jump"
+            s.apply_one(&upd("b", 1e9, 0.0), now).unwrap_err().label,
+            "time_ahead"
+        );
+        assert_eq!(
+            s.apply_one(&upd("b", 0.5, 0.0), now).unwrap_err().label,
+            "time_behind"
         );
     }
 
     #[test]
     fn clock_jumps_skip_ticks() {
-        let mut s = scene(10);
+        let mut c = Config::default();
+        c.scene.clock = clock::ClockMode::Replay;
+        c.scene.max_lead_s = 200.0;
+        let mut s = Scene::new(&c, iface());
         let now = Instant::now();
-        s.apply(&upd("a", 0.0, 0.0), now).unwrap();
-        s.apply(&upd("a", 100.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 0.0, 0.0), now).unwrap();
+        s.apply_one(&upd("a", 100.0, 0.0), now).unwrap();
         let j = s.due_ticks();
         assert_eq!(j.len() as i64, MAX_CATCHUP);
         assert_eq!(j.last().unwrap().g, 499);
-        assert!(s.ticks_skipped > 0);
+        assert!(s.take_counters().ticks_skipped > 0);
+    }
+
+    /// Ten vehicles on the road at 10 Hz; one more writes 4.9 s ahead in every call.
+    #[test]
+    fn a_runaway_vehicle_cannot_move_the_live_clock() {
+        let mut s = scene(100);
+        let now = Instant::now();
+        let mut ticks = 0;
+        for k in 0..=40 {
+            let t = k as f64 * 0.1;
+            let mut call = s.begin(now);
+            for v in 0..10 {
+                let u = crate::synth::update(v, 10, 5, t);
+                s.apply(&mut call, &u, Source::ANONYMOUS).unwrap();
+            }
+            let w = s.clock().map_or(0.0, |c| c + 4.9);
+            let _ = s.apply(&mut call, &upd("evil", w, w * 30.0), Source::ANONYMOUS);
+            s.finish(call);
+            let jobs = s.due_ticks();
+            ticks += jobs.len();
+            assert!(
+                (s.clock().unwrap() - t).abs() < 1e-9,
+                "clock {:?} at {t}",
+                s.clock()
+            );
+            for j in jobs {
+                if j.t0 >= 3.0 {
+                    assert!(
+                        j.ids.len() >= 10,
+                        "every real vehicle predicted at {}",
+                        j.t0
+                    );
+                }
+            }
+        }
+        assert_eq!(ticks, 20, "one tick per 0.2 s, none skipped");
+        assert_eq!(s.take_counters().ticks_skipped, 0);
+    }
+
+    #[test]
+    fn an_absurd_first_update_is_outvoted_by_the_road() {
+        let mut s = scene(100);
+        let now = Instant::now();
+        s.apply_one(&upd("bogus", 1e9, 0.0), now).unwrap();
+        assert_eq!(s.clock(), Some(1e9));
+        let mut refused = 0;
+        for k in 0..=40 {
+            let t = 12.0 + k as f64 * 0.1;
+            let mut call = s.begin(now);
+            for v in 0..3 {
+                let u = crate::synth::update(v, 3, 3, t);
+                if s.apply(&mut call, &u, Source::ANONYMOUS).is_err() {
+                    refused += 1;
+                }
+            }
+            s.finish(call);
+            s.due_ticks();
+        }
+        assert_eq!(
+            refused, 2,
+            "two refusals agree, then the scene moves to their time"
+        );
+        assert!((s.clock().unwrap() - 16.0).abs() < 1e-9);
+        assert!(s.vehicle("bogus").is_none());
+        let c = s.take_counters();
+        assert_eq!((c.reanchors, c.evicted_reanchor), (1, 1));
+        assert_eq!(s.len(), 3);
+    }
+
+    #[test]
+    fn teleports_are_refused_and_an_id_switch_restarts_the_track() {
+        let mut s = scene(10);
+        let now = Instant::now();
+        for k in 0..10 {
+            s.apply_one(&upd("a", k as f64 * 0.1, 30.0 * k as f64 * 0.1), now)
+                .unwrap();
+        }
+        // 9.9 km in 0.05 s
+        let r = s.apply_one(&upd("a", 0.95, 9927.0), now).unwrap_err();
+        assert_eq!(r.label, "implausible_motion");
+        assert_eq!(s.vehicle("a").unwrap().track.len(), 10, "buffer untouched");
+        // the next sample goes on from the old track: still the same vehicle
+        s.apply_one(&upd("a", 1.0, 30.0), now).unwrap();
+        // another object took the id: two consistent samples far away
+        assert!(s.apply_one(&upd("a", 1.1, 500.0), now).is_err());
+        let r = s.apply_one(&upd("a", 1.2, 503.0), now).unwrap();
+        assert!(r.restarted);
+        let tr = &s.vehicle("a").unwrap().track;
+        assert_eq!((tr.len(), tr.first().unwrap().y), (2, 500.0));
+    }
+
+    #[test]
+    fn sources_are_namespaced_and_capped() {
+        let mut c = Config::default();
+        c.limits.max_vehicles_per_source = 2;
+        let mut s = Scene::new(&c, iface());
+        let now = Instant::now();
+        let radar = Source {
+            name: "radar",
+            drives_clock: true,
+        };
+        let other = Source {
+            name: "other",
+            drives_clock: false,
+        };
+        let mut call = s.begin(now);
+        s.apply(&mut call, &upd("1", 1.0, 10.0), radar).unwrap();
+        s.apply(&mut call, &upd("2", 1.0, 20.0), radar).unwrap();
+        assert_eq!(
+            s.apply(&mut call, &upd("3", 1.0, 30.0), radar)
+                .unwrap_err()
+                .label,
+            "source_cap"
+        );
+        // the same id from another source is another vehicle; it cannot touch radar/1
+        s.apply(&mut call, &upd("1", 1.0, 900.0), other).unwrap();
+        s.finish(call);
+        assert_eq!(s.vehicle("radar/1").unwrap().track.last().unwrap().y, 10.0);
+        assert_eq!(s.vehicle("other/1").unwrap().track.last().unwrap().y, 900.0);
+        assert_eq!((s.source_len("radar"), s.source_len("other")), (2, 1));
+        // a source without the clock role follows the clock, it does not move it
+        let mut call = s.begin(now);
+        s.apply(&mut call, &upd("1", 5.0, 901.0), other).unwrap();
+        s.finish(call);
+        assert_eq!(s.clock(), Some(1.0));
     }
 }

@@ -1,0 +1,450 @@
+//! Who may do what: bearer tokens with roles, and the browser `Origin` check.
+//!
+//! A token names a *source* (its `name`) and holds roles:
+//!
+//! | role | routes |
+//! |---|---|
+//! | `ingest` | `POST /v1/tracks`, `GET /v1/ingest`; the vehicles it writes are `name/id` |
+//! | `clock` | with `ingest`: its vehicles count for the scene clock (give it to the road's tracker) |
+//! | `read` | predictions, the stream, vehicles, status, `/readyz` |
+//! | `metrics` | `/metrics` |
+//!
+//! `/healthz` needs none. Tokens come from `auth.tokens_file` (TOML, re-read when it changes and on
+//! SIGHUP; a file that does not parse keeps the tokens in force) and `auth.tokens` (inline,
+//! `name:role+role:secret;...`, e.g. from `DEEPTRACK_AUTH_TOKENS`). Without any token the daemon
+//! binds loopback only (`server::start` says so) and every local client has every role.
+//!
+//! Secrets are kept as SHA-256 digests and compared in constant time. A WebSocket client that cannot
+//! set headers (a browser) may pass `?access_token=` on the upgrade request. A request that carries an
+//! `Origin` (every browser request does) must come from the daemon's own origin or one listed in
+//! `auth.allowed_origins`: a web page an operator happens to open cannot inject vehicles.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, RwLock};
+use std::time::SystemTime;
+
+use anyhow::{bail, Context, Result};
+use axum::http::{header, HeaderMap};
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::config::AuthConfig;
+
+/// Roles as bits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Roles(u8);
+
+impl Roles {
+    pub const INGEST: Roles = Roles(1);
+    pub const CLOCK: Roles = Roles(2);
+    pub const READ: Roles = Roles(4);
+    pub const METRICS: Roles = Roles(8);
+    pub const ALL: Roles = Roles(15);
+
+    pub fn has(self, r: Roles) -> bool {
+        self.0 & r.0 == r.0
+    }
+
+    fn parse(name: &str) -> Result<Roles> {
+        Ok(match name {
+            "ingest" => Roles::INGEST,
+            "clock" => Roles::CLOCK,
+            "read" => Roles::READ,
+            "metrics" => Roles::METRICS,
+            _ => bail!("unknown role {name:?} (ingest, clock, read, metrics)"),
+        })
+    }
+}
+
+/// The caller of a request, once authenticated.
+#[derive(Debug, Clone)]
+pub struct Principal {
+    /// Source name (vehicle-id namespace); `""` for the anonymous local client.
+    pub name: Arc<str>,
+    pub roles: Roles,
+}
+
+impl Principal {
+    pub fn anonymous() -> Principal {
+        Principal {
+            name: "".into(),
+            roles: Roles::ALL,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Entry {
+    digest: [u8; 32],
+    principal: Principal,
+}
+
+/// The tokens in force.
+#[derive(Debug, Clone, Default)]
+pub struct TokenSet {
+    entries: Vec<Entry>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileToken {
+    name: String,
+    token: String,
+    roles: Vec<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TokenFile {
+    #[serde(default)]
+    token: Vec<FileToken>,
+}
+
+fn digest(secret: &str) -> [u8; 32] {
+    Sha256::digest(secret.as_bytes()).into()
+}
+
+fn ct_eq(a: &[u8; 32], b: &[u8; 32]) -> bool {
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+impl TokenSet {
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    fn add(&mut self, name: &str, roles: &[&str], secret: &str) -> Result<()> {
+        if name.is_empty()
+            || name.len() > 32
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_.-".contains(c))
+        {
+            bail!("token name {name:?}: 1..=32 of [A-Za-z0-9_.-]");
+        }
+        if secret.len() < 16 || secret.chars().any(|c| c.is_whitespace() || c.is_control()) {
+            bail!("token {name:?}: the secret needs 16 or more printable characters");
+        }
+        let mut r = Roles(0);
+        for role in roles {
+            r = Roles(r.0 | Roles::parse(role.trim())?.0);
+        }
+        if r.0 == 0 {
+            bail!("token {name:?} has no role");
+        }
+        let d = digest(secret);
+        if self.entries.iter().any(|e| ct_eq(&e.digest, &d)) {
+            bail!("token {name:?}: the same secret is given twice");
+        }
+        self.entries.push(Entry {
+            digest: d,
+            principal: Principal {
+                name: name.into(),
+                roles: r,
+            },
+        });
+        Ok(())
+    }
+
+    /// `name:role+role:secret;...`
+    pub fn parse_inline(&mut self, text: &str) -> Result<()> {
+        for part in text.split(';').map(str::trim).filter(|p| !p.is_empty()) {
+            let mut it = part.splitn(3, ':');
+            let (Some(name), Some(roles), Some(secret)) = (it.next(), it.next(), it.next()) else {
+                bail!(
+                    "auth.tokens: expected name:role+role:secret, got {} fields",
+                    part.split(':').count()
+                );
+            };
+            let roles: Vec<&str> = roles.split('+').collect();
+            self.add(name, &roles, secret)?;
+        }
+        Ok(())
+    }
+
+    pub fn parse_file_text(&mut self, text: &str) -> Result<()> {
+        let f: TokenFile = toml::from_str(text).context("tokens file")?;
+        for t in f.token {
+            let roles: Vec<&str> = t.roles.iter().map(String::as_str).collect();
+            self.add(&t.name, &roles, &t.token)?;
+        }
+        Ok(())
+    }
+
+    /// The principal of a presented secret.
+    pub fn lookup(&self, secret: &str) -> Option<Principal> {
+        let d = digest(secret);
+        // every entry is compared, so the time does not tell which one matched
+        let mut found = None;
+        for e in &self.entries {
+            if ct_eq(&e.digest, &d) {
+                found = Some(e.principal.clone());
+            }
+        }
+        found
+    }
+}
+
+/// The tokens of a config: inline ones and the file's.
+pub fn load(cfg: &AuthConfig) -> Result<TokenSet> {
+    let mut set = TokenSet::default();
+    set.parse_inline(&cfg.tokens).context("auth.tokens")?;
+    if !cfg.tokens_file.is_empty() {
+        let text = std::fs::read_to_string(&cfg.tokens_file)
+            .with_context(|| format!("reading auth.tokens_file {}", cfg.tokens_file))?;
+        set.parse_file_text(&text)
+            .with_context(|| format!("auth.tokens_file {}", cfg.tokens_file))?;
+    }
+    Ok(set)
+}
+
+/// The tokens in force, swapped whole on reload.
+pub struct Auth {
+    cfg: AuthConfig,
+    /// Tokens were configured at start: the daemon runs authenticated for good (an emptied file then
+    /// refuses everyone instead of opening up).
+    pub required: bool,
+    tokens: RwLock<Arc<TokenSet>>,
+    file_mtime: RwLock<Option<SystemTime>>,
+}
+
+fn mtime(p: &Path) -> Option<SystemTime> {
+    std::fs::metadata(p).and_then(|m| m.modified()).ok()
+}
+
+/// Why a request was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Denied {
+    /// No token, or one that is not known: 401.
+    Unauthenticated,
+    /// A known token without the role: 403.
+    Forbidden,
+    /// A browser origin that is not allowed: 403.
+    Origin,
+}
+
+impl Denied {
+    pub fn code(self) -> &'static str {
+        match self {
+            Denied::Unauthenticated => "unauthenticated",
+            Denied::Forbidden => "forbidden",
+            Denied::Origin => "origin_not_allowed",
+        }
+    }
+}
+
+impl Auth {
+    pub fn new(cfg: &AuthConfig) -> Result<Auth> {
+        let set = load(cfg)?;
+        let path = PathBuf::from(&cfg.tokens_file);
+        Ok(Auth {
+            cfg: cfg.clone(),
+            required: !set.is_empty() || !cfg.tokens_file.is_empty(),
+            tokens: RwLock::new(Arc::new(set)),
+            file_mtime: RwLock::new(if cfg.tokens_file.is_empty() {
+                None
+            } else {
+                mtime(&path)
+            }),
+        })
+    }
+
+    pub fn tokens(&self) -> Arc<TokenSet> {
+        self.tokens.read().expect("auth lock").clone()
+    }
+
+    /// Re-reads the tokens (when `force`, or when the file changed). Returns Some(result) when it
+    /// read; a failed read keeps the tokens in force.
+    pub fn reload(&self, force: bool) -> Option<Result<usize>> {
+        if self.cfg.tokens_file.is_empty() {
+            return None;
+        }
+        let m = mtime(Path::new(&self.cfg.tokens_file));
+        if !force && m == *self.file_mtime.read().expect("auth lock") {
+            return None;
+        }
+        *self.file_mtime.write().expect("auth lock") = m;
+        Some(load(&self.cfg).map(|set| {
+            let n = set.len();
+            *self.tokens.write().expect("auth lock") = Arc::new(set);
+            n
+        }))
+    }
+
+    /// Checks a request for `role`. `query_token` is the `access_token` of a WebSocket upgrade.
+    pub fn check(
+        &self,
+        headers: &HeaderMap,
+        query_token: Option<&str>,
+        role: Roles,
+    ) -> Result<Principal, Denied> {
+        self.check_origin(headers)?;
+        if !self.required {
+            return Ok(Principal::anonymous());
+        }
+        let bearer = headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| {
+                let (scheme, rest) = v.trim().split_once(' ')?;
+                scheme.eq_ignore_ascii_case("bearer").then(|| rest.trim())
+            });
+        let secret = bearer.or(query_token).ok_or(Denied::Unauthenticated)?;
+        let p = self
+            .tokens()
+            .lookup(secret)
+            .ok_or(Denied::Unauthenticated)?;
+        if p.roles.has(role) {
+            Ok(p)
+        } else {
+            Err(Denied::Forbidden)
+        }
+    }
+
+    fn check_origin(&self, headers: &HeaderMap) -> Result<(), Denied> {
+        let Some(origin) = headers.get(header::ORIGIN) else {
+            return Ok(()); // not a browser
+        };
+        let origin = origin.to_str().map_err(|_| Denied::Origin)?.trim();
+        if self
+            .cfg
+            .allowed_origins
+            .iter()
+            .any(|o| o == "*" || o.eq_ignore_ascii_case(origin))
+        {
+            return Ok(());
+        }
+        // same origin: scheme://host[:port] whose authority is the Host we were reached at
+        let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
+        let authority = origin.split_once("://").map(|(_, a)| a);
+        match (host, authority) {
+            (Some(h), Some(a)) if h.eq_ignore_ascii_case(a) => Ok(()),
+            _ => Err(Denied::Origin),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderValue;
+
+    fn auth(inline: &str, origins: &[&str]) -> Auth {
+        Auth::new(&AuthConfig {
+            tokens: inline.into(),
+            allowed_origins: origins.iter().map(|s| s.to_string()).collect(),
+            reload_interval_s: 1.0,
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    fn headers(pairs: &[(&str, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(
+                axum::http::HeaderName::from_bytes(k.as_bytes()).unwrap(),
+                HeaderValue::from_str(v).unwrap(),
+            );
+        }
+        h
+    }
+
+    #[test]
+    fn roles_and_secrets() {
+        let a = auth(
+            "radar:ingest+clock:0123456789abcdef; tmc:read:fedcba9876543210",
+            &[],
+        );
+        assert!(a.required);
+        let radar = a
+            .check(
+                &headers(&[("authorization", "Bearer 0123456789abcdef")]),
+                None,
+                Roles::INGEST,
+            )
+            .unwrap();
+        assert_eq!(
+            (&*radar.name, radar.roles.has(Roles::CLOCK)),
+            ("radar", true)
+        );
+        let h = headers(&[("authorization", "bearer fedcba9876543210")]);
+        assert!(a.check(&h, None, Roles::READ).is_ok());
+        assert_eq!(
+            a.check(&h, None, Roles::INGEST).unwrap_err(),
+            Denied::Forbidden
+        );
+        assert_eq!(
+            a.check(&HeaderMap::new(), None, Roles::READ).unwrap_err(),
+            Denied::Unauthenticated
+        );
+        let wrong = headers(&[("authorization", "Bearer 0123456789abcdeX")]);
+        assert_eq!(
+            a.check(&wrong, None, Roles::INGEST).unwrap_err(),
+            Denied::Unauthenticated
+        );
+        assert!(a
+            .check(&HeaderMap::new(), Some("fedcba9876543210"), Roles::READ)
+            .is_ok());
+    }
+
+    #[test]
+    fn bad_token_specs_are_refused() {
+        for bad in [
+            "radar:ingest:short",
+            "radar:fly:0123456789abcdef",
+            "ra/dar:ingest:0123456789abcdef",
+            "radar:ingest",
+            "a:read:0123456789abcdef;b:read:0123456789abcdef",
+        ] {
+            let mut s = TokenSet::default();
+            assert!(s.parse_inline(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn origins() {
+        let a = auth("", &["https://tmc.example"]);
+        assert!(!a.required);
+        let ok = |pairs: &[(&str, &str)]| a.check(&headers(pairs), None, Roles::INGEST).is_ok();
+        assert!(ok(&[]), "no Origin: not a browser");
+        assert!(ok(&[("origin", "https://tmc.example")]));
+        assert!(ok(&[
+            ("origin", "http://127.0.0.1:8080"),
+            ("host", "127.0.0.1:8080")
+        ]));
+        assert!(!ok(&[
+            ("origin", "https://evil.example"),
+            ("host", "127.0.0.1:8080")
+        ]));
+        assert!(!ok(&[("origin", "null")]));
+    }
+
+    #[test]
+    fn the_file_reloads_and_a_broken_file_keeps_the_tokens() {
+        let dir = std::env::temp_dir().join(format!("dt-auth-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("tokens.toml");
+        let write = |text: &str| std::fs::write(&p, text).unwrap();
+        write("[[token]]\nname = \"a\"\ntoken = \"aaaaaaaaaaaaaaaa\"\nroles = [\"read\"]\n");
+        let a = Auth::new(&AuthConfig {
+            tokens_file: p.to_string_lossy().into(),
+            reload_interval_s: 1.0,
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(a.tokens().lookup("aaaaaaaaaaaaaaaa").is_some());
+        write("[[token]]\nname = \"b\"\ntoken = \"bbbbbbbbbbbbbbbb\"\nroles = [\"read\"]\n");
+        assert_eq!(a.reload(true).unwrap().unwrap(), 1);
+        assert!(a.tokens().lookup("aaaaaaaaaaaaaaaa").is_none());
+        assert!(a.tokens().lookup("bbbbbbbbbbbbbbbb").is_some());
+        write("not toml [[[");
+        assert!(a.reload(true).unwrap().is_err());
+        assert!(a.tokens().lookup("bbbbbbbbbbbbbbbb").is_some(), "kept");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
