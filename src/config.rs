@@ -436,7 +436,8 @@ mod tests {
 
     #[test]
     fn validate_refuses_non_finite_and_out_of_range_values() {
-        let cases: Vec<Box<dyn Fn(&mut Config)>> = vec![
+        type Mutate = Box<dyn Fn(&mut Config)>;
+        let cases: Vec<Mutate> = vec![
             Box::new(|c| c.scene.quiet_fallback_s = f64::NAN),
             Box::new(|c| c.scene.stale_timeout_s = f64::INFINITY),
             Box::new(|c| c.scene.max_lead_s = -1.0),

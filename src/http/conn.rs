@@ -133,6 +133,7 @@ pub fn raise_fd_limit() -> Option<u64> {
                 r.rlim_cur = r.rlim_max;
             }
         }
+        #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 on every unix
         Some(r.rlim_cur as u64)
     }
     #[cfg(not(unix))]
@@ -147,18 +148,30 @@ pub fn trim_heap() {
     }
 }
 
-async fn serve_io<I>(
-    io: I,
-    app: Router,
+/// What a connection task holds of its slot.
+#[derive(Clone)]
+struct SlotHandle {
     busy: Arc<AtomicBool>,
     busy_since_ms: Arc<AtomicU64>,
     opened: Instant,
-    cfg: &ConnConfig,
     kill: Arc<Notify>,
+}
+
+async fn serve_io<I>(
+    io: I,
+    app: Router,
+    slot: SlotHandle,
+    cfg: &ConnConfig,
     mut shutdown: watch::Receiver<bool>,
 ) where
     I: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
+    let SlotHandle {
+        busy,
+        busy_since_ms,
+        opened,
+        kill,
+    } = slot;
     let svc = hyper::service::service_fn(move |req: Request<Incoming>| {
         let app = app.clone();
         let busy = busy.clone();
@@ -236,12 +249,12 @@ pub async fn serve(
             busy_since_ms: Arc::new(AtomicU64::new(0)),
             kill: Arc::new(Notify::new()),
         };
-        let (busy, since, kill, opened) = (
-            slot.busy.clone(),
-            slot.busy_since_ms.clone(),
-            slot.kill.clone(),
-            slot.opened,
-        );
+        let handle = SlotHandle {
+            busy: slot.busy.clone(),
+            busy_since_ms: slot.busy_since_ms.clone(),
+            opened: slot.opened,
+            kill: slot.kill.clone(),
+        };
         table.slots.lock().expect("conn table").insert(id, slot);
         metrics.connections.set(table.len() as i64);
         let (app, cfg, table, metrics, shutdown, tls) = (
@@ -254,17 +267,15 @@ pub async fn serve(
         );
         tokio::spawn(async move {
             match tls {
-                None => serve_io(tcp, app, busy, since, opened, &cfg, kill, shutdown).await,
+                None => serve_io(tcp, app, handle, &cfg, shutdown).await,
                 Some(tls) => {
                     let acceptor = tls.acceptor();
                     let hs = tokio::select! {
                         r = tokio::time::timeout(cfg.tls_handshake_timeout, acceptor.accept(tcp)) => r,
-                        _ = kill.notified() => Ok(Err(std::io::Error::other("evicted"))),
+                        _ = handle.kill.notified() => Ok(Err(std::io::Error::other("evicted"))),
                     };
                     match hs {
-                        Ok(Ok(stream)) => {
-                            serve_io(stream, app, busy, since, opened, &cfg, kill, shutdown).await
-                        }
+                        Ok(Ok(stream)) => serve_io(stream, app, handle, &cfg, shutdown).await,
                         _ => metrics
                             .connections_closed
                             .with_label_values(&["tls_handshake"])
