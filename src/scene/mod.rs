@@ -282,16 +282,25 @@ impl Scene {
                 ));
             }
             if self.vehicles.len() >= self.max_vehicles {
-                // evict the stalest vehicle, unless even it was updated within the last tick period
+                // room is made at the expense of the source holding the most vehicles, so that no
+                // source can starve another by flooding ids; within it, the stalest goes
+                let (big, big_n) = self
+                    .per_source
+                    .iter()
+                    .max_by(|a, b| a.1.cmp(b.1).then_with(|| b.0.cmp(a.0)))
+                    .map(|(k, n)| (k.clone(), *n))
+                    .expect("cap >= 1");
                 let (sid, st) = self
                     .vehicles
                     .iter()
+                    .filter(|(_, v)| v.source == big)
                     .map(|(k, v)| (k, v.track.last().map(|s| s.t).unwrap_or(f64::NEG_INFINITY)))
                     .min_by(|a, b| a.1.total_cmp(&b.1))
                     .map(|(k, t)| (k.clone(), t))
-                    .expect("cap >= 1");
+                    .expect("the largest source has vehicles");
                 let now = self.clock.now().unwrap_or(u.t).max(u.t);
-                if st > now - self.tick_period {
+                let smaller = big != source && self.source_len(source) < big_n;
+                if !smaller && st > now - self.tick_period {
                     return Err(Reject::new(
                         "vehicle_cap",
                         format!(
@@ -710,6 +719,23 @@ mod tests {
         assert_eq!(s.vehicle("radar/1").unwrap().track.last().unwrap().y, 10.0);
         assert_eq!(s.vehicle("other/1").unwrap().track.last().unwrap().y, 900.0);
         assert_eq!((s.source_len("radar"), s.source_len("other")), (2, 1));
+        // at the global cap a smaller source takes the place of the largest one's stalest vehicle
+        let mut c2 = Config::default();
+        c2.scene.max_vehicles = 3;
+        let mut s2 = Scene::new(&c2, iface());
+        let mut call = s2.begin(now);
+        for id in ["1", "2", "3"] {
+            s2.apply(&mut call, &upd(id, 1.0, 0.0), other).unwrap();
+        }
+        s2.apply(&mut call, &upd("9", 1.0, 0.0), radar).unwrap();
+        assert_eq!(
+            s2.apply(&mut call, &upd("4", 1.0, 0.0), other)
+                .unwrap_err()
+                .label,
+            "vehicle_cap"
+        );
+        s2.finish(call);
+        assert_eq!((s2.source_len("other"), s2.source_len("radar")), (2, 1));
         // a source without the clock role follows the clock, it does not move it
         let mut call = s.begin(now);
         s.apply(&mut call, &upd("1", 5.0, 901.0), other).unwrap();

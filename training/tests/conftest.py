@@ -13,6 +13,8 @@ def root() -> Path:
 
 @pytest.fixture
 def shared() -> Path:
+    # the real fragments sit beside every checkout and in CI: their absence is a broken set-up, not a
+    # reason to pass silently
     if not SHARED.exists():
-        pytest.skip("../shared/data/ngsim-real not present")
+        pytest.fail(f"{SHARED} is missing: the real NGSIM fragments are needed (see DEVELOPERS.md)")
     return SHARED

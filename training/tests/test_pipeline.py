@@ -42,10 +42,12 @@ def test_tiny_training_run_learns(tmp_path):
     hist = r["history"]
     assert hist[0]["phase"] == "mse" and hist[-1]["phase"] == "nll"
     mse = [h["val_rmse"] for h in hist if h["phase"] == "mse"]
-    assert min(mse) < 0.8 * mse[0] or mse[0] < 1.0, mse
+    assert min(mse) < 0.8 * mse[0], mse
     m, ck = load_ckpt(tmp_path / "run" / "best.pt")
     assert ck["kind"] == "deeptrack"
-    json.dumps(ck["train_config"])
+    saved = ck["train_config"]
+    assert json.loads(json.dumps(saved)) == saved, "the config is stored as plain JSON"
+    assert (saved["model"], saved["epochs_mse"], saved["batch"]) == ("deeptrack", 3, 32)
     assert len(Samples.load(tmp_path / "val.npz")) > 0
     # the scene-level variant from the same weights (train --nbr-frame own), then both side by side
     own = TrainConfig(model="deeptrack", data=str(tmp_path), out=str(tmp_path / "own"), epochs_mse=1,
@@ -59,6 +61,9 @@ def test_tiny_training_run_learns(tmp_path):
     res = compare({"faithful": str(tmp_path / "run" / "best.pt"), "own": str(tmp_path / "own" / "best.pt")},
                   tmp_path, None, NoiseModel())  # fmt: skip
     d = res["datasets"]["sumo_test"]["models"]
-    assert d["faithful"]["rmse_change_pct"] == [0.0] * 5
-    assert d["own"]["rmse_m"] != d["faithful"]["rmse_m"] and np.isfinite(d["own"]["rmse_change_pct"]).all()
+    assert d["own"]["rmse_m"] != d["faithful"]["rmse_m"]
+    # the change column is the relative RMSE difference to the first model, horizon by horizon
+    want = [100.0 * (o / f - 1.0) for o, f in zip(d["own"]["rmse_m"], d["faithful"]["rmse_m"], strict=True)]
+    np.testing.assert_allclose(d["own"]["rmse_change_pct"], want, rtol=1e-12)
+    assert all(0.0 < x < 50.0 for x in d["own"]["rmse_m"]), d["own"]["rmse_m"]
     assert "| sumo_test | own |" in markdown(res)
