@@ -27,15 +27,14 @@ async fn main() -> anyhow::Result<()> {
     let (ingest, _) = tokio_tungstenite::connect_async(format!("{url}/v1/ingest")).await?;
     let (mut tx, mut acks) = ingest.split();
     tokio::spawn(async move { while acks.next().await.is_some() {} });
-    // sensor time starts after whatever the daemon saw before (a whole multiple of 1000 s)
+    // sensor time starts 1-2 s after whatever the daemon saw before (whole seconds: the daemon refuses
+    // updates more than scene.max_lead_s ahead of its clock)
     let http = url.replacen("ws://", "http://", 1);
     let status: Value = reqwest::get(format!("{http}/v1/status"))
         .await?
         .json()
         .await?;
-    let base = status["clock_s"]
-        .as_f64()
-        .map_or(0.0, |c| ((c / 1000.0).ceil() + 1.0) * 1000.0);
+    let base = status["clock_s"].as_f64().map_or(0.0, |c| c.ceil() + 1.0);
     let start = Instant::now();
     let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
     let sent2 = sent.clone();

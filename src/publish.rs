@@ -259,3 +259,40 @@ pub fn spawn_worker(
         })
         .expect("spawning the inference thread")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn health_follows_the_worker() {
+        let h = Health::default();
+        let stall = Duration::from_millis(20);
+        assert_eq!(h.observe(stall), (true, 0.0));
+        h.set_busy(true);
+        assert!(h.worker_ok(stall), "a job just started");
+        std::thread::sleep(Duration::from_millis(40));
+        assert!(!h.worker_ok(stall), "one job held it past the stall limit");
+        let (ready, _) = h.observe(stall);
+        assert!(!ready);
+        std::thread::sleep(Duration::from_millis(30));
+        let (_, for_s) = h.observe(stall);
+        assert!(for_s >= 0.025, "unready for {for_s} s");
+        h.set_busy(false);
+        assert_eq!(h.observe(stall), (true, 0.0), "recovered");
+        h.set_dead();
+        assert!(!h.worker_ok(stall));
+    }
+
+    #[test]
+    fn a_panicking_worker_is_marked_dead() {
+        let h = Arc::new(Health::default());
+        let h2 = h.clone();
+        let _ = std::thread::spawn(move || {
+            let _alive = AliveGuard(h2);
+            panic!("inference blew up");
+        })
+        .join();
+        assert!(!h.worker_ok(Duration::from_secs(10)));
+    }
+}

@@ -274,7 +274,14 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let ack_reader = tokio::spawn(async move {
         let (mut accepted, mut rejected) = (0usize, 0usize);
         let mut first_error: Option<String> = None;
-        while let Some(Ok(Message::Text(t))) = acks.next().await {
+        // pings and other control frames come between the acks (the daemon pings every
+        // server.ws_ping_interval_s): skip them, stop at the close
+        while let Some(Ok(m)) = acks.next().await {
+            let t = match m {
+                Message::Text(t) => t,
+                Message::Close(_) => break,
+                _ => continue,
+            };
             if let Ok(v) = serde_json::from_str::<Value>(&t) {
                 accepted += v["accepted"].as_u64().unwrap_or(0) as usize;
                 let r = v["rejected"].as_array().map_or(0, |a| a.len());

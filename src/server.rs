@@ -125,17 +125,13 @@ async fn reload_loop(state: Arc<AppState>, tls: Option<Arc<Tls>>) {
     }
 }
 
-/// Hands freed heap back after floods of connections or vehicles (glibc keeps it otherwise).
-async fn trim_loop(table: Arc<Table>) {
-    let mut peak = 0usize;
+/// Hands freed heap back to the OS every few seconds: after floods of connections, vehicles or
+/// stream clients glibc keeps the freed memory in its arenas otherwise (measured: 50 dropped stream
+/// clients at 500 vehicles left RSS 2.5x up). A trim walks the heap in well under a millisecond here.
+async fn trim_loop() {
     loop {
-        tokio::time::sleep(Duration::from_secs(2)).await;
-        let n = table.len();
-        peak = peak.max(n);
-        if peak > n + 256 || peak > 4 * n.max(64) {
-            conn::trim_heap();
-            peak = n;
-        }
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        conn::trim_heap();
     }
 }
 
@@ -214,7 +210,7 @@ pub async fn start(
     let background = [
         tokio::spawn(api::quiet_clock(state.clone())),
         tokio::spawn(reload_loop(state.clone(), tls.clone())),
-        tokio::spawn(trim_loop(table.clone())),
+        tokio::spawn(trim_loop()),
     ];
     tokio::spawn(async move {
         shutdown.await;

@@ -671,3 +671,52 @@ async fn websocket_clients_are_capped() {
         .expect("a slot is free again");
     c.send(Message::Close(None)).await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_peer_is_disconnected() {
+    let mut cfg = test_config();
+    cfg.server.ws_ping_interval_s = 0.2;
+    cfg.server.ws_pong_timeout_s = 0.5;
+    let d = start(cfg).await;
+    // a client that reads nothing never answers the pings
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{}/v1/ingest", d.addr))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let mut closed = None;
+    while let Ok(Some(Ok(m))) = tokio::time::timeout(Duration::from_secs(2), ws.next()).await {
+        if let Message::Close(f) = m {
+            closed = f.map(|f| u16::from(f.code));
+            break;
+        }
+    }
+    assert_eq!(closed, Some(1001));
+    let m = metrics_text(&d, None).await;
+    assert_eq!(
+        metric(
+            &m,
+            "deeptrack_ws_clients_dropped_total{reason=\"dead_peer\"}"
+        ),
+        1.0
+    );
+    // one that reads (and so answers pings) stays connected
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{}/v1/ingest", d.addr))
+        .await
+        .unwrap();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(1200) {
+        match tokio::time::timeout(Duration::from_millis(300), ws.next()).await {
+            Ok(Some(Ok(Message::Close(_)))) | Ok(None) | Ok(Some(Err(_))) => {
+                panic!("dropped while answering pings")
+            }
+            _ => {}
+        }
+    }
+    ws.send(Message::Text(
+        json!([{"id": 1, "t": 1.0, "x": 5.0, "y": 1.0}])
+            .to_string()
+            .into(),
+    ))
+    .await
+    .unwrap();
+}

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Soak under attack (issue 10): a release daemon with tokens on loopback, then examples/soak.rs for
+# SECONDS (default 600): 200 vehicles at 10 Hz from the tracker, a second source attacking the clock
+# and the parser, 50 stream clients that never read, 19,000 idle connections at 120 s and a slowloris
+# wave at 300 s. Prints RSS, tick p50/p99 and every loss; figures in docs/hardening.md.
+#   scripts/soak.sh            SECONDS=60 scripts/soak.sh --vehicles 500 --stuck 0 --flood 0
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SECONDS_RUN=${SECONDS:-600}
+PORT=${PORT:-18080}
+cargo build --release --locked --bin deeptrack --example soak
+gen() { head -c 18 /dev/urandom | od -An -tx1 | tr -d ' \n'; }
+T_TRACKER=$(gen); T_EVIL=$(gen); T_READ=$(gen); T_PROM=$(gen)
+export DEEPTRACK_AUTH_TOKENS="radar:ingest+clock:$T_TRACKER;evil:ingest:$T_EVIL;tmc:read:$T_READ;prom:metrics:$T_PROM"
+DEEPTRACK_LISTEN=127.0.0.1:$PORT target/release/deeptrack serve 2>/tmp/deeptrack-soak.log &
+PID=$!
+trap 'kill $PID 2>/dev/null || true' EXIT
+for _ in $(seq 100); do curl -sf "http://127.0.0.1:$PORT/healthz" >/dev/null && break; sleep 0.1; done
+unset DEEPTRACK_AUTH_TOKENS
+target/release/examples/soak --url "http://127.0.0.1:$PORT" --seconds "$SECONDS_RUN" --pid "$PID" \
+  --tracker-token "$T_TRACKER" --attacker-token "$T_EVIL" --reader-token "$T_READ" --metrics-token "$T_PROM" \
+  --every "${EVERY:-30}" "$@"
