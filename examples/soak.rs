@@ -266,7 +266,7 @@ async fn main() -> anyhow::Result<()> {
                     .send()
             };
             let _ = post(body).await;
-            if k % 20 == 0 {
+            if k.is_multiple_of(20) {
                 let _ = post(big.clone()).await;
                 let _ = post(deep.clone()).await;
             }

@@ -19,28 +19,6 @@ const EVIL: &str = "evil-secret-0123456789ab";
 const READER: &str = "reader-secret-0123456789";
 const SCRAPER: &str = "scraper-secret-012345678";
 
-struct Daemon {
-    addr: std::net::SocketAddr,
-    base: String,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
-}
-
-async fn start(cfg: Config) -> Daemon {
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let r = deeptrack::server::start(cfg, async {
-        let _ = rx.await;
-    })
-    .await
-    .expect("server starts");
-    Daemon {
-        addr: r.addr,
-        base: format!("http://{}", r.addr),
-        stop: Some(tx),
-        handle: r.handle,
-    }
-}
-
 fn with_tokens(mut cfg: Config) -> Config {
     cfg.auth.tokens = format!(
         "radar:ingest+clock:{TRACKER}; evil:ingest:{EVIL}; tmc:read:{READER}; prom:metrics:{SCRAPER}"
@@ -81,14 +59,6 @@ async fn metrics_text(d: &Daemon, token: Option<&str>) -> String {
         (200, Value::String(s)) => s,
         other => panic!("metrics: {other:?}"),
     }
-}
-
-fn metric(text: &str, name: &str) -> f64 {
-    text.lines()
-        .find(|l| l.starts_with(name) && l[name.len()..].starts_with([' ', '{']))
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("metric {name} missing"))
 }
 
 /// One 10 Hz frame of `n` synthetic vehicles at `t` (offset `base`), as JSON.
@@ -678,19 +648,40 @@ async fn a_silent_peer_is_disconnected() {
     cfg.server.ws_ping_interval_s = 0.2;
     cfg.server.ws_pong_timeout_s = 0.5;
     let d = start(cfg).await;
-    // a client that reads nothing never answers the pings
-    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{}/v1/ingest", d.addr))
-        .await
-        .unwrap();
-    tokio::time::sleep(Duration::from_millis(1200)).await;
-    let mut closed = None;
-    while let Ok(Some(Ok(m))) = tokio::time::timeout(Duration::from_secs(2), ws.next()).await {
-        if let Message::Close(f) = m {
-            closed = f.map(|f| u16::from(f.code));
-            break;
+    // a client that never answers the pings: a raw socket after the upgrade handshake, writing
+    // nothing (a WebSocket library would answer them when read)
+    let mut s = TcpStream::connect(d.addr).await.unwrap();
+    s.write_all(
+        b"GET /v1/ingest HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+          Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+    )
+    .await
+    .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 1024];
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(3) {
+        match tokio::time::timeout(Duration::from_millis(500), s.read(&mut buf)).await {
+            Ok(Ok(0)) => break,
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            _ => {}
         }
     }
-    assert_eq!(closed, Some(1001));
+    assert!(
+        got.starts_with(b"HTTP/1.1 101"),
+        "{:?}",
+        String::from_utf8_lossy(&got)
+    );
+    // pings (0x89) first, then a close frame (0x88) with status 1001 (0x03e9)
+    assert!(got.windows(2).any(|w| w == [0x89, 0x00]), "pinged first");
+    let close = got
+        .windows(4)
+        .any(|w| w[0] == 0x88 && w[2] == 0x03 && w[3] == 0xe9);
+    assert!(
+        close,
+        "no close frame 1001 in {:02x?}",
+        &got[got.len().saturating_sub(64)..]
+    );
     let m = metrics_text(&d, None).await;
     assert_eq!(
         metric(

@@ -12,26 +12,6 @@ use futures::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use tokio_tungstenite::tungstenite::Message;
 
-struct Daemon {
-    base: String,
-    ws: String,
-    _stop: tokio::sync::oneshot::Sender<()>,
-}
-
-async fn start(cfg: deeptrack::config::Config) -> Daemon {
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let r = deeptrack::server::start(cfg, async {
-        let _ = rx.await;
-    })
-    .await
-    .expect("server starts");
-    Daemon {
-        base: format!("http://{}", r.addr),
-        ws: format!("ws://{}", r.addr),
-        _stop: tx,
-    }
-}
-
 async fn post(d: &Daemon, body: impl Into<reqwest::Body>, ctype: &str) -> (u16, Value) {
     let r = reqwest::Client::new()
         .post(format!("{}/v1/tracks", d.base))
@@ -60,14 +40,6 @@ async fn metrics(d: &Daemon) -> String {
         .text()
         .await
         .unwrap()
-}
-
-fn metric(text: &str, name: &str) -> f64 {
-    text.lines()
-        .find(|l| l.starts_with(name) && l[name.len()..].starts_with([' ', '{']))
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("metric {name} missing"))
 }
 
 /// A prediction-stream client collecting every tick until told where to stop.

@@ -49,38 +49,58 @@ fn parse_element(text: &str, where_: impl Fn() -> String) -> Item {
         .map_err(|e| Reject::new("malformed", format!("malformed JSON {}: {e}", where_())))
 }
 
-/// Deepest nesting of `text` (0 for a scalar), or an error for an unterminated string or
-/// unbalanced brackets. Stops counting past `limit`.
-fn depth(text: &[u8], limit: usize) -> Result<usize, BodyError> {
-    let (mut d, mut max, mut in_str, mut esc) = (0usize, 0usize, false, false);
-    for &b in text {
-        if in_str {
-            match (esc, b) {
-                (true, _) => esc = false,
-                (false, b'\\') => esc = true,
-                (false, b'"') => in_str = false,
+/// Walks JSON text outside strings (escapes respected) and tracks the bracket depth.
+#[derive(Default)]
+struct Scanner {
+    depth: usize,
+    in_str: bool,
+    esc: bool,
+}
+
+impl Scanner {
+    /// Feeds one byte; returns it when it is structural (outside a string), with the depth before it.
+    fn step(&mut self, b: u8) -> Result<Option<(u8, usize)>, BodyError> {
+        if self.in_str {
+            match (self.esc, b) {
+                (true, _) => self.esc = false,
+                (false, b'\\') => self.esc = true,
+                (false, b'"') => self.in_str = false,
                 _ => {}
             }
-            continue;
+            return Ok(None);
         }
+        let before = self.depth;
         match b {
-            b'"' => in_str = true,
-            b'[' | b'{' => {
-                d += 1;
-                max = max.max(d);
-                if max > limit {
-                    return Err(BodyError::TooDeep(limit));
-                }
-            }
+            b'"' => self.in_str = true,
+            b'[' | b'{' => self.depth += 1,
             b']' | b'}' => {
-                d = d
+                self.depth = self
+                    .depth
                     .checked_sub(1)
-                    .ok_or_else(|| BodyError::Malformed("unbalanced brackets".into()))?;
+                    .ok_or_else(|| BodyError::Malformed("unbalanced brackets".into()))?
             }
             _ => {}
         }
+        Ok(Some((b, before)))
     }
-    if in_str || d != 0 {
+
+    fn balanced(&self) -> bool {
+        !self.in_str && self.depth == 0
+    }
+}
+
+/// Deepest nesting of `text` (0 for a scalar), or an error for an unterminated string or
+/// unbalanced brackets. Stops counting past `limit`.
+fn depth(text: &[u8], limit: usize) -> Result<usize, BodyError> {
+    let (mut sc, mut max) = (Scanner::default(), 0usize);
+    for &b in text {
+        sc.step(b)?;
+        max = max.max(sc.depth);
+        if max > limit {
+            return Err(BodyError::TooDeep(limit));
+        }
+    }
+    if !sc.balanced() {
         return Err(BodyError::Malformed(
             "unterminated string or unbalanced brackets".into(),
         ));
@@ -102,35 +122,15 @@ pub fn split_json(body: &[u8], max_batch: usize, max_depth: usize) -> Result<Vec
         ));
     };
     // split the array's inside at commas on its top level
-    let bytes = inner.as_bytes();
-    let (mut d, mut in_str, mut esc, mut start) = (0usize, false, false, 0usize);
+    let (mut sc, mut start) = (Scanner::default(), 0usize);
     let mut parts: Vec<&str> = Vec::new();
-    for (i, &b) in bytes.iter().enumerate() {
-        if in_str {
-            match (esc, b) {
-                (true, _) => esc = false,
-                (false, b'\\') => esc = true,
-                (false, b'"') => in_str = false,
-                _ => {}
+    for (i, &b) in inner.as_bytes().iter().enumerate() {
+        if let Some((b',', 0)) = sc.step(b)? {
+            parts.push(&inner[start..i]);
+            start = i + 1;
+            if parts.len() > max_batch {
+                return Err(BodyError::TooMany(max_batch));
             }
-            continue;
-        }
-        match b {
-            b'"' => in_str = true,
-            b'[' | b'{' => d += 1,
-            b']' | b'}' => {
-                d = d
-                    .checked_sub(1)
-                    .ok_or_else(|| BodyError::Malformed("unbalanced brackets".into()))?
-            }
-            b',' if d == 0 => {
-                parts.push(&inner[start..i]);
-                start = i + 1;
-                if parts.len() > max_batch {
-                    return Err(BodyError::TooMany(max_batch));
-                }
-            }
-            _ => {}
         }
     }
     let last = &inner[start..];

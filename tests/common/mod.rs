@@ -111,3 +111,37 @@ pub fn input_from_json(
     }
     inp
 }
+
+/// A daemon on a loopback port, stopped when `stop` is sent or dropped.
+pub struct Daemon {
+    pub addr: std::net::SocketAddr,
+    pub base: String,
+    pub ws: String,
+    pub stop: Option<tokio::sync::oneshot::Sender<()>>,
+    pub handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+pub async fn start(cfg: Config) -> Daemon {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let r = deeptrack::server::start(cfg, async {
+        let _ = rx.await;
+    })
+    .await
+    .expect("server starts");
+    Daemon {
+        addr: r.addr,
+        base: format!("http://{}", r.addr),
+        ws: format!("ws://{}", r.addr),
+        stop: Some(tx),
+        handle: r.handle,
+    }
+}
+
+/// The value of a Prometheus sample line (`name` or `name{labels}`).
+pub fn metric(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find(|l| l.starts_with(name) && l[name.len()..].starts_with([' ', '{']))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("metric {name} missing"))
+}
