@@ -635,6 +635,17 @@ async fn websocket_clients_are_capped() {
         other => panic!("third client: {other:?}"),
     }
     drop((a, b));
+    // axum's own refusals are JSON with a code too: a plain GET on a WebSocket route, a bad filter
+    for path in [
+        "/v1/predictions/stream",
+        "/v1/ingest",
+        "/v1/predictions/stream?bogus=1",
+        "/v1/predictions/stream?decimals=99",
+    ] {
+        let (s, r) = req(&d, "GET", path, None, None).await;
+        assert!((400..500).contains(&s), "{path}: {s}");
+        assert_eq!(r["code"], "malformed", "{path}: {r}");
+    }
     tokio::time::sleep(Duration::from_millis(200)).await;
     let (mut c, _) = tokio_tungstenite::connect_async(url.as_str())
         .await

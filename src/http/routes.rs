@@ -20,6 +20,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use axum::extract::rejection::QueryRejection;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -515,11 +517,30 @@ impl Liveness {
     }
 }
 
+/// axum's own rejections (not a WebSocket upgrade, a bad query) as JSON with a code, like ours.
+fn rejection(state: &AppState, r: impl IntoResponse) -> Response {
+    let r = r.into_response();
+    let status = r.status();
+    refuse(
+        &state.metrics,
+        status,
+        "malformed",
+        format!(
+            "request refused: {}",
+            status.canonical_reason().unwrap_or("bad request")
+        ),
+    )
+}
+
 async fn ws_ingest(
     State(state): State<Arc<AppState>>,
     Extension(who): Extension<Principal>,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
+    let ws = match ws {
+        Ok(w) => w,
+        Err(e) => return rejection(&state, e),
+    };
     let slot = match ws_slot(&state) {
         Ok(s) => s,
         Err(r) => return r,
@@ -766,9 +787,24 @@ impl StreamFilter {
 
 async fn ws_stream(
     State(state): State<Arc<AppState>>,
-    Query(q): Query<StreamQuery>,
-    ws: WebSocketUpgrade,
+    q: Result<Query<StreamQuery>, QueryRejection>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
+    let Query(q) = match q {
+        Ok(q) => q,
+        Err(e) => {
+            return refuse(
+                &state.metrics,
+                StatusCode::BAD_REQUEST,
+                "malformed",
+                format!("stream query: {}", e.body_text()),
+            )
+        }
+    };
+    let ws = match ws {
+        Ok(w) => w,
+        Err(e) => return rejection(&state, e),
+    };
     let filter = match StreamFilter::parse(&q, state.iface.fut_len) {
         Ok(f) => f,
         Err(e) => return refuse(&state.metrics, StatusCode::BAD_REQUEST, "malformed", e),
