@@ -248,12 +248,12 @@ impl Scene {
     pub fn apply(&mut self, call: &mut Call, u: &Update, src: Source) -> Result<Applied, Reject> {
         let source = src.name;
         if let Err(r) = call.window.check(u.t) {
-            let fresh = self.fresh_count(call.arrival);
-            if src.drives_clock
-                && self
-                    .clock
+            // only clock sources can move the clock: the others' refusals cost no scan of the scene
+            if src.drives_clock && {
+                let fresh = self.fresh_count(call.arrival);
+                self.clock
                     .note_refused(&vehicle_key(source, &u.id), u.t, fresh, call.arrival)
-            {
+            } {
                 let old: Vec<String> = self.vehicles.keys().cloned().collect();
                 for k in &old {
                     self.remove(k);
