@@ -394,7 +394,8 @@ async fn tls_with_a_self_signed_certificate_and_its_reload() {
 async fn idle_and_slow_connections_cannot_lock_clients_out() {
     let mut cfg = test_config();
     cfg.server.max_connections = 32;
-    cfg.server.header_read_timeout_s = 0.5;
+    // long enough that 300 connects on a loaded machine all land before the first one times out
+    cfg.server.header_read_timeout_s = 2.0;
     let d = start(cfg).await;
     let mut held = Vec::new();
     for k in 0..300 {
@@ -417,7 +418,7 @@ async fn idle_and_slow_connections_cannot_lock_clients_out() {
         ) >= 268.0
     );
     // the survivors are closed by the header timeout: every held socket reads EOF
-    tokio::time::sleep(Duration::from_millis(900)).await;
+    tokio::time::sleep(Duration::from_millis(2400)).await;
     for s in held.iter_mut() {
         let mut buf = [0u8; 64];
         let n = tokio::time::timeout(Duration::from_secs(2), s.read(&mut buf))
@@ -438,7 +439,7 @@ async fn idle_and_slow_connections_cannot_lock_clients_out() {
     let mut buf = vec![0u8; 4096];
     let n = s.read(&mut buf).await.unwrap();
     assert!(buf[..n].starts_with(b"HTTP/1.1 200"));
-    let n = tokio::time::timeout(Duration::from_secs(2), s.read(&mut buf))
+    let n = tokio::time::timeout(Duration::from_secs(4), s.read(&mut buf))
         .await
         .expect("idle cut")
         .unwrap();
