@@ -240,41 +240,133 @@ def split_vids(vids: np.ndarray, seed: int = 0, frac=(0.7, 0.1, 0.2)) -> dict[st
     return {"train": set(perm[:a].tolist()), "val": set(perm[a:b].tolist()), "test": set(perm[b:].tolist())}
 
 
+def smooth_drift(M: int, T: int, tau_s: float, rng: np.random.Generator, burn: int = 30) -> np.ndarray:
+    """[M, T, 2] unit-variance second-order Gauss-Markov paths (two cascaded first-order filters with
+    time constant tau_s, started `burn` steps early so the path is stationary at the first point)."""
+    phi = float(np.exp(-IFACE.dt_s / tau_s))
+    g = np.sqrt(1 - phi * phi)
+    e = rng.standard_normal((M, T + burn, 2)).astype(np.float32)
+    a = np.zeros((M, 2), np.float32)
+    b = np.zeros((M, 2), np.float32)
+    out = np.empty((M, T, 2), np.float32)
+    for t in range(T + burn):
+        a = phi * a + g * e[:, t]
+        b = phi * b + g * a
+        if t >= burn:
+            out[:, t - burn] = b
+    return out / np.float32(_cascade_std(phi))
+
+
+def _cascade_std(phi: float) -> float:
+    """Stationary standard deviation of b in a -> phi a + g e, b -> phi b + g a (g = sqrt(1 - phi^2)):
+    Var b = g^2 sum_m phi^(2m) (2m + 1) = (1 + phi^2) / (1 - phi^2)."""
+    return float(np.sqrt((1 + phi * phi) / (1 - phi * phi)))
+
+
 @dataclass
 class NoiseModel:
-    """White Gaussian position jitter of a roadside tracker, per observed point (metres)."""
+    """What a roadside tracker does to positions, applied to every observed history point (metres):
 
-    sigma_x: float = 0.15  # lateral
-    sigma_y: float = 0.30  # longitudinal
+    * white jitter (`sigma_x`, `sigma_y`);
+    * a drift correlated in time (second-order Gauss-Markov, `smooth_drift`: stationary `drift_x`,
+      `drift_y`, time constant `drift_tau_s`): a tracker's (Kalman-filtered) error wanders smoothly, it
+      is not independent from frame to frame;
+    * irregular sample times: each point taken `N(0, time_jitter_s)` off its time stamp, i.e. an error
+      of velocity x offset along the motion;
+    * missed objects: a neighbour left out with `p_miss`, all of a sample's neighbours with
+      `p_miss_all` (a sparse object list must not read as an empty road);
+    * dropped samples (`p_drop` each) and short gaps (`p_gap` per history, 1 to `max_gap` points),
+      filled by linear interpolation between the points around them, as the daemon's resampling does;
+      the point at t0 is always observed (a vehicle is only predicted when its track covers t0).
 
-    def apply(self, s: Samples, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Noisy (ego, nbr, fut): noise on every history point, re-referenced to the noisy ego at t0.
+    The future stays the true positions, expressed relative to the noisy position at t0 (what the
+    daemon sees). `NoiseModel.white()` is the round-1 model (white jitter only)."""
+
+    sigma_x: float = 0.01  # lateral
+    sigma_y: float = 0.012  # longitudinal
+    drift_x: float = 0.10
+    drift_y: float = 0.30
+    drift_tau_s: float = 1.5
+    time_jitter_s: float = 0.0
+    p_drop: float = 0.03
+    p_gap: float = 0.05
+    max_gap: int = 4
+    p_miss: float = 0.10  # a neighbour the tracker does not report (occlusion, range)
+    p_miss_all: float = 0.15  # a sample whose neighbours are all missing (sparse object lists)
+
+    @staticmethod
+    def white(sigma_x: float = 0.15, sigma_y: float = 0.30) -> NoiseModel:
+        return NoiseModel(sigma_x, sigma_y, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0)
+
+    def perturb(self, h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """[M, T, 2] true histories -> noisy ones (same frame)."""
+        M, T, _ = h.shape
+        if M == 0:
+            return h.copy()
+        white = rng.standard_normal(h.shape).astype(np.float32) * np.array([self.sigma_x, self.sigma_y], np.float32)
+        drift = np.zeros_like(h)
+        if self.drift_x or self.drift_y:
+            drift = smooth_drift(M, T, self.drift_tau_s, rng) * np.array([self.drift_x, self.drift_y], np.float32)
+        out = h + white + drift
+        if self.time_jitter_s:
+            v = (h[:, -1:, :] - h[:, :1, :]) / ((T - 1) * IFACE.dt_s)
+            out = out + v * rng.normal(0.0, self.time_jitter_s, (M, T, 1)).astype(np.float32)
+        if self.p_drop or self.p_gap:
+            keep = rng.random((M, T)) >= self.p_drop
+            gap = np.flatnonzero(rng.random(M) < self.p_gap)
+            if len(gap) and self.max_gap:
+                ln = rng.integers(1, self.max_gap + 1, len(gap))
+                st = rng.integers(0, T - 1, len(gap))
+                for r, a, n in zip(gap, st, ln, strict=True):
+                    keep[r, a:a + n] = False
+            keep[:, -1] = True
+            tt = np.arange(T, dtype=np.float32)
+            for r in np.flatnonzero(~keep.all(1)):
+                k = np.flatnonzero(keep[r])
+                if len(k) < 2:
+                    continue
+                for c in range(2):
+                    y = out[r, k, c]
+                    out[r, :, c] = np.interp(tt, tt[k], y)
+                    # before the first kept point the track was observed earlier (it is older than the
+                    # window): extend the first kept segment instead of holding the value
+                    lead = tt < tt[k[0]]
+                    out[r, lead, c] = y[0] + (tt[lead] - tt[k[0]]) * (y[1] - y[0]) / (tt[k[1]] - tt[k[0]])
+        return out
+
+    def apply(self, s: Samples, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Noisy (ego, nbr, fut, seen): noise on every history point, re-referenced to the noisy ego at
+        t0; `seen` [M] marks the neighbours the tracker reports (the others are missed).
 
         The future stays true positions, expressed relative to the noisy origin (what the daemon sees).
         """
-        sig = np.array([self.sigma_x, self.sigma_y], np.float32)
-        n_ego = rng.standard_normal(s.ego.shape).astype(np.float32) * sig
-        n0 = n_ego[:, -1:, :]
-        ego = s.ego + n_ego - n0
+        ego_n = self.perturb(s.ego, rng)
+        n0 = ego_n[:, -1:, :]
+        ego = ego_n - n0
         fut = s.fut - n0
         owner = np.repeat(np.arange(len(s)), np.diff(s.ptr))
-        nbr = s.nbr + rng.standard_normal(s.nbr.shape).astype(np.float32) * sig - n0[owner]
-        return ego, nbr, fut
+        nbr = self.perturb(s.nbr, rng) - n0[owner]
+        seen = rng.random(len(owner)) >= self.p_miss
+        if self.p_miss_all:
+            seen &= (rng.random(len(s)) >= self.p_miss_all)[owner]
+        return ego, nbr, fut, seen
 
 
 def to_batch(s: Samples, noise: NoiseModel | None, rng: np.random.Generator | None,
              iface: Interface = IFACE) -> dict[str, torch.Tensor]:  # fmt: skip
     """Sparse batch: ego [B,16,2], fut [B,25,2], nbr [M,16,2], nbr_index [M] = sample*39 + slot."""
+    owner = np.repeat(np.arange(len(s)), np.diff(s.ptr))
+    index = owner * iface.n_slots + s.slot
     if noise is not None:
-        ego, nbr, fut = noise.apply(s, rng)
+        ego, nbr, fut, seen = noise.apply(s, rng)
+        nbr, index = nbr[seen], index[seen]
     else:
         ego, nbr, fut = s.ego, s.nbr, s.fut
-    owner = np.repeat(np.arange(len(s)), np.diff(s.ptr))
     return {
         "ego": torch.from_numpy(np.ascontiguousarray(ego)),
         "fut": torch.from_numpy(np.ascontiguousarray(fut)),
         "nbr": torch.from_numpy(np.ascontiguousarray(nbr)),
-        "nbr_index": torch.from_numpy(owner * iface.n_slots + s.slot),
+        "nbr_index": torch.from_numpy(index),
     }
 
 
@@ -309,33 +401,69 @@ def build_split_cache(paths: list[Path], out: Path, anchor_stride: int = 5, seed
     return stats
 
 
+def _scene_samples(args: tuple[Path, int]) -> Samples:
+    from .ngsim import read_any
+
+    path, stride = args
+    return build_samples(read_any(path), anchor_stride=stride)
+
+
+def build_plan_cache(dirs: dict[str, Path], out: Path, strides: dict[str, int], jobs: int = 1) -> dict:
+    """Scenario split: every vehicle of every scene of `dirs[split]` goes to that split (no vehicle of
+    a held-out scenario is ever trained on). Writes <split>.npz; returns per-split statistics."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    out.mkdir(parents=True, exist_ok=True)
+    stats = {}
+    for name, d in dirs.items():
+        paths = sorted(Path(d).glob("*.csv"))
+        if not paths:
+            raise SystemExit(f"no scene files in {d}")
+        with ProcessPoolExecutor(jobs) as ex:
+            parts = list(ex.map(_scene_samples, [(q, strides[name]) for q in paths]))
+        for q, sp in zip(paths, parts, strict=True):
+            print(f"[data] {name} {q.name}: {len(sp)} samples", flush=True)
+        s = Samples.concat(parts)
+        s.save(out / f"{name}.npz")
+        stats[name] = {"n_samples": len(s), "scenes": [q.stem for q in paths], "anchor_stride": strides[name],
+                       "mean_neighbours": float(np.diff(s.ptr).mean()) if len(s) else 0}  # fmt: skip
+    return stats
+
+
+def _describe(paths: list[Path]) -> list[dict]:
+    import json
+
+    return [{"file": q.name, "bytes": q.stat().st_size,
+             "config": json.loads(q.with_suffix(".json").read_text()) if q.with_suffix(".json").exists()
+             else None} for q in paths]  # fmt: skip
+
+
 def main(argv=None) -> None:
-    """python -m deeptrack_train.data --scenes training/data/sumo --out training/data/cache"""
+    """python -m deeptrack_train.data --plans training/data/sumo --out training/data/cache"""
     import argparse
     import json
 
     p = argparse.ArgumentParser(description="Build the train/val/test sample cache from NGSIM-format scenes")
-    p.add_argument("--scenes", type=Path, default=Path("training/data/sumo"))
+    p.add_argument("--plans", type=Path, default=Path("training/data/sumo"),
+                   help="a folder with train/, val/ and test/ scene folders (scenario split)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("training/data/cache"))
-    p.add_argument("--anchor-stride", type=int, default=5, help="anchors every k * 0.2 s")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-stride", type=int, default=10, help="training anchors every k * 0.2 s")
+    p.add_argument("--eval-stride", type=int, default=5, help="val/test anchors every k * 0.2 s")
+    p.add_argument("--jobs", type=int, default=2)
     a = p.parse_args(argv)
-    paths = sorted(a.scenes.glob("*.csv"))
-    if not paths:
-        raise SystemExit(f"no scene files in {a.scenes}")
-    stats = build_split_cache(paths, a.out, a.anchor_stride, a.seed)
+    dirs = {k: a.plans / k for k in ("train", "val", "test")}
+    strides = {"train": a.train_stride, "val": a.eval_stride, "test": a.eval_stride}
+    stats = build_plan_cache(dirs, a.out, strides, a.jobs)
     desc = {
-        "scenes": [{"file": q.name, "bytes": q.stat().st_size,
-                    "config": json.loads(q.with_suffix(".json").read_text()) if q.with_suffix(".json").exists()
-                    else None} for q in paths],  # fmt: skip
-        "anchor_stride": a.anchor_stride,
-        "split_seed": a.seed,
-        "split": "by vehicle id within each scene, 70/10/20",
+        "scenes": {k: _describe(sorted(d.glob("*.csv"))) for k, d in dirs.items()},
+        "split": "by scenario: train and val are different seeds of the six training layout families "
+                 "(Krauss, IDM, W99, ACC); test is the interchange family with EIDM and CACC drivers, "
+                 "never used in training (sumo_scenes.PLANS)",
         "interface": IFACE.metadata(),
         "stats": stats,
-    }
+    }  # fmt: skip
     (a.out / "description.json").write_text(json.dumps(desc, indent=1))
-    print(json.dumps(stats))
+    print(json.dumps({k: v["n_samples"] for k, v in stats.items()}))
 
 
 if __name__ == "__main__":

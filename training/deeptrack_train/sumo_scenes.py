@@ -1,15 +1,26 @@
-"""Freeway scenes from Eclipse SUMO, written in NGSIM's 18-column format.
+"""Freeway scenarios from Eclipse SUMO, written in NGSIM's 18-column format.
 
-The network resembles NGSIM US-101 / I-80 (see `build_network`): 2.5 km of 5-lane upstream road, an
-on-ramp feeding an auxiliary lane through a 640 m study section, an off-ramp at its end, and a lane drop
-600 m downstream as bottleneck, so congestion forms there and spills back through the section.
+A scenario is (layout family x lane count x lane width x car-following models x demand x seed). The
+families (`FAMILIES`) are the freeway elements a roadside unit watches:
 
-Each run draws its own vehicle types (car and truck parameters), demand level and lane-change duration
-from a seeded RNG. Demand rises from free flow to above the bottleneck's capacity and falls again, so a
-run holds free-flow, transition and stop-and-go traffic. SUMO writes FCD at 0.1 s for the study section
-only; we convert it to NGSIM columns in feet (Lane_ID 1 = leftmost, 6 = auxiliary lane).
+  * `basic`     N lanes, a speed-reduced bottleneck (sag/curve) downstream;
+  * `merge`     an on-ramp feeding an acceleration lane that ends inside the study area;
+  * `diverge`   a deceleration lane opening to an off-ramp;
+  * `weave`     an on-ramp joined to an off-ramp by an auxiliary lane (NGSIM US-101's section);
+  * `lanedrop`  the rightmost lane ends;
+  * `workzone`  one lane closed over 250-400 m at a reduced speed limit;
+  * `interchange` a diverge followed by a merge (cloverleaf-like): **never used in training**, it is
+    the unseen-layout test family (`PLANS["test"]`).
 
-    python -m deeptrack_train.sumo_scenes --runs 4 --out data/sumo
+Every vehicle type of a run (16 of them: 13 cars, 3 trucks) draws its car-following model from the
+run's set and its parameters (and LC2013 lane-change parameters) from ranges. Training runs use
+Krauss, IDM, W99 and ACC; the test family uses EIDM and CACC, which training never sees.
+
+The study area is the straight stretch between the `s*` edges; its left road edge is y = 0 (edges
+built with spreadType="right"), so NGSIM Local_X = -y and Lane_ID = lanes_of_edge - SUMO lane index
+(1 = leftmost on every edge). SUMO writes FCD at 0.1 s for the study edges only.
+
+    python -m deeptrack_train.sumo_scenes --plan train --out training/data/sumo/train
 """
 
 from __future__ import annotations
@@ -20,19 +31,19 @@ import os
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .ngsim import FT_PER_M, NGSIM_COLUMNS
 
-LANE_W = 3.66  # m, NGSIM US-101 lane width
-SECTION_LEN = 640.0  # m
-UPSTREAM_LEN = 2500.0  # m
-DOWNSTREAM_LEN = 600.0  # m, section end -> lane drop
-DROP_LEN = 800.0  # m of 4-lane road after the drop
-SECTION_EDGE = "section"
+UPSTREAM_LEN = 1200.0  # m of main line before the study area (traffic settles, jams can spill back)
+FAMILIES = ("basic", "merge", "diverge", "weave", "lanedrop", "workzone", "interchange")
+TRAIN_FAMILIES = FAMILIES[:6]
+TRAIN_CF = ("Krauss", "IDM", "W99", "ACC")
+TEST_CF = ("EIDM", "CACC")
 
 
 def sumo_binary(name: str) -> str:
@@ -49,171 +60,267 @@ def sumo_binary(name: str) -> str:
 
 
 @dataclass
-class RunConfig:
+class Scenario:
+    """Everything that makes one run; drawn from a seed by `draw_scenario`, stored beside its CSV."""
+
+    name: str
+    family: str
     seed: int
-    duration_s: float = 1500.0
-    demand_scale: float = 1.0  # multiplies the peak main-line demand
-    lc_duration_s: float = 4.0
+    lanes: int
+    lane_w: float
+    speed: float  # m/s main-line limit
+    cf_models: list[str]
+    demand_per_lane: float  # veh/h/lane at the peak
+    ramp_flow: float  # veh/h at the peak on an on-ramp
+    exit_share: float  # of the main-line flow, to an off-ramp
+    lc_duration_s: float
+    duration_s: float = 900.0
     step_s: float = 0.1
+    closed_lane: str = "right"  # workzone only
+    zone_speed: float = 18.0  # workzone / bottleneck speed limit, m/s
+    # "peak": free flow -> peak above capacity -> free flow; "jam": demand above capacity for most of
+    # the run at a stronger bottleneck, so wide moving jams run upstream through the study area
+    profile: str = "peak"
 
 
-def _write(path: Path, text: str) -> None:
-    path.write_text(text)
+@dataclass
+class Edge:
+    """A main-line edge: `onramp` feeds its rightmost lane from a ramp at its start, `offramp` lists
+    the lanes (SUMO index, 0 = rightmost) that lead to an off-ramp at its end."""
+
+    id: str
+    lanes: int
+    length: float
+    speed: float
+    closed: int | None = None  # SUMO index of a lane closed to all traffic
+    onramp: bool = False
+    offramp: list[int] = field(default_factory=list)
 
 
-def build_network(work: Path) -> Path:
-    """Writes nodes/edges/connections and runs netconvert; returns the .net.xml path."""
-    x1 = UPSTREAM_LEN
-    x2 = x1 + SECTION_LEN
-    x3 = x2 + DOWNSTREAM_LEN
-    x4 = x3 + DROP_LEN
-    _write(
-        work / "net.nod.xml",
-        f"""<nodes>
-  <node id="n0" x="0" y="0"/>
-  <node id="n1" x="{x1}" y="0"/>
-  <node id="n2" x="{x2}" y="0"/>
-  <node id="n3" x="{x3}" y="0"/>
-  <node id="n4" x="{x4}" y="0"/>
-  <node id="r0" x="{x1 - 400}" y="-60"/>
-  <node id="f1" x="{x2 + 350}" y="-70"/>
-</nodes>
-""",
-    )
-    # spreadType="right": the edge line is the left road edge, lanes lie to its right, so the left edge
-    # of every main-line edge is y = 0 and NGSIM Local_X = -y.
-    _write(
-        work / "net.edg.xml",
-        f"""<edges>
-  <edge id="up" from="n0" to="n1" numLanes="5" speed="29.0" width="{LANE_W}" spreadType="right"/>
-  <edge id="{SECTION_EDGE}" from="n1" to="n2" numLanes="6" speed="29.0" width="{LANE_W}"
-        spreadType="right"/>
-  <edge id="down" from="n2" to="n3" numLanes="5" speed="29.0" width="{LANE_W}" spreadType="right"/>
-  <edge id="drop" from="n3" to="n4" numLanes="3" speed="22.0" width="{LANE_W}" spreadType="right"/>
-  <edge id="onramp" from="r0" to="n1" numLanes="1" speed="20.0" width="{LANE_W}"/>
-  <edge id="offramp" from="n2" to="f1" numLanes="1" speed="20.0" width="{LANE_W}"/>
-</edges>
-""",
-    )
-    conns = ['  <connection from="onramp" to="section" fromLane="0" toLane="0"/>']
-    conns += [f'  <connection from="up" to="section" fromLane="{i}" toLane="{i + 1}"/>' for i in range(5)]
-    conns += ['  <connection from="section" to="offramp" fromLane="0" toLane="0"/>']
-    conns += ['  <connection from="section" to="offramp" fromLane="1" toLane="0"/>']
-    conns += [f'  <connection from="section" to="down" fromLane="{i + 1}" toLane="{i}"/>' for i in range(5)]
-    # lane drop 5 -> 3: the two outer lanes on each side merge
-    drop = {0: 0, 1: 0, 2: 1, 3: 2, 4: 2}
-    conns += [f'  <connection from="down" to="drop" fromLane="{a}" toLane="{b}"/>' for a, b in drop.items()]
-    _write(work / "net.con.xml", "<connections>\n" + "\n".join(conns) + "\n</connections>\n")
+def main_line(sc: Scenario) -> list[Edge]:
+    """The main-line edges of a family; `s*` edges form the study area."""
+    n, v = sc.lanes, sc.speed
+    up = Edge("up", n, UPSTREAM_LEN, v)
+    slow = Edge("bn", n, 500.0, sc.zone_speed)  # downstream bottleneck (sag, curve, speed limit)
+    fam = sc.family
+    if fam == "basic":
+        mid = [Edge("s1", n, 600.0, v), Edge("down", n, 300.0, v), slow]
+    elif fam == "merge":
+        mid = [Edge("s1", n + 1, 250.0, v, onramp=True), Edge("s2", n, 400.0, v), Edge("down", n, 400.0, v), slow]
+    elif fam == "diverge":
+        mid = [Edge("s1", n, 350.0, v), Edge("s2", n + 1, 200.0, v, offramp=[0]), Edge("s3", n, 200.0, v),
+               Edge("down", n, 300.0, v), slow]  # fmt: skip
+    elif fam == "weave":
+        mid = [Edge("s1", n + 1, 550.0, v, onramp=True, offramp=[0, 1]), Edge("s2", n, 150.0, v),
+               Edge("down", n, 300.0, v), slow]  # fmt: skip
+    elif fam == "lanedrop":
+        mid = [Edge("s1", n, 300.0, v), Edge("s2", n - 1, 400.0, v), Edge("down", n - 1, 500.0, v)]
+    elif fam == "workzone":
+        k = 0 if sc.closed_lane == "right" else n - 1
+        mid = [Edge("s1", n, 300.0, v), Edge("s2", n, 300.0, sc.zone_speed, closed=k), Edge("s3", n, 250.0, v),
+               Edge("down", n, 400.0, v)]  # fmt: skip
+    elif fam == "interchange":
+        mid = [Edge("s1", n, 250.0, v), Edge("s2", n + 1, 150.0, v, offramp=[0]), Edge("s3", n, 200.0, v),
+               Edge("s4", n + 1, 200.0, v, onramp=True), Edge("s5", n, 250.0, v), Edge("down", n, 300.0, v),
+               slow]  # fmt: skip
+    else:
+        raise ValueError(f"unknown family {fam!r}")
+    return [up, *mid, Edge("out", mid[-1].lanes, 300.0, v)]
+
+
+def _pairs(a: Edge, b: Edge) -> list[tuple[int, int]]:
+    """Lane connections a -> b, aligned from the left edge (SUMO index i <-> n-1-i from the left): a
+    lane of a without a counterpart ends (a forced merge); a counterpart-less lane of b on the right is
+    fed by a's rightmost lane unless an on-ramp feeds it; nothing enters or leaves a closed lane."""
+    out = []
+    for pa in range(a.lanes):  # position from the left
+        ia, ib = a.lanes - 1 - pa, b.lanes - 1 - pa
+        if ib < 0 or ia == a.closed or ib == b.closed:
+            continue
+        out.append((ia, ib))
+    fed = {ib for _, ib in out}
+    for ib in range(b.lanes):
+        if ib in fed or ib == b.closed or (b.onramp and ib == 0):
+            continue
+        if b.lanes > a.lanes and ib < b.lanes - a.lanes:
+            out.append((0 if a.closed != 0 else 1, ib))
+    return out
+
+
+def build_network(sc: Scenario, work: Path) -> tuple[Path, list[Edge], dict[str, float]]:
+    """Writes nodes/edges/connections and runs netconvert; returns (net, main line, edge start x)."""
+    edges = main_line(sc)
+    w = sc.lane_w
+    nodes = ['  <node id="n0" x="0" y="0"/>']
+    x, starts = 0.0, {}
+    for k, e in enumerate(edges):
+        starts[e.id] = x
+        x += e.length
+        nodes.append(f'  <node id="n{k + 1}" x="{x:.1f}" y="0"/>')
+    exml, conns, ramps = [], [], []
+    for k, e in enumerate(edges):
+        lanes = "".join(
+            f'<lane index="{e.closed}" disallow="all"/>' if e.closed is not None else ""
+        )
+        exml.append(f'  <edge id="{e.id}" from="n{k}" to="n{k + 1}" numLanes="{e.lanes}" speed="{e.speed:.2f}" '
+                    f'width="{w:.2f}" spreadType="right">{lanes}</edge>')  # fmt: skip
+        if e.onramp:
+            rid = f"on_{e.id}"
+            yb = -(e.lanes * w) - 50.0
+            nodes.append(f'  <node id="r_{e.id}" x="{starts[e.id] - 400:.1f}" y="{yb:.1f}"/>')
+            exml.append(f'  <edge id="{rid}" from="r_{e.id}" to="n{k}" numLanes="1" speed="20.0" width="{w:.2f}"/>')
+            conns.append(f'  <connection from="{rid}" to="{e.id}" fromLane="0" toLane="0"/>')
+            ramps.append(("on", rid, k))
+        if e.offramp:
+            rid = f"off_{e.id}"
+            yb = -(e.lanes * w) - 60.0
+            nodes.append(f'  <node id="f_{e.id}" x="{starts[e.id] + e.length + 350:.1f}" y="{yb:.1f}"/>')
+            exml.append(f'  <edge id="{rid}" from="n{k + 1}" to="f_{e.id}" numLanes="1" speed="20.0" '
+                        f'width="{w:.2f}"/>')  # fmt: skip
+            conns += [f'  <connection from="{e.id}" to="{rid}" fromLane="{i}" toLane="0"/>' for i in e.offramp]
+            ramps.append(("off", rid, k))
+        if k + 1 < len(edges):
+            conns += [f'  <connection from="{e.id}" to="{edges[k + 1].id}" fromLane="{a}" toLane="{b}"/>'
+                      for a, b in _pairs(e, edges[k + 1])]  # fmt: skip
+    (work / "net.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    (work / "net.edg.xml").write_text("<edges>\n" + "\n".join(exml) + "\n</edges>\n")
+    (work / "net.con.xml").write_text("<connections>\n" + "\n".join(conns) + "\n</connections>\n")
     net = work / "freeway.net.xml"
     subprocess.run(
-        [
-            sumo_binary("netconvert"),
-            "-n", str(work / "net.nod.xml"),
-            "-e", str(work / "net.edg.xml"),
-            "-x", str(work / "net.con.xml"),
-            "-o", str(net),
-            "--no-turnarounds", "true",
-            "--offset.disable-normalization", "true",
-            "--no-warnings", "true",
-        ],
-        check=True,
-        capture_output=True,
-    )
-    return net
+        [sumo_binary("netconvert"), "-n", str(work / "net.nod.xml"), "-e", str(work / "net.edg.xml"),
+         "-x", str(work / "net.con.xml"), "-o", str(net), "--no-turnarounds", "true",
+         "--offset.disable-normalization", "true", "--no-warnings", "true"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    work.joinpath("ramps.json").write_text(json.dumps(ramps))
+    return net, edges, starts
 
 
-def _vtypes(rng: np.random.Generator, lc_duration: float) -> str:
-    """A distribution of heterogeneous cars and trucks, parameters drawn per type."""
+def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(rng.uniform(lo, hi))
+
+
+def _cf_attrs(model: str, rng: np.random.Generator, truck: bool) -> str:
+    """Car-following model and its parameters, drawn per vehicle type."""
+    tau = _u(rng, 1.2, 2.0) if truck else _u(rng, 0.8, 1.6)
+    if model == "Krauss":
+        return f'carFollowModel="Krauss" tau="{tau:.2f}" sigma="{_u(rng, 0.1, 0.6):.2f}"'
+    if model in ("IDM", "EIDM"):
+        return f'carFollowModel="{model}" tau="{tau:.2f}" delta="{_u(rng, 3.0, 5.0):.1f}"'
+    if model == "W99":
+        return (f'carFollowModel="W99" cc1="{_u(rng, 0.8, 1.6):.2f}" cc2="{_u(rng, 2.0, 6.0):.2f}" '
+                f'cc8="{_u(rng, 2.5, 4.0):.2f}"')  # fmt: skip
+    if model in ("ACC", "CACC"):
+        return f'carFollowModel="{model}" tau="{tau:.2f}"'
+    raise ValueError(f"unknown car-following model {model!r}")
+
+
+def vtypes(sc: Scenario, rng: np.random.Generator) -> str:
+    """16 vehicle types (13 cars, 3 trucks), each with its own car-following and LC2013 parameters."""
     lines = ['  <vTypeDistribution id="mix">']
-    n_car, n_truck = 8, 3
+    n_car, n_truck = 13, 3
     for i in range(n_car + n_truck):
         truck = i >= n_car
+        cf = sc.cf_models[int(rng.integers(len(sc.cf_models)))]
         if truck:
-            length = rng.uniform(9.0, 16.0)
-            accel, decel = rng.uniform(0.8, 1.4), rng.uniform(3.0, 4.0)
-            tau, sigma = rng.uniform(1.4, 2.0), rng.uniform(0.2, 0.5)
-            sf, maxspeed = rng.uniform(0.82, 0.95), 27.0
-            prob = 0.08 / n_truck
-            vclass, shape = "truck", "truck"
+            length, accel, decel = _u(rng, 9.0, 16.0), _u(rng, 0.6, 1.3), _u(rng, 2.5, 4.0)
+            sf, maxspeed, prob, vclass = _u(rng, 0.82, 0.95), 27.0, 0.08 / n_truck, "truck"
         else:
-            length = rng.uniform(4.0, 5.6)
-            accel, decel = rng.uniform(2.0, 3.2), rng.uniform(4.0, 5.5)
-            tau, sigma = rng.uniform(0.8, 1.5), rng.uniform(0.2, 0.6)
-            sf, maxspeed = rng.uniform(0.92, 1.18), 40.0
-            prob = 0.92 / n_car
-            vclass, shape = "passenger", "passenger"
+            length, accel, decel = _u(rng, 4.0, 5.6), _u(rng, 1.5, 3.2), _u(rng, 3.5, 5.5)
+            sf, maxspeed, prob, vclass = _u(rng, 0.9, 1.2), 40.0, 0.92 / n_car, "passenger"
         lines.append(
-            f'    <vType id="t{i}" vClass="{vclass}" guiShape="{shape}" length="{length:.2f}" '
-            f'minGap="{rng.uniform(1.5, 3.0):.2f}" accel="{accel:.2f}" decel="{decel:.2f}" '
-            f'emergencyDecel="{decel + 3:.2f}" tau="{tau:.2f}" sigma="{sigma:.2f}" '
-            f'speedFactor="{sf:.3f}" speedDev="0.08" maxSpeed="{maxspeed}" '
-            f'lcStrategic="{rng.uniform(0.5, 2.0):.2f}" lcCooperative="{rng.uniform(0.5, 1.0):.2f}" '
-            f'lcSpeedGain="{rng.uniform(0.5, 2.5):.2f}" lcKeepRight="{rng.uniform(0.2, 1.5):.2f}" '
-            f'lcAssertive="{rng.uniform(1.0, 2.0):.2f}" lcImpatience="{rng.uniform(0.0, 0.6):.2f}" '
-            f'lcMaxSpeedLatStanding="0" '
-            f'maneuverDuration="{lc_duration:.1f}" probability="{prob:.4f}"/>'
+            f'    <vType id="t{i}" vClass="{vclass}" length="{length:.2f}" minGap="{_u(rng, 1.5, 3.0):.2f}" '
+            f'accel="{accel:.2f}" decel="{decel:.2f}" emergencyDecel="{decel + 3:.2f}" {_cf_attrs(cf, rng, truck)} '
+            f'speedFactor="{sf:.3f}" speedDev="{_u(rng, 0.04, 0.1):.3f}" maxSpeed="{maxspeed}" '
+            f'lcStrategic="{_u(rng, 0.5, 2.0):.2f}" lcCooperative="{_u(rng, 0.5, 1.0):.2f}" '
+            f'lcSpeedGain="{_u(rng, 0.5, 2.5):.2f}" lcKeepRight="{_u(rng, 0.2, 1.5):.2f}" '
+            f'lcAssertive="{_u(rng, 1.0, 2.0):.2f}" lcImpatience="{_u(rng, 0.0, 0.6):.2f}" '
+            f'lcMaxSpeedLatStanding="0" maneuverDuration="{sc.lc_duration_s:.1f}" probability="{prob:.4f}"/>'
         )
     lines.append("  </vTypeDistribution>")
     return "\n".join(lines)
 
 
-def _demand(cfg: RunConfig, rng: np.random.Generator) -> str:
-    """Flows whose rate rises from free flow past the bottleneck capacity and falls again."""
-    routes = [
-        '  <route id="main" edges="up section down drop"/>',
-        '  <route id="main_exit" edges="up section offramp"/>',
-        '  <route id="ramp" edges="onramp section down drop"/>',
-        '  <route id="ramp_exit" edges="onramp section offramp"/>',
-    ]
-    n_int = 10
-    dt = cfg.duration_s / n_int
-    peak = 7000.0 * cfg.demand_scale  # veh/h on the main line at the peak (3-lane drop ~ 5500)
-    out = []
-    for k in range(n_int):
-        phase = (k + 0.5) / n_int
-        shape = 0.35 + 0.65 * np.sin(np.pi * phase) ** 1.5  # free flow -> peak -> free flow
-        main = peak * shape * rng.uniform(0.93, 1.07)
-        ramp = 700.0 * shape * rng.uniform(0.8, 1.2)
-        b, e = k * dt, (k + 1) * dt
-        for rid, rate in (
-            ("main", main * 0.9),
-            ("main_exit", main * 0.1),
-            ("ramp", ramp * 0.75),
-            ("ramp_exit", ramp * 0.25),
-        ):
-            out.append(
-                f'  <flow id="{rid}_{k}" route="{rid}" type="mix" begin="{b:.1f}" end="{e:.1f}" '
-                f'vehsPerHour="{rate:.1f}" departLane="best" departSpeed="max" departPos="base"/>'
-            )
-    return "<routes>\n" + _vtypes(rng, cfg.lc_duration_s) + "\n" + "\n".join(routes + out) + "\n</routes>\n"
+def demand(sc: Scenario, edges: list[Edge], ramps: list, rng: np.random.Generator) -> str:
+    """Flows from every origin (main line, on-ramps) to every reachable destination (end, off-ramps),
+    rising from free flow past the section's capacity and falling again."""
+    main_ids = [e.id for e in edges]
+    origins = [("up", 0)] + [(rid, k) for kind, rid, k in ramps if kind == "on"]
+    dests = [(None, len(edges))] + [(rid, k) for kind, rid, k in ramps if kind == "off"]
+    routes, flows = [], []
+    n_int = 9
+    dt = sc.duration_s / n_int
+    n_off = len(dests) - 1
+    for oi, (orig, ko) in enumerate(origins):
+        base = sc.demand_per_lane * sc.lanes if orig == "up" else sc.ramp_flow
+        for di, (dest, kd) in enumerate(dests):
+            if kd < ko:
+                continue
+            if dest is None:
+                path = ([orig] if orig != "up" else []) + main_ids[ko:]
+                share = 1.0 - sc.exit_share * n_off
+            else:
+                path = ([orig] if orig != "up" else []) + main_ids[ko:kd + 1] + [dest]
+                share = sc.exit_share
+            rid = f"r{oi}_{di}"
+            routes.append(f'  <route id="{rid}" edges="{" ".join(path)}"/>')
+            for k in range(n_int):
+                phase = (k + 0.5) / n_int
+                if sc.profile == "jam":
+                    shape = 0.7 + 0.3 * np.sin(np.pi * phase) ** 0.5
+                else:
+                    shape = 0.45 + 0.55 * np.sin(np.pi * phase) ** 1.5
+                rate = base * share * shape * _u(rng, 0.9, 1.1)
+                flows.append(f'  <flow id="{rid}_{k}" route="{rid}" type="mix" begin="{k * dt:.1f}" '
+                             f'end="{(k + 1) * dt:.1f}" vehsPerHour="{rate:.1f}" departLane="best" '
+                             f'departSpeed="max" departPos="base"/>')  # fmt: skip
+    return "<routes>\n" + vtypes(sc, rng) + "\n" + "\n".join(routes + flows) + "\n</routes>\n"
 
 
-def run_sumo(cfg: RunConfig, work: Path, net: Path) -> Path:
-    rng = np.random.default_rng(cfg.seed)
-    rou = work / f"run{cfg.seed}.rou.xml"
-    _write(rou, _demand(cfg, rng))
-    _write(work / "section.edges", f"edge:{SECTION_EDGE}\n")
-    fcd = work / f"run{cfg.seed}.fcd.xml"
+def study_edges(net: Path, edges: list[Edge]) -> dict[str, int]:
+    """Study lanes' edges -> lane count: the `s*` edges and the internal edges of the junctions between
+    them (a vehicle crossing a junction stays on record)."""
+    study = [k for k, e in enumerate(edges) if e.id.startswith("s")]
+    out = {edges[k].id: edges[k].lanes for k in study}
+    inner = {f":n{k}_" for k in study[1:]}
+    for el in ET.parse(net).getroot().iter("edge"):
+        eid = el.get("id", "")
+        if el.get("function") == "internal" and any(eid.startswith(p) for p in inner):
+            out[eid] = 0  # lane from the lateral position
+    return out
+
+
+def study_extent(net: Path, edges: list[Edge]) -> tuple[float, float]:
+    """x where the study area's lanes begin and end (netconvert pulls lane ends back from the nodes
+    to fit the junctions, e.g. by ~80 m where a ramp joins)."""
+    study = [e.id for e in edges if e.id.startswith("s")]
+    xs: dict[str, list[float]] = {e: [] for e in study}
+    for lane in ET.parse(net).getroot().iter("lane"):
+        eid = lane.get("id", "").rpartition("_")[0]
+        if eid in xs:
+            xs[eid] += [float(p.split(",")[0]) for p in lane.get("shape").split()]
+    return min(xs[study[0]]), max(xs[study[-1]])
+
+
+def run_sumo(sc: Scenario, work: Path) -> tuple[Path, Path, dict[str, int], float]:
+    rng = np.random.default_rng(sc.seed)
+    net, edges, _ = build_network(sc, work)
+    ramps = json.loads((work / "ramps.json").read_text())
+    rou = work / "run.rou.xml"
+    rou.write_text(demand(sc, edges, ramps, rng))
+    lanes = study_edges(net, edges)
+    (work / "study.edges").write_text("".join(f"edge:{e}\n" for e in lanes))
+    fcd = work / "run.fcd.xml"
     cmd = [
-        sumo_binary("sumo"),
-        "-n", str(net),
-        "-r", str(rou),
-        "--step-length", f"{cfg.step_s}",
-        "--begin", "0",
-        "--end", f"{cfg.duration_s}",
-        "--seed", str(cfg.seed),
-        "--lanechange.duration", f"{cfg.lc_duration_s}",
-        "--fcd-output", str(fcd),
-        "--fcd-output.filter-edges.input-file", str(work / "section.edges"),
-        "--fcd-output.attributes", "x,y,speed,lane,odometer",
-        "--no-step-log", "true",
-        "--no-warnings", "true",
-        "--time-to-teleport", "600",
-        "--collision.action", "warn",
-        "--default.action-step-length", "0.1",
-    ]
+        sumo_binary("sumo"), "-n", str(net), "-r", str(rou), "--step-length", f"{sc.step_s}",
+        "--begin", "0", "--end", f"{sc.duration_s}", "--seed", str(sc.seed),
+        "--lanechange.duration", f"{sc.lc_duration_s}", "--fcd-output", str(fcd),
+        "--fcd-output.filter-edges.input-file", str(work / "study.edges"),
+        "--fcd-output.attributes", "x,y,speed,lane", "--no-step-log", "true", "--no-warnings", "true",
+        "--time-to-teleport", "300", "--collision.action", "warn", "--default.action-step-length", "0.1",
+    ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True)
-    return fcd
+    return fcd, rou, lanes, study_extent(net, edges)[0]
 
 
 def _vehicle_lengths(rou: Path) -> dict[str, tuple[float, int]]:
@@ -224,51 +331,35 @@ def _vehicle_lengths(rou: Path) -> dict[str, tuple[float, int]]:
     return out
 
 
-def fcd_to_ngsim(fcd: Path, rou: Path, out_csv: Path, section_x0: float = UPSTREAM_LEN) -> int:
-    """Converts SUMO FCD (section edge only) to NGSIM's 18 columns in feet; returns the row count.
+def fcd_to_ngsim(fcd: Path, rou: Path, out_csv: Path, lanes: dict[str, int], x0: float, lane_w: float) -> int:
+    """SUMO FCD of the study edges -> NGSIM's 18 columns in feet; returns the row count.
 
-    Local_Y = x - section start (along travel), Local_X = -y (lateral from the left edge, since the
-    network is built with spreadType=right and the left edge at y = 0). Lane_ID from SUMO's lane index:
-    6 lanes on the section, index 0 = rightmost = auxiliary lane = Lane_ID 6.
+    Local_Y = x - x0 (the study area's start, along travel), Local_X = -y (lateral from the left edge).
+    Lane_ID = lanes of the edge - SUMO lane index (1 = leftmost); on a junction's internal lane, the
+    lane under the vehicle's lateral position.
     """
     types = _vehicle_lengths(rou)
     ids: dict[str, int] = {}
     rows = []
-    t_prev = None
     for _ev, el in ET.iterparse(fcd, events=("end",)):
         if el.tag != "timestep":
             continue
         t = float(el.get("time"))
-        t_prev = t
         frame = int(round(t * 10))
         for v in el.iter("vehicle"):
-            vid = v.get("id")
-            num = ids.setdefault(vid, len(ids) + 1)
             lane = v.get("lane", "")
-            if not lane.startswith(SECTION_EDGE + "_"):
+            edge, _, idx = lane.rpartition("_")
+            if edge not in lanes:
                 continue
-            lane_idx = int(lane.rsplit("_", 1)[1])
-            vtype = v.get("type")
-            length, vclass = types.get(vtype, (4.5, 2))
-            rows.append(
-                (
-                    num,
-                    frame,
-                    float(v.get("x")) - section_x0,
-                    -float(v.get("y")),
-                    float(v.get("speed")),
-                    6 - lane_idx,
-                    length,
-                    vclass,
-                    t,
-                )
-            )
+            lx = -float(v.get("y"))
+            lane_id = lanes[edge] - int(idx) if lanes[edge] else int(lx // lane_w) + 1
+            num = ids.setdefault(v.get("id"), len(ids) + 1)
+            length, vclass = types.get(v.get("type"), (4.5, 2))
+            rows.append((num, frame, float(v.get("x")) - x0, lx, float(v.get("speed")), lane_id, length, vclass, t))
         el.clear()
-    del t_prev
     if not rows:
-        raise RuntimeError(f"no vehicles on the study section in {fcd}")
-    a = np.array(rows, dtype=np.float64)
-    return write_ngsim(a, out_csv)
+        raise RuntimeError(f"no vehicles on the study area in {fcd}")
+    return write_ngsim(np.array(rows, dtype=np.float64), out_csv)
 
 
 def write_ngsim(a: np.ndarray, out_csv: Path) -> int:
@@ -330,40 +421,87 @@ def write_ngsim(a: np.ndarray, out_csv: Path) -> int:
     return n
 
 
-def generate(n_runs: int, out: Path, duration_s: float, first_seed: int = 1) -> list[Path]:
+
+
+def draw_scenario(family: str, seed: int, cf_models: tuple[str, ...], duration_s: float,
+                  jam: bool = False) -> Scenario:  # fmt: skip
+    """A scenario's numbers from its seed: lanes 3-6, lane width 3.3-3.8 m, limits 24-33 m/s, demand
+    from below to above capacity (`jam`: well above, at a stronger bottleneck), 1-3 car-following
+    models of the allowed set."""
+    rng = np.random.default_rng(1_000_003 * seed + FAMILIES.index(family))
+    k = int(rng.integers(1, min(3, len(cf_models)) + 1))
+    models = sorted(rng.choice(list(cf_models), size=k, replace=False).tolist())
+    speed = _u(rng, 24.0, 33.0)
+    sc = Scenario(
+        name=f"{family}_s{seed:03d}", family=family, seed=seed, lanes=int(rng.integers(3, 7)),
+        lane_w=round(_u(rng, 3.3, 3.8), 2), speed=round(speed, 2), cf_models=models,
+        demand_per_lane=round(_u(rng, 1600.0, 2500.0), 0), ramp_flow=round(_u(rng, 300.0, 900.0), 0),
+        exit_share=round(_u(rng, 0.06, 0.18), 3), lc_duration_s=round(_u(rng, 3.0, 6.0), 2),
+        duration_s=duration_s, closed_lane="right" if rng.random() < 0.6 else "left",
+        zone_speed=round(speed * _u(rng, 0.45, 0.75), 2),
+    )  # fmt: skip
+    if jam:
+        sc.profile = "jam"
+        sc.demand_per_lane = round(_u(rng, 2300.0, 3000.0), 0)
+        sc.ramp_flow = round(_u(rng, 600.0, 1100.0), 0)
+        sc.zone_speed = round(speed * _u(rng, 0.25, 0.45), 2)
+    return sc
+
+
+# Scenario split: families x seeds x car-following sets. Seeds never repeat across plans; the test plan
+# is a family and car-following models that the train and val plans never use.
+PLANS: dict[str, dict] = {
+    "train": {"families": TRAIN_FAMILIES, "seeds": range(1, 9), "jam_seeds": range(6, 9), "cf": TRAIN_CF,
+              "duration_s": 900.0},
+    "val": {"families": TRAIN_FAMILIES, "seeds": range(101, 104), "jam_seeds": range(103, 104), "cf": TRAIN_CF,
+            "duration_s": 600.0},
+    "test": {"families": ("interchange",), "seeds": range(201, 207), "jam_seeds": range(205, 207), "cf": TEST_CF,
+             "duration_s": 900.0},
+}  # fmt: skip
+
+
+def plan(name: str, runs_per_family: int | None = None) -> list[Scenario]:
+    p = PLANS[name]
+    seeds = list(p["seeds"])[:runs_per_family] if runs_per_family else list(p["seeds"])
+    return [draw_scenario(f, s, p["cf"], p["duration_s"], s in p["jam_seeds"]) for f in p["families"] for s in seeds]
+
+
+def generate_one(sc: Scenario, out: Path) -> Path:
+    work = out / "sumo_work" / sc.name
+    work.mkdir(parents=True, exist_ok=True)
+    csv = out / f"{sc.name}.csv"
+    if csv.exists() and (out / f"{sc.name}.json").exists():
+        return csv  # made by an earlier call (the .json is written last)
+    fcd, rou, lanes, x0 = run_sumo(sc, work)
+    n = fcd_to_ngsim(fcd, rou, csv, lanes, x0, sc.lane_w)
+    (out / f"{sc.name}.json").write_text(json.dumps(asdict(sc), indent=1))
+    os.remove(fcd)
+    print(f"[sumo] {sc.name}: {n} rows, {asdict(sc)}", flush=True)
+    return csv
+
+
+def generate(scenarios: list[Scenario], out: Path, jobs: int = 1) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
-    work = out / "sumo_work"
-    work.mkdir(exist_ok=True)
-    net = build_network(work)
-    paths = []
-    for k in range(n_runs):
-        seed = first_seed + k
-        rng = np.random.default_rng(10_000 + seed)
-        cfg = RunConfig(
-            seed=seed,
-            duration_s=duration_s,
-            demand_scale=float(rng.uniform(0.95, 1.2)),
-            lc_duration_s=float(rng.uniform(3.0, 6.0)),
-        )
-        csv = out / f"sumo_run{seed:03d}.csv"
-        print(f"[sumo] run {seed}: {asdict(cfg)}", flush=True)
-        fcd = run_sumo(cfg, work, net)
-        n = fcd_to_ngsim(fcd, work / f"run{seed}.rou.xml", csv)
-        (out / f"sumo_run{seed:03d}.json").write_text(json.dumps(asdict(cfg), indent=1))
-        os.remove(fcd)
-        print(f"[sumo] run {seed}: {n} rows -> {csv}", flush=True)
-        paths.append(csv)
-    return paths
+    with ProcessPoolExecutor(jobs) as ex:
+        return list(ex.map(generate_one, scenarios, [out] * len(scenarios)))
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=4)
-    p.add_argument("--out", type=Path, default=Path("training/data/sumo"))
-    p.add_argument("--duration-s", type=float, default=1500.0)
-    p.add_argument("--first-seed", type=int, default=1)
+    p.add_argument("--plan", choices=sorted(PLANS), default="train")
+    p.add_argument("--out", type=Path, default=None, help="default training/data/sumo/<plan>")
+    p.add_argument("--runs-per-family", type=int, default=None, help="the first k seeds of the plan")
+    p.add_argument("--duration-s", type=float, default=None, help="override the plan's run length")
+    p.add_argument("--family", default=None, help="only this family")
+    p.add_argument("--jobs", type=int, default=1)
     a = p.parse_args(argv)
-    generate(a.runs, a.out, a.duration_s, a.first_seed)
+    scs = plan(a.plan, a.runs_per_family)
+    if a.family:
+        scs = [s for s in scs if s.family == a.family]
+    if a.duration_s:
+        for s in scs:
+            s.duration_s = a.duration_s
+    generate(scs, a.out or Path("training/data/sumo") / a.plan, a.jobs)
 
 
 if __name__ == "__main__":

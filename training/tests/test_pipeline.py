@@ -3,30 +3,64 @@
 import json
 
 import numpy as np
+import pytest
 
 from deeptrack_train.compare import compare, markdown
-from deeptrack_train.data import NoiseModel, Samples, build_samples, split_vids
+from deeptrack_train.data import Samples, build_samples, split_vids
 from deeptrack_train.ngsim import read_ngsim_raw
-from deeptrack_train.sumo_scenes import generate
+from deeptrack_train.sumo_scenes import (
+    FAMILIES,
+    TEST_CF,
+    TRAIN_CF,
+    TRAIN_FAMILIES,
+    draw_scenario,
+    generate_one,
+    main_line,
+    plan,
+    study_extent,
+)  # fmt: skip
 from deeptrack_train.train import TrainConfig, load_ckpt, train
 from helpers import scene
 
 
-def test_short_sumo_run_gives_ngsim_rows(tmp_path):
-    (csv,) = generate(1, tmp_path, duration_s=90.0, first_seed=42)
+@pytest.mark.parametrize("family", FAMILIES)
+def test_every_layout_family_gives_ngsim_rows(tmp_path, family):
+    sc_cfg = draw_scenario(family, 42, TRAIN_CF if family != "interchange" else TEST_CF, duration_s=80.0)
+    csv = generate_one(sc_cfg, tmp_path)
     header = csv.read_text().splitlines()[0].split(",")
     assert len(header) == 18 and header[13] == "Lane_ID"
     sc = read_ngsim_raw(csv)
     assert len(np.unique(sc.vid)) > 20
-    assert set(np.unique(sc.lane)) <= set(range(1, 7))
-    # front bumper inside the section, lateral position inside the 6 lanes of 3.66 m
-    # the section edge runs 728 m: 640 m between the ramp nodes plus the diverge area netconvert adds
-    assert sc.y.min() >= -1.0 and sc.y.max() <= 730.0
-    assert 0.0 < sc.x.min() and sc.x.max() < 6 * 3.66
+    n, w = sc_cfg.lanes, sc_cfg.lane_w
+    # lanes 1..n (+1 auxiliary lane where the family has one), numbered from the left edge
+    assert set(np.unique(sc.lane)) <= set(range(1, n + 2)) and sc.lane.min() == 1
+    x0, x1 = study_extent(tmp_path / "sumo_work" / sc_cfg.name / "freeway.net.xml", main_line(sc_cfg))
+    study = sum(e.length for e in main_line(sc_cfg) if e.id.startswith("s"))
+    assert abs(x1 - x0 - study) < 150  # junctions move lane ends by tens of metres
+    assert sc.y.max() <= x1 - x0 + 1.0 and sc.y.min() >= -1.0
+    assert 0.0 < sc.x.min() and sc.x.max() < (n + 1) * w
     # lane ids agree with the lateral position except during lane changes
-    agree = np.floor(sc.x / 3.66).astype(int) + 1 == sc.lane
+    agree = np.floor(sc.x / w).astype(int) + 1 == sc.lane
     assert agree.mean() > 0.9
     assert len(build_samples(sc, anchor_stride=5)) > 0
+    # a closed lane carries no traffic inside the work zone
+    if family == "workzone":
+        s2 = next(e for e in main_line(sc_cfg) if e.id == "s2")
+        x0 = next(e for e in main_line(sc_cfg) if e.id == "s1").length
+        inside = (sc.y > x0 + 30) & (sc.y < x0 + s2.length - 5)
+        closed_id = n - s2.closed  # Lane_ID of the closed SUMO lane index
+        assert inside.sum() > 100 and (sc.lane[inside] == closed_id).mean() < 0.01
+
+
+def test_scenario_plans_never_share_a_scenario():
+    train, val, test = (plan(k) for k in ("train", "val", "test"))
+    assert {s.family for s in train} == set(TRAIN_FAMILIES) and len(train) >= 5 * len(TRAIN_FAMILIES)
+    assert {s.family for s in test} == {"interchange"} and "interchange" not in TRAIN_FAMILIES
+    assert not {s.seed for s in train} & {s.seed for s in val}
+    assert not {m for s in train + val for m in s.cf_models} & {m for s in test for m in s.cf_models}
+    # drawn per scenario, within the documented ranges
+    assert {s.lanes for s in train} >= {3, 4, 5, 6}
+    assert all(3.3 <= s.lane_w <= 3.8 and 3.0 <= s.lc_duration_s <= 6.0 for s in train + val + test)
 
 
 def test_tiny_training_run_learns(tmp_path):
@@ -37,7 +71,8 @@ def test_tiny_training_run_learns(tmp_path):
     for name, ids in sp.items():
         build_samples(sc, anchor_stride=1, vids=ids).save(tmp_path / f"{name}.npz")
     cfg = TrainConfig(model="deeptrack", data=str(tmp_path), out=str(tmp_path / "run"), epochs_mse=3,
-                      epochs_nll=1, batch=32, lr=3e-3, max_val=500, patience=5, bn_recal_batches=3)  # fmt: skip
+                      epochs_nll=1, batch=32, lr=3e-3, max_val=500, patience=5, bn_recal_batches=3,
+                      nbr_frame="ego", residual=False, noise="white")  # fmt: skip
     r = train(cfg)
     hist = r["history"]
     assert hist[0]["phase"] == "mse" and hist[-1]["phase"] == "nll"
@@ -59,11 +94,14 @@ def test_tiny_training_run_learns(tmp_path):
     shared = {k: v for k, v in m.state_dict().items() if not k.startswith("nbr_offset")}
     assert set(m2.state_dict()) - set(shared) == {"nbr_offset.lin.weight", "nbr_offset.lin.bias"}
     res = compare({"faithful": str(tmp_path / "run" / "best.pt"), "own": str(tmp_path / "own" / "best.pt")},
-                  tmp_path, None, NoiseModel())  # fmt: skip
-    d = res["datasets"]["sumo_test"]["models"]
+                  tmp_path, None)  # fmt: skip
+    assert set(res["datasets"]) == {"sumo_val_seen_layouts", "sumo_test_unseen_layout"}
+    d = res["datasets"]["sumo_test_unseen_layout"]["models"]
     assert d["own"]["rmse_m"] != d["faithful"]["rmse_m"]
     # the change column is the relative RMSE difference to the first model, horizon by horizon
     want = [100.0 * (o / f - 1.0) for o, f in zip(d["own"]["rmse_m"], d["faithful"]["rmse_m"], strict=True)]
     np.testing.assert_allclose(d["own"]["rmse_change_pct"], want, rtol=1e-12)
     assert all(0.0 < x < 50.0 for x in d["own"]["rmse_m"]), d["own"]["rmse_m"]
-    assert "| sumo_test | own |" in markdown(res)
+    assert "| sumo_test_unseen_layout | own |" in markdown(res)
+    # the baselines sit beside the models on the same samples
+    assert {"cv", "cv_ls", "ca", "idm"} <= set(d)
