@@ -13,21 +13,17 @@ import argparse
 import json
 from pathlib import Path
 
-from .data import NoiseModel, Samples, build_samples
-from .evaluate import evaluate_dataset
-from .ngsim import read_metric_dir
+from .evaluate import SHARED, datasets, evaluate_dataset
 
 
-def compare(ckpts: dict[str, str], data: Path, us101: Path | None, noise: NoiseModel) -> dict:
+def compare(ckpts: dict[str, str], data: Path, shared: Path | None, max_sumo: int = 0) -> dict:
+    """Every checkpoint on every dataset of `evaluate.datasets` (same samples, same noise draw)."""
     from .train import load_ckpt
 
     models = {name: load_ckpt(p)[0] for name, p in ckpts.items()}
     out = {"checkpoints": ckpts, "datasets": {}}
-    sets = {"sumo_test": (Samples.load(data / "test.npz"), noise)}
-    if us101 is not None and us101.exists():
-        sets["us101_real"] = (build_samples(read_metric_dir(us101), anchor_stride=1), None)
-    for ds, (s, nz) in sets.items():
-        r = evaluate_dataset(s, models, nz)
+    for ds, (s, nz) in datasets(data, shared if shared is not None else Path("/nonexistent"), max_sumo).items():
+        r = evaluate_dataset(s, models, nz, regime_table=False)
         base = r["models"][next(iter(ckpts))]["rmse_m"]
         for name in ckpts:
             m = r["models"][name]
@@ -52,11 +48,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("ckpt", nargs="+", help="name=path; the first is the reference")
     p.add_argument("--data", type=Path, default=Path("training/data/cache"))
-    p.add_argument("--us101", type=Path, default=Path("../shared/data/ngsim-real/us101-0805-0835"))
+    p.add_argument("--shared", type=Path, default=SHARED)
+    p.add_argument("--max-sumo", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("models/variants"))
     a = p.parse_args(argv)
     ckpts = dict(c.split("=", 1) for c in a.ckpt)
-    res = compare(ckpts, a.data, a.us101, NoiseModel())
+    res = compare(ckpts, a.data, a.shared, a.max_sumo)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps(res, indent=1))
     md = markdown(res)

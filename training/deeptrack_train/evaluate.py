@@ -1,6 +1,18 @@
-"""Evaluation: RMSE at 1..5 s, per-second mean RMSE, ADE, FDE, NLL, against CV/CA/CS-LSTM baselines.
+"""Evaluation on what the model never saw, beside physics baselines on the same samples.
 
-    python -m deeptrack_train.evaluate --deeptrack runs/deeptrack/best.pt --cslstm runs/cslstm/best.pt
+Datasets (`datasets`): the SUMO validation scenarios (training families, new seeds), the SUMO test
+scenarios (a layout family and car-following models never used in training), and the real NGSIM
+fragments of ../shared: US-101 08:05-08:20 (`us101_p1`: the calibration set, see `calibrate`),
+US-101 08:20-08:35 (`us101_p2`) and the 2 Hz I-80 minute — the last two never touch training or
+calibration. SUMO histories get the tracker noise model (data.NoiseModel, fixed seed); real data is
+used as recorded.
+
+Figures per model and dataset: RMSE at 1..5 s (CS-LSTM convention), ADE, FDE, NLL, the share of truths
+inside the 1-sigma and 95 % ellipses of the predicted Gaussian per horizon, and RMSE by regime (speed
+band, lane change or not, neighbours or not). Baselines: `baselines.py` (CV from the last two points,
+CV least squares over 1 s, CA, IDM).
+
+    python -m deeptrack_train.evaluate --deeptrack training/runs/dt/best.pt --out models
 """
 
 from __future__ import annotations
@@ -12,196 +24,241 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .baselines import constant_acceleration, constant_velocity, constant_velocity_2pt, idm, leader_histories
 from .data import NoiseModel, Samples, build_samples, to_batch
 from .interface import IFACE
 from .model import count_macs, n_params
 from .ngsim import read_metric_dir, read_ngsim_raw
 
 HORIZON_IDX = [int(round(s / IFACE.dt_s)) - 1 for s in (1, 2, 3, 4, 5)]  # 4, 9, 14, 19, 24
+CHI2_1SIGMA = 1.0  # Mahalanobis^2 inside the 1-sigma ellipse (2-d: 39.3 % of a true Gaussian)
+CHI2_95 = 5.991464547107979  # chi-square(2) 95 % quantile
+SHARED = Path("../shared/data/ngsim-real")
+US101_PERIOD_S = 886.3  # scene time of 08:20:00 in the US-101 files (their t = 0 is 08:05:13.7)
+SPEED_BANDS = [(0.0, 5.0), (5.0, 15.0), (15.0, 25.0), (25.0, 60.0)]
+BASELINES = ("cv", "cv_ls", "ca", "idm")
 
 
-def _fit_poly(ego: np.ndarray, n_pts: int, deg: int) -> np.ndarray:
-    """Least-squares polynomial in time through the last n_pts history points, extrapolated."""
-    dt = IFACE.dt_s
-    th = np.arange(-(n_pts - 1), 1) * dt
-    tf = np.arange(1, IFACE.fut_len + 1) * dt
-    V = np.vander(th, deg + 1)
-    coef = np.linalg.lstsq(V, ego[:, -n_pts:, :].transpose(1, 0, 2).reshape(n_pts, -1), rcond=None)[0]
-    out = np.vander(tf, deg + 1) @ coef
-    return out.reshape(IFACE.fut_len, len(ego), 2).transpose(1, 0, 2)
-
-
-def constant_velocity(ego: np.ndarray, n_pts: int = 6) -> np.ndarray:
-    """CV: straight line through the last second of history (least squares), extrapolated 5 s."""
-    return _fit_poly(ego, n_pts, 1)
-
-
-def constant_acceleration(ego: np.ndarray, n_pts: int = 11) -> np.ndarray:
-    """CA: quadratic through the last 2 s of history (least squares), extrapolated 5 s."""
-    return _fit_poly(ego, n_pts, 2)
-
-
-def metrics(mu: np.ndarray, fut: np.ndarray, nll_pts: np.ndarray | None = None) -> dict:
-    err2 = ((mu - fut) ** 2).sum(-1)  # [N, 25]
-    d = np.sqrt(err2)
-    rmse = [float(np.sqrt(err2[:, i].mean())) for i in HORIZON_IDX]
-    per_sec = [float(np.sqrt(err2[:, 5 * k:5 * (k + 1)].mean())) for k in range(5)]
-    out = {"rmse_m": rmse, "rmse_per_second_mean_m": per_sec, "ade_m": float(d.mean()),
-           "fde_m": float(d[:, -1].mean()), "nll": None}  # fmt: skip
-    if nll_pts is not None:
-        out["nll"] = float(nll_pts.mean())
-        out["nll_at_s"] = [float(nll_pts[:, i].mean()) for i in HORIZON_IDX]
-    return out
+def mahalanobis2(pred: np.ndarray, fut: np.ndarray) -> np.ndarray:
+    """[N, 25] squared Mahalanobis distance of the truth under each predicted Gaussian."""
+    mux, muy, sx, sy, rho = (pred[..., k].astype(np.float64) for k in range(5))
+    dx, dy = (fut[..., 0] - mux) / sx, (fut[..., 1] - muy) / sy
+    return (dx * dx + dy * dy - 2 * rho * dx * dy) / (1 - rho * rho)
 
 
 def gaussian_nll(pred: np.ndarray, fut: np.ndarray) -> np.ndarray:
     """Per-point bivariate Gaussian NLL [N, 25] (nats), metres."""
-    mux, muy, sx, sy, rho = (pred[..., k] for k in range(5))
-    dx, dy = fut[..., 0] - mux, fut[..., 1] - muy
-    omr = 1 - rho**2
-    z = (dx / sx) ** 2 + (dy / sy) ** 2 - 2 * rho * dx * dy / (sx * sy)
-    return z / (2 * omr) + np.log(sx * sy) + 0.5 * np.log(omr) + np.log(2 * np.pi)
+    sx, sy, rho = (pred[..., k].astype(np.float64) for k in (2, 3, 4))
+    return 0.5 * mahalanobis2(pred, fut) + np.log(sx * sy) + 0.5 * np.log(1 - rho * rho) + np.log(2 * np.pi)
+
+
+def metrics(mu: np.ndarray, fut: np.ndarray, pred: np.ndarray | None = None) -> dict:
+    err2 = ((mu - fut) ** 2).sum(-1)  # [N, 25]
+    d = np.sqrt(err2)
+    out = {"rmse_m": [float(np.sqrt(err2[:, i].mean())) for i in HORIZON_IDX],
+           "rmse_per_second_mean_m": [float(np.sqrt(err2[:, 5 * k:5 * (k + 1)].mean())) for k in range(5)],
+           "ade_m": float(d.mean()), "fde_m": float(d[:, -1].mean()), "nll": None}  # fmt: skip
+    if pred is not None:
+        m2 = mahalanobis2(pred, fut)
+        nll = gaussian_nll(pred, fut)
+        out["nll"] = float(nll.mean())
+        out["nll_at_s"] = [float(nll[:, i].mean()) for i in HORIZON_IDX]
+        out["inside_1sigma"] = [float((m2[:, i] <= CHI2_1SIGMA).mean()) for i in HORIZON_IDX]
+        out["inside_95"] = [float((m2[:, i] <= CHI2_95).mean()) for i in HORIZON_IDX]
+    return out
 
 
 def predict(model, s: Samples, noise: NoiseModel | None, seed: int = 4321, batch: int = 1024):
-    """Model predictions [N,25,5] and the (noisy) ego histories and futures used."""
-    rng = np.random.default_rng(seed)
-    preds, egos, futs = [], [], []
+    """Model predictions [N,25,5] and the (noisy) inputs used: ego [N,16,2], fut [N,25,2] and the
+    neighbours the tracker reported (nbr [M,16,2], index [M] = sample * 39 + slot)."""
+    ego, fut, nbr, index, batches = noisy_inputs(s, noise, seed, batch)
+    preds = []
     model.eval()
     with torch.no_grad():
-        for i in range(0, len(s), batch):
-            b = to_batch(s.take(np.arange(i, min(i + batch, len(s)))), noise, rng)
+        for b in batches:
             preds.append(model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"]).numpy())
-            egos.append(b["ego"].numpy())
-            futs.append(b["fut"].numpy())
-    return np.concatenate(preds), np.concatenate(egos), np.concatenate(futs)
+    pred = np.concatenate(preds) if preds else np.zeros((0, IFACE.fut_len, 5), np.float32)
+    return pred, ego, fut, (nbr, index)
 
 
-def evaluate_dataset(s: Samples, models: dict, noise: NoiseModel | None) -> dict:
-    res: dict = {"n_samples": int(len(s)), "mean_neighbours": float(np.diff(s.ptr).mean()), "models": {}}
-    ego = fut = None
+def noisy_inputs(s: Samples, noise: NoiseModel | None, seed: int = 4321, batch: int = 1024):
+    """The (ego, fut, nbr, index) draw that `predict` feeds a model (fixed seed, fixed batches), and
+    the batches themselves."""
+    rng = np.random.default_rng(seed)
+    batches = [to_batch(s.take(np.arange(i, min(i + batch, len(s)))), noise, rng) for i in range(0, len(s), batch)]
+    if not batches:
+        z = np.zeros
+        return z((0, IFACE.hist_len, 2)), z((0, IFACE.fut_len, 2)), z((0, IFACE.hist_len, 2)), z(0, np.int64), []
+    ego = np.concatenate([b["ego"].numpy() for b in batches])
+    fut = np.concatenate([b["fut"].numpy() for b in batches])
+    nbr = np.concatenate([b["nbr"].numpy() for b in batches])
+    index = np.concatenate([b["nbr_index"].numpy() + i * batch * IFACE.n_slots for i, b in enumerate(batches)])
+    return ego, fut, nbr, index, batches
+
+
+def baseline_predictions(ego: np.ndarray, nbr: np.ndarray, index: np.ndarray) -> dict[str, np.ndarray]:
+    lead = leader_histories(len(ego), index // IFACE.n_slots, index % IFACE.n_slots, nbr)
+    return {"cv": constant_velocity_2pt(ego), "cv_ls": constant_velocity(ego), "ca": constant_acceleration(ego),
+            "idm": idm(ego, lead)}  # fmt: skip
+
+
+def regimes(s: Samples, ego: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks: speed band of the ego at t0 (true history), lane change within the 5 s or not,
+    neighbours in the grid or not."""
+    v = np.abs(s.ego[:, -1, 1] - s.ego[:, -2, 1]) / IFACE.dt_s
+    lat = np.abs(s.fut[:, -1, 0])
+    nb = np.diff(s.ptr)
+    out = {f"speed {lo:g}-{hi:g} m/s": (v >= lo) & (v < hi) for lo, hi in SPEED_BANDS}
+    out["lane change (|dx| at 5 s > 2 m)"] = lat > 2.0
+    out["lane keeping"] = lat <= 2.0
+    out["neighbours"] = nb > 0
+    out["no neighbours"] = nb == 0
+    return out
+
+
+def evaluate_dataset(s: Samples, models: dict, noise: NoiseModel | None, regime_table: bool = True) -> dict:
+    res: dict = {"n_samples": int(len(s)), "mean_neighbours": float(np.diff(s.ptr).mean()) if len(s) else 0.0,
+                 "models": {}}  # fmt: skip
+    preds = {}
+    ego, fut, nbr, index, _ = noisy_inputs(s, noise)
     for name, m in models.items():
-        pred, ego, fut = predict(m, s, noise)
-        res["models"][name] = metrics(pred[..., :2], fut, gaussian_nll(pred, fut))
-    if ego is None:  # no learned model: draw the same noisy inputs the models would have seen
-        b = to_batch(s, noise, np.random.default_rng(4321))
-        ego, fut = b["ego"].numpy(), b["fut"].numpy()
-    res["models"]["cv"] = metrics(constant_velocity(ego), fut)
-    res["models"]["ca"] = metrics(constant_acceleration(ego), fut)
+        pred = predict(m, s, noise)[0]
+        preds[name] = pred
+        res["models"][name] = metrics(pred[..., :2], fut, pred)
+    base = baseline_predictions(ego, nbr, index)
+    for name, mu in base.items():
+        res["models"][name] = metrics(mu, fut)
+    if regime_table:
+        mus = {**{k: p[..., :2] for k, p in preds.items()}, **base}
+        res["regimes"] = {}
+        for rname, mask in regimes(s, ego).items():
+            if mask.sum() < 50:
+                continue
+            rm = {k: metrics(mu[mask], fut[mask])["rmse_m"] for k, mu in mus.items()}
+            res["regimes"][rname] = {"n": int(mask.sum()), **rm}
     return res
 
 
+def calibrate(pred: np.ndarray, fut: np.ndarray, target: float = 0.95) -> np.ndarray:
+    """Per-step scale of sigma [25] that puts `target` of the truths inside the 95 % ellipse: the
+    Mahalanobis distance scales as 1/scale, so scale = sqrt(quantile(m2, target) / chi2_95)."""
+    m2 = mahalanobis2(pred, fut)
+    return np.sqrt(np.quantile(m2, target, axis=0) / CHI2_95)
+
+
+def us101_periods(shared: Path = SHARED) -> dict[str, Samples]:
+    """US-101 fragments split by recording period: vehicles that enter before 08:20 (p1) and after."""
+    sc = read_metric_dir(shared / "us101-0805-0835")
+    first = {v: sc.t[sl].min() for v, sl in sc.tracks().items()}
+    p1 = {v for v, t in first.items() if t < US101_PERIOD_S}
+    return {"us101_p1": build_samples(sc, anchor_stride=1, vids=p1),
+            "us101_p2": build_samples(sc, anchor_stride=1, vids=set(first) - p1)}  # fmt: skip
+
+
+def i80_minute(shared: Path = SHARED) -> Samples:
+    return build_samples(read_ngsim_raw(next((shared / "i80-1600-first-minute").glob("*.csv"))), anchor_stride=1)
+
+
+def datasets(cache: Path, shared: Path = SHARED, max_sumo: int = 0) -> dict[str, tuple[Samples, NoiseModel | None]]:
+    out = {}
+    for split, name in (("val", "sumo_val_seen_layouts"), ("test", "sumo_test_unseen_layout")):
+        s = Samples.load(cache / f"{split}.npz")
+        if max_sumo and len(s) > max_sumo:
+            s = s.take(np.sort(np.random.default_rng(0).choice(len(s), max_sumo, replace=False)))
+        out[name] = (s, NoiseModel())
+    if shared.exists():
+        for k, s in us101_periods(shared).items():
+            out[k] = (s, None)
+        out["i80_2hz"] = (i80_minute(shared), None)
+    return out
+
+
 def markdown_table(m: dict) -> str:
-    paper = {"rmse_m": [0.47, 1.08, 1.83, 2.75, 3.89]}
-    lines = ["| dataset | model | n | RMSE 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE | NLL |",
+    lines = ["| dataset | model | n | RMSE 1 s | 2 s | 3 s | 4 s | 5 s | vs CV at 5 s | NLL | in 95 % ellipse 1–5 s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for ds, d in m["datasets"].items():
+        cv5 = d["models"]["cv"]["rmse_m"][4]
         for name, r in d["models"].items():
             nll = f"{r['nll']:.2f}" if r.get("nll") is not None else "–"
+            cov = " / ".join(f"{x:.2f}" for x in r["inside_95"]) if "inside_95" in r else "–"
             lines.append(f"| {ds} | {name} | {d['n_samples']} | " + " | ".join(f"{x:.2f}" for x in r["rmse_m"])
-                         + f" | {r['ade_m']:.2f} | {r['fde_m']:.2f} | {nll} |")  # fmt: skip
-    lines.append("| NGSIM (paper) | DeepTrack | – | " + " | ".join(f"{x:.2f}" for x in paper["rmse_m"])
-                 + " | – | – | – |")  # fmt: skip
+                         + f" | {100 * (r['rmse_m'][4] / cv5 - 1):+.0f} % | {nll} | {cov} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
-def plot(m: dict, out: Path, examples: dict | None = None) -> None:
+def regime_table(m: dict, model: str = "deeptrack") -> str:
+    lines = ["| dataset | regime | n | model RMSE 1 / 3 / 5 s | CV | IDM |", "|---|---|---|---|---|---|"]
+    for ds, d in m["datasets"].items():
+        for rname, r in d.get("regimes", {}).items():
+            if model not in r:
+                continue
+            f = lambda v: " / ".join(f"{v[i]:.2f}" for i in (0, 2, 4))  # noqa: E731
+            lines.append(f"| {ds} | {rname} | {r['n']} | {f(r[model])} | {f(r['cv'])} | {f(r['idm'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(m: dict, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     dsets = list(m["datasets"])
-    fig, axes = plt.subplots(1, len(dsets), figsize=(5 * len(dsets), 4), squeeze=False)
-    for ax, ds in zip(axes[0], dsets, strict=True):
+    fig, axes = plt.subplots(2, len(dsets), figsize=(4.2 * len(dsets), 7), squeeze=False)
+    for ax, cax, ds in zip(axes[0], axes[1], dsets, strict=True):
         for name, r in m["datasets"][ds]["models"].items():
             ax.plot([1, 2, 3, 4, 5], r["rmse_m"], marker="o", label=name)
-        if ds.startswith("sumo"):
-            ax.plot([1, 2, 3, 4, 5], [0.47, 1.08, 1.83, 2.75, 3.89], "k--", label="paper (NGSIM)")
-        ax.set_title(f"{ds} (n={m['datasets'][ds]['n_samples']})")
+            if "inside_95" in r:
+                cax.plot([1, 2, 3, 4, 5], r["inside_95"], marker="o", label=f"{name} 95 %")
+                cax.plot([1, 2, 3, 4, 5], r["inside_1sigma"], marker="s", ls="--", label=f"{name} 1σ")
+        cax.axhspan(0.90, 0.98, color="g", alpha=0.1)
+        cax.axhline(0.393, color="k", lw=0.5)
+        ax.set_title(f"{ds} (n={m['datasets'][ds]['n_samples']})", fontsize=9)
         ax.set_xlabel("horizon (s)")
         ax.set_ylabel("RMSE (m)")
+        cax.set_ylabel("share of truths inside")
+        cax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7)
+        cax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "rmse_vs_horizon.png", dpi=110)
+    fig.savefig(out / "rmse_vs_horizon.png", dpi=100)
     plt.close(fig)
-    if examples:
-        s, pred, ego, fut = examples["samples"], examples["pred"], examples["ego"], examples["fut"]
-        idx = examples["idx"]
-        fig, axes = plt.subplots(1, len(idx), figsize=(4 * len(idx), 6), squeeze=False)
-        for ax, i in zip(axes[0], idx, strict=True):
-            for r in range(s.ptr[i], s.ptr[i + 1]):
-                ax.plot(s.nbr[r, :, 0], s.nbr[r, :, 1], color="0.6", lw=1)
-                ax.plot(s.nbr[r, -1, 0], s.nbr[r, -1, 1], "s", color="0.6", ms=4)
-            ax.plot(ego[i, :, 0], ego[i, :, 1], "b.-", label="history")
-            ax.plot(fut[i, :, 0], fut[i, :, 1], "g.-", label="truth")
-            ax.plot(pred[i, :, 0], pred[i, :, 1], "r.-", label="prediction")
-            for k in range(4, 25, 5):
-                ax.add_patch(matplotlib.patches.Ellipse(
-                    (pred[i, k, 0], pred[i, k, 1]), 2 * pred[i, k, 2], 2 * pred[i, k, 3],
-                    fill=False, color="r", alpha=0.5))  # fmt: skip
-            ax.set_xlim(-7, 7)
-            ax.set_xlabel("x lateral (m)")
-            ax.set_ylabel("y longitudinal (m)")
-            ax.set_title(f"vehicle {s.vid[i]} t0={s.t0[i]:.1f}s")
-        axes[0][0].legend(loc="upper left")
-        fig.tight_layout()
-        fig.savefig(out / "examples.png", dpi=100)
-        plt.close(fig)
 
 
 def main(argv=None) -> None:
     from .train import load_ckpt
 
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--deeptrack", default="training/runs/deeptrack/best.pt")
-    p.add_argument("--cslstm", default="training/runs/cslstm/best.pt")
-    p.add_argument("--data", default="training/data/cache")
-    p.add_argument("--us101", default="../shared/data/ngsim-real/us101-0805-0835")
-    p.add_argument("--i80", default="../shared/data/ngsim-real/i80-1600-first-minute/"
-                   "smoothed_trajectories-0400-0415_deli_downsampled_by_4_0-1mins_no_overlap.csv")
-    p.add_argument("--out", default="models")
-    p.add_argument("--max-test", type=int, default=0)
-    p.add_argument("--noise-x", type=float, default=0.15)
-    p.add_argument("--noise-y", type=float, default=0.30)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--deeptrack", default="training/runs/dt/best.pt")
+    p.add_argument("--extra", nargs="*", default=[], help="name=checkpoint, evaluated beside it")
+    p.add_argument("--data", type=Path, default=Path("training/data/cache"))
+    p.add_argument("--shared", type=Path, default=SHARED)
+    p.add_argument("--out", type=Path, default=Path("models"))
+    p.add_argument("--max-sumo", type=int, default=0, help="subsample the SUMO sets (0 = all)")
     a = p.parse_args(argv)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    models = {}
+    a.out.mkdir(parents=True, exist_ok=True)
     dt, ck = load_ckpt(a.deeptrack)
-    models["deeptrack"] = dt
-    if a.cslstm and Path(a.cslstm).exists():
-        models["cslstm"], _ = load_ckpt(a.cslstm)
-    test = Samples.load(Path(a.data) / "test.npz")
-    if a.max_test and len(test) > a.max_test:
-        test = test.take(np.sort(np.random.default_rng(0).choice(len(test), a.max_test, replace=False)))
-    noise = NoiseModel(a.noise_x, a.noise_y)
-    res = {"datasets": {}, "noise_model": {"sigma_x_m": a.noise_x, "sigma_y_m": a.noise_y}}
-    res["datasets"]["sumo_test"] = evaluate_dataset(test, models, noise)
-    # real data: no synthetic noise (it carries its own measurement noise)
-    if Path(a.us101).exists():
-        us = build_samples(read_metric_dir(a.us101), anchor_stride=1)
-        res["datasets"]["us101_real"] = evaluate_dataset(us, models, None)
-    if Path(a.i80).exists():
-        i80 = build_samples(read_ngsim_raw(a.i80), anchor_stride=1)
-        if len(i80):
-            res["datasets"]["i80_real_2hz"] = evaluate_dataset(i80, models, None)
+    models = {"deeptrack": dt}
+    for e in a.extra:
+        name, path = e.split("=", 1)
+        models[name] = load_ckpt(path)[0]
+    res = {"datasets": {}, "noise_model": NoiseModel().__dict__, "checkpoint": a.deeptrack,
+           "sigma_scale": dt.sigma_scale.tolist()}  # fmt: skip
+    for name, (s, noise) in datasets(a.data, a.shared, a.max_sumo).items():
+        res["datasets"][name] = evaluate_dataset(s, models, noise)
+        print(f"[evaluate] {name}: " + ", ".join(f"{k} {v['rmse_m'][4]:.2f}" for k, v in
+                                                 res["datasets"][name]["models"].items()), flush=True)  # fmt: skip
     res["deeptrack"] = {"params": n_params(dt), "macs": count_macs(dt), "paper_params": 109099,
                         "paper_macs": 2804419}  # fmt: skip
-    if "cslstm" in models:
-        res["cslstm"] = {"params": n_params(models["cslstm"]), "macs": count_macs(models["cslstm"])}
-    onnx = out / "deeptrack.onnx"
+    onnx = a.out / "deeptrack.onnx"
     if onnx.exists():
         res["deeptrack"]["onnx_bytes"] = onnx.stat().st_size
-    (out / "metrics.json").write_text(json.dumps(res, indent=1))
-    (out / "metrics.md").write_text(markdown_table(res))
-    pred, ego, fut = predict(dt, test.take(np.arange(min(len(test), 2000))), noise)
-    sub = test.take(np.arange(min(len(test), 2000)))
-    busy = np.argsort(-np.diff(sub.ptr))[:40]
-    idx = [int(busy[k]) for k in (0, 10, 20, 30) if k < len(busy)]
-    plot(res, out, {"samples": sub, "pred": pred, "ego": ego, "fut": fut, "idx": idx})
+    (a.out / "metrics.json").write_text(json.dumps(res, indent=1))
+    (a.out / "metrics.md").write_text(markdown_table(res) + "\n" + regime_table(res))
+    plot(res, a.out)
     print(markdown_table(res))
+    print(regime_table(res))
 
 
 if __name__ == "__main__":

@@ -101,10 +101,10 @@ class _Head(torch.nn.Module):
 
     def __init__(self, model):
         super().__init__()
-        self.inter, self.dec = model.inter, model.dec
+        self.model = model
 
     def forward(self, ego_enc, grid, mask):
-        return self.dec(self.inter(ego_enc, grid * mask.unsqueeze(2), mask))
+        return self.model.head(ego_enc, grid * mask.unsqueeze(2), mask)
 
 
 class _OwnHead(torch.nn.Module):
@@ -112,11 +112,11 @@ class _OwnHead(torch.nn.Module):
 
     def __init__(self, model):
         super().__init__()
-        self.inter, self.dec, self.off = model.inter, model.dec, model.nbr_offset
+        self.model = model
 
     def forward(self, ego_enc, grid, mask, nbr_offset):
-        g = (grid + self.off(nbr_offset)) * mask.unsqueeze(2)
-        return self.dec(self.inter(ego_enc, g, mask))
+        g = (grid + self.model.nbr_offset(nbr_offset)) * mask.unsqueeze(2)
+        return self.model.head(ego_enc, g, mask)
 
 
 def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, form: str = "fast") -> list[Path]:
@@ -279,7 +279,7 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
             "kind": "random" if i < n_random else "real",
             "ego_hist": ego[i].round(6).tolist(),
             "nbr": {str(int(s)): nbr[i, s].round(6).tolist() for s in slots},
-            "pred": want[i].tolist(),
+            "pred": ref[i].astype(np.float32).tolist(),  # the float64 result: the function itself
         })  # fmt: skip
     return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()),
             "max_abs_diff_torch32_torch64": float(np.abs(want - ref).max()),
@@ -290,7 +290,7 @@ def main(argv=None) -> None:
     from .train import load_ckpt
 
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--ckpt", default="training/runs/deeptrack/best.pt")
+    p.add_argument("--ckpt", default="training/runs/final.pt")
     p.add_argument("--out", type=Path, default=Path("models/deeptrack.onnx"))
     p.add_argument("--data", type=Path, default=Path("training/data/cache"))
     p.add_argument("--version", default="deeptrack-sumo-0.1.0")
@@ -299,11 +299,13 @@ def main(argv=None) -> None:
     model, ck = load_ckpt(a.ckpt)
     desc_path = a.data / "description.json"
     desc = json.loads(desc_path.read_text()) if desc_path.exists() else {"note": "unknown"}
-    md = metadata(a.version, desc, {"model_config": json.dumps(ck["model_config"]), "graph_form": a.form,
-                                    "nbr_frame": model.nbr_frame})  # fmt: skip
+    extra = {"model_config": json.dumps(ck["model_config"]), "graph_form": a.form, "nbr_frame": model.nbr_frame,
+             "kinematic_prior": "cv_last_two_points" if model.kinematic else "none",
+             "sigma_calibration": json.dumps([round(float(x), 4) for x in model.sigma_scale])}  # fmt: skip
+    md = metadata(a.version, desc, extra)
     export_onnx(model, a.out, md, form=a.form)
     export_parts(model, a.out, md, form=a.form)
-    real = Samples.load(a.data / "test.npz") if (a.data / "test.npz").exists() else None
+    real = Samples.load(a.data / "test.npz") if (a.data / "test.npz").exists() else None  # SUMO test scenes
     if real is not None:
         real = real.take(np.arange(min(len(real), 5000)))
     tv = test_vectors(model, a.out, real)

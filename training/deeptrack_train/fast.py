@@ -23,7 +23,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from .interface import IFACE
-from .model import POS_SCALE, VIAC, TCNBlock, TCNEncoder, TrajectoryModel
+from .model import (
+    KIN_POINTS,
+    POS_SCALE,
+    VEL_SCALE,
+    VIAC,
+    TCNBlock,
+    TCNEncoder,
+    TrajectoryModel,
+    horizon_times,
+    ls_slope_weights,
+)  # fmt: skip
 
 
 def _act(name: str):
@@ -68,7 +78,9 @@ class ToeplitzConv(nn.Module):
     [T*Cin, T*Cout] matrix that applies the taps at every step (the first layer has Cin = 2, where a
     product per tap would be a K=2 matrix product, which tract runs slowly)."""
 
-    def __init__(self, w: torch.Tensor, b: torch.Tensor, d: int, T: int):
+    def __init__(self, w: torch.Tensor, b: torch.Tensor, d: int, T: int, pre: torch.Tensor | None = None):
+        """`pre` [T*c, T*Cin]: a linear map applied to the flattened input first, folded into the matrix
+        (the input then has c channels)."""
         super().__init__()
         cout, cin, k = w.shape
         m = torch.zeros(T, cin, T, cout, dtype=w.dtype)
@@ -77,12 +89,28 @@ class ToeplitzConv(nn.Module):
                 src = t - (k - 1 - j) * d
                 if src >= 0:
                     m[src, :, t, :] += w[:, :, j].t()
-        self.register_buffer("m", m.reshape(T * cin, T * cout))
+        m = m.reshape(T * cin, T * cout)
+        if pre is not None:
+            m = (pre.double() @ m.double()).to(w.dtype)
+            cin = pre.shape[0] // T
+        self.register_buffer("m", m)
         self.register_buffer("b", b.repeat(T))
         self.T, self.cin, self.cout = T, cin, cout
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x.reshape(-1, self.T * self.cin) @ self.m + self.b).reshape(-1, self.T, self.cout)
+
+
+def _velocity_map(T: int) -> torch.Tensor:
+    """[T*2, T*4]: flattened positions [T, 2] -> flattened (positions, model.velocity_channels) [T, 4]."""
+    m = torch.zeros(T, 2, T, 4, dtype=torch.float64)
+    for t in range(T):
+        for c in range(2):
+            m[t, c, t, c] = 1.0
+            a, b = (t, t - 1) if t > 0 else (1, 0)  # step 0 repeats step 1's difference
+            m[a, c, t, 2 + c] += 1.0 / IFACE.dt_s
+            m[b, c, t, 2 + c] -= 1.0 / IFACE.dt_s
+    return m.reshape(T * 2, T * 4)
 
 
 class CLDepthwise(nn.Module):
@@ -152,7 +180,16 @@ class FastEncoder(nn.Module):
         self.act = _act(cfg["activation"])
         conv, bn, _ = enc.h0
         w, b = fold_bn(conv.conv, bn)
-        self.h0 = ToeplitzConv(w / POS_SCALE, b, conv.conv.dilation[0], IFACE.hist_len)  # scaling folded in
+        T = IFACE.hist_len
+        if enc.velocity_inputs:
+            # the velocity channels are a linear function of the positions: fold them into the matrix
+            w = torch.cat([w[:, :2] / POS_SCALE, w[:, 2:] / VEL_SCALE], 1)
+            self.h0 = ToeplitzConv(w, b, conv.conv.dilation[0], T, pre=_velocity_map(T))
+        else:
+            self.h0 = ToeplitzConv(w / POS_SCALE, b, conv.conv.dilation[0], T)  # scaling folded in
+        self.kinematic = enc.kinematic
+        if enc.kinematic:
+            self.register_buffer("kin_w", (ls_slope_weights() / VEL_SCALE).to(w.dtype).view(1, -1, 1))
         self.h1 = FastBlock(enc.h1, cfg["activation"], cfg["separable"])
         self.h2 = FastBlock(enc.h2, cfg["activation"], cfg["separable"])
         self.attention = enc.attention
@@ -164,11 +201,13 @@ class FastEncoder(nn.Module):
     def forward(self, hist: torch.Tensor) -> torch.Tensor:
         h = self.h2(self.h1(self.act(self.h0(hist))))  # [N, T, C]
         last = h[:, -1, :]
-        if not self.attention:
-            return last
-        e = (torch.tanh(self.att_w(h) + (last @ self.att_u).unsqueeze(1)) * self.att_v[:, 0]).sum(-1, keepdim=True)
-        a = torch.softmax(e, dim=1)
-        return (a * h).sum(1)
+        if self.attention:
+            e = (torch.tanh(self.att_w(h) + (last @ self.att_u).unsqueeze(1)) * self.att_v[:, 0]).sum(-1, keepdim=True)
+            a = torch.softmax(e, dim=1)
+            last = (a * h).sum(1)
+        if self.kinematic:
+            last = torch.cat([last, (hist[:, -KIN_POINTS:, :] * self.kin_w).sum(1)], 1)
+        return last
 
 
 class FastVIAC(nn.Module):
@@ -227,6 +266,10 @@ class FastHead(nn.Module):
         self.register_buffer("op_w", op_w.t().contiguous())
         self.register_buffer("op_b", op_b)
         self.H = H
+        self.register_buffer("sig_scale", (model.sigma_scale.detach() * POS_SCALE).view(1, -1, 1).clone())
+        self.kinematic = model.kinematic
+        if model.kinematic:  # mu = v * t + residual, v = the ego encoding's last two channels
+            self.register_buffer("kin_t", (horizon_times(torch.float64) * VEL_SCALE).to(op_w.dtype).view(1, -1, 1))
         self.offset = None
         if model.nbr_offset is not None:
             self.offset = CLLinear(model.nbr_offset.lin.weight.detach() / POS_SCALE,
@@ -250,9 +293,12 @@ class FastHead(nn.Module):
             h = o * torch.tanh(c)
             hs.append(h)
         out = torch.stack(hs, 1) @ self.op_w + self.op_b  # [B, 25, 5]
-        sig = torch.exp(out[..., 2:4].clamp(-8.0, 6.0)) * POS_SCALE
+        sig = torch.exp(out[..., 2:4].clamp(-8.0, 6.0)) * self.sig_scale
         rho = torch.tanh(out[..., 4:5]) * 0.999
-        return torch.cat([out[..., 0:2], sig, rho], -1)
+        mu = out[..., 0:2]
+        if self.kinematic:
+            mu = mu + ego_enc[:, -2:].unsqueeze(1) * self.kin_t
+        return torch.cat([mu, sig, rho], -1)
 
 
 class FastNbrEncoder(nn.Module):

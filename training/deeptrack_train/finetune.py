@@ -1,68 +1,138 @@
-"""Fine-tuning on the real NGSIM fragments, evaluated on held-out real vehicles.
+"""Fine-tuning on the real US-101 fragments of the first recording period, mixed with SUMO.
 
-The US-101 vehicles are split by id (70/10/20, seed 0); the 2 Hz I-80 minute goes to training. The
-SUMO-trained model and its fine-tuned copy are then compared on the US-101 test vehicles (and on the
-SUMO test split, to see what fine-tuning costs there).
+Documented split (the real data is never trained on outside it):
+  * `us101_p1` (vehicles entering 08:05-08:20): by vehicle id 80/20 (seed 0) into fine-tuning and
+    validation (model selection here, and the sigma calibration of `calibrate.py`);
+  * `us101_p2` (08:20-08:35) and the I-80 minute: test only, never read here.
 
-    python -m deeptrack_train.finetune --base training/runs/deeptrack/best.pt --out training/runs/finetune
+SUMO-trained drivers accelerate into an empty grid; the fragments hold ~13 % of the scene's vehicles,
+so their grids are nearly empty while real traffic keeps its speed. Real batches (as recorded) and SUMO
+batches (with the tracker noise model) alternate, `sumo_share` of them SUMO, so the model learns real
+longitudinal behaviour without forgetting the simulated layouts; MSE on the means, BatchNorm statistics
+frozen (eval mode) so the SUMO-fitted normalisation is kept. Selection: the lowest sum of the two
+validation RMSEs (US-101 p1 val, SUMO val), checked every `eval_every` steps.
+
+    python -m deeptrack_train.finetune --base training/runs/dt/best.pt --out training/runs/ft
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from .data import NoiseModel, Samples, build_samples, split_vids
-from .evaluate import evaluate_dataset
-from .ngsim import read_metric_dir, read_ngsim_raw
-from .train import TrainConfig, load_ckpt, train
+from .data import NoiseModel, Samples, build_samples, split_vids, to_batch
+from .evaluate import SHARED, US101_PERIOD_S
+from .model import mse_loss, nll_loss
+from .ngsim import read_metric_dir
+from .train import evaluate_loss, load_ckpt, save_ckpt
 
-SHARED = Path("../shared/data/ngsim-real")
+
+@dataclass
+class FinetuneConfig:
+    base: str = "training/runs/dt/best.pt"
+    out: str = "training/runs/ft"
+    sumo: str = "training/data/cache"
+    shared: str = str(SHARED)
+    steps: int = 3000
+    batch: int = 128
+    lr: float = 2e-4
+    sumo_share: float = 0.5
+    eval_every: int = 250
+    max_sumo_val: int = 20_000
+    seed: int = 0
+    threads: int = 1
+    # "mse": the means (all weights); "nll_head": only the output layer, through sigma and rho (the
+    # means detached), so the uncertainty learns real data's spread without moving the predictions
+    loss: str = "mse"
 
 
-def build_real_cache(out: Path, shared: Path = SHARED) -> dict:
+def us101_p1_split(shared: Path = SHARED, seed: int = 0) -> dict[str, Samples]:
+    """us101_p1 by vehicle: {"train": 80 %, "val": 20 %} at every 0.2 s anchor."""
+    sc = read_metric_dir(shared / "us101-0805-0835")
+    first = {v: sc.t[sl].min() for v, sl in sc.tracks().items()}
+    p1 = sorted(v for v, t in first.items() if t < US101_PERIOD_S)
+    sp = split_vids(np.array(p1), seed, (0.8, 0.2, 0.0))
+    return {k: build_samples(sc, anchor_stride=1, vids=sp[k]) for k in ("train", "val")}
+
+
+def finetune(cfg: FinetuneConfig) -> dict:
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    us = read_metric_dir(shared / "us101-0805-0835")
-    sp = split_vids(us.vid, seed=0)
-    parts = {k: build_samples(us, anchor_stride=1, vids=v) for k, v in sp.items()}
-    i80 = read_ngsim_raw(next((shared / "i80-1600-first-minute").glob("*.csv")))
-    parts["train"] = Samples.concat([parts["train"], build_samples(i80, anchor_stride=1)])
-    for k, s in parts.items():
-        s.save(out / f"{k}.npz")
-    return {k: len(s) for k, s in parts.items()}
+    real = us101_p1_split(Path(cfg.shared))
+    sumo_tr = Samples.load(Path(cfg.sumo) / "train.npz")
+    sumo_va = Samples.load(Path(cfg.sumo) / "val.npz")
+    sumo_va = sumo_va.take(np.sort(np.random.default_rng(7).choice(len(sumo_va), cfg.max_sumo_val, replace=False)))
+    model, ck = load_ckpt(cfg.base)
+    noise = NoiseModel()
+    head = cfg.loss == "nll_head"
+    if head:
+        for p_ in model.parameters():
+            p_.requires_grad_(False)
+        model.dec.op.requires_grad_(True)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    key = "nll" if head else "rmse"
+
+    def score() -> dict:
+        r, s = evaluate_loss(model, real["val"], None), evaluate_loss(model, sumo_va, noise)
+        model.eval()
+        return {f"real_val_{key}": r[key], f"sumo_val_{key}": s[key], "score": r[key] + s[key]}
+
+    hist = [{"step": 0, **score()}]
+    best = hist[0]["score"]
+    save_ckpt(out / "best.pt", model, _as_train_cfg(ck), {"finetune": asdict(cfg), "history": hist})
+    print(f"[finetune] {len(real['train'])} real / {len(sumo_tr)} SUMO training samples; start {hist[0]}", flush=True)
+    t0 = time.time()
+    model.eval()  # BatchNorm statistics stay as trained on SUMO
+    for step in range(1, cfg.steps + 1):
+        if rng.random() < cfg.sumo_share:
+            b = to_batch(sumo_tr.take(np.sort(rng.choice(len(sumo_tr), cfg.batch, replace=False))), noise, rng)
+        else:
+            b = to_batch(real["train"].take(np.sort(rng.choice(len(real["train"]), cfg.batch, replace=False))),
+                         None, rng)  # fmt: skip
+        pred = model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"])
+        if head:
+            loss = nll_loss(torch.cat([pred[..., :2].detach(), pred[..., 2:]], -1), b["fut"])
+        else:
+            loss = mse_loss(pred, b["fut"])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        if step % cfg.eval_every == 0:
+            rec = {"step": step, **score(), "minutes": (time.time() - t0) / 60}
+            hist.append(rec)
+            print(f"[finetune] {json.dumps(rec)}", flush=True)
+            if rec["score"] < best:
+                best = rec["score"]
+                save_ckpt(out / "best.pt", model, _as_train_cfg(ck), {"finetune": asdict(cfg), "history": hist})
+    (out / "history.json").write_text(json.dumps(hist, indent=1))
+    return {"checkpoint": str(out / "best.pt"), "history": hist}
+
+
+def _as_train_cfg(ck: dict):
+    from .train import TrainConfig
+
+    return TrainConfig(**{k: v for k, v in ck["train_config"].items() if k in TrainConfig.__dataclass_fields__})
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--base", default="training/runs/deeptrack/best.pt")
-    p.add_argument("--out", type=Path, default=Path("training/runs/finetune"))
-    p.add_argument("--sumo-test", type=Path, default=Path("training/data/cache/test.npz"))
-    p.add_argument("--epochs-mse", type=int, default=2)
-    p.add_argument("--epochs-nll", type=int, default=3)
-    p.add_argument("--lr", type=float, default=2e-4)
-    a = p.parse_args(argv)
-    cache = a.out / "cache"
-    sizes = build_real_cache(cache)
-    print(f"[finetune] real samples: {sizes}")
-    cfg = TrainConfig(model="deeptrack", data=str(cache), out=str(a.out / "run"), epochs_mse=a.epochs_mse,
-                      epochs_nll=a.epochs_nll, lr=a.lr, lr_decay=0.7, max_val=0, patience=2, init=a.base,
-                      noise_x=0.0, noise_y=0.0)  # fmt: skip
-    train(cfg)
-    base, _ = load_ckpt(a.base)
-    tuned, _ = load_ckpt(a.out / "run" / "best.pt")
-    test = Samples.load(cache / "test.npz")
-    res = {"real_samples": sizes, "us101_test_vehicles": evaluate_dataset(test, {"base": base, "finetuned": tuned},
-                                                                            None)}  # fmt: skip
-    st = Samples.load(a.sumo_test)
-    st = st.take(np.sort(np.random.default_rng(0).choice(len(st), min(len(st), 30_000), replace=False)))
-    res["sumo_test_30k"] = evaluate_dataset(st, {"base": base, "finetuned": tuned}, NoiseModel())
-    (a.out / "finetune.json").write_text(json.dumps(res, indent=1))
-    for ds in ("us101_test_vehicles", "sumo_test_30k"):
-        for name, r in res[ds]["models"].items():
-            print(f"[finetune] {ds:20s} {name:10s} RMSE " + " ".join(f"{x:.2f}" for x in r["rmse_m"]))
+    from dataclasses import fields
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in fields(FinetuneConfig):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    r = finetune(FinetuneConfig(**vars(p.parse_args(argv))))
+    best = min(r["history"], key=lambda h: h["score"])
+    print(f"[finetune] best at step {best['step']}: {best} -> {r['checkpoint']}")
 
 
 if __name__ == "__main__":

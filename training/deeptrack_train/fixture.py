@@ -80,11 +80,11 @@ def build_fixture(scene_csv: Path, onnx_path: Path, out_json: Path, n_pairs: int
         })  # fmt: skip
     # offline evaluation of the shipped model on every sample of the scene (no synthetic noise): the
     # replay of this scene through the daemon must score the same
-    from .evaluate import gaussian_nll, metrics
+    from .evaluate import metrics
 
     e_all, n_all, m_all = to_dense(s)
     p_all = run_ort(onnx_path, e_all, n_all, m_all).astype(np.float64)
-    off = metrics(p_all[..., :2], s.fut.astype(np.float64), gaussian_nll(p_all, s.fut.astype(np.float64)))
+    off = metrics(p_all[..., :2], s.fut.astype(np.float64), p_all)
     fx = {
         "offline_eval": {"n_samples": int(len(s)), **off},
         "description": "parity fixture: see training/deeptrack_train/fixture.py",
@@ -103,7 +103,8 @@ def build_fixture(scene_csv: Path, onnx_path: Path, out_json: Path, n_pairs: int
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--scene", type=Path, default=Path("training/data/sumo/sumo_run006.csv"))
+    p.add_argument("--scene", type=Path, default=None,
+                   help="cut a new scene from this NGSIM-format file (default: keep tests/fixtures/parity_scene.csv)")
     p.add_argument("--onnx", type=Path, default=Path("models/deeptrack.onnx"))
     p.add_argument("--out", type=Path, default=Path("tests/fixtures"))
     p.add_argument("--from-s", type=float, default=750.0)
@@ -113,7 +114,10 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     csv = a.out / "parity_scene.csv"
-    n = cut_scene(a.scene, csv, a.from_s, a.duration_s, a.y_lo_ft, a.y_hi_ft)
+    if a.scene is not None:
+        n = cut_scene(a.scene, csv, a.from_s, a.duration_s, a.y_lo_ft, a.y_hi_ft)
+    else:
+        n = len(csv.read_text().splitlines()) - 1
     fx = build_fixture(csv, a.onnx, a.out / "parity.json")
     n_veh = len(np.unique(read_ngsim_raw(csv).vid))
     print(f"[fixture] {csv}: {n} rows, {n_veh} vehicles; {len(fx['pairs'])} pairs of "

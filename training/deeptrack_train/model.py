@@ -20,6 +20,34 @@ from torch import nn
 from .interface import IFACE
 
 POS_SCALE = 10.0  # metres per model unit: keeps inputs and outputs O(1)
+VEL_SCALE = 10.0  # m/s per model unit
+KIN_POINTS = 2  # the kinematic prior's velocity: from the last two history points (measured best, evaluate.py)
+
+
+def ls_slope_weights(n: int = KIN_POINTS, dt: float = IFACE.dt_s) -> torch.Tensor:
+    """w with v = sum_i w_i p_i: the least-squares slope through the last n points (n = 2: the last
+    difference; the weights sum to 0, so the velocity does not depend on the frame's origin)."""
+    t = torch.arange(n, dtype=torch.float64) * dt
+    tc = t - t.mean()
+    return tc / (tc**2).sum()  # float64; callers cast
+
+
+def kinematic_velocity(hist: torch.Tensor) -> torch.Tensor:
+    """[N, T, 2] history -> [N, 2] velocity (m/s) of the constant-velocity prior."""
+    w = ls_slope_weights().to(hist.dtype)
+    return (hist[:, -KIN_POINTS:, :] * w.view(1, -1, 1)).sum(1)
+
+
+def horizon_times(dtype=torch.float32) -> torch.Tensor:
+    """[25] seconds after t0 of the future points."""
+    return torch.arange(1, IFACE.fut_len + 1, dtype=dtype) * IFACE.dt_s
+
+
+def velocity_channels(hist: torch.Tensor) -> torch.Tensor:
+    """[N, T, 2] positions -> [N, T, 2] finite-difference velocities (m/s); the first step repeats the
+    second, so the channels are a fixed linear function of the history (fast.py folds them)."""
+    d = (hist[:, 1:, :] - hist[:, :-1, :]) / IFACE.dt_s
+    return torch.cat([d[:, :1, :], d], 1)
 
 
 @dataclass
@@ -38,6 +66,11 @@ class DeepTrackConfig:
     # relative to its own position at t0, the offset to the ego added after the encoder (scene-level
     # variant: the daemon then encodes every vehicle once per tick instead of once per (ego, slot) pair)
     nbr_frame: str = "ego"
+    # residual formulation: the decoder predicts the offset from a constant-velocity prior (velocity
+    # from the last two history points), and every encoding carries that velocity, so an untrained
+    # or out-of-distribution residual degrades towards constant velocity, not towards nonsense
+    kinematic_prior: bool = False
+    velocity_inputs: bool = False  # the TCN also sees finite-difference velocities (normalised)
     name: str = "deeptrack"
 
 
@@ -97,7 +130,10 @@ class TCNEncoder(nn.Module):
     def __init__(self, cfg: DeepTrackConfig):
         super().__init__()
         f, d, k = cfg.features, cfg.dilation, cfg.kernel
-        self.h0 = nn.Sequential(CausalConv(2, f[0], k[0], d[0]), nn.BatchNorm1d(f[0]), _act(cfg.activation))
+        self.velocity_inputs = cfg.velocity_inputs
+        self.kinematic = cfg.kinematic_prior
+        cin = 4 if cfg.velocity_inputs else 2
+        self.h0 = nn.Sequential(CausalConv(cin, f[0], k[0], d[0]), nn.BatchNorm1d(f[0]), _act(cfg.activation))
         self.h1 = TCNBlock(f[0], f[1], k[1], d[1], cfg.separable, cfg.activation)
         self.h2 = TCNBlock(f[1], f[2], k[2], d[2], cfg.separable, cfg.activation)
         self.attention = cfg.attention
@@ -106,17 +142,22 @@ class TCNEncoder(nn.Module):
             self.att_w = nn.Linear(c, c)
             self.att_u = nn.Linear(c, c, bias=False)
             self.att_v = nn.Linear(c, 1, bias=False)
-        self.out_dim = c
+        self.out_dim = c + (2 if cfg.kinematic_prior else 0)
 
     def forward(self, hist: torch.Tensor) -> torch.Tensor:
-        h = self.h2(self.h1(self.h0(hist.transpose(1, 2) / POS_SCALE)))  # [N, C, T]
+        x = hist / POS_SCALE
+        if self.velocity_inputs:
+            x = torch.cat([x, velocity_channels(hist) / VEL_SCALE], -1)
+        h = self.h2(self.h1(self.h0(x.transpose(1, 2))))  # [N, C, T]
         h = h.transpose(1, 2)  # [N, T, C]
         last = h[:, -1, :]
-        if not self.attention:
-            return last
-        e = self.att_v(torch.tanh(self.att_w(h) + self.att_u(last).unsqueeze(1)))  # [N, T, 1]
-        a = torch.softmax(e, dim=1)
-        return (a * h).sum(1)
+        if self.attention:
+            e = self.att_v(torch.tanh(self.att_w(h) + self.att_u(last).unsqueeze(1)))  # [N, T, 1]
+            a = torch.softmax(e, dim=1)
+            last = (a * h).sum(1)
+        if self.kinematic:  # the prior's velocity rides along as the last two channels
+            last = torch.cat([last, kinematic_velocity(hist) / VEL_SCALE], 1)
+        return last
 
 
 class LSTMEncoder(nn.Module):
@@ -226,6 +267,21 @@ class TrajectoryModel(nn.Module):
             raise ValueError(f"unknown nbr_frame {nbr_frame!r}")
         self.nbr_frame = nbr_frame
         self.nbr_offset = OffsetEmbedding(nbr_enc.out_dim) if nbr_frame == "own" else None
+        # per-horizon scale of sigma fitted on held-out data after training (evaluate.calibrate); ones
+        # until then
+        self.register_buffer("sigma_scale", torch.ones(IFACE.fut_len))
+        self.kinematic = bool(getattr(ego_enc, "kinematic", False))
+        if self.kinematic:  # the residual starts at zero: an untrained model is constant velocity
+            nn.init.zeros_(self.dec.op.weight[:2])
+            nn.init.zeros_(self.dec.op.bias[:2])
+
+    def head(self, e: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Interaction + decoder; with the kinematic prior, mu = v * t + residual."""
+        pred = self.dec(self.inter(e, grid, mask))
+        mu, sig = pred[..., :2], pred[..., 2:4] * self.sigma_scale.view(1, -1, 1)
+        if self.kinematic:
+            mu = mu + e[:, -2:].unsqueeze(1) * VEL_SCALE * horizon_times(e.dtype).view(1, -1, 1)
+        return torch.cat([mu, sig, pred[..., 4:]], -1)
 
     def encode_nbr(self, nbr: torch.Tensor) -> torch.Tensor:
         """[N,16,2] neighbour histories relative to the ego at t0 -> [N,C] grid entries."""
@@ -243,7 +299,7 @@ class TrajectoryModel(nn.Module):
         if nbr.shape[0]:
             grid = grid.index_copy(0, nbr_index, self.encode_nbr(nbr))
             mask = mask.index_fill(0, nbr_index, 1.0)
-        return self.dec(self.inter(e, grid.view(B, IFACE.n_slots, C), mask.view(B, IFACE.n_slots)))
+        return self.head(e, grid.view(B, IFACE.n_slots, C), mask.view(B, IFACE.n_slots))
 
     def forward(self, ego: torch.Tensor, nbr: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Dense form: ego [B,16,2], nbr [B,39,16,2], mask [B,39] -> [B,25,5]."""
@@ -251,7 +307,7 @@ class TrajectoryModel(nn.Module):
         e = self.ego_enc(ego)
         n = self.encode_nbr(nbr.reshape(B * IFACE.n_slots, IFACE.hist_len, 2))
         grid = n.view(B, IFACE.n_slots, -1) * mask.unsqueeze(2)
-        return self.dec(self.inter(e, grid, mask))
+        return self.head(e, grid, mask)
 
 
 @dataclass

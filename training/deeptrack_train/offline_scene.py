@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .baselines import constant_velocity_2pt
 from .data import build_samples, to_dense
-from .evaluate import constant_velocity, gaussian_nll, metrics
+from .evaluate import metrics
 from .ngsim import read_any
 
 
@@ -35,8 +36,8 @@ def evaluate_window(path: Path, onnx: Path, from_s: float, duration_s: float | N
     p = np.concatenate(preds).astype(np.float64)
     fut = s.fut.astype(np.float64)
     out = {"file": str(path), "from_s": from_s, "duration_s": duration_s, "n_samples": int(len(s)),
-           "deeptrack": metrics(p[..., :2], fut, gaussian_nll(p, fut)),
-           "cv": metrics(constant_velocity(s.ego.astype(np.float64)), fut)}  # fmt: skip
+           "deeptrack": metrics(p[..., :2], fut, p),
+           "cv": metrics(constant_velocity_2pt(s.ego.astype(np.float64)), fut)}  # fmt: skip
     return out
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import torch
 
-from .data import NoiseModel, Samples
-from .train import evaluate_loss, load_ckpt, recalibrate_bn
+from .data import Samples
+from .train import evaluate_loss, load_ckpt, make_noise, recalibrate_bn
 
 
 def main(argv=None) -> None:
@@ -25,7 +25,7 @@ def main(argv=None) -> None:
     model, ck = load_ckpt(a.ckpt)
     tr, va = Samples.load(a.data / "train.npz"), Samples.load(a.data / "val.npz")
     va = va.take(torch.arange(0, len(va), 4).numpy())
-    noise = NoiseModel(ck["train_config"]["noise_x"], ck["train_config"]["noise_y"])
+    noise = make_noise(ck["train_config"].get("noise", "tracker"))
     before = evaluate_loss(model, va, noise)
     recalibrate_bn(model, tr, noise, a.batches)
     after = evaluate_loss(model, va, noise)

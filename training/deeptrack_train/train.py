@@ -35,12 +35,26 @@ class TrainConfig:
     budget_min: float = 55.0  # wall-clock budget; training stops after the epoch that crosses it
     seed: int = 0
     threads: int = 1
-    noise_x: float = 0.15
-    noise_y: float = 0.30
+    noise: str = "tracker"  # tracker (data.NoiseModel) | white (round 1's jitter only) | none
+    epoch_samples: int = 0  # >0: each epoch draws this many training samples afresh (0 = all, once each)
+    residual: bool = True  # kinematic prior + velocity inputs (model.DeepTrackConfig), for a fresh model
     init: str = ""  # checkpoint to start from (fine-tuning)
-    nbr_frame: str = ""  # with init: switch the model's neighbour frame (ego | own), keeping the weights
+    # neighbour frame (ego | own) of a fresh model (default own); with init: switch the checkpoint's
+    # frame, keeping the weights
+    nbr_frame: str = ""
     nll_head_only: bool = False  # NLL phase trains only the output layer's sigma/rho rows (means frozen)
     bn_recal_batches: int = 100  # batches of 512 used to re-estimate BatchNorm statistics (see recalibrate_bn)
+
+
+def make_noise(kind: str) -> NoiseModel | None:
+    """The named noise model of `TrainConfig.noise`."""
+    if kind == "tracker":
+        return NoiseModel()
+    if kind == "white":
+        return NoiseModel.white()
+    if kind == "none":
+        return None
+    raise ValueError(f"unknown noise model {kind!r}")
 
 
 def recalibrate_bn(model, s: Samples, noise: NoiseModel, n_batches: int = 100, batch: int = 512,
@@ -114,18 +128,22 @@ def train(cfg: TrainConfig) -> dict:
         tr = tr.take(np.sort(rng.choice(len(tr), cfg.max_train, replace=False)))
     if cfg.max_val and len(va) > cfg.max_val:
         va = va.take(np.sort(np.random.default_rng(7).choice(len(va), cfg.max_val, replace=False)))
-    noise = NoiseModel(cfg.noise_x, cfg.noise_y)
+    noise = make_noise(cfg.noise)
     if cfg.init:
         model, ck = load_ckpt(cfg.init)
         if cfg.nbr_frame and cfg.nbr_frame != model.config.get("nbr_frame", "ego"):
             mc = {**ck["model_config"], "nbr_frame": cfg.nbr_frame}
             warm = build("deeptrack", **{k: v for k, v in mc.items() if k != "extra"})
             missing, unexpected = warm.load_state_dict(model.state_dict(), strict=False)
-            assert not unexpected and all(k.startswith("nbr_offset.") for k in missing), (missing, unexpected)
+            stray = [k for k in missing + unexpected if not k.startswith("nbr_offset.")]
+            assert not stray, (missing, unexpected)
             model = warm
         model.train()
-    else:
+    elif cfg.model == "cslstm":
         model = build(cfg.model)
+    else:
+        model = build(cfg.model, nbr_frame=cfg.nbr_frame or "own", kinematic_prior=cfg.residual,
+                      velocity_inputs=cfg.residual)  # fmt: skip
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     print(f"[train] {cfg.model}: {n_params(model)} params, {len(tr)} train / {len(va)} val samples", flush=True)
     hist = []
@@ -151,6 +169,8 @@ def train(cfg: TrainConfig) -> dict:
             for g in opt.param_groups:
                 g["lr"] = lr0 * cfg.lr_decay**ep
             perm = rng.permutation(len(tr))
+            if cfg.epoch_samples:
+                perm = perm[:cfg.epoch_samples]
             nb = len(perm) // cfg.batch
             bar = tqdm(range(nb), desc=f"{cfg.model} {phase} ep{ep}", mininterval=10, ncols=100)
             run = 0.0

@@ -48,6 +48,10 @@ def test_shipped_models_are_small_and_described(root):
         assert md["units"] == "m"
         assert md["graph_form"] == "fast" and md["nbr_frame"] == frame
         assert json.loads(md["model_config"])["nbr_frame"] == frame
+        # the residual formulation and its calibration travel with the file
+        assert md["kinematic_prior"] == "cv_last_two_points"
+        scale = json.loads(md["sigma_calibration"])
+        assert len(scale) == 25 and all(0.01 < x < 20 for x in scale)
         for part in ("ego_encoder", "nbr_encoder", "head"):
             pm = {p.key: p.value for p in onnx.load(str(path.with_suffix(f".{part}.onnx"))).metadata_props}
             assert pm["part"] == part and pm["nbr_frame"] == frame

@@ -23,7 +23,13 @@ def tiny(nbr_frame: str = "ego", seed: int = 0, **kw):
     if m.nbr_offset is not None:
         torch.nn.init.normal_(m.nbr_offset.lin.weight, std=0.5)
         torch.nn.init.normal_(m.nbr_offset.lin.bias, std=0.5)
+    if m.kinematic:  # a trained residual and a calibration, not the zero start
+        torch.nn.init.normal_(m.dec.op.weight, std=0.3)
+        m.sigma_scale.uniform_(0.5, 2.0)
     return m.eval()
+
+
+RESIDUAL = {"kinematic_prior": True, "velocity_inputs": True}
 
 
 def test_fold_bn_is_the_same_function():
@@ -37,7 +43,7 @@ def test_fold_bn_is_the_same_function():
 
 
 @pytest.mark.parametrize("frame", ["ego", "own"])
-@pytest.mark.parametrize("kw", [{}, {"separable": False}, {"activation": "swish"}, {"attention": False}])
+@pytest.mark.parametrize("kw", [{}, {"separable": False}, {"activation": "swish"}, {"attention": False}, RESIDUAL])
 def test_serving_forms_compute_the_trained_function(frame, kw):
     """In float64 the rewritten graphs equal model.py to rounding (not just to a tolerance)."""
     m = tiny(frame, **kw)
@@ -52,8 +58,9 @@ def test_serving_forms_compute_the_trained_function(frame, kw):
 
 
 @pytest.mark.parametrize("frame", ["ego", "own"])
-def test_exported_serving_graphs_match_torch_and_each_other(tmp_path, frame):
-    m = tiny(frame, seed=3)
+@pytest.mark.parametrize("kw", [{}, RESIDUAL])
+def test_exported_serving_graphs_match_torch_and_each_other(tmp_path, frame, kw):
+    m = tiny(frame, seed=3, **kw)
     path = tmp_path / "tiny.onnx"
     md = metadata("tiny", {"x": 1})
     export_onnx(m, path, md)

@@ -46,3 +46,33 @@ def test_nll_is_lower_for_the_truth_than_for_a_miss():
     miss = pred.clone()
     miss[..., 0] = 3.0
     assert nll_loss(pred, fut) < nll_loss(miss, fut)
+
+
+def test_residual_model_starts_as_constant_velocity_and_carries_the_velocity():
+    """The kinematic prior: an untrained residual model's means are the last-two-points CV line, and
+    every encoding ends with the velocity it used (so the neighbour grid sees speeds too)."""
+    from deeptrack_train.baselines import constant_velocity_2pt
+
+    for frame in ("own", "ego"):
+        m = build("deeptrack", nbr_frame=frame, kinematic_prior=True, velocity_inputs=True).eval()
+        ego, nbr, mask = inputs()
+        ego = ego - ego[:, -1:, :]  # relative to the ego at t0, as the interface says
+        with torch.no_grad():
+            out = m(ego, nbr, mask)
+            enc = m.ego_enc(ego)
+        want = constant_velocity_2pt(ego.double().numpy())
+        assert abs(out[..., :2].double().numpy() - want).max() < 1e-4, frame
+        v = (ego[:, -1] - ego[:, -2]) / IFACE.dt_s
+        assert torch.allclose(enc[:, -2:] * 10.0, v, atol=1e-5)
+        assert enc.shape[1] == m.ego_enc.out_dim == 66
+
+
+def test_sigma_scale_scales_only_sigma():
+    m = build("deeptrack", nbr_frame="own", kinematic_prior=True, velocity_inputs=True).eval()
+    args = inputs()
+    with torch.no_grad():
+        a = m(*args)
+        m.sigma_scale.copy_(torch.linspace(1.0, 3.0, IFACE.fut_len))
+        b = m(*args)
+    assert torch.equal(a[..., :2], b[..., :2]) and torch.equal(a[..., 4], b[..., 4])
+    torch.testing.assert_close(b[..., 2:4], a[..., 2:4] * torch.linspace(1.0, 3.0, IFACE.fut_len).view(1, -1, 1))
