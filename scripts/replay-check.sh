@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The larger replay runs of the model card: starts the release daemon on a loopback port, replays the
-# real US-101 files and a 300 s window of a held-out SUMO scene (seed 101, not used in training) at
-# --speed max, twice for the SUMO window, and evaluates the same window offline in Python.
+# real US-101 files and a 300 s window of an unseen-layout SUMO test scene (the interchange family,
+# EIDM/CACC drivers: never used in training) at --speed max, twice for the SUMO window, and evaluates
+# the same window offline in Python.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/replay}
 mkdir -p "$OUT"
 PY=training/.venv/bin/python
-HOLDOUT=training/data/sumo_holdout/sumo_run101.csv
-[ -f "$HOLDOUT" ] || $PY -m deeptrack_train.sumo_scenes --runs 1 --first-seed 101 --duration-s 900 --out training/data/sumo_holdout
+HOLDOUT=training/data/sumo/test/interchange_s201.csv
+[ -f "$HOLDOUT" ] || $PY -m deeptrack_train.sumo_scenes --plan test --out training/data/sumo/test --jobs 2
 cargo build --release --bin deeptrack
 BIN=target/release/deeptrack
 $BIN serve --listen 127.0.0.1:18080 > "$OUT/daemon.log" 2>&1 &
@@ -30,4 +31,8 @@ print("two runs identical apart from timing:", same)
 print("replay  n", a["n_scored"], "rmse", a["rmse_m"])
 print("offline n", off["n_samples"], "rmse", [round(x, 6) for x in off["deeptrack"]["rmse_m"]])
 print("relative diff %:", [round(100 * (x - y) / y, 4) for x, y in zip(a["rmse_m"], off["deeptrack"]["rmse_m"])])
+print("offline CV rmse", [round(x, 3) for x in off["cv"]["rmse_m"]])
+print("inside 95 % ellipse: replay", a["inside_95"], "offline", [round(x, 4) for x in off["deeptrack"]["inside_95"]])
+us = json.load(open(f"{o}/us101.json"))
+print("us101 replay n", us["n_scored"], "rmse", us["rmse_m"], "inside 95 %", us["inside_95"])
 PYEOF

@@ -50,6 +50,10 @@ pub struct Report {
     pub ade_m: f64,
     pub fde_m: f64,
     pub nll: f64,
+    /// Per horizon (1..5 s): the share of truths inside the predicted Gaussian's 1-sigma ellipse
+    /// (Mahalanobis distance <= 1; 39.3 % for a calibrated 2-d Gaussian) and 95 % ellipse.
+    pub inside_1sigma: Vec<f64>,
+    pub inside_95: Vec<f64>,
     /// Timing fields (differ between runs).
     pub updates_per_s: f64,
     pub latency_ms: Latency,
@@ -361,6 +365,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     }
     let horizons: Vec<usize> = (1..=5).map(|s| s * steps_per_s - 1).collect();
     let mut se = [0.0; 5];
+    let (mut in1, mut in95) = ([0usize; 5], [0usize; 5]);
     let (mut ade, mut fde, mut nll, mut n) = (0.0, 0.0, 0.0, 0usize);
     let mut latencies = Vec::new();
     let mut n_predictions = 0;
@@ -392,15 +397,18 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 let (dx, dy) = (tx_ - pt.x, ty - pt.y);
                 let d2 = dx * dx + dy * dy;
                 d_sum += d2.sqrt();
-                if let Some(i) = horizons.iter().position(|&hk| hk == k) {
-                    se[i] += d2;
-                }
                 if k == fut_len - 1 {
                     fde += d2.sqrt();
                 }
                 let (sx, sy, r) = (pt.sigma_x, pt.sigma_y, pt.rho);
                 let omr = 1.0 - r * r;
                 let z = (dx / sx).powi(2) + (dy / sy).powi(2) - 2.0 * r * dx * dy / (sx * sy);
+                if let Some(i) = horizons.iter().position(|&hk| hk == k) {
+                    se[i] += d2;
+                    let m2 = z / omr; // squared Mahalanobis distance
+                    in1[i] += usize::from(m2 <= 1.0);
+                    in95[i] += usize::from(m2 <= CHI2_95);
+                }
                 nll += z / (2.0 * omr)
                     + (sx * sy).ln()
                     + 0.5 * omr.ln()
@@ -426,6 +434,8 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         ade_m: round6(ade / nf),
         fde_m: round6(fde / nf),
         nll: round6(nll / (nf * fut_len as f64)),
+        inside_1sigma: in1.iter().map(|&c| round6(c as f64 / nf)).collect(),
+        inside_95: in95.iter().map(|&c| round6(c as f64 / nf)).collect(),
         updates_per_s: n_updates as f64 / send_s.max(1e-9),
         latency_ms: Latency {
             p50: percentile(&latencies, 0.5),
@@ -435,6 +445,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         wall_s,
     })
 }
+
+/// The chi-square(2) 95 % quantile: a truth is inside the 95 % ellipse when its squared
+/// Mahalanobis distance is at most this.
+const CHI2_95: f64 = 5.991_464_547_107_979;
 
 /// The final table.
 pub fn table(r: &Report) -> String {
@@ -455,6 +469,17 @@ pub fn table(r: &Report) -> String {
         r.ade_m,
         r.fde_m,
         r.nll
+    );
+    let share = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
+    s += &format!(
+        "  inside the 1-sigma ellipse (1..5 s): {}; inside the 95 % ellipse: {}\n",
+        share(&r.inside_1sigma),
+        share(&r.inside_95)
     );
     s += &format!(
         "  client: {:.0} updates/s, update-to-prediction latency p50 {:.1} ms, p99 {:.1} ms; wall {:.1} s\n",

@@ -44,10 +44,14 @@ fn matches_its_test_vectors(path: &std::path::Path) -> Model {
                     );
                 }
             }
+            // the vectors hold torch's float64 result. A float32 evaluation cannot be closer to it
+            // than float32 rounding of the same function allows, which the file records (torch's
+            // own float32 run against float64): within 1e-4 m plus twice that
+            let tol = 1e-4 + 2.0 * tv["max_abs_diff_torch32_torch64"].as_f64().unwrap() as f32;
             let d = max_abs_diff(&got, &want);
             assert!(
-                d < 1e-4,
-                "tract vs torch, chunks of {chunk}, split {}: max |diff| {d}",
+                d < tol,
+                "tract vs torch float64, chunks of {chunk}, split {}: max |diff| {d} (tolerance {tol})",
                 m.is_split()
             );
         }

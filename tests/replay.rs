@@ -67,6 +67,21 @@ async fn replay_scores_equal_the_offline_evaluation_and_repeat_exactly() {
         (first.nll - off["nll"].as_f64().unwrap()).abs()
             < 0.02 * off["nll"].as_f64().unwrap().abs() + 1e-3
     );
+    // the ellipse coverage, horizon by horizon (one sample in a thousand moves a share by 0.001)
+    for (key, got) in [
+        ("inside_1sigma", &first.inside_1sigma),
+        ("inside_95", &first.inside_95),
+    ] {
+        for (k, want) in off[key].as_array().unwrap().iter().enumerate() {
+            let want = want.as_f64().unwrap();
+            assert!(
+                (got[k] - want).abs() <= 0.01,
+                "{key} at {} s: replay {}, offline {want}",
+                k + 1,
+                got[k]
+            );
+        }
+    }
     // the same daemon again: the replay shifts its clock past the first run
     let second = replay::run(&args(&url)).await.unwrap();
     assert_eq!(untimed(&first), untimed(&second));
