@@ -257,10 +257,26 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let (_stream_tx, mut stream_rx) = stream.split();
 
     // collect ticks until the last one this replay makes due
+    // Err: the stream ended first (the daemon drops a client that lags too far behind, with a close
+    // frame that says so), so a partial score is never reported as a whole one
     let collector = tokio::spawn(async move {
         let mut out: Vec<(Instant, TickResult)> = Vec::new();
+        let mut closed = String::from("the stream ended");
         while let Some(msg) = stream_rx.next().await {
-            let Ok(Message::Text(t)) = msg else { continue };
+            let t = match msg {
+                Ok(Message::Text(t)) => t,
+                Ok(Message::Close(frame)) => {
+                    if let Some(f) = frame {
+                        closed = format!("the daemon closed the stream: {}", f.reason);
+                    }
+                    break;
+                }
+                Ok(_) => continue,
+                Err(e) => {
+                    closed = format!("stream error: {e}");
+                    break;
+                }
+            };
             let Ok(tick) = serde_json::from_str::<TickResult>(&t) else {
                 continue;
             };
@@ -270,10 +286,13 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
             let done = tick.tick >= last_tick;
             out.push((Instant::now(), tick));
             if done {
-                break;
+                return Ok(out);
             }
         }
-        out
+        Err(format!(
+            "{closed} after {} of the replay's ticks, before tick {last_tick}",
+            out.len()
+        ))
     });
     let ack_reader = tokio::spawn(async move {
         let (mut accepted, mut rejected) = (0usize, 0usize);
@@ -333,7 +352,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     bar.finish_and_clear();
     let send_s = start.elapsed().as_secs_f64();
     let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
-        Ok(r) => r?,
+        Ok(r) => r?.map_err(|e| anyhow::anyhow!("prediction stream incomplete: {e}"))?,
         Err(_) => {
             bail!("the daemon did not publish tick {last_tick} within 120 s after the last update")
         }
