@@ -11,13 +11,9 @@ use deeptrack::model::{Model, ModelInput};
 use deeptrack::publish::run_job;
 use deeptrack::synth;
 
-fn arg(name: &str, default: &str) -> String {
-    let a: Vec<String> = std::env::args().collect();
-    a.iter()
-        .position(|x| x == name)
-        .and_then(|i| a.get(i + 1).cloned())
-        .unwrap_or_else(|| default.into())
-}
+#[path = "common/args.rs"]
+mod args;
+use args::arg;
 
 /// Median seconds of `f` over repeated runs (at least 5, about `budget` seconds in all).
 fn median(budget: f64, mut f: impl FnMut()) -> f64 {
