@@ -22,7 +22,7 @@ def compare(ckpts: dict[str, str], data: Path, shared: Path | None, max_sumo: in
 
     models = {name: load_ckpt(p)[0] for name, p in ckpts.items()}
     out = {"checkpoints": ckpts, "datasets": {}}
-    for ds, (s, nz) in datasets(data, shared if shared is not None else Path("/nonexistent"), max_sumo).items():
+    for ds, (s, nz) in datasets(data, shared, max_sumo).items():
         r = evaluate_dataset(s, models, nz, regime_table=False)
         base = r["models"][next(iter(ckpts))]["rmse_m"]
         for name in ckpts:

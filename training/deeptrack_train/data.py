@@ -381,26 +381,6 @@ def to_dense(s: Samples, iface: Interface = IFACE) -> tuple[np.ndarray, np.ndarr
     return s.ego.astype(np.float32), nbr, mask
 
 
-def build_split_cache(paths: list[Path], out: Path, anchor_stride: int = 5, seed: int = 0) -> dict:
-    """Builds train/val/test .npz from NGSIM-format scene files (split by vehicle within each scene)."""
-    from .ngsim import read_any
-
-    out.mkdir(parents=True, exist_ok=True)
-    parts: dict[str, list[Samples]] = {"train": [], "val": [], "test": []}
-    for p in paths:
-        scene = read_any(p)
-        sp = split_vids(scene.vid, seed)
-        for name, ids in sp.items():
-            parts[name].append(build_samples(scene, anchor_stride=anchor_stride, vids=ids))
-        print(f"[data] {p.name}: " + ", ".join(f"{k} {len(v[-1])}" for k, v in parts.items()), flush=True)
-    stats = {}
-    for name, ps in parts.items():
-        s = Samples.concat(ps)
-        s.save(out / f"{name}.npz")
-        stats[name] = {"n_samples": len(s), "mean_neighbours": float(np.diff(s.ptr).mean()) if len(s) else 0}
-    return stats
-
-
 def _scene_samples(args: tuple[Path, int]) -> Samples:
     from .ngsim import read_any
 

@@ -34,7 +34,7 @@ HORIZON_IDX = [int(round(s / IFACE.dt_s)) - 1 for s in (1, 2, 3, 4, 5)]  # 4, 9,
 CHI2_1SIGMA = 1.0  # Mahalanobis^2 inside the 1-sigma ellipse (2-d: 39.3 % of a true Gaussian)
 CHI2_95 = 5.991464547107979  # chi-square(2) 95 % quantile
 SHARED = Path("../shared/data/ngsim-real")
-US101_PERIOD_S = 886.3  # scene time of 08:20:00 in the US-101 files (their t = 0 is 08:05:13.7)
+US101_0820_MS = 1118848785200  # Global_Time of 08:20:00 (../shared README: 08:05 = 1118847885200)
 SPEED_BANDS = [(0.0, 5.0), (5.0, 15.0), (15.0, 25.0), (25.0, 60.0)]
 BASELINES = ("cv", "cv_ls", "ca", "idm")
 
@@ -72,13 +72,15 @@ def predict(model, s: Samples, noise: NoiseModel | None, seed: int = 4321, batch
     """Model predictions [N,25,5] and the (noisy) inputs used: ego [N,16,2], fut [N,25,2] and the
     neighbours the tracker reported (nbr [M,16,2], index [M] = sample * 39 + slot)."""
     ego, fut, nbr, index, batches = noisy_inputs(s, noise, seed, batch)
-    preds = []
+    return run_batches(model, batches), ego, fut, (nbr, index)
+
+
+def run_batches(model, batches: list[dict]) -> np.ndarray:
+    """[N,25,5] predictions on the batches of `noisy_inputs`."""
     model.eval()
     with torch.no_grad():
-        for b in batches:
-            preds.append(model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"]).numpy())
-    pred = np.concatenate(preds) if preds else np.zeros((0, IFACE.fut_len, 5), np.float32)
-    return pred, ego, fut, (nbr, index)
+        preds = [model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"]).numpy() for b in batches]
+    return np.concatenate(preds) if preds else np.zeros((0, IFACE.fut_len, 5), np.float32)
 
 
 def noisy_inputs(s: Samples, noise: NoiseModel | None, seed: int = 4321, batch: int = 1024):
@@ -120,9 +122,9 @@ def evaluate_dataset(s: Samples, models: dict, noise: NoiseModel | None, regime_
     res: dict = {"n_samples": int(len(s)), "mean_neighbours": float(np.diff(s.ptr).mean()) if len(s) else 0.0,
                  "models": {}}  # fmt: skip
     preds = {}
-    ego, fut, nbr, index, _ = noisy_inputs(s, noise)
+    ego, fut, nbr, index, batches = noisy_inputs(s, noise)  # one noise draw for every model
     for name, m in models.items():
-        pred = predict(m, s, noise)[0]
+        pred = run_batches(m, batches)
         preds[name] = pred
         res["models"][name] = metrics(pred[..., :2], fut, pred)
     base = baseline_predictions(ego, nbr, index)
@@ -146,27 +148,33 @@ def calibrate(pred: np.ndarray, fut: np.ndarray, target: float = 0.95) -> np.nda
     return np.sqrt(np.quantile(m2, target, axis=0) / CHI2_95)
 
 
+def us101_p1_vehicles(sc) -> set[int]:
+    """Ids of the US-101 vehicles first seen before 08:20 (the first recording period)."""
+    cut = (US101_0820_MS - sc.t0_ms) / 1000.0
+    return {v for v, sl in sc.tracks().items() if sc.t[sl].min() < cut}
+
+
 def us101_periods(shared: Path = SHARED) -> dict[str, Samples]:
     """US-101 fragments split by recording period: vehicles that enter before 08:20 (p1) and after."""
     sc = read_metric_dir(shared / "us101-0805-0835")
-    first = {v: sc.t[sl].min() for v, sl in sc.tracks().items()}
-    p1 = {v for v, t in first.items() if t < US101_PERIOD_S}
+    p1 = us101_p1_vehicles(sc)
     return {"us101_p1": build_samples(sc, anchor_stride=1, vids=p1),
-            "us101_p2": build_samples(sc, anchor_stride=1, vids=set(first) - p1)}  # fmt: skip
+            "us101_p2": build_samples(sc, anchor_stride=1, vids=set(np.unique(sc.vid).tolist()) - p1)}  # fmt: skip
 
 
 def i80_minute(shared: Path = SHARED) -> Samples:
     return build_samples(read_ngsim_raw(next((shared / "i80-1600-first-minute").glob("*.csv"))), anchor_stride=1)
 
 
-def datasets(cache: Path, shared: Path = SHARED, max_sumo: int = 0) -> dict[str, tuple[Samples, NoiseModel | None]]:
+def datasets(cache: Path, shared: Path | None = SHARED,
+             max_sumo: int = 0) -> dict[str, tuple[Samples, NoiseModel | None]]:  # fmt: skip
     out = {}
     for split, name in (("val", "sumo_val_seen_layouts"), ("test", "sumo_test_unseen_layout")):
         s = Samples.load(cache / f"{split}.npz")
         if max_sumo and len(s) > max_sumo:
             s = s.take(np.sort(np.random.default_rng(0).choice(len(s), max_sumo, replace=False)))
         out[name] = (s, NoiseModel())
-    if shared.exists():
+    if shared is not None and shared.exists():
         for k, s in us101_periods(shared).items():
             out[k] = (s, None)
         out["i80_2hz"] = (i80_minute(shared), None)

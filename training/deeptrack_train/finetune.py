@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .data import NoiseModel, Samples, build_samples, split_vids, to_batch
-from .evaluate import SHARED, US101_PERIOD_S
+from .evaluate import SHARED, us101_p1_vehicles
 from .model import mse_loss, nll_loss
 from .ngsim import read_metric_dir
 from .train import evaluate_loss, load_ckpt, save_ckpt
@@ -55,9 +55,7 @@ class FinetuneConfig:
 def us101_p1_split(shared: Path = SHARED, seed: int = 0) -> dict[str, Samples]:
     """us101_p1 by vehicle: {"train": 80 %, "val": 20 %} at every 0.2 s anchor."""
     sc = read_metric_dir(shared / "us101-0805-0835")
-    first = {v: sc.t[sl].min() for v, sl in sc.tracks().items()}
-    p1 = sorted(v for v, t in first.items() if t < US101_PERIOD_S)
-    sp = split_vids(np.array(p1), seed, (0.8, 0.2, 0.0))
+    sp = split_vids(np.array(sorted(us101_p1_vehicles(sc))), seed, (0.8, 0.2, 0.0))
     return {k: build_samples(sc, anchor_stride=1, vids=sp[k]) for k in ("train", "val")}
 
 
