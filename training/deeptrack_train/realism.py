@@ -59,6 +59,7 @@ def summarise(hist: np.ndarray) -> dict:
     f, p = acc_spectrum(hist)
     return {"n": int(len(hist)), "speed_mean": float(k["speed"].mean()),
             "speed_pct": np.percentile(k["speed"], [10, 50, 90]).tolist(),
+            "share_below_10_mps": float((k["speed"] < 10.0).mean()),
             "acc_std": float(k["acc"].std()), "jerk_std": float(k["jerk"].std()),
             "acc_lat_std": float(k["acc_lat"].std()), "acc_psd_f": f.tolist(), "acc_psd": p.tolist()}  # fmt: skip
 
@@ -80,6 +81,7 @@ def main(argv=None) -> None:
         sumo_parts.append(s.take(np.sort(rng.choice(len(s), min(len(s), a.per_scene), replace=False))))
     sumo = Samples.concat(sumo_parts)
     noisy = NoiseModel().apply(sumo, np.random.default_rng(1))[0]
+    white = NoiseModel.white().apply(sumo, np.random.default_rng(1))[0]  # round 1's noise model
     us_dir = a.shared / "us101-0805-0835"
     us_scene = read_metric_dir(us_dir)
     us = build_samples(us_scene, anchor_stride=5)
@@ -93,6 +95,7 @@ def main(argv=None) -> None:
         "sumo_clean": {**summarise(sumo.ego), "lane_changes_per_veh_km": float(np.mean(lc)),
                        "headway_s_pct": np.percentile(np.concatenate(hw), [10, 50, 90]).tolist()},
         "sumo_noisy": summarise(noisy),
+        "sumo_white_round1": summarise(white),
         "us101_real": {**summarise(us.ego),
                        "lane_changes_per_veh_km": lane_changes_per_km(us_scene.vid, us_lane, us_scene.y),
                        "headway_s_pct": np.percentile(headways(us_raw), [10, 50, 90]).tolist()},
@@ -105,7 +108,8 @@ def main(argv=None) -> None:
     plot(res, {"sumo_clean": sumo.ego, "sumo_noisy": noisy, "us101_real": us.ego, "i80_real_2hz": i80.ego}, a.out)
     for k, v in res.items():
         if k != "noise_model":
-            print(f"[realism] {k:13s} n {v['n']:6d} speed {v['speed_mean']:5.1f} m/s, acc std {v['acc_std']:.2f}, "
+            print(f"[realism] {k:17s} n {v['n']:6d} speed {v['speed_mean']:5.1f} m/s "
+                  f"({100 * v['share_below_10_mps']:.0f} % < 10), acc std {v['acc_std']:.2f}, "
                   f"jerk std {v['jerk_std']:.2f}, lat acc std {v['acc_lat_std']:.2f}, headway p10/50/90 "
                   f"{v.get('headway_s_pct', '-')}, LC/veh-km {v.get('lane_changes_per_veh_km', '-')}")  # fmt: skip
 
