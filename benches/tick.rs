@@ -5,7 +5,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use deeptrack::config::Config;
 use deeptrack::model::Model;
-use deeptrack::publish::run_job;
+use deeptrack::publish::{run_job, Pipeline};
 use deeptrack::synth;
 
 fn model_path() -> std::path::PathBuf {
@@ -30,10 +30,15 @@ fn benches(c: &mut Criterion) {
     grp.sample_size(20);
     for n in [50, 200, 500] {
         let (mut sc, g) = synth::loaded_scene(n, &model.iface);
+        // live scoring on: each run is the next tick
+        let pl = Pipeline::new(&cfg, &model.iface, None);
+        let mut next = 0;
         grp.bench_function(BenchmarkId::from_parameter(n), |b| {
             b.iter(|| {
-                let job = sc.snapshot(g);
-                let r = run_job(&model, &job).unwrap();
+                let mut job = sc.snapshot(g);
+                job.g += next;
+                next += 1;
+                let r = run_job(&model, &job, &pl).unwrap();
                 serde_json::to_string(&r).unwrap()
             })
         });

@@ -8,7 +8,7 @@ use std::io::Write;
 use std::time::Instant;
 
 use deeptrack::model::{Model, ModelInput};
-use deeptrack::publish::run_job;
+use deeptrack::publish::{run_job, Pipeline};
 use deeptrack::synth;
 
 #[path = "common/args.rs"]
@@ -97,10 +97,15 @@ fn main() -> anyhow::Result<()> {
         for (name, m) in [("dense", &dense), ("split", &split)] {
             let (mut sc, g) = synth::loaded_scene(n, &m.iface);
             let mut n_pred = 0;
+            // live scoring on: each run is the next tick, so every horizon finds its records
+            let pl = Pipeline::new(&deeptrack::config::Config::default(), &m.iface, None);
+            let mut next = 0;
             let t = median(budget, || {
-                let job = sc.snapshot(g);
+                let mut job = sc.snapshot(g);
+                job.g += next;
+                next += 1;
                 n_pred = job.inputs.len();
-                let r = run_job(m, &job).unwrap();
+                let r = run_job(m, &job, &pl).unwrap();
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
             let t_grid = median(budget / 2.0, || {
@@ -116,16 +121,24 @@ fn main() -> anyhow::Result<()> {
             let t_infer = median(budget / 2.0, || {
                 std::hint::black_box(m.predict(&job.inputs).unwrap());
             });
-            let r = run_job(m, &job).unwrap();
+            let r = run_job(m, &job, &pl).unwrap();
+            // what follows inference (kinematic baselines, clamps, live scoring, fallback), alone
+            let preds = m.predict(&job.inputs).unwrap();
+            let mut job2 = sc.snapshot(g);
+            let t_pipeline = median(budget / 2.0, || {
+                job2.g += 1;
+                std::hint::black_box(deeptrack::publish::serve(&m.iface, &job2, &preds, &pl));
+            });
             let t_json = median(budget / 2.0, || {
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"occupied_slots_per_vehicle\": {occ:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}}}",
                 t * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,
-                t_json * 1e3
+                t_json * 1e3,
+                t_pipeline * 1e3
             );
         }
     }

@@ -23,6 +23,164 @@ pub struct Config {
     pub server: ServerConfig,
     pub auth: AuthConfig,
     pub tls: TlsConfig,
+    pub tracker: TrackerConfig,
+    pub kinematic: KinematicConfig,
+    pub plausibility: PlausibilityConfig,
+    pub quality: QualityConfig,
+    pub fallback: FallbackConfig,
+}
+
+/// Tracker faults: dropouts coasted, id switches and split tracks re-stitched (`scene`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackerConfig {
+    pub coast_s: f64,
+    pub coast_sigma_mps: f64,
+    pub restitch: bool,
+    pub restitch_max_gap_s: f64,
+    pub gate_lon_m: f64,
+    pub gate_lat_m: f64,
+    pub gate_growth_mps: f64,
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        TrackerConfig {
+            coast_s: 1.0,
+            coast_sigma_mps: 1.5,
+            restitch: true,
+            restitch_max_gap_s: 1.5,
+            gate_lon_m: 2.0,
+            gate_lat_m: 1.0,
+            gate_growth_mps: 2.0,
+        }
+    }
+}
+
+/// The kinematic baselines and fallback (`kinematic`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct KinematicConfig {
+    pub fit_s: f64,
+    pub decay_tau_s: f64,
+    pub lateral_tau_s: f64,
+    pub max_accel_mps2: f64,
+    pub max_decel_mps2: f64,
+    pub sigma_floor_m: f64,
+    pub sigma_lon_m: Vec<f64>,
+    pub sigma_lat_m: Vec<f64>,
+}
+
+impl Default for KinematicConfig {
+    fn default() -> Self {
+        KinematicConfig {
+            fit_s: 1.0,
+            decay_tau_s: 1.0,
+            lateral_tau_s: 2.0,
+            max_accel_mps2: 4.0,
+            max_decel_mps2: 8.0,
+            sigma_floor_m: 0.1,
+            sigma_lon_m: vec![0.56, 1.51, 2.93, 4.74, 6.93],
+            sigma_lat_m: vec![0.28, 0.58, 0.88, 1.18, 1.43],
+        }
+    }
+}
+
+/// Limits every served trajectory is clamped to (`plausible`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlausibilityConfig {
+    pub max_speed_mps: f64,
+    pub max_lateral_speed_mps: f64,
+    pub max_accel_mps2: f64,
+    pub max_decel_mps2: f64,
+    pub min_sigma_m: f64,
+    pub max_abs_rho: f64,
+    pub reverse_threshold_m: f64,
+}
+
+impl Default for PlausibilityConfig {
+    fn default() -> Self {
+        PlausibilityConfig {
+            max_speed_mps: 70.0,
+            max_lateral_speed_mps: 4.0,
+            max_accel_mps2: 5.0,
+            max_decel_mps2: 10.0,
+            min_sigma_m: 0.01,
+            max_abs_rho: 0.99,
+            reverse_threshold_m: 2.0,
+        }
+    }
+}
+
+/// Live self-scoring (`quality`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct QualityConfig {
+    pub window_s: f64,
+    pub bucket_s: f64,
+    pub miss_radius_m: f64,
+    pub speed_bands_mps: Vec<f64>,
+}
+
+impl Default for QualityConfig {
+    fn default() -> Self {
+        QualityConfig {
+            window_s: 300.0,
+            bucket_s: 5.0,
+            miss_radius_m: 2.0,
+            speed_bands_mps: vec![5.0, 15.0, 25.0],
+        }
+    }
+}
+
+/// Which kinematic model the fallback serves.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum FallbackModel {
+    Cv,
+    Decay,
+    /// The one with the lower windowed error.
+    Best,
+}
+
+/// Where the fallback decides: the whole scene, or each lane band on its own.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FallbackScope {
+    Scene,
+    LaneBand,
+}
+
+/// The kinematic fallback with hysteresis (`quality::fallback`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FallbackConfig {
+    pub enabled: bool,
+    pub model: FallbackModel,
+    pub scope: FallbackScope,
+    pub window_s: f64,
+    pub min_samples: usize,
+    pub horizons_s: Vec<usize>,
+    pub enter_margin: f64,
+    pub exit_margin: f64,
+    pub min_hold_s: f64,
+}
+
+impl Default for FallbackConfig {
+    fn default() -> Self {
+        FallbackConfig {
+            enabled: true,
+            model: FallbackModel::Cv,
+            scope: FallbackScope::Scene,
+            window_s: 120.0,
+            min_samples: 1000,
+            horizons_s: vec![1, 2, 3, 4, 5],
+            enter_margin: 0.10,
+            exit_margin: 0.0,
+            min_hold_s: 10.0,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -125,6 +283,11 @@ impl Default for Config {
                 ..Default::default()
             },
             tls: TlsConfig::default(),
+            tracker: TrackerConfig::default(),
+            kinematic: KinematicConfig::default(),
+            plausibility: PlausibilityConfig::default(),
+            quality: QualityConfig::default(),
+            fallback: FallbackConfig::default(),
         }
     }
 }
@@ -349,6 +512,77 @@ impl Config {
         if self.tls.cert_file.is_empty() != self.tls.key_file.is_empty() {
             bail!("tls.cert_file and tls.key_file go together");
         }
+        let t = &self.tracker;
+        range("tracker.coast_s", t.coast_s, 0.0, 10.0)?;
+        range("tracker.coast_sigma_mps", t.coast_sigma_mps, 0.0, 100.0)?;
+        range(
+            "tracker.restitch_max_gap_s",
+            t.restitch_max_gap_s,
+            0.0,
+            60.0,
+        )?;
+        range("tracker.gate_lon_m", t.gate_lon_m, 0.01, 100.0)?;
+        range("tracker.gate_lat_m", t.gate_lat_m, 0.01, 100.0)?;
+        range("tracker.gate_growth_mps", t.gate_growth_mps, 0.0, 100.0)?;
+        if !(t.coast_s < s.stale_timeout_s) {
+            bail!("tracker.coast_s must be below scene.stale_timeout_s (a coasted track must still be tracked)");
+        }
+        let k = &self.kinematic;
+        range("kinematic.fit_s", k.fit_s, 0.2, 60.0)?;
+        range("kinematic.decay_tau_s", k.decay_tau_s, 0.01, 1000.0)?;
+        range("kinematic.lateral_tau_s", k.lateral_tau_s, 0.01, 1000.0)?;
+        range("kinematic.max_accel_mps2", k.max_accel_mps2, 0.0, 100.0)?;
+        range("kinematic.max_decel_mps2", k.max_decel_mps2, 0.0, 100.0)?;
+        range("kinematic.sigma_floor_m", k.sigma_floor_m, 0.001, 100.0)?;
+        for (n, tab) in [
+            ("kinematic.sigma_lon_m", &k.sigma_lon_m),
+            ("kinematic.sigma_lat_m", &k.sigma_lat_m),
+        ] {
+            if tab.is_empty()
+                || tab.len() > 60
+                || tab.iter().any(|x| !(*x >= 0.001 && *x <= 1000.0))
+            {
+                bail!("{n} must hold 1..=60 sigmas (m, at 1, 2, ... s) in [0.001, 1000]");
+            }
+        }
+        let p = &self.plausibility;
+        range("plausibility.max_speed_mps", p.max_speed_mps, 1.0, 1000.0)?;
+        range(
+            "plausibility.max_lateral_speed_mps",
+            p.max_lateral_speed_mps,
+            0.1,
+            1000.0,
+        )?;
+        range("plausibility.max_accel_mps2", p.max_accel_mps2, 0.1, 1000.0)?;
+        range("plausibility.max_decel_mps2", p.max_decel_mps2, 0.1, 1000.0)?;
+        range("plausibility.min_sigma_m", p.min_sigma_m, 1e-4, 100.0)?;
+        range("plausibility.max_abs_rho", p.max_abs_rho, 0.0, 0.999_999)?;
+        range(
+            "plausibility.reverse_threshold_m",
+            p.reverse_threshold_m,
+            0.0,
+            1000.0,
+        )?;
+        let q = &self.quality;
+        range("quality.bucket_s", q.bucket_s, 0.2, 3600.0)?;
+        range("quality.window_s", q.window_s, q.bucket_s, 86_400.0)?;
+        range("quality.miss_radius_m", q.miss_radius_m, 0.01, 1000.0)?;
+        let sb = &q.speed_bands_mps;
+        if sb.len() > 8
+            || sb.iter().any(|x| !(*x > 0.0 && *x < 1000.0))
+            || sb.windows(2).any(|w| !(w[1] > w[0]))
+        {
+            bail!("quality.speed_bands_mps must hold up to 8 increasing speeds in (0, 1000)");
+        }
+        let f = &self.fallback;
+        range("fallback.window_s", f.window_s, q.bucket_s, q.window_s)?;
+        count("fallback.min_samples", f.min_samples, 1, 100_000_000)?;
+        if f.horizons_s.is_empty() || f.horizons_s.iter().any(|h| !(1..=5).contains(h)) {
+            bail!("fallback.horizons_s must name horizons among 1..=5 s");
+        }
+        range("fallback.enter_margin", f.enter_margin, 0.0, 10.0)?;
+        range("fallback.exit_margin", f.exit_margin, 0.0, 0.99)?;
+        range("fallback.min_hold_s", f.min_hold_s, 0.0, 86_400.0)?;
         Ok(())
     }
 }

@@ -18,6 +18,9 @@ pub struct Resampled<'a> {
     pub lane: i32,
     /// Positions at `T - (hist_len-1) dt ..= T`, absolute (x, y).
     pub hist: Vec<(f64, f64)>,
+    /// Seconds from the track's latest sample to `T` when the track is coasted through a dropout
+    /// (its history extrapolated at constant velocity past that sample); 0 when observed at `T`.
+    pub coasted_s: f64,
 }
 
 impl Resampled<'_> {
@@ -45,32 +48,77 @@ impl Skip {
 }
 
 /// Resamples one track for tick `g`, or says why it does not take part.
+///
+/// A track whose latest sample is at most `coast_s` before the tick (a tracker dropout) is
+/// *coasted*: grid times after that sample are extrapolated at the velocity of its last 0.2-0.5 s of
+/// samples, and `coasted_s` says by how much. Coasted vehicles are predicted (flagged, with inflated
+/// uncertainty) but are nobody's neighbour: training never saw extrapolated neighbours, and the
+/// model is trained with missed neighbours (`data.NoiseModel.p_miss`).
 pub fn resample<'a>(
     id: &'a str,
     tr: &Track,
     g: i64,
     iface: &Interface,
+    coast_s: f64,
 ) -> Result<Resampled<'a>, Skip> {
     let (ga, gb) = tr
         .grid_span(iface.dt_s, iface.time_eps_s)
         .ok_or(Skip::NotAtTick)?;
-    if g < ga || g > gb {
+    let t = g as f64 * iface.dt_s;
+    let last = tr.last().ok_or(Skip::NotAtTick)?;
+    let coasted_s = if g > gb { t - last.t } else { 0.0 };
+    if g < ga || (g > gb && !(coasted_s <= coast_s + iface.time_eps_s)) {
         return Err(Skip::NotAtTick);
     }
     let h = iface.hist_len as i64;
     if g - (h - 1) < ga {
         return Err(Skip::InsufficientHistory);
     }
+    let vel = if coasted_s > 0.0 {
+        coast_velocity(tr)
+    } else {
+        (0.0, 0.0)
+    };
     let hist = (g - (h - 1)..=g)
         .map(|k| {
-            tr.position_at(k as f64 * iface.dt_s, iface.time_eps_s)
-                .expect("covered")
+            let tk = k as f64 * iface.dt_s;
+            if tk > last.t + iface.time_eps_s {
+                let w = tk - last.t;
+                (last.x + vel.0 * w, last.y + vel.1 * w)
+            } else {
+                tr.position_at(tk, iface.time_eps_s).expect("covered")
+            }
         })
         .collect();
-    let lane = tr
-        .lane_at(g as f64 * iface.dt_s, iface.time_eps_s)
-        .expect("non-empty");
-    Ok(Resampled { id, lane, hist })
+    let lane = tr.lane_at(t, iface.time_eps_s).expect("non-empty");
+    Ok(Resampled {
+        id,
+        lane,
+        hist,
+        coasted_s,
+    })
+}
+
+/// Velocity of a track's end: from its latest sample back to the first one at least 0.2 s older
+/// (at most 0.5 s when samples are dense), so that one noisy sample does not set the coast.
+pub fn coast_velocity(tr: &Track) -> (f64, f64) {
+    let Some(last) = tr.last() else {
+        return (0.0, 0.0);
+    };
+    let mut from = None;
+    for s in tr.samples().rev().skip(1) {
+        from = Some(*s);
+        if last.t - s.t >= 0.2 {
+            break;
+        }
+    }
+    match from {
+        Some(a) if last.t - a.t > 1e-6 => {
+            let dt = last.t - a.t;
+            ((last.x - a.x) / dt, (last.y - a.y) / dt)
+        }
+        _ => (0.0, 0.0),
+    }
 }
 
 /// Slot of a neighbour relative to an ego, or None when outside the grid or in the ego's cell.
@@ -105,7 +153,7 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
             let hi = sorted_y.partition_point(|&y| y < oy + iface.half_range_m);
             for &j in &by_y[lo..hi] {
                 let n = &parts[j];
-                if std::ptr::eq(n, ego) {
+                if std::ptr::eq(n, ego) || n.coasted_s > 0.0 {
                     continue;
                 }
                 let dy = n.origin().1 - oy;
@@ -217,15 +265,15 @@ mod tests {
         let g = 20; // T = 4.0
         let parts: Vec<_> = tracks
             .iter()
-            .filter_map(|(id, tr)| resample(id, tr, g, &i).ok())
+            .filter_map(|(id, tr)| resample(id, tr, g, &i, 0.0).ok())
             .collect();
         assert_eq!(parts.len(), 4);
         assert_eq!(
-            resample("young", &tracks[4].1, g, &i).unwrap_err(),
+            resample("young", &tracks[4].1, g, &i, 0.0).unwrap_err(),
             Skip::InsufficientHistory
         );
         assert_eq!(
-            resample("ego", &tracks[0].1, 21, &i).unwrap_err(),
+            resample("ego", &tracks[0].1, 21, &i, 0.0).unwrap_err(),
             Skip::NotAtTick
         );
         let inputs = build_inputs(&parts, &i);

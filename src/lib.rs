@@ -3,8 +3,9 @@
 
 //! deeptrack: 5 s trajectory predictions for every vehicle on a highway section.
 //!
-//! Data flow: [`ingest`] (validate updates) → [`tracks`] (ring buffers, resampling) → [`grid`]
-//! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`publish`] (latest tick, stream).
+//! Data flow: [`ingest`] (validate updates) → [`scene`] (tracks, clock, tracker faults) → [`grid`]
+//! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`kinematic`] baselines and
+//! [`plausible`] clamps → [`quality`] (live scoring, fallback) → [`publish`] (latest tick, stream).
 //! [`scene`] holds the tracks and the sensor-time clock; [`http`], [`metrics`] and [`config`] sit beside;
 //! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
@@ -12,9 +13,12 @@ pub mod config;
 pub mod grid;
 pub mod http;
 pub mod ingest;
+pub mod kinematic;
 pub mod metrics;
 pub mod model;
+pub mod plausible;
 pub mod publish;
+pub mod quality;
 pub mod recording;
 pub mod replay;
 pub mod scene;

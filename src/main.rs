@@ -55,6 +55,10 @@ struct ReplayCli {
     /// Bearer token with the ingest and read roles (for an authenticated daemon).
     #[arg(long, env = "DEEPTRACK_TOKEN")]
     token: Option<String>,
+    /// Inject tracker faults, e.g. drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300 (keys: drop, burst,
+    /// swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed); scored against the clean recording.
+    #[arg(long)]
+    faults: Option<String>,
 }
 
 #[derive(clap::Args, Default)]
@@ -155,6 +159,7 @@ fn main() -> Result<()> {
                 duration_s: a.duration_s,
                 progress: true,
                 token: a.token,
+                faults: a.faults.as_deref().map(str::parse).transpose()?,
             };
             let report = rt.block_on(deeptrack::replay::run(&args))?;
             print!("{}", deeptrack::replay::table(&report));

@@ -33,6 +33,14 @@ pub struct Metrics {
     pub track_restarts: IntCounter,
     pub reloads: IntCounterVec,
     pub ws_message_bytes: Histogram,
+    pub plausibility_clamps: IntCounterVec,
+    pub served_predictions: IntCounterVec,
+    pub fallback_active: IntGaugeVec,
+    pub fallback_switches: IntCounterVec,
+    pub coasted_predictions: IntCounter,
+    pub restitches: IntCounterVec,
+    pub late_samples: IntCounter,
+    pub sample_age: Histogram,
 }
 
 impl Metrics {
@@ -155,6 +163,65 @@ impl Metrics {
             "Size of each published prediction-stream message (unfiltered)",
             vec![1e3, 1e4, 1e5, 3e5, 1e6, 3e6, 1e7],
         );
+        let plausibility_clamps = cv(
+            "deeptrack_plausibility_clamps_total",
+            "Predicted trajectories clamped to physical limits (or replaced when non-finite), by violation",
+            "kind",
+        );
+        for k in crate::plausible::Violations::LABELS {
+            plausibility_clamps.with_label_values(&[k]);
+        }
+        let served_predictions = cv(
+            "deeptrack_served_predictions_total",
+            "Predictions published, by the model that produced them (network, cv, decay)",
+            "model",
+        );
+        for k in crate::kinematic::Kind::ALL {
+            served_predictions.with_label_values(&[k.as_str()]);
+        }
+        let fallback_active = IntGaugeVec::new(
+            Opts::new(
+                "deeptrack_fallback_active",
+                "1 while a scope is served by the kinematic fallback",
+            ),
+            &["scope"],
+        )
+        .unwrap();
+        registry
+            .register(Box::new(fallback_active.clone()))
+            .unwrap();
+        let fallback_switches = IntCounterVec::new(
+            Opts::new(
+                "deeptrack_fallback_switches_total",
+                "Switches between the network and the kinematic fallback, by scope and target",
+            ),
+            &["scope", "to"],
+        )
+        .unwrap();
+        registry
+            .register(Box::new(fallback_switches.clone()))
+            .unwrap();
+        let coasted_predictions = c(
+            "deeptrack_coasted_predictions_total",
+            "Predictions of vehicles coasted through a tracker dropout",
+        );
+        let restitches = cv(
+            "deeptrack_track_restitches_total",
+            "Samples re-stitched onto the track they belong to, by kind (swap: ids exchanged; split: a new id continuing a track)",
+            "kind",
+        );
+        for k in ["swap", "split"] {
+            restitches.with_label_values(&[k]);
+        }
+        let late_samples = c(
+            "deeptrack_late_samples_total",
+            "Samples that arrived after the tick of their time was built (kept for later ticks)",
+        );
+        let sample_age = h(
+            "deeptrack_sample_age_seconds",
+            "Per predicted vehicle: scene clock minus the time of its latest sample when its tick was built",
+            vec![0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
+        );
         for r in [
             "evicted_idle",
             "evicted_slow",
@@ -230,6 +297,14 @@ impl Metrics {
             track_restarts,
             reloads,
             ws_message_bytes,
+            plausibility_clamps,
+            served_predictions,
+            fallback_active,
+            fallback_switches,
+            coasted_predictions,
+            restitches,
+            late_samples,
+            sample_age,
         }
     }
 

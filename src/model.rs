@@ -613,6 +613,7 @@ mod tests {
                         )
                     })
                     .collect(),
+                coasted_s: 0.0,
             })
             .collect();
         build_inputs(&parts, iface)

@@ -186,7 +186,9 @@ pub async fn start(
         tls_handshake_timeout: Duration::from_secs_f64(cfg.server.tls_handshake_timeout_s),
         shutdown_drain: Duration::from_secs_f64(cfg.server.shutdown_drain_s),
     };
+    let pipeline = publish::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
     let state = api::new_state(Parts {
+        quality: pipeline.quality.clone(),
         cfg,
         iface: model.iface.clone(),
         jobs: jobs_tx,
@@ -199,6 +201,7 @@ pub async fn start(
     });
     let _worker = publish::spawn_worker(
         Arc::new(model),
+        pipeline,
         jobs_rx,
         latest,
         stream_tx,

@@ -78,9 +78,23 @@ fn daemon_predicts_exactly_the_vehicles_python_would() {
             .map(|(id, _)| id.as_str())
             .collect();
         want.sort_unstable();
-        let mut got: Vec<&str> = job.ids.iter().map(|s| s.as_str()).collect();
+        // the observed vehicles are exactly Python's; the others are coasted past their last sample
+        // (tracker.coast_s), flagged, and nobody's neighbour
+        let mut got: Vec<&str> = job
+            .ids
+            .iter()
+            .zip(&job.coasted_s)
+            .filter(|(_, c)| **c == 0.0)
+            .map(|(s, _)| s.as_str())
+            .collect();
         got.sort_unstable();
         assert_eq!(got, want, "tick {g}");
+        for (id, c) in job.ids.iter().zip(&job.coasted_s) {
+            assert!(*c <= 1.0 + 1e-6, "{id} coasted {c} s at {g}");
+            if *c > 0.0 {
+                assert!(!want.contains(&id.as_str()), "{id} is observed at {g}");
+            }
+        }
         checked += got.len();
     }
     assert!(checked > 500, "only {checked} vehicle-ticks compared");

@@ -26,6 +26,7 @@ fn args(url: &str) -> ReplayArgs {
         duration_s: None,
         progress: false,
         token: None,
+        faults: None,
     }
 }
 

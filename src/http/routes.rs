@@ -8,6 +8,7 @@
 //! | `GET /v1/predictions/stream` | read | WebSocket, one message per tick; query filters cut the payload |
 //! | `GET /v1/vehicles/{id}` | read | track state and latest prediction of one vehicle |
 //! | `GET /v1/status`, `/readyz` | read | scene clock, model interface, counters; readiness |
+//! | `GET /v1/quality` | read | live self-scores (window, totals), fallback state |
 //! | `GET /metrics` | metrics | Prometheus text |
 //! | `GET /healthz` | — | liveness |
 //!
@@ -40,6 +41,7 @@ use crate::ingest::{self, Rejected};
 use crate::metrics::Metrics;
 use crate::model::Interface;
 use crate::publish::{Health, Latest, Prediction, Published, Shared, TickResult};
+use crate::quality::Quality;
 use crate::scene::{Counters, Scene, Source, TickJob};
 
 /// A token bucket of updates for one source.
@@ -69,6 +71,8 @@ pub struct AppState {
     rates: Mutex<HashMap<String, Bucket>>,
     ws_slots: Arc<Semaphore>,
     pub shutdown: watch::Receiver<bool>,
+    /// Live self-scoring, owned by the inference worker (`GET /v1/quality` reads it).
+    pub quality: Shared<Quality>,
 }
 
 /// Resolves once shutdown is signalled (the watch guard is not held across the caller's awaits).
@@ -120,6 +124,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/predictions/stream", get(ws_stream))
         .route("/v1/vehicles/{*id}", get(get_vehicle))
         .route("/v1/status", get(get_status))
+        .route("/v1/quality", get(get_quality))
         .route("/readyz", get(readyz))
         .route_layer(guard(Roles::READ));
     let metrics = Router::new()
@@ -260,6 +265,12 @@ pub async fn ingest_items(state: &AppState, who: &Principal, items: Vec<Item>) -
                     }
                     if a.restarted {
                         state.metrics.track_restarts.inc();
+                    }
+                    if let Some(k) = a.restitched {
+                        state.metrics.restitches.with_label_values(&[k]).inc();
+                    }
+                    if a.late {
+                        state.metrics.late_samples.inc();
                     }
                 }
                 Err(rej) => {
@@ -763,6 +774,8 @@ impl StreamFilter {
                             q
                         })
                         .collect(),
+                    model: p.model.clone(),
+                    coasted_s: p.coasted_s,
                 }
             })
             .collect();
@@ -962,6 +975,48 @@ async fn get_status(State(state): State<Arc<AppState>>) -> Response {
     .into_response()
 }
 
+/// The live scores: the sliding window (`quality.window_s`) with breakdowns, the totals since start
+/// (with the raw sums, so a client can difference two reads), and the fallback's state.
+async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
+    let q = lock(&state.quality);
+    let c = &state.cfg;
+    let w = q.window(c.quality.window_s);
+    let states: Vec<_> = q
+        .fallback
+        .states
+        .iter()
+        .map(|s| {
+            json!({
+                "scope": s.scope, "serving": s.serving, "since_s": s.since_s,
+                "ratio": if s.ratio.is_finite() { Some((s.ratio * 1e4).round() / 1e4) } else { None },
+                "n": s.n, "switches": s.switches,
+                "ticks": s.ticks, "ticks_on_fallback": s.ticks_fallback,
+            })
+        })
+        .collect();
+    Json(json!({
+        "scene_time_s": if q.now_s.is_finite() { Some(q.now_s) } else { None },
+        "horizons_s": [1, 2, 3, 4, 5],
+        "window_s": c.quality.window_s,
+        "miss_radius_m": c.quality.miss_radius_m,
+        "window": q.summary(&w, true),
+        "total": q.summary(&q.total, false),
+        "fallback": {
+            "enabled": c.fallback.enabled,
+            "model": c.fallback.model,
+            "scope": c.fallback.scope,
+            "window_s": c.fallback.window_s,
+            "min_samples": c.fallback.min_samples,
+            "horizons_s": c.fallback.horizons_s,
+            "enter_margin": c.fallback.enter_margin,
+            "exit_margin": c.fallback.exit_margin,
+            "min_hold_s": c.fallback.min_hold_s,
+            "states": states,
+        },
+    }))
+    .into_response()
+}
+
 async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
@@ -1021,6 +1076,7 @@ pub struct Parts {
     pub health: Arc<Health>,
     pub auth: Arc<Auth>,
     pub shutdown: watch::Receiver<bool>,
+    pub quality: Shared<Quality>,
 }
 
 /// Creates the shared state.
@@ -1043,5 +1099,6 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
         rates: Mutex::new(HashMap::new()),
         ws_slots: Arc::new(Semaphore::new(ws)),
         shutdown: p.shutdown,
+        quality: p.quality,
     })
 }

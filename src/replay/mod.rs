@@ -5,6 +5,12 @@
 //! is scored against the recording's own trajectories. Sensor times are shifted by a whole multiple of
 //! 1000 s past the daemon's clock, so a replay never collides with earlier data and keeps the daemon's
 //! tick grid; at `--speed max` the daemon ticks on sensor time only, so scores are reproducible.
+//!
+//! With `--faults` ([`faults`]) the recording is sent with tracker faults (drops, id swaps, delivery
+//! jitter and delay) and still scored against the clean recording. The daemon's own live scores
+//! (`GET /v1/quality`, read before and after) are reported beside the replay's.
+
+pub mod faults;
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -32,6 +38,8 @@ pub struct ReplayArgs {
     pub progress: bool,
     /// Bearer token (ingest + read roles) of an authenticated daemon.
     pub token: Option<String>,
+    /// Tracker faults to inject.
+    pub faults: Option<faults::Faults>,
 }
 
 /// The figures of a replay (`--json` writes this).
@@ -54,10 +62,87 @@ pub struct Report {
     /// (Mahalanobis distance <= 1; 39.3 % for a calibrated 2-d Gaussian) and 95 % ellipse.
     pub inside_1sigma: Vec<f64>,
     pub inside_95: Vec<f64>,
+    /// Published predictions by the model that produced them (network, cv, decay).
+    pub served_by: std::collections::BTreeMap<String, usize>,
+    /// Published predictions of coasted vehicles.
+    pub n_coasted: usize,
+    /// Served points behind the previous point (or the current position) along the road.
+    pub n_backwards_points: usize,
+    /// The daemon's own live scores of this replay (difference of `/v1/quality` totals).
+    pub live: Option<Live>,
+    pub faults: Option<faults::Faults>,
+    pub fault_stats: Option<faults::FaultStats>,
     /// Timing fields (differ between runs).
     pub updates_per_s: f64,
     pub latency_ms: Latency,
     pub wall_s: f64,
+}
+
+/// Live scores of the served predictions, as the daemon computed them.
+#[derive(Debug, Clone, Serialize, PartialEq, Default)]
+pub struct Live {
+    pub n_scored: u64,
+    pub rmse_m: Vec<f64>,
+    pub inside_95: Vec<f64>,
+    /// The same for the network and constant velocity, on the same vehicles and ticks.
+    pub network_rmse_m: Vec<f64>,
+    pub cv_rmse_m: Vec<f64>,
+    pub decay_rmse_m: Vec<f64>,
+}
+
+/// The `total` sums of one model in a `/v1/quality` answer.
+fn sums(q: &Value, model: &str) -> Option<(u64, Vec<f64>, Vec<f64>)> {
+    let m = &q["total"][model];
+    let n = m["n"].as_u64()?;
+    let se = m["sum_se_m2"]
+        .as_array()?
+        .iter()
+        .filter_map(Value::as_f64)
+        .collect();
+    let in95 = m["n_inside_95"]
+        .as_array()?
+        .iter()
+        .filter_map(Value::as_f64)
+        .collect();
+    Some((n, se, in95))
+}
+
+/// Live scores from two `/v1/quality` reads (before and after a replay).
+pub fn live_delta(before: &Value, after: &Value) -> Option<Live> {
+    let d = |model: &str| -> Option<(u64, Vec<f64>, Vec<f64>)> {
+        let (n0, se0, i0) = sums(before, model).unwrap_or((0, vec![0.0; 5], vec![0.0; 5]));
+        let (n1, se1, i1) = sums(after, model)?;
+        let n = n1.checked_sub(n0)?;
+        let se = se1
+            .iter()
+            .zip(se0.iter().chain(std::iter::repeat(&0.0)))
+            .map(|(a, b)| a - b)
+            .collect();
+        let i = i1
+            .iter()
+            .zip(i0.iter().chain(std::iter::repeat(&0.0)))
+            .map(|(a, b)| a - b)
+            .collect();
+        Some((n, se, i))
+    };
+    let rmse = |n: u64, se: &[f64]| {
+        se.iter()
+            .map(|s| round6((s / n.max(1) as f64).sqrt()))
+            .collect::<Vec<_>>()
+    };
+    let (n, se, i95) = d("served")?;
+    Some(Live {
+        n_scored: n,
+        rmse_m: rmse(n, &se),
+        inside_95: i95.iter().map(|c| round6(c / n.max(1) as f64)).collect(),
+        network_rmse_m: d("network")
+            .map(|(n, se, _)| rmse(n, &se))
+            .unwrap_or_default(),
+        cv_rmse_m: d("cv").map(|(n, se, _)| rmse(n, &se)).unwrap_or_default(),
+        decay_rmse_m: d("decay")
+            .map(|(n, se, _)| rmse(n, &se))
+            .unwrap_or_default(),
+    })
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq, Default)]
@@ -225,18 +310,58 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         None => 0.0,
     };
 
-    // frames: rows of equal time, in order
+    let get_quality = || async {
+        let mut req = http.get(format!("{}/v1/quality", args.url.trim_end_matches('/')));
+        if let Some(t) = &args.token {
+            req = req.bearer_auth(t);
+        }
+        match req.send().await {
+            Ok(r) if r.status().is_success() => r.json::<Value>().await.ok(),
+            _ => None,
+        }
+    };
+    let quality_before = get_quality().await;
+
+    // messages: rows of equal time, in order; with faults, the rows as the faulty tracker delivers
+    // them, one message per 10 ms of arrival time
+    let injected = args.faults.as_ref().map(|f| faults::inject(&rec.rows, f));
     let mut frames: Vec<(f64, Vec<Value>)> = Vec::new();
-    for r in &rec.rows {
-        let u = json!({"id": r.id, "t": r.t + base, "x": r.x, "y": r.y, "lane": r.lane});
-        match frames.last_mut() {
-            Some((t, v)) if *t == r.t => v.push(u),
-            _ => frames.push((r.t, vec![u])),
+    let as_json =
+        |r: &Row| json!({"id": r.id, "t": r.t + base, "x": r.x, "y": r.y, "lane": r.lane});
+    match &injected {
+        None => {
+            for r in &rec.rows {
+                let u = as_json(r);
+                match frames.last_mut() {
+                    Some((t, v)) if *t == r.t => v.push(u),
+                    _ => frames.push((r.t, vec![u])),
+                }
+            }
+        }
+        Some(inj) => {
+            let slot = |a: f64| (a / 0.01).floor() as i64;
+            let mut cur: Option<i64> = None;
+            for (a, r) in &inj.sends {
+                let u = as_json(r);
+                match frames.last_mut() {
+                    Some((_, v)) if cur == Some(slot(*a)) => v.push(u),
+                    _ => {
+                        cur = Some(slot(*a));
+                        frames.push((*a, vec![u]));
+                    }
+                }
+            }
         }
     }
-    let t_last = frames.last().unwrap().0;
+    ensure!(!frames.is_empty(), "every sample was dropped");
+    let t_last = rec
+        .rows
+        .iter()
+        .map(|r| r.t)
+        .fold(f64::NEG_INFINITY, f64::max);
     let last_tick = (((t_last + base) - delay + eps) / dt).floor() as i64;
-    let first_tick = (((frames[0].0 + base) - eps) / dt).ceil() as i64;
+    let t_first_row = rec.rows.iter().map(|r| r.t).fold(f64::INFINITY, f64::min);
+    let first_tick = (((t_first_row + base) - eps) / dt).ceil() as i64;
 
     let ws_request = |path: &str| -> Result<_> {
         use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -259,7 +384,12 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     // collect ticks until the last one this replay makes due
     // Err: the stream ended first (the daemon drops a client that lags too far behind, with a close
     // frame that says so), so a partial score is never reported as a whole one
+    // the latest tick the collector has read: the sender keeps at most MAX_IN_FLIGHT ticks ahead of
+    // it, so that at --speed max the daemon never finds this client too far behind its stream
+    let read_tick = std::sync::Arc::new(std::sync::atomic::AtomicI64::new(first_tick - 1));
+    let read_tick_c = read_tick.clone();
     let collector = tokio::spawn(async move {
+        let read_tick = read_tick_c;
         let mut out: Vec<(Instant, TickResult)> = Vec::new();
         let mut closed = String::from("the stream ended");
         while let Some(msg) = stream_rx.next().await {
@@ -284,6 +414,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 continue; // the daemon catching up from earlier data
             }
             let done = tick.tick >= last_tick;
+            read_tick.fetch_max(tick.tick, std::sync::atomic::Ordering::SeqCst);
             out.push((Instant::now(), tick));
             if done {
                 return Ok(out);
@@ -294,7 +425,12 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
             out.len()
         ))
     });
+    // pacing state: the tick each sent message can make due (in order), how many were acked, and the
+    // latest tick made due by an accepted message
+    let pace = std::sync::Arc::new(Pace::default());
+    let pace_a = pace.clone();
     let ack_reader = tokio::spawn(async move {
+        let pace = pace_a;
         let (mut accepted, mut rejected) = (0usize, 0usize);
         let mut first_error: Option<String> = None;
         // pings and other control frames come between the acks (the daemon pings every
@@ -306,7 +442,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 _ => continue,
             };
             if let Ok(v) = serde_json::from_str::<Value>(&t) {
-                accepted += v["accepted"].as_u64().unwrap_or(0) as usize;
+                let n = v["accepted"].as_u64().unwrap_or(0);
+                pace.acked(n > 0);
+                accepted += n as usize;
                 let r = v["rejected"].as_array().map_or(0, |a| a.len());
                 rejected += r;
                 if first_error.is_none() {
@@ -343,6 +481,16 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
             let due = start + Duration::from_secs_f64((t - t_first) / s);
             tokio::time::sleep_until(due.into()).await;
         }
+        // the tick this frame can make due; wait (bounded) while the stream reader is far behind
+        // what the daemon accepted, or too many messages are unacknowledged
+        let makes_due = ((t + base - delay + eps) / dt).floor() as i64;
+        let wait_until = Instant::now() + Duration::from_secs(2);
+        while pace.too_far(read_tick.load(std::sync::atomic::Ordering::SeqCst))
+            && Instant::now() < wait_until
+        {
+            tokio::time::sleep(Duration::from_micros(200)).await;
+        }
+        pace.sent(makes_due);
         tx.send(Message::Text(Value::Array(batch).to_string().into()))
             .await
             .context("sending updates")?;
@@ -368,6 +516,11 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     }
 
     // scoring
+    let quality_after = get_quality().await;
+    let live = match (&quality_before, &quality_after) {
+        (Some(b), Some(a)) => live_delta(b, a),
+        _ => None,
+    };
     let truth = Truth::new(&rec.rows);
     let base_tick = (base / dt).round() as i64;
     let h = hist_len - 1;
@@ -388,6 +541,8 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let (mut ade, mut fde, mut nll, mut n) = (0.0, 0.0, 0.0, 0usize);
     let mut latencies = Vec::new();
     let mut n_predictions = 0;
+    let mut served_by = std::collections::BTreeMap::new();
+    let (mut n_coasted, mut n_backwards) = (0usize, 0usize);
     for (recv, tick) in &ticks {
         // latency: from sending the frame that made this tick due to receiving the tick
         let trigger = tick.t0 + delay - eps;
@@ -398,10 +553,40 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         let g = tick.tick - base_tick;
         for p in &tick.predictions {
             n_predictions += 1;
+            *served_by.entry(p.model.clone()).or_insert(0usize) += 1;
+            n_coasted += usize::from(p.coasted_s > 0.0);
+            let mut prev = p.y0;
+            for q in &p.points {
+                n_backwards += usize::from(q.y < prev - 1e-6);
+                prev = q.y;
+            }
             let id = if namespaced {
                 p.id.split_once('/').map_or(p.id.as_str(), |(_, i)| i)
             } else {
                 p.id.as_str()
+            };
+            // with id swaps: the vehicle that held this tracker id when the tick was built, or
+            // shortly before or after (delivery jitter and delay decide what the daemon had heard):
+            // the one whose position at t0 is nearest the prediction's origin, as a tracking
+            // evaluation associates by position
+            let owner;
+            let id = match (&injected, id.parse::<i64>(), &args.faults) {
+                (Some(inj), Ok(ext), Some(f)) => {
+                    let t = tick.t0 - base;
+                    let late = delay + (f.jitter_ms + f.delay_ms) / 1e3;
+                    let cands = inj.owners_between(ext, t - dt, t + late);
+                    let best = cands
+                        .iter()
+                        .filter_map(|c| {
+                            let (x, y) = truth.at(&c.to_string(), t)?;
+                            Some(((x - p.x0).hypot(y - p.y0), *c))
+                        })
+                        .min_by(|a, b| a.0.total_cmp(&b.0))
+                        .map_or(cands[0], |b| b.1);
+                    owner = best.to_string();
+                    owner.as_str()
+                }
+                _ => id,
             };
             let Some((ga, gb)) = truth.span(id, dt, eps) else {
                 continue;
@@ -455,6 +640,12 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         nll: round6(nll / (nf * fut_len as f64)),
         inside_1sigma: in1.iter().map(|&c| round6(c as f64 / nf)).collect(),
         inside_95: in95.iter().map(|&c| round6(c as f64 / nf)).collect(),
+        served_by,
+        n_coasted,
+        n_backwards_points: n_backwards,
+        live,
+        faults: args.faults.clone(),
+        fault_stats: injected.map(|i| i.stats),
         updates_per_s: n_updates as f64 / send_s.max(1e-9),
         latency_ms: Latency {
             p50: percentile(&latencies, 0.5),
@@ -464,6 +655,38 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         wall_s,
     })
 }
+
+/// The replay's sender pacing (see `run`).
+#[derive(Default)]
+struct Pace {
+    inner: std::sync::Mutex<(std::collections::VecDeque<i64>, i64)>,
+}
+
+impl Pace {
+    fn sent(&self, makes_due: i64) {
+        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        g.0.push_back(makes_due);
+    }
+    fn acked(&self, accepted: bool) {
+        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(d) = g.0.pop_front() {
+            if accepted {
+                g.1 = g.1.max(d);
+            }
+        }
+    }
+    fn too_far(&self, read_tick: i64) -> bool {
+        let g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        g.0.len() > MAX_UNACKED || (g.1 != 0 && g.1 - read_tick > MAX_IN_FLIGHT)
+    }
+}
+
+/// Messages the sender may have unacknowledged.
+const MAX_UNACKED: usize = 4;
+
+/// Ticks the sender may be ahead of the stream reader (the daemon drops a client lagging
+/// `server.stream_max_lag_ticks`, 16 by default).
+const MAX_IN_FLIGHT: i64 = 6;
 
 /// The chi-square(2) 95 % quantile: a truth is inside the 95 % ellipse when its squared
 /// Mahalanobis distance is at most this.
@@ -500,6 +723,32 @@ pub fn table(r: &Report) -> String {
         share(&r.inside_1sigma),
         share(&r.inside_95)
     );
+    s += &format!(
+        "  served by: {}; coasted {}; points running backwards {}\n",
+        r.served_by
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        r.n_coasted,
+        r.n_backwards_points
+    );
+    if let Some(l) = &r.live {
+        s += &format!(
+            "  daemon's live score of the same stream: scored {}, RMSE {} (network {}, cv {}); inside 95 %: {}\n",
+            l.n_scored,
+            share(&l.rmse_m),
+            share(&l.network_rmse_m),
+            share(&l.cv_rmse_m),
+            share(&l.inside_95)
+        );
+    }
+    if let (Some(f), Some(st)) = (&r.faults, &r.fault_stats) {
+        s += &format!(
+            "  faults: drop {} (burst {}), swap {}, jitter {} ms, delay {} ms for {}: {} of {} samples dropped, {} swaps, {} delayed\n",
+            f.drop, f.burst, f.swap, f.jitter_ms, f.delay_ms, f.delay_share, st.dropped, st.samples, st.swaps, st.delayed
+        );
+    }
     s += &format!(
         "  client: {:.0} updates/s, update-to-prediction latency p50 {:.1} ms, p99 {:.1} ms; wall {:.1} s\n",
         r.updates_per_s, r.latency_ms.p50, r.latency_ms.p99, r.wall_s

@@ -15,6 +15,17 @@
 //! sample that is plausible from the first means the tracker gave the id to another object: the track
 //! restarts from those two (counted).
 //!
+//! **Tracker faults.** A vehicle whose samples stop for up to `tracker.coast_s` is coasted through
+//! the dropout ([`grid::resample`]). Each vehicle has a serial that follows the physical object: when
+//! a sample falls outside its own track's motion gate but inside another track's of the same source
+//! (not yet updated at that time), the tracker swapped ids and the two tracks change keys; a new id
+//! whose first sample falls inside the gate of a track that stopped updating (at most
+//! `tracker.restitch_max_gap_s` ago) continues that track (a split). Gates: `gate_lon_m` along and
+//! `gate_lat_m` across the road around the constant-velocity extrapolation of the track, both
+//! growing by `gate_growth_mps` per second of gap. Searches are bounded per ingest call
+//! ([`MAX_STITCH_SEARCHES`]). A sample for a time whose tick was already built is *late*: it is kept
+//! for the later ticks and counted.
+//!
 //! The state lives behind a `std::sync::Mutex`; every section is short and never awaits.
 
 pub mod clock;
@@ -33,6 +44,8 @@ pub use clock::MAX_CATCHUP;
 
 /// Bound on the arrival instants remembered between two ticks (latency metric only).
 const MAX_ARRIVALS: usize = 20_000;
+/// Re-stitch searches (each a scan of the scene) one ingest call may make.
+pub const MAX_STITCH_SEARCHES: u32 = 32;
 
 /// A tracked vehicle.
 #[derive(Debug)]
@@ -48,6 +61,8 @@ pub struct Vehicle {
     pub last_wall: Instant,
     /// The latest refused implausible sample (a possible id switch).
     pending: Option<Sample>,
+    /// Follows the physical vehicle through id re-stitches (live scoring keys on it).
+    pub serial: u64,
 }
 
 /// Everything the inference worker needs for one tick.
@@ -56,6 +71,12 @@ pub struct TickJob {
     pub g: i64,
     pub t0: f64,
     pub ids: Vec<String>,
+    pub serials: Vec<u64>,
+    pub lanes: Vec<i32>,
+    /// Per vehicle: seconds coasted through a dropout (0: observed at the tick).
+    pub coasted_s: Vec<f64>,
+    /// Per vehicle: scene clock minus the time of its latest sample, when the tick was built.
+    pub sample_age_s: Vec<f64>,
     pub origins: Vec<(f64, f64)>,
     pub inputs: Vec<ModelInput>,
     pub skipped: Vec<(String, Skip)>,
@@ -70,6 +91,10 @@ pub struct Applied {
     pub evicted_cap: usize,
     /// The track restarted (an implausible jump confirmed by the next sample).
     pub restarted: bool,
+    /// The update was re-stitched onto another track: `swap` or `split`.
+    pub restitched: Option<&'static str>,
+    /// Its time's tick had already been built.
+    pub late: bool,
 }
 
 /// One ingest call: the admission window is fixed when it starts.
@@ -79,6 +104,7 @@ pub struct Call {
     earliest: Option<f64>,
     latest: Option<f64>,
     arrival: Instant,
+    stitch_budget: u32,
 }
 
 /// Counters since the last [`Scene::take_counters`].
@@ -126,6 +152,10 @@ pub struct Scene {
     max_speed: f64,
     jump_tolerance: f64,
     keep_s: f64,
+    tracker: crate::config::TrackerConfig,
+    next_serial: u64,
+    /// Time of the latest tick built.
+    last_tick_t: Option<f64>,
     vehicles: HashMap<String, Vehicle>,
     per_source: HashMap<String, usize>,
     clock: SceneClock,
@@ -156,6 +186,9 @@ impl Scene {
             max_samples: s.max_samples_per_vehicle,
             max_speed: cfg.limits.max_speed_mps,
             jump_tolerance: cfg.limits.jump_tolerance_m,
+            tracker: cfg.tracker.clone(),
+            next_serial: 0,
+            last_tick_t: None,
             vehicles: HashMap::new(),
             per_source: HashMap::new(),
             clock,
@@ -226,6 +259,7 @@ impl Scene {
             earliest: None,
             latest: None,
             arrival,
+            stitch_budget: MAX_STITCH_SEARCHES,
         }
     }
 
@@ -319,6 +353,9 @@ impl Scene {
             y: u.y,
             lane: u.lane,
         };
+        if self.tracker.restitch && call.stitch_budget > 0 {
+            applied.restitched = self.restitch(call, &key, source, &sample);
+        }
         let (max_samples, keep, stale) = (self.max_samples, self.keep_s, self.stale_timeout);
         let restart = match self
             .vehicles
@@ -348,8 +385,13 @@ impl Scene {
             }
             _ => false,
         };
-        if !self.vehicles.contains_key(&key) {
+        let is_new = !self.vehicles.contains_key(&key);
+        if is_new {
             *self.per_source.entry(source.to_string()).or_insert(0) += 1;
+        }
+        let serial = self.next_serial;
+        if is_new || restart {
+            self.next_serial += 1;
         }
         let v = self.vehicles.entry(key.clone()).or_insert_with(|| Vehicle {
             track: Track::new(max_samples),
@@ -359,8 +401,11 @@ impl Scene {
             drives_clock: src.drives_clock,
             last_wall: call.arrival,
             pending: None,
+            serial,
         });
         if restart {
+            // a restarted track is another object for scoring
+            v.serial = serial;
             v.track.clear();
             if applied.restarted {
                 if let Some(p) = v.pending.take() {
@@ -386,6 +431,9 @@ impl Scene {
         }
         v.pending = None;
         v.last_wall = call.arrival;
+        applied.late = self
+            .last_tick_t
+            .is_some_and(|lt| u.t <= lt + self.iface.time_eps_s);
         if u.class.is_some() {
             v.class = u.class.clone();
         }
@@ -401,6 +449,82 @@ impl Scene {
         }
         self.last_update_wall = call.arrival;
         Ok(applied)
+    }
+
+    /// Whether `s` falls inside the motion gate of `tr` (constant-velocity extrapolation to `s.t`);
+    /// returns the normalised distance (<= 1 inside).
+    fn gate(&self, tr: &Track, s: &Sample) -> Option<f64> {
+        let last = tr.last()?;
+        if tr.len() < 2 || !(s.t > last.t) {
+            return None;
+        }
+        let gap = s.t - last.t;
+        let (vx, vy) = grid::coast_velocity(tr);
+        let (px, py) = (last.x + vx * gap, last.y + vy * gap);
+        let t = &self.tracker;
+        let g_lon = t.gate_lon_m + t.gate_growth_mps * gap;
+        let g_lat = t.gate_lat_m + 0.5 * t.gate_growth_mps * gap;
+        let d = ((s.y - py) / g_lon).powi(2) + ((s.x - px) / g_lat).powi(2);
+        d.is_finite().then_some(d)
+    }
+
+    /// Re-stitches `sample` of vehicle `key` onto the track it belongs to, when another track of the
+    /// same source fits it and its own does not (an id swap), or when it is a new id continuing a track
+    /// that stopped (a split). Moves the tracks between keys and says which it was.
+    fn restitch(
+        &mut self,
+        call: &mut Call,
+        key: &str,
+        source: &str,
+        sample: &Sample,
+    ) -> Option<&'static str> {
+        let own = self.vehicles.get(key);
+        let kind = match own {
+            Some(v) => {
+                if v.track.len() < 2 || self.gate(&v.track, sample).is_some_and(|d| d <= 1.0) {
+                    return None;
+                }
+                if !v.track.last().is_some_and(|l| sample.t > l.t) {
+                    return None;
+                }
+                "swap"
+            }
+            None => "split",
+        };
+        call.stitch_budget -= 1;
+        let max_gap = self.tracker.restitch_max_gap_s;
+        let mut best: Option<(f64, &String)> = None;
+        for (k, v) in &self.vehicles {
+            if k == key || v.source != source {
+                continue;
+            }
+            let Some(last) = v.track.last() else { continue };
+            // a track already updated at this time belongs to another object; one silent for long
+            // is gone
+            if !(sample.t > last.t) || sample.t - last.t > max_gap {
+                continue;
+            }
+            if kind == "split" && sample.t - last.t < self.iface.dt_s * 0.5 {
+                // a track updated within the last half step is alive: not a split
+                continue;
+            }
+            if let Some(d) = self.gate(&v.track, sample) {
+                if d <= 1.0 && best.is_none_or(|b| d < b.0) {
+                    best = Some((d, k));
+                }
+            }
+        }
+        let other = best?.1.clone();
+        if kind == "swap" {
+            let mut a = self.vehicles.remove(key).expect("present");
+            let b = self.vehicles.get_mut(&other).expect("present");
+            std::mem::swap(&mut a, b);
+            self.vehicles.insert(key.to_string(), a);
+        } else {
+            let v = self.vehicles.remove(&other).expect("present");
+            self.vehicles.insert(key.to_string(), v);
+        }
+        Some(kind)
     }
 
     /// Ends an ingest call: the clock moves (see [`clock`]).
@@ -437,6 +561,7 @@ impl Scene {
         for g in self.clock.take_due() {
             self.evict_stale(g as f64 * self.tick_period);
             jobs.push(self.snapshot(g));
+            self.last_tick_t = Some(g as f64 * self.iface.dt_s);
         }
         jobs
     }
@@ -463,16 +588,26 @@ impl Scene {
         // deterministic order: by id
         let mut ids: Vec<&String> = self.vehicles.keys().collect();
         ids.sort_unstable();
+        let coast = self.tracker.coast_s;
         for id in ids {
-            match grid::resample(id, &self.vehicles[id].track, g, &self.iface) {
+            match grid::resample(id, &self.vehicles[id].track, g, &self.iface, coast) {
                 Ok(r) => parts.push(r),
                 Err(s) => skipped.push((id.clone(), s)),
             }
         }
         let inputs = grid::build_inputs(&parts, &self.iface);
+        let now = self.clock.now().unwrap_or(g as f64 * self.iface.dt_s);
+        let vehicle = |p: &grid::Resampled| &self.vehicles[p.id];
         TickJob {
             g,
             t0: g as f64 * self.iface.dt_s,
+            serials: parts.iter().map(|p| vehicle(p).serial).collect(),
+            lanes: parts.iter().map(|p| p.lane).collect(),
+            coasted_s: parts.iter().map(|p| p.coasted_s).collect(),
+            sample_age_s: parts
+                .iter()
+                .map(|p| vehicle(p).track.last().map_or(0.0, |s| now - s.t))
+                .collect(),
             ids: parts.iter().map(|p| p.id.to_string()).collect(),
             origins: parts.iter().map(|p| p.origin()).collect(),
             inputs,
@@ -741,5 +876,157 @@ mod tests {
         s.apply(&mut call, &upd("1", 5.0, 901.0), other).unwrap();
         s.finish(call);
         assert_eq!(s.clock(), Some(1.0));
+    }
+
+    fn at(id: &str, t: f64, x: f64, y: f64) -> Update {
+        Update {
+            id: id.into(),
+            t,
+            x,
+            y,
+            lane: 2,
+            length: None,
+            class: None,
+        }
+    }
+
+    /// Two vehicles side by side in adjacent lanes at 25 and 20 m/s; at 2.0 s the tracker swaps
+    /// their ids. The tracks follow the vehicles, not the ids.
+    #[test]
+    fn swapped_ids_are_restitched_onto_their_tracks() {
+        let mut s = scene(10);
+        let now = Instant::now();
+        let (mut serial_a, mut serial_b) = (0, 0);
+        for k in 0..=40 {
+            let t = k as f64 * 0.1;
+            let (pa, pb) = ((1.8, 25.0 * t), (5.5, 3.0 + 20.0 * t));
+            let (ua, ub) = if k >= 20 { (pb, pa) } else { (pa, pb) };
+            let mut call = s.begin(now);
+            let ra = s
+                .apply(&mut call, &at("a", t, ua.0, ua.1), Source::ANONYMOUS)
+                .unwrap();
+            let rb = s
+                .apply(&mut call, &at("b", t, ub.0, ub.1), Source::ANONYMOUS)
+                .unwrap();
+            s.finish(call);
+            if k == 19 {
+                serial_a = s.vehicle("a").unwrap().serial;
+                serial_b = s.vehicle("b").unwrap().serial;
+            }
+            if k == 20 {
+                assert_eq!(ra.restitched, Some("swap"));
+                assert_eq!(
+                    rb.restitched, None,
+                    "the first sample already re-stitched both"
+                );
+            }
+        }
+        // "a" now names the vehicle that was "b": its track is continuous at 20 m/s
+        let a = s.vehicle("a").unwrap();
+        assert_eq!(a.serial, serial_b);
+        assert_eq!(s.vehicle("b").unwrap().serial, serial_a);
+        let speeds: Vec<f64> = a
+            .track
+            .samples()
+            .collect::<Vec<_>>()
+            .windows(2)
+            .map(|w| (w[1].y - w[0].y) / (w[1].t - w[0].t))
+            .collect();
+        assert!(speeds.iter().all(|v| (v - 20.0).abs() < 1e-6), "{speeds:?}");
+        assert!(a.track.len() > 30, "history kept: {}", a.track.len());
+    }
+
+    /// The tracker loses "a" for 0.4 s and finds it again as "c": "c" continues the track.
+    #[test]
+    fn a_split_track_continues_under_its_new_id() {
+        let mut s = scene(10);
+        let now = Instant::now();
+        for k in 0..=30 {
+            let t = k as f64 * 0.1;
+            s.apply_one(&at("a", t, 1.8, 25.0 * t), now).unwrap();
+            s.apply_one(&at("far", t, 9.0, 500.0 + 25.0 * t), now)
+                .unwrap();
+        }
+        let serial = s.vehicle("a").unwrap().serial;
+        for k in 31..=34 {
+            let t = k as f64 * 0.1;
+            s.apply_one(&at("far", t, 9.0, 500.0 + 25.0 * t), now)
+                .unwrap();
+        }
+        let r = s.apply_one(&at("c", 3.5, 1.8, 25.0 * 3.5), now).unwrap();
+        assert_eq!(r.restitched, Some("split"));
+        assert!(s.vehicle("a").is_none());
+        let c = s.vehicle("c").unwrap();
+        assert_eq!(c.serial, serial);
+        assert!(c.track.len() > 30);
+        // a genuinely new vehicle elsewhere is not stitched to anything
+        let r = s.apply_one(&at("new", 3.5, 9.0, 100.0), now).unwrap();
+        assert_eq!(r.restitched, None);
+    }
+
+    /// A dropout of 0.5 s is coasted: the vehicle is still predicted, flagged, and is nobody's
+    /// neighbour meanwhile; beyond tracker.coast_s it is not predicted.
+    #[test]
+    fn dropouts_are_coasted_up_to_the_limit() {
+        let mut s = scene(10);
+        let now = Instant::now();
+        let mut jobs = Vec::new();
+        for k in 0..=60 {
+            let t = k as f64 * 0.1;
+            if !(36..=40).contains(&k) && k < 48 {
+                s.apply_one(&at("a", t, 1.8, 25.0 * t), now).unwrap();
+            }
+            s.apply_one(&at("b", t, 1.8, 20.0 + 25.0 * t), now).unwrap();
+            jobs.extend(s.due_ticks());
+        }
+        let find = |g: i64| jobs.iter().find(|j| j.g == g).unwrap();
+        let coast = |g: i64| {
+            let j = find(g);
+            j.ids.iter().position(|x| x == "a").map(|i| j.coasted_s[i])
+        };
+        // observed at 3.4 s: a is b's neighbour (20 m behind it, same lane)
+        let j = find(17);
+        let ib = j.ids.iter().position(|x| x == "b").unwrap();
+        assert_eq!(coast(17), Some(0.0));
+        assert_eq!(j.inputs[ib].mask.iter().sum::<f32>(), 1.0);
+        // tick at 3.8 s (built at 3.9 s): a's last sample is at 3.5 s
+        let j = find(19);
+        let i = j
+            .ids
+            .iter()
+            .position(|x| x == "a")
+            .expect("a coasted, still predicted");
+        assert!((j.coasted_s[i] - 0.3).abs() < 1e-6, "{}", j.coasted_s[i]);
+        assert!(
+            (j.origins[i].1 - 95.0).abs() < 1e-6,
+            "extrapolated at 25 m/s: {:?}",
+            j.origins[i]
+        );
+        let ib = j.ids.iter().position(|x| x == "b").unwrap();
+        assert_eq!(
+            j.inputs[ib].mask.iter().sum::<f32>(),
+            0.0,
+            "a coasted vehicle is no neighbour"
+        );
+        // back from 4.1 s; its last sample is at 4.7 s: coasted to 5.6 s, dropped at 5.8 s
+        assert_eq!(coast(22), Some(0.0));
+        assert!((coast(28).unwrap() - 0.9).abs() < 1e-6);
+        assert_eq!(coast(29), None, "coasted longer than tracker.coast_s");
+    }
+
+    #[test]
+    fn late_samples_are_kept_and_counted() {
+        let mut s = scene(10);
+        let now = Instant::now();
+        for k in 0..=20 {
+            let t = k as f64 * 0.1;
+            s.apply_one(&at("a", t, 1.8, 25.0 * t), now).unwrap();
+            s.due_ticks();
+        }
+        // b's sample at 1.85 s comes after the tick at 1.8 s was built
+        let r = s.apply_one(&at("b", 1.75, 9.0, 300.0), now).unwrap();
+        assert!(r.late);
+        let r = s.apply_one(&at("a", 2.1, 1.8, 25.0 * 2.1), now).unwrap();
+        assert!(!r.late);
     }
 }

@@ -1,0 +1,688 @@
+//! Live self-scoring: every published prediction is matched, horizon by horizon, with the positions
+//! its vehicle reports afterwards, beside the kinematic baselines on the same vehicles and ticks.
+//!
+//! **Matching.** At tick `g` the worker records, per predicted vehicle, the points at 1..5 s of the
+//! network, of both kinematic models and which of them was served. At tick `g + k` (k = 5, 10, ...
+//! steps) the vehicle's own position at that tick (the same resampling the model's inputs use: linear
+//! interpolation between the samples around the tick time, as `deeptrack replay` interpolates the
+//! recording) is the truth for horizon `k`. A prediction counts once all five horizons were observed
+//! (the vehicle was tracked, not coasted, at each), exactly the rule of `deeptrack replay`, whose
+//! scores these equal for the same stream. Vehicles are followed by their serial, which survives an
+//! id re-stitch (`scene`), so a swapped tracker id never scores one vehicle against another.
+//!
+//! **Figures.** Squared error, 1-sigma and 95 % ellipse hits and misses (5 s error over
+//! `quality.miss_radius_m`) are accumulated per model x horizon x lane band x speed band: since start
+//! (`GET /v1/quality` `total`), in buckets of `quality.bucket_s` for the sliding windows (`window`,
+//! and the fallback's decision in [`fallback`]), and in Prometheus histograms and counters
+//! (`deeptrack_prediction_error_meters`, `..._inside_95_total`, `..._misses_total`; no per-vehicle
+//! labels). Memory is bounded: at most 26 ticks of pending records of at most `scene.max_vehicles`
+//! each, and `window_s / bucket_s` buckets.
+//!
+//! The state lives in the inference worker (one `Mutex`, locked once per tick there and briefly by
+//! `GET /v1/quality`).
+
+pub mod fallback;
+
+use std::collections::{HashMap, VecDeque};
+
+use prometheus::{Histogram, HistogramOpts, IntCounter, Opts, Registry};
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::kinematic::{Kind, Pt};
+
+/// Horizons scored: 1..=5 s.
+pub const HORIZONS: usize = 5;
+/// Rows of the figures: the three predictors, and what was served.
+pub const MODELS: usize = 4;
+pub const SERVED: usize = 3;
+pub const MODEL_LABELS: [&str; MODELS] = ["network", "cv", "decay", "served"];
+pub const LANE_BANDS: [&str; 3] = ["left", "middle", "right"];
+
+/// The chi-square(2) 95 % quantile.
+pub const CHI2_95: f64 = 5.991_464_547_107_979;
+
+/// Sums for one (model, horizon, band) cell.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Acc {
+    pub n: u64,
+    pub se: f64,
+    pub se_lon: f64,
+    pub se_lat: f64,
+    pub in1: u64,
+    pub in95: u64,
+    pub miss: u64,
+}
+
+impl Acc {
+    fn add(&mut self, o: &Acc) {
+        self.n += o.n;
+        self.se += o.se;
+        self.se_lon += o.se_lon;
+        self.se_lat += o.se_lat;
+        self.in1 += o.in1;
+        self.in95 += o.in95;
+        self.miss += o.miss;
+    }
+    pub fn rmse(&self) -> f64 {
+        if self.n == 0 {
+            f64::NAN
+        } else {
+            (self.se / self.n as f64).sqrt()
+        }
+    }
+    pub fn mse(&self) -> f64 {
+        self.se / self.n.max(1) as f64
+    }
+}
+
+/// Figures per lane band x speed band x model x horizon.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    pub n_speed: usize,
+    pub cells: Vec<Acc>,
+}
+
+impl Table {
+    fn new(n_speed: usize) -> Table {
+        Table {
+            n_speed,
+            cells: vec![Acc::default(); LANE_BANDS.len() * n_speed * MODELS * HORIZONS],
+        }
+    }
+    fn idx(&self, lane: usize, speed: usize, model: usize, h: usize) -> usize {
+        ((lane * self.n_speed + speed) * MODELS + model) * HORIZONS + h
+    }
+    pub fn cell(&self, lane: usize, speed: usize, model: usize, h: usize) -> &Acc {
+        &self.cells[self.idx(lane, speed, model, h)]
+    }
+    fn cell_mut(&mut self, lane: usize, speed: usize, model: usize, h: usize) -> &mut Acc {
+        let i = self.idx(lane, speed, model, h);
+        &mut self.cells[i]
+    }
+    fn add(&mut self, o: &Table) {
+        for (a, b) in self.cells.iter_mut().zip(&o.cells) {
+            a.add(b);
+        }
+    }
+    fn clear(&mut self) {
+        self.cells.iter_mut().for_each(|c| *c = Acc::default());
+    }
+    /// One model's sums per horizon over the lane bands in `lanes` and every speed band.
+    pub fn sum(&self, model: usize, lanes: &[usize]) -> [Acc; HORIZONS] {
+        let mut out = [Acc::default(); HORIZONS];
+        for &l in lanes {
+            for s in 0..self.n_speed {
+                for (h, o) in out.iter_mut().enumerate() {
+                    o.add(self.cell(l, s, model, h));
+                }
+            }
+        }
+        out
+    }
+    fn sum_speed(&self, model: usize, speed: usize) -> [Acc; HORIZONS] {
+        let mut out = [Acc::default(); HORIZONS];
+        for l in 0..LANE_BANDS.len() {
+            for (h, o) in out.iter_mut().enumerate() {
+                o.add(self.cell(l, speed, model, h));
+            }
+        }
+        out
+    }
+}
+
+/// One vehicle's prediction at one tick, waiting for its truths.
+#[derive(Debug, Clone)]
+struct Pending {
+    serial: u64,
+    lane: u8,
+    speed: u8,
+    served: u8,
+    /// Absolute points at the five horizons, per predictor.
+    pts: [[Pt; HORIZONS]; 3],
+    /// Per predictor and horizon: squared error (lon, lat) and Mahalanobis^2, once observed.
+    obs: [[(f64, f64, f64); HORIZONS]; 3],
+    seen: u8,
+}
+
+#[derive(Debug)]
+struct TickRecord {
+    g: i64,
+    recs: Vec<Pending>,
+}
+
+/// What the worker hands over per predicted vehicle.
+pub struct Entry<'a> {
+    pub serial: u64,
+    pub lane: i32,
+    pub speed_mps: f64,
+    pub served: Kind,
+    pub origin: (f64, f64),
+    /// Relative trajectories (full length) per predictor, in [`Kind`] order.
+    pub trajs: [&'a [Pt]; 3],
+}
+
+/// Prometheus handles, resolved once (a label lookup per observation would cost a hash each).
+struct Handles {
+    error: Vec<Histogram>,
+    inside95: Vec<IntCounter>,
+    misses: Vec<IntCounter>,
+    unscored: IntCounter,
+}
+
+/// Live self-scoring state.
+pub struct Quality {
+    steps_per_s: usize,
+    dt: f64,
+    n_lanes: i32,
+    speed_bands: Vec<f64>,
+    miss_radius: f64,
+    bucket_ticks: i64,
+    max_buckets: usize,
+    pending: VecDeque<TickRecord>,
+    /// Committed figures: since start, and per bucket (oldest first) for the windows.
+    pub total: Table,
+    buckets: VecDeque<(i64, Table)>,
+    /// The first bucket anything was committed to (the fallback waits for one full window).
+    first_bucket: Option<i64>,
+    handles: Handles,
+    spare: Vec<Vec<Pending>>,
+    pub fallback: fallback::Fallback,
+    /// Scene time of the latest tick seen.
+    pub now_s: f64,
+    pub last_g: Option<i64>,
+    pub started_g: Option<i64>,
+}
+
+fn speed_labels(bands: &[f64]) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut lo = 0.0;
+    for &b in bands {
+        out.push(format!("{lo}-{b}"));
+        lo = b;
+    }
+    out.push(format!("{lo}+"));
+    out
+}
+
+impl Quality {
+    pub fn new(cfg: &Config, dt: f64, registry: &Registry) -> Quality {
+        let steps_per_s = (1.0 / dt).round().max(1.0) as usize;
+        let speed = speed_labels(&cfg.quality.speed_bands_mps);
+        let n_speed = speed.len();
+        let hist = prometheus::HistogramVec::new(
+            HistogramOpts::new(
+                "deeptrack_prediction_error_meters",
+                "Live error of scored predictions (distance to the later observed position), by model, horizon, lane band and speed band",
+            )
+            .buckets(vec![0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0, 40.0]),
+            &["model", "horizon_s", "lane_band", "speed_band"],
+        )
+        .expect("histogram");
+        let in95 = prometheus::IntCounterVec::new(
+            Opts::new(
+                "deeptrack_prediction_inside_95_total",
+                "Scored predictions whose observed position fell inside the predicted 95 % ellipse",
+            ),
+            &["model", "horizon_s", "lane_band", "speed_band"],
+        )
+        .expect("counter");
+        let miss = prometheus::IntCounterVec::new(
+            Opts::new(
+                "deeptrack_prediction_misses_total",
+                "Scored predictions whose 5 s error exceeded quality.miss_radius_m",
+            ),
+            &["model", "lane_band", "speed_band"],
+        )
+        .expect("counter");
+        let unscored = IntCounter::new(
+            "deeptrack_predictions_unscored_total",
+            "Predictions never scored: their vehicle was not observed at every horizon (left, coasted, restarted)",
+        )
+        .expect("counter");
+        // a registry that already has them (a second Quality in tests) keeps its own
+        let _ = registry.register(Box::new(hist.clone()));
+        let _ = registry.register(Box::new(in95.clone()));
+        let _ = registry.register(Box::new(miss.clone()));
+        let _ = registry.register(Box::new(unscored.clone()));
+        let (mut error, mut inside95, mut misses) = (Vec::new(), Vec::new(), Vec::new());
+        for lane in LANE_BANDS {
+            for sp in &speed {
+                for m in MODEL_LABELS {
+                    misses.push(miss.with_label_values(&[m, lane, sp]));
+                    for h in 1..=HORIZONS {
+                        let hs = h.to_string();
+                        error.push(hist.with_label_values(&[m, &hs, lane, sp]));
+                        inside95.push(in95.with_label_values(&[m, &hs, lane, sp]));
+                    }
+                }
+            }
+        }
+        let bucket_ticks = ((cfg.quality.bucket_s / dt).round() as i64).max(1);
+        let max_buckets = ((cfg.quality.window_s / cfg.quality.bucket_s).ceil() as usize).max(1);
+        Quality {
+            steps_per_s,
+            dt,
+            n_lanes: (cfg.lanes.edges_m.len() as i32 - 1).max(1),
+            speed_bands: cfg.quality.speed_bands_mps.clone(),
+            miss_radius: cfg.quality.miss_radius_m,
+            bucket_ticks,
+            max_buckets,
+            pending: VecDeque::new(),
+            total: Table::new(n_speed),
+            buckets: VecDeque::new(),
+            first_bucket: None,
+            handles: Handles {
+                error,
+                inside95,
+                misses,
+                unscored,
+            },
+            spare: Vec::new(),
+            fallback: fallback::Fallback::new(&cfg.fallback, dt),
+            now_s: f64::NAN,
+            last_g: None,
+            started_g: None,
+        }
+    }
+
+    pub fn speed_labels(&self) -> Vec<String> {
+        speed_labels(&self.speed_bands)
+    }
+
+    /// Lane band of a lane number (1 = leftmost lane of `lanes.edges_m`).
+    pub fn lane_band(&self, lane: i32) -> usize {
+        if lane <= 1 {
+            0
+        } else if lane >= self.n_lanes {
+            2
+        } else {
+            1
+        }
+    }
+
+    pub fn speed_band(&self, v: f64) -> usize {
+        self.speed_bands.iter().take_while(|&&b| v >= b).count()
+    }
+
+    fn handle(&self, lane: usize, speed: usize, model: usize, h: usize) -> usize {
+        ((lane * self.total.n_speed + speed) * MODELS + model) * HORIZONS + h
+    }
+
+    /// Scores the pending predictions whose horizon falls on tick `g`, from the positions of the
+    /// vehicles observed (tracked and not coasted) at `g`: `truth` maps serial -> position.
+    pub fn observe(&mut self, g: i64, truth: &HashMap<u64, (f64, f64)>) {
+        self.last_g = Some(g);
+        self.started_g.get_or_insert(g);
+        self.now_s = g as f64 * self.dt;
+        let sps = self.steps_per_s as i64;
+        // records older than the longest horizon are done (their vehicles left or were not seen)
+        while self
+            .pending
+            .front()
+            .is_some_and(|r| r.g < g - HORIZONS as i64 * sps)
+        {
+            let r = self.pending.pop_front().expect("front");
+            self.handles.unscored.inc_by(r.recs.len() as u64);
+            self.recycle(r.recs);
+        }
+        for h in 0..HORIZONS {
+            let ga = g - (h as i64 + 1) * sps;
+            let Some(pos) = self.pending.iter().position(|r| r.g == ga) else {
+                continue;
+            };
+            let rec = &mut self.pending[pos];
+            for p in rec.recs.iter_mut() {
+                let Some(&(tx, ty)) = truth.get(&p.serial) else {
+                    continue;
+                };
+                for m in 0..3 {
+                    let q = &p.pts[m][h];
+                    let (dx, dy) = (tx - q.x, ty - q.y);
+                    let omr = (1.0 - q.rho * q.rho).max(1e-12);
+                    let z = (dx / q.sx).powi(2) + (dy / q.sy).powi(2)
+                        - 2.0 * q.rho * dx * dy / (q.sx * q.sy);
+                    p.obs[m][h] = (dy * dy, dx * dx, z / omr);
+                }
+                p.seen |= 1 << h;
+            }
+            if h == HORIZONS - 1 {
+                let rec = self.pending.remove(pos).expect("present");
+                self.commit(g, rec.recs);
+            }
+        }
+    }
+
+    fn commit(&mut self, g: i64, recs: Vec<Pending>) {
+        let bucket = g.div_euclid(self.bucket_ticks);
+        let first = *self.first_bucket.get_or_insert(bucket);
+        if bucket < first {
+            self.first_bucket = Some(bucket); // the clock re-anchored to an earlier timeline
+        }
+        if self.buckets.back().is_none_or(|b| b.0 != bucket) {
+            let mut t = self
+                .buckets
+                .len()
+                .checked_sub(self.max_buckets)
+                .and_then(|_| self.buckets.pop_front())
+                .map(|b| b.1)
+                .unwrap_or_else(|| Table::new(self.total.n_speed));
+            t.clear();
+            self.buckets.push_back((bucket, t));
+        }
+        // buckets beyond the window (after a clock jump) go too
+        let oldest = bucket - self.max_buckets as i64 + 1;
+        while self.buckets.front().is_some_and(|b| b.0 < oldest) {
+            self.buckets.pop_front();
+        }
+        let full = (1u8 << HORIZONS) - 1;
+        let mut unscored = 0;
+        for p in &recs {
+            if p.seen != full {
+                unscored += 1;
+                continue;
+            }
+            let (lane, speed) = (p.lane as usize, p.speed as usize);
+            for m in 0..MODELS {
+                let src = if m == SERVED { p.served as usize } else { m };
+                for h in 0..HORIZONS {
+                    let (lon, lat, m2) = p.obs[src][h];
+                    let d2 = lon + lat;
+                    let a = Acc {
+                        n: 1,
+                        se: d2,
+                        se_lon: lon,
+                        se_lat: lat,
+                        in1: u64::from(m2 <= 1.0),
+                        in95: u64::from(m2 <= CHI2_95),
+                        miss: u64::from(h == HORIZONS - 1 && d2.sqrt() > self.miss_radius),
+                    };
+                    self.total.cell_mut(lane, speed, m, h).add(&a);
+                    let b = &mut self.buckets.back_mut().expect("pushed").1;
+                    b.cell_mut(lane, speed, m, h).add(&a);
+                    let k = self.handle(lane, speed, m, h);
+                    self.handles.error[k].observe(d2.sqrt());
+                    if a.in95 == 1 {
+                        self.handles.inside95[k].inc();
+                    }
+                    if a.miss == 1 {
+                        self.handles.misses[(lane * self.total.n_speed + speed) * MODELS + m].inc();
+                    }
+                }
+            }
+        }
+        self.handles.unscored.inc_by(unscored);
+        self.recycle(recs);
+    }
+
+    fn recycle(&mut self, mut v: Vec<Pending>) {
+        if self.spare.len() < 4 {
+            v.clear();
+            self.spare.push(v);
+        }
+    }
+
+    /// Records the predictions served at tick `g`.
+    pub fn record(&mut self, g: i64, entries: &[Entry<'_>]) {
+        // a tick at or before one already recorded (the clock re-anchored): those records are void
+        while self.pending.back().is_some_and(|r| r.g >= g) {
+            let r = self.pending.pop_back().expect("back");
+            self.recycle(r.recs);
+        }
+        let mut recs = self.spare.pop().unwrap_or_default();
+        let sps = self.steps_per_s;
+        for e in entries {
+            let mut pts = [[Pt::default(); HORIZONS]; 3];
+            let mut ok = true;
+            for (m, traj) in e.trajs.iter().enumerate() {
+                for (h, slot) in pts[m].iter_mut().enumerate() {
+                    let Some(q) = traj.get((h + 1) * sps - 1) else {
+                        ok = false;
+                        break;
+                    };
+                    *slot = Pt {
+                        x: e.origin.0 + q.x,
+                        y: e.origin.1 + q.y,
+                        ..*q
+                    };
+                }
+            }
+            if !ok {
+                continue;
+            }
+            recs.push(Pending {
+                serial: e.serial,
+                lane: self.lane_band(e.lane) as u8,
+                speed: self.speed_band(e.speed_mps) as u8,
+                served: e.served as u8,
+                pts,
+                obs: [[(0.0, 0.0, 0.0); HORIZONS]; 3],
+                seen: 0,
+            });
+        }
+        self.pending.push_back(TickRecord { g, recs });
+    }
+
+    /// Sum of the buckets of the last `seconds` (up to the latest tick).
+    pub fn window(&self, seconds: f64) -> Table {
+        let mut t = Table::new(self.total.n_speed);
+        let Some(g) = self.last_g else { return t };
+        let n = ((seconds / (self.bucket_ticks as f64 * self.dt)).ceil() as i64).max(1);
+        let newest = g.div_euclid(self.bucket_ticks);
+        for (b, tab) in self.buckets.iter().rev() {
+            if *b <= newest - n {
+                break;
+            }
+            t.add(tab);
+        }
+        t
+    }
+
+    /// Decides what each lane band is served from the windowed figures (see [`fallback`]).
+    ///
+    /// No decision is made before one whole window of scores exists ("after the first window"): the
+    /// first scores of a fresh daemon come from the few vehicles whose 5 s have passed, and the
+    /// first window would otherwise decide on them.
+    pub fn decide(&mut self) -> Vec<fallback::Switch> {
+        let win = self.fallback.window_s;
+        let bucket_s = self.bucket_ticks as f64 * self.dt;
+        let full = match (self.first_bucket, self.last_g) {
+            (Some(first), Some(g)) => {
+                (g.div_euclid(self.bucket_ticks) - first) as f64 * bucket_s >= win - 1e-9
+            }
+            _ => false,
+        };
+        if !full {
+            return Vec::new();
+        }
+        let table = self.window(win);
+        let now = self.now_s;
+        self.fallback.update(&table, now)
+    }
+
+    /// The figures of one table as JSON (per model, with breakdowns when asked).
+    pub fn summary(&self, t: &Table, breakdown: bool) -> serde_json::Value {
+        use serde_json::json;
+        let all = [0usize, 1, 2];
+        let fig = |a: &[Acc; HORIZONS]| {
+            let r = |x: f64| {
+                if x.is_finite() {
+                    (x * 1e6).round() / 1e6
+                } else {
+                    x
+                }
+            };
+            let n = a[0].n;
+            json!({
+                "n": n,
+                "rmse_m": a.iter().map(|c| r(c.rmse())).collect::<Vec<_>>(),
+                "rmse_lon_m": a.iter().map(|c| r((c.se_lon / c.n.max(1) as f64).sqrt())).collect::<Vec<_>>(),
+                "rmse_lat_m": a.iter().map(|c| r((c.se_lat / c.n.max(1) as f64).sqrt())).collect::<Vec<_>>(),
+                "inside_1sigma": a.iter().map(|c| r(c.in1 as f64 / c.n.max(1) as f64)).collect::<Vec<_>>(),
+                "inside_95": a.iter().map(|c| r(c.in95 as f64 / c.n.max(1) as f64)).collect::<Vec<_>>(),
+                "miss_rate_5s": r(a[HORIZONS - 1].miss as f64 / n.max(1) as f64),
+                "sum_se_m2": a.iter().map(|c| c.se).collect::<Vec<_>>(),
+                "n_inside_95": a.iter().map(|c| c.in95).collect::<Vec<_>>(),
+            })
+        };
+        let mut out = serde_json::Map::new();
+        for (m, label) in MODEL_LABELS.iter().enumerate() {
+            out.insert(label.to_string(), fig(&t.sum(m, &all)));
+        }
+        if breakdown {
+            let short = |a: &[Acc; HORIZONS]| {
+                let r = |x: f64| {
+                    if x.is_finite() {
+                        (x * 1e4).round() / 1e4
+                    } else {
+                        x
+                    }
+                };
+                json!({"n": a[0].n, "rmse_m": a.iter().map(|c| r(c.rmse())).collect::<Vec<_>>()})
+            };
+            let mut lanes = serde_json::Map::new();
+            for (l, name) in LANE_BANDS.iter().enumerate() {
+                let mut o = serde_json::Map::new();
+                for (m, label) in MODEL_LABELS.iter().enumerate() {
+                    o.insert(label.to_string(), short(&t.sum(m, &[l])));
+                }
+                lanes.insert(name.to_string(), o.into());
+            }
+            let mut speeds = serde_json::Map::new();
+            for (s, name) in self.speed_labels().iter().enumerate() {
+                let mut o = serde_json::Map::new();
+                for (m, label) in MODEL_LABELS.iter().enumerate() {
+                    o.insert(label.to_string(), short(&t.sum_speed(m, s)));
+                }
+                speeds.insert(name.clone(), o.into());
+            }
+            out.insert("by_lane_band".into(), lanes.into());
+            out.insert("by_speed_band".into(), speeds.into());
+        }
+        out.into()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quality() -> Quality {
+        Quality::new(&Config::default(), 0.2, &Registry::new())
+    }
+
+    /// A vehicle at 20 m/s; the "network" predicts 18 m/s, cv the truth, decay 21 m/s.
+    fn run(q: &mut Quality, ticks: i64) {
+        let speeds = [18.0, 20.0, 21.0];
+        let trajs: Vec<Vec<Pt>> = speeds
+            .iter()
+            .map(|v| {
+                (1..=25)
+                    .map(|k| Pt {
+                        x: 0.0,
+                        y: v * k as f64 * 0.2,
+                        sx: 0.5,
+                        sy: 1.0,
+                        rho: 0.0,
+                    })
+                    .collect()
+            })
+            .collect();
+        for g in 0..ticks {
+            let y = 20.0 * g as f64 * 0.2;
+            let truth: HashMap<u64, (f64, f64)> = [(7u64, (1.0, y))].into();
+            q.observe(g, &truth);
+            q.record(
+                g,
+                &[Entry {
+                    serial: 7,
+                    lane: 2,
+                    speed_mps: 20.0,
+                    served: Kind::Network,
+                    origin: (1.0, y),
+                    trajs: [&trajs[0], &trajs[1], &trajs[2]],
+                }],
+            );
+        }
+    }
+
+    #[test]
+    fn predictions_are_scored_against_the_later_positions() {
+        let mut q = quality();
+        run(&mut q, 100);
+        // anchors 0..=74 have all five horizons observed by tick 99
+        let net = q.total.sum(0, &[0, 1, 2]);
+        assert_eq!(net[0].n, 75);
+        for (h, a) in net.iter().enumerate() {
+            let want = 2.0 * (h + 1) as f64; // 2 m/s slower
+            assert!((a.rmse() - want).abs() < 1e-9, "{h}: {}", a.rmse());
+        }
+        let cv = q.total.sum(1, &[0, 1, 2]);
+        assert!(cv[4].rmse() < 1e-9 && cv[4].in95 == 75 && cv[4].miss == 0);
+        assert_eq!(
+            q.total.sum(0, &[1])[4].miss,
+            75,
+            "10 m off at 5 s: every one a miss"
+        );
+        assert_eq!(
+            q.total.sum(SERVED, &[1])[2],
+            net[2],
+            "served = network here"
+        );
+        // the window holds the latest buckets only
+        let w = q.window(5.0);
+        assert!(w.sum(0, &[1])[0].n <= 25 && w.sum(0, &[1])[0].n > 0);
+    }
+
+    #[test]
+    fn a_vehicle_not_seen_at_every_horizon_is_not_scored() {
+        let mut q = quality();
+        let traj: Vec<Pt> = (1..=25)
+            .map(|k| Pt {
+                y: k as f64,
+                sx: 1.0,
+                sy: 1.0,
+                ..Default::default()
+            })
+            .collect();
+        q.record(
+            0,
+            &[Entry {
+                serial: 1,
+                lane: 1,
+                speed_mps: 5.0,
+                served: Kind::Cv,
+                origin: (0.0, 0.0),
+                trajs: [&traj, &traj, &traj],
+            }],
+        );
+        for g in 1..=40 {
+            let truth: HashMap<u64, (f64, f64)> = if g == 15 {
+                HashMap::new()
+            } else {
+                [(1u64, (0.0, 0.0))].into()
+            };
+            q.observe(g, &truth);
+        }
+        assert_eq!(q.total.sum(0, &[0, 1, 2])[0].n, 0);
+    }
+
+    #[test]
+    fn bands() {
+        let q = quality();
+        assert_eq!(
+            (
+                q.lane_band(1),
+                q.lane_band(3),
+                q.lane_band(6),
+                q.lane_band(9)
+            ),
+            (0, 1, 2, 2)
+        );
+        assert_eq!(
+            (q.speed_band(0.0), q.speed_band(5.0), q.speed_band(30.0)),
+            (0, 1, 3)
+        );
+        assert_eq!(q.speed_labels(), vec!["0-5", "5-15", "15-25", "25+"]);
+    }
+}

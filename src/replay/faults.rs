@@ -1,0 +1,306 @@
+//! Tracker faults injected into a recording (`deeptrack replay --faults ...`).
+//!
+//! `--faults drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300` (every key optional):
+//! - `drop`: share of samples lost, in bursts of mean `burst` frames (default 1: independent);
+//! - `swap`: per vehicle and frame, the chance that the tracker swaps its id with the nearest other
+//!   vehicle (within `swap_radius_m`, default 15 m); ids stay swapped, as a tracker's do;
+//! - `jitter_ms`: each sample reaches the daemon 0..jitter_ms late (uniform; timestamps are right,
+//!   the delivery order is not);
+//! - `delay_ms`: a share `delay_share` (default 0.05) of samples is held back this long on top;
+//! - `seed` (default 1): the same seed gives the same faults (a ChaCha8 stream).
+//!
+//! The replay scores the predictions against the clean recording: a prediction published under a
+//! tracker id at `t0` is the vehicle that held that id at `t0` ([`Injected::owner`]).
+
+use std::collections::HashMap;
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::recording::Row;
+
+/// What to inject.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Faults {
+    pub drop: f64,
+    pub burst: f64,
+    pub swap: f64,
+    pub swap_radius_m: f64,
+    pub jitter_ms: f64,
+    pub delay_ms: f64,
+    pub delay_share: f64,
+    pub seed: u64,
+}
+
+impl Default for Faults {
+    fn default() -> Self {
+        Faults {
+            drop: 0.0,
+            burst: 1.0,
+            swap: 0.0,
+            swap_radius_m: 15.0,
+            jitter_ms: 0.0,
+            delay_ms: 0.0,
+            delay_share: 0.05,
+            seed: 1,
+        }
+    }
+}
+
+impl std::str::FromStr for Faults {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Faults> {
+        let mut f = Faults::default();
+        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            let (k, v) = part
+                .split_once('=')
+                .with_context(|| format!("--faults {part:?}: key=value"))?;
+            let x: f64 = v
+                .trim()
+                .parse()
+                .with_context(|| format!("--faults {k}: {v:?} is not a number"))?;
+            if !x.is_finite() || x < 0.0 {
+                bail!("--faults {k} must be a finite number >= 0");
+            }
+            match k.trim() {
+                "drop" if x < 1.0 => f.drop = x,
+                "burst" if x >= 1.0 => f.burst = x,
+                "swap" if x <= 1.0 => f.swap = x,
+                "swap_radius_m" => f.swap_radius_m = x,
+                "jitter_ms" if x <= 60_000.0 => f.jitter_ms = x,
+                "delay_ms" if x <= 60_000.0 => f.delay_ms = x,
+                "delay_share" if x <= 1.0 => f.delay_share = x,
+                "seed" => f.seed = x as u64,
+                "drop" | "burst" | "swap" | "jitter_ms" | "delay_ms" | "delay_share" => {
+                    bail!("--faults {k} = {x} is out of range (drop < 1, burst >= 1, swap and delay_share <= 1, *_ms <= 60000)")
+                }
+                other => bail!(
+                    "--faults: unknown key {other:?} (drop, burst, swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed)"
+                ),
+            }
+        }
+        Ok(f)
+    }
+}
+
+/// Counts of what was injected.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct FaultStats {
+    pub samples: usize,
+    pub dropped: usize,
+    pub swaps: usize,
+    pub delayed: usize,
+}
+
+/// A recording with faults: what is sent (in delivery order) and who held each tracker id when.
+#[derive(Debug, Clone)]
+pub struct Injected {
+    /// (arrival time in recording seconds, row with the tracker's id), sorted by arrival.
+    pub sends: Vec<(f64, Row)>,
+    /// Per tracker id: (from time, true vehicle id), in time order.
+    holders: HashMap<i64, Vec<(f64, i64)>>,
+    pub stats: FaultStats,
+}
+
+impl Injected {
+    /// Every true vehicle that held tracker id `ext` at some time in `[a, b]`.
+    pub fn owners_between(&self, ext: i64, a: f64, b: f64) -> Vec<i64> {
+        let mut out = vec![self.owner(ext, a)];
+        if let Some(h) = self.holders.get(&ext) {
+            for (from, id) in h {
+                if *from > a && *from <= b + 1e-9 && !out.contains(id) {
+                    out.push(*id);
+                }
+            }
+        }
+        out
+    }
+
+    /// The true vehicle behind tracker id `ext` at time `t`.
+    pub fn owner(&self, ext: i64, t: f64) -> i64 {
+        match self.holders.get(&ext) {
+            Some(h) => {
+                let k = h.partition_point(|(from, _)| *from <= t + 1e-9);
+                if k == 0 {
+                    ext
+                } else {
+                    h[k - 1].1
+                }
+            }
+            None => ext,
+        }
+    }
+}
+
+/// Injects `f` into `rows` (sorted by time, then id).
+pub fn inject(rows: &[Row], f: &Faults) -> Injected {
+    let mut rng = ChaCha8Rng::seed_from_u64(f.seed);
+    // tracker id of each true vehicle (identity at first)
+    let mut ext_of: HashMap<i64, i64> = HashMap::new();
+    let mut holders: HashMap<i64, Vec<(f64, i64)>> = HashMap::new();
+    let mut dropping: HashMap<i64, bool> = HashMap::new();
+    let mut stats = FaultStats::default();
+    let mut sends = Vec::with_capacity(rows.len());
+    // a burst of mean length B frames starts with p / (B (1 - p)) so that a share p is dropped
+    let p_start = if f.drop > 0.0 {
+        (f.drop / (f.burst * (1.0 - f.drop))).min(1.0)
+    } else {
+        0.0
+    };
+    let p_stay = 1.0 - 1.0 / f.burst;
+    let mut i = 0;
+    while i < rows.len() {
+        let t = rows[i].t;
+        let mut j = i;
+        while j < rows.len() && rows[j].t == t {
+            j += 1;
+        }
+        let frame = &rows[i..j];
+        // id swaps between near vehicles of this frame
+        if f.swap > 0.0 && frame.len() > 1 {
+            let mut taken = vec![false; frame.len()];
+            for a in 0..frame.len() {
+                if taken[a] || !(rng.random::<f64>() < f.swap) {
+                    continue;
+                }
+                let near = (0..frame.len())
+                    .filter(|&b| b != a && !taken[b])
+                    .map(|b| {
+                        let d = (frame[a].x - frame[b].x).hypot(frame[a].y - frame[b].y);
+                        (d, b)
+                    })
+                    .filter(|(d, _)| *d <= f.swap_radius_m)
+                    .min_by(|x, y| x.0.total_cmp(&y.0));
+                if let Some((_, b)) = near {
+                    let (ia, ib) = (frame[a].id, frame[b].id);
+                    let ea = *ext_of.get(&ia).unwrap_or(&ia);
+                    let eb = *ext_of.get(&ib).unwrap_or(&ib);
+                    ext_of.insert(ia, eb);
+                    ext_of.insert(ib, ea);
+                    holders.entry(eb).or_default().push((t, ia));
+                    holders.entry(ea).or_default().push((t, ib));
+                    taken[a] = true;
+                    taken[b] = true;
+                    stats.swaps += 1;
+                }
+            }
+        }
+        for r in frame {
+            stats.samples += 1;
+            let d = dropping.entry(r.id).or_insert(false);
+            *d = if *d {
+                rng.random::<f64>() < p_stay
+            } else {
+                rng.random::<f64>() < p_start
+            };
+            if *d {
+                stats.dropped += 1;
+                continue;
+            }
+            let mut arrival = t + rng.random::<f64>() * f.jitter_ms / 1e3;
+            if f.delay_ms > 0.0 && rng.random::<f64>() < f.delay_share {
+                arrival += f.delay_ms / 1e3;
+                stats.delayed += 1;
+            }
+            let mut row = r.clone();
+            row.id = *ext_of.get(&r.id).unwrap_or(&r.id);
+            sends.push((arrival, row));
+        }
+        i = j;
+    }
+    // stable: equal arrivals keep the recording's order
+    sends.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Injected {
+        sends,
+        holders,
+        stats,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(n: i64, frames: usize) -> Vec<Row> {
+        let mut out = Vec::new();
+        for k in 0..frames {
+            for v in 0..n {
+                out.push(Row {
+                    id: v,
+                    t: k as f64 * 0.1,
+                    x: 1.8 + 3.7 * (v % 3) as f64,
+                    y: 10.0 * v as f64 + 25.0 * k as f64 * 0.1,
+                    lane: (v % 3) as i32 + 1,
+                    length: None,
+                    class: None,
+                });
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn parses_the_issue_form_and_refuses_nonsense() {
+        let f: Faults = "drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300"
+            .parse()
+            .unwrap();
+        assert_eq!(
+            (f.drop, f.swap, f.jitter_ms, f.delay_ms),
+            (0.1, 0.01, 50.0, 300.0)
+        );
+        for bad in ["drop=1.5", "swap=-1", "jitter_ms=nan", "colour=3", "drop"] {
+            assert!(bad.parse::<Faults>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn drops_the_asked_share_and_is_reproducible() {
+        let r = rows(20, 2000);
+        let f: Faults = "drop=0.1,burst=3,seed=7".parse().unwrap();
+        let a = inject(&r, &f);
+        let share = a.stats.dropped as f64 / a.stats.samples as f64;
+        assert!((share - 0.1).abs() < 0.01, "dropped {share}");
+        let b = inject(&r, &f);
+        assert_eq!(a.sends.len(), b.sends.len());
+        assert!(a
+            .sends
+            .iter()
+            .zip(&b.sends)
+            .all(|(x, y)| x.0 == y.0 && x.1 == y.1));
+    }
+
+    #[test]
+    fn swaps_exchange_ids_and_owners_say_who_is_who() {
+        let r = rows(6, 300);
+        let f: Faults = "swap=0.01,seed=3".parse().unwrap();
+        let inj = inject(&r, &f);
+        assert!(inj.stats.swaps > 0);
+        // every sent row maps back to a true vehicle whose clean position it carries
+        for (_, row) in &inj.sends {
+            let true_id = inj.owner(row.id, row.t);
+            let clean = r.iter().find(|c| c.id == true_id && c.t == row.t).unwrap();
+            assert_eq!((clean.x, clean.y), (row.x, row.y));
+        }
+        // no frame has one tracker id twice
+        let mut seen = std::collections::HashSet::new();
+        for (_, row) in &inj.sends {
+            assert!(seen.insert((row.id, (row.t * 10.0).round() as i64)));
+        }
+    }
+
+    #[test]
+    fn jitter_and_delay_reorder_delivery_only() {
+        let r = rows(5, 100);
+        let f: Faults = "jitter_ms=50,delay_ms=300,delay_share=0.1".parse().unwrap();
+        let inj = inject(&r, &f);
+        assert_eq!(inj.sends.len(), r.len());
+        assert!(inj.stats.delayed > 0);
+        for (arr, row) in &inj.sends {
+            let late = arr - row.t;
+            assert!((0.0..=0.35 + 1e-9).contains(&late), "{late}");
+        }
+        assert!(inj.sends.windows(2).all(|w| w[0].0 <= w[1].0));
+    }
+}

@@ -1,0 +1,296 @@
+//! Live self-scoring, the kinematic fallback, plausible outputs and tracker faults, end to end: a real
+//! daemon, recordings replayed through `deeptrack replay`, the daemon's own `/v1/quality` read back.
+
+mod common;
+
+use common::*;
+use deeptrack::config::{Config, FallbackModel};
+use deeptrack::replay::{self, ReplayArgs, Report};
+use serde_json::Value;
+
+fn args(url: &str, path: std::path::PathBuf) -> ReplayArgs {
+    ReplayArgs {
+        path,
+        format: None,
+        url: url.into(),
+        speed: None,
+        from_s: 0.0,
+        duration_s: None,
+        progress: false,
+        token: None,
+        faults: None,
+    }
+}
+
+fn parity_scene() -> std::path::PathBuf {
+    root().join("tests/fixtures/parity_scene.csv")
+}
+
+async fn quality(base: &str) -> Value {
+    reqwest::get(format!("{base}/v1/quality"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+async fn metrics(base: &str) -> String {
+    reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
+/// A synthetic vehicle: id, lane, position along the road (m) at time t (s).
+type Vehicle = (i64, i32, Box<dyn Fn(f64) -> f64>);
+
+/// Writes vehicles given as (id, lane, y(t) in metres) sampled at 10 Hz over `seconds` as a raw
+/// NGSIM file (feet), the format `deeptrack replay` reads.
+fn write_ngsim(name: &str, seconds: f64, vehicles: &[Vehicle]) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("deeptrack-quality-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    let ft = 1.0 / 0.3048;
+    let mut s = String::new();
+    let frames = (seconds * 10.0).round() as i64;
+    for k in 0..=frames {
+        let t = k as f64 * 0.1;
+        for (id, lane, y) in vehicles {
+            let x = (*lane as f64 - 0.5) * 3.66;
+            s += &format!(
+                "{id},{k},{},{},{:.4},{:.4},0,0,15,6,2,0,0,{lane},0,0,0,0\n",
+                frames + 1,
+                1_000_000_000_000i64 + k * 100,
+                x * ft,
+                y(t) * ft
+            );
+        }
+    }
+    std::fs::write(&path, s).unwrap();
+    path
+}
+
+/// Thirty vehicles in three lanes at exactly constant speeds: constant velocity is exact, and the
+/// network (which has never seen such traffic) is worse.
+fn constant_speed() -> Vec<Vehicle> {
+    (0..30)
+        .map(|k| {
+            let v = 20.0 + (k % 7) as f64;
+            let y0 = 40.0 * (k / 3) as f64;
+            (
+                k as i64 + 1,
+                (k % 3) + 1,
+                Box::new(move |t: f64| y0 + v * t) as Box<dyn Fn(f64) -> f64>,
+            )
+        })
+        .collect()
+}
+
+/// Stop-and-go: each vehicle's speed is max(0, 8 + 9 sin(...)), so it stands still for a while in
+/// every cycle.
+fn stop_and_go() -> Vec<Vehicle> {
+    (0..18)
+        .map(|k| {
+            let phase = k as f64 * 0.7;
+            let y0 = 30.0 * (k / 3) as f64;
+            let f = move |t: f64| {
+                // integral of max(0, 8 + 9 sin(w t + phase)) by small steps
+                let (w, n) = (2.0 * std::f64::consts::PI / 25.0, (t / 0.01).round() as i64);
+                y0 + (0..n)
+                    .map(|i| (8.0 + 9.0 * (w * i as f64 * 0.01 + phase).sin()).max(0.0) * 0.01)
+                    .sum::<f64>()
+            };
+            (
+                k as i64 + 1,
+                (k % 3) + 1,
+                Box::new(f) as Box<dyn Fn(f64) -> f64>,
+            )
+        })
+        .collect()
+}
+
+fn untimed(r: &Report) -> (Vec<f64>, usize) {
+    (r.rmse_m.clone(), r.n_scored)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_scores_equal_the_replay_of_the_same_stream() {
+    let d = start(test_config()).await;
+    let r = replay::run(&args(&d.base, parity_scene())).await.unwrap();
+    let live = r.live.clone().expect("live scores read from /v1/quality");
+    assert_eq!(live.n_scored as usize, r.n_scored, "{r:?}");
+    for h in 0..5 {
+        let (a, b) = (live.rmse_m[h], r.rmse_m[h]);
+        assert!(
+            (a - b).abs() <= 0.01 * b,
+            "RMSE at {} s: live {a}, replay {b}",
+            h + 1
+        );
+        assert!((live.inside_95[h] - r.inside_95[h]).abs() <= 0.01);
+    }
+    // the network is far better than a straight line here: it is served throughout
+    assert_eq!(r.served_by.get("network").copied(), Some(r.n_predictions));
+    assert!(live.cv_rmse_m[4] > 1.5 * live.network_rmse_m[4], "{live:?}");
+    assert_eq!(r.n_backwards_points, 0);
+    let q = quality(&d.base).await;
+    let st = &q["fallback"]["states"][0];
+    assert_eq!(st["switches"], 0, "{q}");
+    assert_eq!(st["serving"], "network");
+    // the same figures in Prometheus, without per-vehicle labels
+    let m = metrics(&d.base).await;
+    let n5: f64 = m
+        .lines()
+        .filter(|l| {
+            l.starts_with("deeptrack_prediction_error_meters_count{")
+                && l.contains("model=\"served\"")
+                && l.contains("horizon_s=\"5\"")
+        })
+        .map(|l| l.rsplit(' ').next().unwrap().parse::<f64>().unwrap())
+        .sum();
+    assert_eq!(n5 as usize, r.n_scored);
+    assert!(!m
+        .lines()
+        .any(|l| l.starts_with("deeptrack_prediction") && l.contains("id=")));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_fallback_serves_constant_velocity_where_the_network_is_worse() {
+    let mut cfg = test_config();
+    cfg.quality.window_s = 20.0;
+    cfg.fallback.window_s = 20.0;
+    cfg.fallback.min_samples = 300;
+    cfg.fallback.min_hold_s = 5.0;
+    let d = start(cfg).await;
+    let path = write_ngsim("constant.csv", 120.0, &constant_speed());
+    let r = replay::run(&args(&d.base, path)).await.unwrap();
+    let q = quality(&d.base).await;
+    let st = &q["fallback"]["states"][0];
+    assert_eq!(st["switches"], 1, "one switch, no flapping: {st}");
+    assert_ne!(st["serving"], "network", "{st}");
+    // after the first window, what is served is as good as the better of network and cv
+    let w = &q["window"];
+    for h in 0..5 {
+        let served = w["served"]["rmse_m"][h].as_f64().unwrap();
+        let net = w["network"]["rmse_m"][h].as_f64().unwrap();
+        let cv = w["cv"]["rmse_m"][h].as_f64().unwrap();
+        assert!(
+            net > cv,
+            "the network is worse here ({net} vs {cv} at {} s)",
+            h + 1
+        );
+        assert!(
+            served <= 1.05 * net.min(cv) + 1e-6,
+            "{} s: served {served}, network {net}, cv {cv}",
+            h + 1
+        );
+    }
+    // each prediction names its model; most of the run was served by the fallback
+    let kinematic = r.served_by.get("cv").copied().unwrap_or(0)
+        + r.served_by.get("decay").copied().unwrap_or(0);
+    assert!(
+        kinematic as f64 > 0.6 * r.n_predictions as f64,
+        "{:?}",
+        r.served_by
+    );
+    let m = metrics(&d.base).await;
+    assert_eq!(metric(&m, "deeptrack_fallback_active"), 1.0);
+    assert!(
+        m.contains("deeptrack_fallback_switches_total{scope=\"scene\",to=\"kinematic\"} 1"),
+        "{m}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_the_fallback_the_network_is_served_whatever_it_scores() {
+    let mut cfg = test_config();
+    cfg.fallback.enabled = false;
+    cfg.fallback.model = FallbackModel::Cv;
+    let d = start(cfg).await;
+    let path = write_ngsim("constant-off.csv", 40.0, &constant_speed());
+    let r = replay::run(&args(&d.base, path)).await.unwrap();
+    assert_eq!(r.served_by.get("network").copied(), Some(r.n_predictions));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_served_point_runs_backwards_in_stop_and_go_traffic() {
+    let d = start(test_config()).await;
+    let path = write_ngsim("stopgo.csv", 60.0, &stop_and_go());
+    let clean = replay::run(&args(&d.base, path.clone())).await.unwrap();
+    assert!(clean.n_scored > 1000, "{clean:?}");
+    assert_eq!(clean.n_backwards_points, 0);
+    let mut a = args(&d.base, path);
+    a.faults = Some(
+        "drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300"
+            .parse()
+            .unwrap(),
+    );
+    let faulty = replay::run(&a).await.unwrap();
+    assert_eq!(faulty.n_backwards_points, 0);
+    // every point of every served trajectory is at or ahead of the one before it
+    let m = metrics(&d.base).await;
+    assert!(
+        metric(
+            &m,
+            "deeptrack_plausibility_clamps_total{kind=\"non_finite\"}"
+        ) == 0.0
+    );
+}
+
+/// The real US-101 tracks of ../shared (79 vehicles over 30 minutes).
+fn us101() -> std::path::PathBuf {
+    root().join("../shared/data/ngsim-real/us101-0805-0835")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tracker_faults_are_ridden_out() {
+    assert!(us101().is_dir(), "{} is missing", us101().display());
+    let d = start(test_config()).await;
+    let clean = replay::run(&args(&d.base, us101())).await.unwrap();
+    let mut a = args(&d.base, us101());
+    a.faults = Some("drop=0.1,swap=0.01,jitter_ms=50".parse().unwrap());
+    let faulty = replay::run(&a).await.unwrap();
+    let st = faulty.fault_stats.clone().unwrap();
+    assert!(st.dropped > 4000 && st.swaps > 50, "{st:?}");
+    assert!(faulty.coverage >= 0.95, "coverage {}", faulty.coverage);
+    assert!(
+        faulty.inside_95.iter().all(|&c| c >= 0.95),
+        "{:?}",
+        faulty.inside_95
+    );
+    let (rc, _) = untimed(&clean);
+    for (h, (f, c)) in faulty.rmse_m.iter().zip(&rc).enumerate() {
+        assert!(f <= &(1.10 * c), "{} s: faulty {f} vs clean {c}", h + 1);
+    }
+    let m = metrics(&d.base).await;
+    assert!(
+        metric(&m, "deeptrack_track_restitches_total{kind=\"swap\"}") > 0.0,
+        "swaps re-stitched"
+    );
+    assert!(metric(&m, "deeptrack_coasted_predictions_total") > 0.0);
+    assert!(metric(&m, "deeptrack_sample_age_seconds_count") > 0.0);
+}
+
+#[test]
+fn the_default_config_documents_every_new_section() {
+    let text = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let cfg: Config = toml::from_str(&text).unwrap();
+    assert_eq!(
+        cfg,
+        Config {
+            listen: cfg.listen.clone(),
+            ..Config::default()
+        }
+    );
+    for s in [
+        "[tracker]",
+        "[kinematic]",
+        "[plausibility]",
+        "[quality]",
+        "[fallback]",
+    ] {
+        assert!(text.contains(s), "{s}");
+    }
+}
