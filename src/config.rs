@@ -682,6 +682,17 @@ mod tests {
             Box::new(|c| c.server.header_read_timeout_s = 0.0),
             Box::new(|c| c.server.ws_pong_timeout_s = 1.0),
             Box::new(|c| c.tls.cert_file = "cert.pem".into()),
+            Box::new(|c| c.tracker.coast_s = 5.0), // beyond the stale timeout
+            Box::new(|c| c.tracker.gate_lon_m = f64::NAN),
+            Box::new(|c| c.kinematic.sigma_lon_m = vec![]),
+            Box::new(|c| c.kinematic.sigma_lat_m = vec![0.3, f64::INFINITY]),
+            Box::new(|c| c.plausibility.max_abs_rho = 1.0),
+            Box::new(|c| c.plausibility.min_sigma_m = 0.0),
+            Box::new(|c| c.quality.speed_bands_mps = vec![15.0, 5.0]),
+            Box::new(|c| c.quality.bucket_s = 1e-9),
+            Box::new(|c| c.fallback.horizons_s = vec![0, 9]),
+            Box::new(|c| c.fallback.window_s = 1e6), // longer than quality.window_s
+            Box::new(|c| c.fallback.min_samples = 0),
         ];
         for (k, f) in cases.iter().enumerate() {
             let mut c = Config::default();

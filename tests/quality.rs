@@ -9,17 +9,7 @@ use deeptrack::replay::{self, ReplayArgs, Report};
 use serde_json::Value;
 
 fn args(url: &str, path: std::path::PathBuf) -> ReplayArgs {
-    ReplayArgs {
-        path,
-        format: None,
-        url: url.into(),
-        speed: None,
-        from_s: 0.0,
-        duration_s: None,
-        progress: false,
-        token: None,
-        faults: None,
-    }
+    replay_args(url, path)
 }
 
 fn parity_scene() -> std::path::PathBuf {

@@ -17,17 +17,7 @@ async fn daemon() -> (String, tokio::sync::oneshot::Sender<()>) {
 }
 
 fn args(url: &str) -> ReplayArgs {
-    ReplayArgs {
-        path: root().join("tests/fixtures/parity_scene.csv"),
-        format: None,
-        url: url.into(),
-        speed: None,
-        from_s: 0.0,
-        duration_s: None,
-        progress: false,
-        token: None,
-        faults: None,
-    }
+    replay_args(url, root().join("tests/fixtures/parity_scene.csv"))
 }
 
 fn untimed(r: &Report) -> Report {

@@ -962,6 +962,18 @@ mod tests {
         // a genuinely new vehicle elsewhere is not stitched to anything
         let r = s.apply_one(&at("new", 3.5, 9.0, 100.0), now).unwrap();
         assert_eq!(r.restitched, None);
+        // another source cannot take a track over, even with a sample right on its extrapolation
+        let mut call = s.begin(now);
+        let other = Source {
+            name: "other",
+            drives_clock: false,
+        };
+        let r = s
+            .apply(&mut call, &at("x", 3.6, 9.0, 500.0 + 25.0 * 3.6), other)
+            .unwrap();
+        s.finish(call);
+        assert_eq!(r.restitched, None);
+        assert!(s.vehicle("far").is_some() && s.vehicle("other/x").is_some());
     }
 
     /// A dropout of 0.5 s is coasted: the vehicle is still predicted, flagged, and is nobody's

@@ -76,6 +76,21 @@ pub fn pairs(fx: &Value) -> HashMap<(i64, String), Value> {
         .collect()
 }
 
+/// `deeptrack replay` of `path` against `url` at full speed, no faults.
+pub fn replay_args(url: &str, path: PathBuf) -> deeptrack::replay::ReplayArgs {
+    deeptrack::replay::ReplayArgs {
+        path,
+        format: None,
+        url: url.into(),
+        speed: None,
+        from_s: 0.0,
+        duration_s: None,
+        progress: false,
+        token: None,
+        faults: None,
+    }
+}
+
 pub fn test_config() -> Config {
     Config {
         listen: "127.0.0.1:0".into(),
