@@ -141,13 +141,6 @@ def evaluate_dataset(s: Samples, models: dict, noise: NoiseModel | None, regime_
     return res
 
 
-def calibrate(pred: np.ndarray, fut: np.ndarray, target: float = 0.95) -> np.ndarray:
-    """Per-step scale of sigma [25] that puts `target` of the truths inside the 95 % ellipse: the
-    Mahalanobis distance scales as 1/scale, so scale = sqrt(quantile(m2, target) / chi2_95)."""
-    m2 = mahalanobis2(pred, fut)
-    return np.sqrt(np.quantile(m2, target, axis=0) / CHI2_95)
-
-
 def us101_p1_vehicles(sc) -> set[int]:
     """Ids of the US-101 vehicles first seen before 08:20 (the first recording period)."""
     cut = (US101_0820_MS - sc.t0_ms) / 1000.0
@@ -252,7 +245,7 @@ def main(argv=None) -> None:
         name, path = e.split("=", 1)
         models[name] = load_ckpt(path)[0]
     res = {"datasets": {}, "noise_model": NoiseModel().__dict__, "checkpoint": a.deeptrack,
-           "sigma_scale": dt.sigma_scale.tolist()}  # fmt: skip
+           "sigma_scale": dt.sigma_scale.tolist(), "sigma_floor_m": dt.sigma_floor.tolist()}  # fmt: skip
     for name, (s, noise) in datasets(a.data, a.shared, a.max_sumo).items():
         res["datasets"][name] = evaluate_dataset(s, models, noise)
         print(f"[evaluate] {name}: " + ", ".join(f"{k} {v['rmse_m'][4]:.2f}" for k, v in

@@ -301,7 +301,8 @@ def main(argv=None) -> None:
     desc = json.loads(desc_path.read_text()) if desc_path.exists() else {"note": "unknown"}
     extra = {"model_config": json.dumps(ck["model_config"]), "graph_form": a.form, "nbr_frame": model.nbr_frame,
              "kinematic_prior": "cv_last_two_points" if model.kinematic else "none",
-             "sigma_calibration": json.dumps([round(float(x), 4) for x in model.sigma_scale])}  # fmt: skip
+             "sigma_calibration": json.dumps([round(float(x), 4) for x in model.sigma_scale]),
+             "sigma_floor_m": json.dumps([round(float(x), 4) for x in model.sigma_floor])}  # fmt: skip
     md = metadata(a.version, desc, extra)
     export_onnx(model, a.out, md, form=a.form)
     export_parts(model, a.out, md, form=a.form)

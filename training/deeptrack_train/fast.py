@@ -267,6 +267,7 @@ class FastHead(nn.Module):
         self.register_buffer("op_b", op_b)
         self.H = H
         self.register_buffer("sig_scale", (model.sigma_scale.detach() * POS_SCALE).view(1, -1, 1).clone())
+        self.register_buffer("sig_floor2", (model.sigma_floor.detach() ** 2).view(1, -1, 1).clone())
         self.kinematic = model.kinematic
         if model.kinematic:  # mu = v * t + residual, v = the ego encoding's last two channels
             self.register_buffer("kin_t", (horizon_times(torch.float64) * VEL_SCALE).to(op_w.dtype).view(1, -1, 1))
@@ -294,6 +295,7 @@ class FastHead(nn.Module):
             hs.append(h)
         out = torch.stack(hs, 1) @ self.op_w + self.op_b  # [B, 25, 5]
         sig = torch.exp(out[..., 2:4].clamp(-8.0, 6.0)) * self.sig_scale
+        sig = torch.sqrt(sig * sig + self.sig_floor2)
         rho = torch.tanh(out[..., 4:5]) * 0.999
         mu = out[..., 0:2]
         if self.kinematic:

@@ -253,6 +253,14 @@ class OffsetEmbedding(nn.Module):
         return self.lin(offset / POS_SCALE)
 
 
+def calibrated_sigma(sig: torch.Tensor, scale: torch.Tensor, floor: torch.Tensor) -> torch.Tensor:
+    """[B,25,2] sigma in metres -> sqrt((scale * sigma)^2 + floor^2), both [25] per future step. The
+    floor is the part of the error the network does not see in its inputs (it shrinks its sigma in dense
+    SUMO-like grids that real traffic does not follow as closely), see calibrate.py."""
+    s = sig * scale.view(1, -1, 1)
+    return torch.sqrt(s * s + (floor * floor).view(1, -1, 1))
+
+
 class TrajectoryModel(nn.Module):
     """Shared frame: ego encoder, neighbour encoder, interaction, decoder."""
 
@@ -267,9 +275,10 @@ class TrajectoryModel(nn.Module):
             raise ValueError(f"unknown nbr_frame {nbr_frame!r}")
         self.nbr_frame = nbr_frame
         self.nbr_offset = OffsetEmbedding(nbr_enc.out_dim) if nbr_frame == "own" else None
-        # per-horizon scale of sigma fitted on held-out data after training (evaluate.calibrate); ones
-        # until then
+        # per-horizon calibration of sigma fitted on held-out data after training (calibrate.py):
+        # sigma' = sqrt((scale * sigma)^2 + floor^2), floor in metres; ones and zeros until then
         self.register_buffer("sigma_scale", torch.ones(IFACE.fut_len))
+        self.register_buffer("sigma_floor", torch.zeros(IFACE.fut_len))
         self.kinematic = bool(getattr(ego_enc, "kinematic", False))
         if self.kinematic:  # the residual starts at zero: an untrained model is constant velocity
             nn.init.zeros_(self.dec.op.weight[:2])
@@ -278,7 +287,7 @@ class TrajectoryModel(nn.Module):
     def head(self, e: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Interaction + decoder; with the kinematic prior, mu = v * t + residual."""
         pred = self.dec(self.inter(e, grid, mask))
-        mu, sig = pred[..., :2], pred[..., 2:4] * self.sigma_scale.view(1, -1, 1)
+        mu, sig = pred[..., :2], calibrated_sigma(pred[..., 2:4], self.sigma_scale, self.sigma_floor)
         if self.kinematic:
             mu = mu + e[:, -2:].unsqueeze(1) * VEL_SCALE * horizon_times(e.dtype).view(1, -1, 1)
         return torch.cat([mu, sig, pred[..., 4:]], -1)

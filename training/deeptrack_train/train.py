@@ -16,6 +16,7 @@ import torch
 from tqdm import tqdm
 
 from .data import NoiseModel, Samples, to_batch
+from .interface import IFACE
 from .model import build, mse_loss, n_params, nll_loss
 
 
@@ -110,7 +111,9 @@ def load_ckpt(path: str | Path):
     kind = ck["kind"]
     mc = {k: v for k, v in ck["model_config"].items() if k != "extra"}
     m = build("cslstm" if kind == "cslstm" else "deeptrack", **mc)
-    m.load_state_dict(ck["state_dict"])
+    sd = dict(ck["state_dict"])
+    sd.setdefault("sigma_floor", torch.zeros(IFACE.fut_len))  # checkpoints from before the floor
+    m.load_state_dict(sd)
     m.eval()
     return m, ck
 

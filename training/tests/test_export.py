@@ -52,6 +52,8 @@ def test_shipped_models_are_small_and_described(root):
         assert md["kinematic_prior"] == "cv_last_two_points"
         scale = json.loads(md["sigma_calibration"])
         assert len(scale) == 25 and all(0.01 < x < 20 for x in scale)
+        floor = json.loads(md["sigma_floor_m"])  # grows with the horizon: k * t
+        assert len(floor) == 25 and 0.0 < floor[0] < floor[-1] < 5 and floor == sorted(floor)
         for part in ("ego_encoder", "nbr_encoder", "head"):
             pm = {p.key: p.value for p in onnx.load(str(path.with_suffix(f".{part}.onnx"))).metadata_props}
             assert pm["part"] == part and pm["nbr_frame"] == frame

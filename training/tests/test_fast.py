@@ -26,6 +26,7 @@ def tiny(nbr_frame: str = "ego", seed: int = 0, **kw):
     if m.kinematic:  # a trained residual and a calibration, not the zero start
         torch.nn.init.normal_(m.dec.op.weight, std=0.3)
         m.sigma_scale.uniform_(0.5, 2.0)
+        m.sigma_floor.uniform_(0.0, 1.0)
     return m.eval()
 
 

@@ -76,3 +76,16 @@ def test_sigma_scale_scales_only_sigma():
         b = m(*args)
     assert torch.equal(a[..., :2], b[..., :2]) and torch.equal(a[..., 4], b[..., 4])
     torch.testing.assert_close(b[..., 2:4], a[..., 2:4] * torch.linspace(1.0, 3.0, IFACE.fut_len).view(1, -1, 1))
+
+
+def test_sigma_floor_adds_in_quadrature_and_only_to_sigma():
+    m = build("deeptrack", nbr_frame="own", kinematic_prior=True, velocity_inputs=True).eval()
+    args = inputs()
+    floor = torch.linspace(0.1, 2.5, IFACE.fut_len)
+    with torch.no_grad():
+        a = m(*args)
+        m.sigma_floor.copy_(floor)
+        b = m(*args)
+    assert torch.equal(a[..., :2], b[..., :2]) and torch.equal(a[..., 4], b[..., 4])
+    torch.testing.assert_close(b[..., 2:4], torch.sqrt(a[..., 2:4] ** 2 + floor.view(1, -1, 1) ** 2))
+    assert (b[..., 2:4] >= floor.view(1, -1, 1) - 1e-6).all()
