@@ -5,8 +5,8 @@
 #   -> fine-tuning mixed with the real US-101 08:05-08:20 fragments -> per-horizon sigma calibration
 #   -> the faithful (ego-frame) form from the same weights -> ONNX export + test vectors -> metrics,
 #   realism plots, variants -> parity fixture.
-# About 1.5 h on 2 cores. Outputs: models/, tests/fixtures/parity.json; intermediates: training/data,
-# training/runs (ignored by git).
+# About 2 h on 2 cores (113 min measured, docs/rebuild.md). Outputs: models/, tests/fixtures/parity.json;
+# intermediates: training/data, training/runs (ignored by git).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
