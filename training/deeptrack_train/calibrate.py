@@ -36,10 +36,10 @@ import torch
 from .data import NoiseModel, Samples
 from .evaluate import CHI2_95, SHARED, gaussian_nll, mahalanobis2, metrics, predict
 from .finetune import us101_p1_split
-from .interface import IFACE
+from .model import horizon_times
 from .train import load_ckpt
 
-STEP_S = np.arange(1, IFACE.fut_len + 1) * IFACE.dt_s  # [25] horizon of each future step (s)
+STEP_S = horizon_times(torch.float64).numpy()  # [25] horizon of each future step (s)
 FLOOR_GRID = tuple(np.round(np.arange(0.0, 0.42, 0.02), 2))  # candidate k (m/s)
 
 
