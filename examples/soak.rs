@@ -305,7 +305,7 @@ async fn main() -> anyhow::Result<()> {
                 tokio::time::timeout(Duration::from_secs(3), TcpStream::connect(addr)).await
             {
                 let _ = s
-                    .write_all(b"POST /v1/tracks HTTP/1.1\r\nHost: x\r\n")
+                    .write_all(b"POST /v1/tracks HTTP/1.1\r\nHost: localhost\r\n")
                     .await;
                 slow.push(s);
             }

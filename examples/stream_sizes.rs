@@ -1,6 +1,6 @@
 //! Sizes of one prediction-stream message at 500 vehicles, full and with each subscription filter
 //! (docs/hardening.md):  cargo run --release --example stream_sizes
-use deeptrack::http::routes::{StreamFilter, StreamQuery};
+use deeptrack::view::{StreamFilter, StreamQuery};
 
 fn main() -> anyhow::Result<()> {
     let model = deeptrack::model::Model::load("models/deeptrack.onnx".as_ref(), &[1, 8, 32, 64])?;

@@ -240,6 +240,20 @@ pub struct ServerConfig {
     pub shutdown_drain_s: f64,
     pub worker_stall_s: f64,
     pub unhealthy_after_s: f64,
+    /// A response must be fully written this long after its request started (slow readers).
+    pub response_timeout_s: f64,
+    /// Concurrent streams one HTTP/2 connection may open.
+    pub h2_max_streams: u32,
+    /// WebSocket sockets one source (token name, or peer address without tokens) may hold.
+    pub ws_per_source: usize,
+    /// WebSocket slots only `ingest` upgrades may take (at most half of `max_ws_clients`).
+    pub ws_reserved_ingest: usize,
+    /// Pings and pongs a WebSocket client may send per second (bursts of twice that).
+    pub ws_max_control_per_s: f64,
+    /// Bytes tungstenite may buffer for one socket beyond what the kernel took.
+    pub ws_max_write_buffer_bytes: usize,
+    /// Distinct stream formats (`horizons` x `decimals`) served at once; the full one is free.
+    pub max_stream_formats: usize,
 }
 
 /// Bearer tokens and browser origins (`http::auth`).
@@ -249,6 +263,8 @@ pub struct AuthConfig {
     pub tokens_file: String,
     pub tokens: String,
     pub allowed_origins: Vec<String>,
+    /// Host names the daemon is reached at besides IP literals and `localhost` (DNS rebinding).
+    pub allowed_hosts: Vec<String>,
     pub reload_interval_s: f64,
 }
 
@@ -354,6 +370,13 @@ impl Default for ServerConfig {
             shutdown_drain_s: 5.0,
             worker_stall_s: 10.0,
             unhealthy_after_s: 30.0,
+            response_timeout_s: 20.0,
+            h2_max_streams: 32,
+            ws_per_source: 32,
+            ws_reserved_ingest: 16,
+            ws_max_control_per_s: 10.0,
+            ws_max_write_buffer_bytes: 256 * 1024,
+            max_stream_formats: 8,
         }
     }
 }
@@ -395,18 +418,6 @@ impl Config {
 
     /// Checks values that would make the daemon misbehave: every number finite and in its range.
     pub fn validate(&self) -> Result<()> {
-        fn range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
-            if !(v >= lo && v <= hi) {
-                bail!("{name} = {v} must be a finite number in [{lo}, {hi}]");
-            }
-            Ok(())
-        }
-        fn count(name: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
-            if !(lo..=hi).contains(&v) {
-                bail!("{name} = {v} must be in {lo}..={hi}");
-            }
-            Ok(())
-        }
         let s = &self.scene;
         range("scene.tick_period_s", s.tick_period_s, 0.01, 10.0)?;
         range("scene.history_s", s.history_s, 0.01, 600.0)?;
@@ -503,6 +514,7 @@ impl Config {
         if !(v.ws_pong_timeout_s > v.ws_ping_interval_s) {
             bail!("server.ws_pong_timeout_s must exceed server.ws_ping_interval_s");
         }
+        self.validate_client_costs()?;
         range(
             "auth.reload_interval_s",
             self.auth.reload_interval_s,
@@ -613,6 +625,63 @@ fn set_path(root: &mut toml::Value, path: &str, raw: &str) -> Result<()> {
     };
     table.insert(path.to_string(), new);
     Ok(())
+}
+
+fn range(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    if !(v >= lo && v <= hi) {
+        bail!("{name} = {v} must be a finite number in [{lo}, {hi}]");
+    }
+    Ok(())
+}
+
+fn count(name: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
+    if !(lo..=hi).contains(&v) {
+        bail!("{name} = {v} must be in {lo}..={hi}");
+    }
+    Ok(())
+}
+
+impl Config {
+    /// The `[server]` keys that bound what one client may cost (second hardening ring).
+    fn validate_client_costs(&self) -> Result<()> {
+        let v = &self.server;
+        range(
+            "server.response_timeout_s",
+            v.response_timeout_s,
+            1.0,
+            3600.0,
+        )?;
+        if !(v.response_timeout_s > v.body_read_timeout_s) {
+            bail!("server.response_timeout_s must exceed server.body_read_timeout_s");
+        }
+        count("server.h2_max_streams", v.h2_max_streams as usize, 1, 1000)?;
+        count("server.ws_per_source", v.ws_per_source, 1, 100_000)?;
+        count(
+            "server.ws_reserved_ingest",
+            v.ws_reserved_ingest,
+            0,
+            100_000,
+        )?;
+        range(
+            "server.ws_max_control_per_s",
+            v.ws_max_control_per_s,
+            0.1,
+            10_000.0,
+        )?;
+        count(
+            "server.ws_max_write_buffer_bytes",
+            v.ws_max_write_buffer_bytes,
+            2 * crate::http::ws::FRAME_BYTES,
+            1 << 30,
+        )?;
+        count("server.max_stream_formats", v.max_stream_formats, 0, 1024)?;
+        for h in &self.auth.allowed_hosts {
+            if h.is_empty() || h.contains(['/', ' ', ':']) {
+                bail!("auth.allowed_hosts: {h:?} is not a host name (no scheme, port or path)");
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,8 @@
 //!
 //! Data flow: [`ingest`] (validate updates) → [`scene`] (tracks, clock, tracker faults) → [`grid`]
 //! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`kinematic`] baselines and
-//! [`plausible`] clamps → [`quality`] (live scoring, fallback) → [`publish`] (latest tick, stream).
+//! [`plausible`] clamps → [`quality`] (live scoring, fallback) → [`publish`] (latest tick, stream) →
+//! [`view`] (what each reader gets: one serialization per format, slices per client).
 //! [`scene`] holds the tracks and the sensor-time clock; [`http`], [`metrics`] and [`config`] sit beside;
 //! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
@@ -25,3 +26,4 @@ pub mod scene;
 pub mod server;
 pub mod synth;
 pub mod tracks;
+pub mod view;

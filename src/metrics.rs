@@ -228,6 +228,8 @@ impl Metrics {
             "refused_full",
             "accept_error",
             "tls_handshake",
+            "response_timeout",
+            "idle_timeout",
         ] {
             connections_closed.with_label_values(&[r]);
         }
@@ -243,10 +245,28 @@ impl Metrics {
             "unsupported_media_type",
             "rate_limited",
             "too_many_ws_clients",
+            "too_many_ws_per_source",
+            "too_many_stream_formats",
+            "unsupported_encoding",
+            "not_found",
+            "method_not_allowed",
+            "host_not_allowed",
+            "uri_too_long",
+            "headers_too_large",
         ] {
             http_refusals.with_label_values(&[r]);
         }
-        for r in ["lagging", "send_timeout", "dead_peer", "shutdown"] {
+        for r in [
+            "lagging",
+            "send_timeout",
+            "dead_peer",
+            "shutdown",
+            "control_flood",
+            "too_big",
+            "invalid_utf8",
+            "protocol_error",
+            "revoked",
+        ] {
             ws_clients_dropped.with_label_values(&[r]);
         }
         for w in ["tokens", "tls"] {
@@ -267,6 +287,7 @@ impl Metrics {
             "time_behind",
             "vehicle_cap",
             "source_cap",
+            "no_clock",
             "implausible_motion",
             "too_deep",
         ] {

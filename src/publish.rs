@@ -10,8 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use axum::extract::ws::Utf8Bytes;
-
+use bytes::Bytes;
 use serde::Serialize;
 use tokio::sync::{broadcast, mpsc};
 
@@ -23,6 +22,7 @@ use crate::model::{Interface, Model};
 use crate::plausible::{self, Violations};
 use crate::quality::{self, Quality};
 use crate::scene::TickJob;
+use crate::view::Published;
 
 /// One predicted point in the road frame.
 #[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
@@ -78,23 +78,28 @@ pub struct TickResult {
     pub not_predicted: Vec<NotPredicted>,
 }
 
-/// The latest tick and a per-vehicle index into it.
-#[derive(Default)]
+/// The latest tick, its text (shared by every `GET /v1/predictions`: a reader that does not read
+/// holds a reference count, not a copy) and a per-vehicle index into it.
 pub struct Latest {
     pub tick: Arc<TickResult>,
+    pub text: Bytes,
     pub index: HashMap<String, usize>,
     pub skipped: HashMap<String, Skip>,
 }
 
-pub type Shared<T> = Arc<Mutex<T>>;
-
-/// One tick as the stream sends it: serialized once, shared by every client (a clone is a reference
-/// count, not a copy of megabytes); filtered subscriptions read `tick`.
-#[derive(Debug)]
-pub struct Published {
-    pub tick: Arc<TickResult>,
-    pub text: Utf8Bytes,
+impl Default for Latest {
+    fn default() -> Latest {
+        let tick = Arc::new(TickResult::default());
+        Latest {
+            text: serde_json::to_vec(&*tick).expect("serializable").into(),
+            tick,
+            index: HashMap::new(),
+            skipped: HashMap::new(),
+        }
+    }
 }
+
+pub type Shared<T> = Arc<Mutex<T>>;
 
 /// The inference worker's heartbeat, read by `/readyz` and `/healthz`.
 #[derive(Debug)]
@@ -418,8 +423,6 @@ pub fn spawn_worker(
                         .observe(job.inputs.len() as f64);
                 }
                 metrics.predictions.inc_by(result.predictions.len() as u64);
-                let text = serde_json::to_string(&result).expect("serializable");
-                metrics.ws_message_bytes.observe(text.len() as f64);
                 let index = result
                     .predictions
                     .iter()
@@ -427,20 +430,21 @@ pub fn spawn_worker(
                     .map(|(i, p)| (p.id.clone(), i))
                     .collect();
                 let skipped = job.skipped.iter().cloned().collect();
-                let tick = Arc::new(result);
+                let published = Arc::new(Published::new(Arc::new(result)));
+                metrics
+                    .ws_message_bytes
+                    .observe(published.text.len() as f64);
                 {
                     let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
                     *l = Latest {
-                        tick: tick.clone(),
+                        tick: published.tick.clone(),
+                        text: published.text.clone(),
                         index,
                         skipped,
                     };
                 }
                 // no receivers is fine: nobody is streaming
-                let _ = stream.send(Arc::new(Published {
-                    tick,
-                    text: text.into(),
-                }));
+                let _ = stream.send(published);
                 let now = Instant::now();
                 for a in &job.arrivals {
                     metrics

@@ -185,6 +185,8 @@ pub async fn start(
         header_read_timeout: Duration::from_secs_f64(cfg.server.header_read_timeout_s),
         tls_handshake_timeout: Duration::from_secs_f64(cfg.server.tls_handshake_timeout_s),
         shutdown_drain: Duration::from_secs_f64(cfg.server.shutdown_drain_s),
+        response_timeout: Duration::from_secs_f64(cfg.server.response_timeout_s),
+        h2_max_streams: cfg.server.h2_max_streams,
     };
     let pipeline = publish::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
     let state = api::new_state(Parts {

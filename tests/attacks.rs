@@ -433,7 +433,7 @@ async fn idle_and_slow_connections_cannot_lock_clients_out() {
     }
     // an idle keep-alive connection is closed too
     let mut s = TcpStream::connect(d.addr).await.unwrap();
-    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
         .await
         .unwrap();
     let mut buf = vec![0u8; 4096];
@@ -455,7 +455,7 @@ async fn slow_bodies_deep_nesting_media_types_and_rate_limits() {
     let d = start(cfg).await;
     // a body that never completes: 408, JSON
     let mut s = TcpStream::connect(d.addr).await.unwrap();
-    s.write_all(b"POST /v1/tracks HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n[{\"id\"")
+    s.write_all(b"POST /v1/tracks HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n[{\"id\"")
         .await
         .unwrap();
     let mut buf = vec![0u8; 4096];
@@ -481,20 +481,22 @@ async fn slow_bodies_deep_nesting_media_types_and_rate_limits() {
     let deep = "[".repeat(100_000) + &"]".repeat(100_000);
     let (s, r) = req(&d, "POST", "/v1/tracks", None, Some(deep)).await;
     assert_eq!((s, r["code"].as_str()), (400, Some("too_deep")), "{r}");
-    // 20 updates of burst, then 429
+    // 20 updates of burst, then 429 (without tokens the budget is the connection's: one client)
     let batch = |t0: f64| {
         json!((0..10)
             .map(|k| json!({"id": format!("r{k}"), "t": t0, "x": 5.0, "y": k as f64}))
             .collect::<Vec<_>>())
-        .to_string()
     };
-    assert_eq!(
-        req(&d, "POST", "/v1/tracks", None, Some(batch(1.1)))
-            .await
-            .0,
-        200
-    );
-    let (s, r) = req(&d, "POST", "/v1/tracks", None, Some(batch(1.2))).await;
+    let one = reqwest::Client::new();
+    let post = |b: Value| one.post(format!("{}/v1/tracks", d.base)).json(&b).send();
+    for t in [1.1, 1.2] {
+        let r = post(batch(t)).await.unwrap();
+        assert_eq!(r.status(), 200);
+        r.bytes().await.unwrap(); // read to the end: the connection goes back to the pool
+    }
+    let r = post(batch(1.3)).await.unwrap();
+    let s = r.status().as_u16();
+    let r: Value = r.json().await.unwrap();
     assert_eq!((s, r["code"].as_str()), (429, Some("rate_limited")), "{r}");
     let m = metrics_text(&d, None).await;
     assert_eq!(
@@ -623,6 +625,7 @@ async fn without_tokens_the_daemon_binds_loopback_only() {
 async fn websocket_clients_are_capped() {
     let mut cfg = test_config();
     cfg.server.max_ws_clients = 2;
+    cfg.server.ws_reserved_ingest = 0; // the reserve has its own test (client_costs.rs)
     let d = start(cfg).await;
     let url = format!("ws://{}/v1/predictions/stream", d.addr);
     let a = tokio_tungstenite::connect_async(url.as_str())
@@ -664,7 +667,7 @@ async fn a_silent_peer_is_disconnected() {
     // nothing (a WebSocket library would answer them when read)
     let mut s = TcpStream::connect(d.addr).await.unwrap();
     s.write_all(
-        b"GET /v1/ingest HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+        b"GET /v1/ingest HTTP/1.1\r\nHost: localhost\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
           Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
     )
     .await

@@ -291,7 +291,7 @@ async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
     // malformed JSON
     let (s, r) = post(&d, "[{\"id\": 1, \"t\": ", "application/json").await;
     assert_eq!(s, 400);
-    assert!(r["error"].as_str().unwrap().contains("malformed"), "{r}");
+    assert!(r["reason"].as_str().unwrap().contains("malformed"), "{r}");
     // NaN is not JSON: that element alone is refused, the valid one beside it is kept
     let (s, r) = post(
         &d,

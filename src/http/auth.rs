@@ -18,6 +18,13 @@
 //! set headers (a browser) may pass `?access_token=` on the upgrade request. A request that carries an
 //! `Origin` (every browser request does) must come from the daemon's own origin or one listed in
 //! `auth.allowed_origins`: a web page an operator happens to open cannot inject vehicles.
+//!
+//! The `Host` a request names must be an IP literal, `localhost` or one of `auth.allowed_hosts`
+//! ([`Auth::check_host`]): a DNS-rebinding page reaches the daemon under the page's own name, so its
+//! requests (and its same-origin `Origin`) are refused, with or without tokens.
+//!
+//! Every reload that changes the tokens bumps [`Auth::changes`]; open WebSockets re-check their
+//! token then ([`Auth::still_holds`]) and close when it was removed or lost the role.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
@@ -27,6 +34,7 @@ use anyhow::{bail, Context, Result};
 use axum::http::{header, HeaderMap};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
+use tokio::sync::watch;
 
 use crate::config::AuthConfig;
 
@@ -62,6 +70,8 @@ pub struct Principal {
     /// Source name (vehicle-id namespace); `""` for the anonymous local client.
     pub name: Arc<str>,
     pub roles: Roles,
+    /// The digest of the token it presented (none for the anonymous client): what a reload checks.
+    pub key: Option<[u8; 32]>,
 }
 
 impl Principal {
@@ -69,7 +79,12 @@ impl Principal {
         Principal {
             name: "".into(),
             roles: Roles::ALL,
+            key: None,
         }
+    }
+
+    pub fn is_anonymous(&self) -> bool {
+        self.key.is_none()
     }
 }
 
@@ -145,6 +160,7 @@ impl TokenSet {
             principal: Principal {
                 name: name.into(),
                 roles: r,
+                key: Some(d),
             },
         });
         Ok(())
@@ -177,11 +193,14 @@ impl TokenSet {
 
     /// The principal of a presented secret.
     pub fn lookup(&self, secret: &str) -> Option<Principal> {
-        let d = digest(secret);
+        self.lookup_digest(&digest(secret))
+    }
+
+    fn lookup_digest(&self, d: &[u8; 32]) -> Option<Principal> {
         // every entry is compared, so the time does not tell which one matched
         let mut found = None;
         for e in &self.entries {
-            if ct_eq(&e.digest, &d) {
+            if ct_eq(&e.digest, d) {
                 found = Some(e.principal.clone());
             }
         }
@@ -210,6 +229,8 @@ pub struct Auth {
     pub required: bool,
     tokens: RwLock<Arc<TokenSet>>,
     file_mtime: RwLock<Option<SystemTime>>,
+    /// Bumped on every reload that took effect.
+    generation: watch::Sender<u64>,
 }
 
 fn mtime(p: &Path) -> Option<SystemTime> {
@@ -225,6 +246,8 @@ pub enum Denied {
     Forbidden,
     /// A browser origin that is not allowed: 403.
     Origin,
+    /// A `Host` the daemon is not known by (DNS rebinding): 421.
+    Host,
 }
 
 impl Denied {
@@ -233,6 +256,7 @@ impl Denied {
             Denied::Unauthenticated => "unauthenticated",
             Denied::Forbidden => "forbidden",
             Denied::Origin => "origin_not_allowed",
+            Denied::Host => "host_not_allowed",
         }
     }
 }
@@ -250,11 +274,15 @@ impl Auth {
             } else {
                 mtime(&path)
             }),
+            generation: watch::Sender::new(0),
         })
     }
 
     pub fn tokens(&self) -> Arc<TokenSet> {
-        self.tokens.read().expect("auth lock").clone()
+        self.tokens
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Re-reads the tokens (when `force`, or when the file changed). Returns Some(result) when it
@@ -264,15 +292,52 @@ impl Auth {
             return None;
         }
         let m = mtime(Path::new(&self.cfg.tokens_file));
-        if !force && m == *self.file_mtime.read().expect("auth lock") {
+        if !force && m == *self.file_mtime.read().unwrap_or_else(|p| p.into_inner()) {
             return None;
         }
-        *self.file_mtime.write().expect("auth lock") = m;
+        *self.file_mtime.write().unwrap_or_else(|p| p.into_inner()) = m;
         Some(load(&self.cfg).map(|set| {
             let n = set.len();
-            *self.tokens.write().expect("auth lock") = Arc::new(set);
+            *self.tokens.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(set);
+            self.generation.send_modify(|g| *g += 1);
             n
         }))
+    }
+
+    /// Resolves (changes) after each reload that took effect: open sockets re-check their token.
+    pub fn changes(&self) -> watch::Receiver<u64> {
+        self.generation.subscribe()
+    }
+
+    /// Whether `p` still holds `role` under the tokens in force (its token was not removed, renamed
+    /// or stripped of the role). The anonymous client of a daemon without tokens always does.
+    pub fn still_holds(&self, p: &Principal, role: Roles) -> bool {
+        match &p.key {
+            None => !self.required,
+            Some(k) => self
+                .tokens()
+                .lookup_digest(k)
+                .is_some_and(|q| q.name == p.name && q.roles.has(role)),
+        }
+    }
+
+    /// The `Host` rule: an IP literal (no DNS name, so no rebinding), `localhost`, or a name in
+    /// `auth.allowed_hosts`; the port is not checked. No Host at all (HTTP/1.0) is not a browser.
+    pub fn check_host(&self, host: Option<&str>) -> Result<(), Denied> {
+        let Some(host) = host else { return Ok(()) };
+        let name = host_name(host.trim()).ok_or(Denied::Host)?;
+        if name.parse::<std::net::IpAddr>().is_ok()
+            || name.eq_ignore_ascii_case("localhost")
+            || self
+                .cfg
+                .allowed_hosts
+                .iter()
+                .any(|h| h.trim_end_matches('.').eq_ignore_ascii_case(name))
+        {
+            Ok(())
+        } else {
+            Err(Denied::Host)
+        }
     }
 
     /// Checks a request for `role`. `query_token` is the `access_token` of a WebSocket upgrade.
@@ -305,6 +370,8 @@ impl Auth {
         }
     }
 
+    /// An `Origin` is allowed when listed, or when it is the request's own `Host` (which passed
+    /// [`Auth::check_host`], so a rebinding name never counts as the daemon's own origin).
     fn check_origin(&self, headers: &HeaderMap) -> Result<(), Denied> {
         let Some(origin) = headers.get(header::ORIGIN) else {
             return Ok(()); // not a browser
@@ -326,6 +393,25 @@ impl Auth {
             _ => Err(Denied::Origin),
         }
     }
+}
+
+/// The name of `host[:port]` or `[v6]:port`, without the port and a trailing dot.
+fn host_name(host: &str) -> Option<&str> {
+    if let Some(rest) = host.strip_prefix('[') {
+        let (v6, tail) = rest.split_once(']')?;
+        return (tail.is_empty() || tail.strip_prefix(':').is_some_and(is_port)).then_some(v6);
+    }
+    let name = match host.rsplit_once(':') {
+        Some((n, p)) if is_port(p) => n,
+        Some(_) => return None,
+        None => host,
+    };
+    let name = name.strip_suffix('.').unwrap_or(name);
+    (!name.is_empty()).then_some(name)
+}
+
+fn is_port(p: &str) -> bool {
+    !p.is_empty() && p.len() <= 5 && p.bytes().all(|b| b.is_ascii_digit())
 }
 
 #[cfg(test)]
@@ -445,6 +531,80 @@ mod tests {
         write("not toml [[[");
         assert!(a.reload(true).unwrap().is_err());
         assert!(a.tokens().lookup("bbbbbbbbbbbbbbbb").is_some(), "kept");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn hosts_are_ip_literals_localhost_or_configured() {
+        let mut a = auth("", &[]);
+        for ok in [
+            "127.0.0.1:8080",
+            "127.0.0.1",
+            "[::1]:8080",
+            "[::1]",
+            "localhost:8080",
+            "LOCALHOST",
+            "localhost.:80",
+            "10.1.2.3:443",
+        ] {
+            assert_eq!(a.check_host(Some(ok)), Ok(()), "{ok}");
+        }
+        for bad in [
+            "evil.example:8080",
+            "evil.example",
+            "localhost.evil.example:8080",
+            "127.0.0.1.nip.io:8080",
+            "[::1]x",
+            "host:port",
+            ":8080",
+            "",
+        ] {
+            assert_eq!(a.check_host(Some(bad)), Err(Denied::Host), "{bad}");
+        }
+        assert_eq!(a.check_host(None), Ok(()), "HTTP/1.0 has no Host");
+        a.cfg.allowed_hosts = vec!["rsu-12.example".into()];
+        assert_eq!(a.check_host(Some("RSU-12.example:8443")), Ok(()));
+        assert_eq!(a.check_host(Some("rsu-13.example:8443")), Err(Denied::Host));
+    }
+
+    #[test]
+    fn a_reload_tells_sockets_whether_their_token_still_holds() {
+        let dir = std::env::temp_dir().join(format!("dt-auth-revoke-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("tokens.toml");
+        let write = |roles: &str| {
+            std::fs::write(
+                &file,
+                format!(
+                    "[[token]]\nname = \"tmc\"\ntoken = \"0123456789abcdef\"\nroles = [{roles}]\n"
+                ),
+            )
+            .unwrap()
+        };
+        write("\"read\", \"metrics\"");
+        let a = Auth::new(&AuthConfig {
+            tokens_file: file.display().to_string(),
+            reload_interval_s: 1.0,
+            ..Default::default()
+        })
+        .unwrap();
+        let h = headers(&[("authorization", "Bearer 0123456789abcdef")]);
+        let p = a.check(&h, None, Roles::READ).unwrap();
+        let changes = a.changes();
+        assert!(a.still_holds(&p, Roles::READ));
+        write("\"metrics\"");
+        assert!(a.reload(true).unwrap().is_ok());
+        assert!(changes.has_changed().unwrap(), "the reload is announced");
+        assert!(!a.still_holds(&p, Roles::READ), "the role was taken away");
+        assert!(a.still_holds(&p, Roles::METRICS));
+        std::fs::write(&file, "").unwrap();
+        assert!(a.reload(true).unwrap().is_ok());
+        assert!(!a.still_holds(&p, Roles::METRICS), "the token was removed");
+        assert!(
+            !a.still_holds(&Principal::anonymous(), Roles::READ),
+            "tokens are required"
+        );
+        assert!(auth("", &[]).still_holds(&Principal::anonymous(), Roles::INGEST));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -6,9 +6,16 @@
 //!   sent one), else the oldest whose request has run for over a second; only when every slot holds
 //!   a fresh request is the newcomer refused. Thousands of idle or slow connections therefore cannot
 //!   lock a real client out, they only ever take each other's slots.
-//! - **Header and idle timeout** (`server.header_read_timeout_s`, hyper's timer): a connection must
-//!   deliver a request's headers that long after it opened or after its last response, else it is
-//!   closed (slowloris). Bodies have their own timeout in the handlers.
+//! - **Header and idle timeout** (`server.header_read_timeout_s`): a connection must deliver a
+//!   request's headers that long after it opened or after its last response, else it is closed
+//!   (slowloris; hyper's timer for HTTP/1, the sweeper below for HTTP/2, whose idle connections hyper
+//!   keeps open as long as they answer pings). Bodies have their own timeout in the handlers.
+//! - **Response deadline** (`server.response_timeout_s`): every request in flight is tracked until
+//!   its response body is written or dropped; a connection holding one for longer is closed. A client
+//!   that never reads (HTTP/1 with a full receive buffer, HTTP/2 with a shut flow-control window)
+//!   therefore holds its responses for a bounded time; and what it holds is a reference to the tick's
+//!   shared text, not a copy (`GET /v1/predictions` serves `Latest::text`).
+//! - **HTTP/2 streams**: at most `server.h2_max_streams` at once per connection.
 //! - **TLS** ([`super::tls`]) when configured, with a handshake timeout.
 //! - **Graceful shutdown**: stop accepting, let requests in flight finish, close the rest after
 //!   `server.shutdown_drain_s`.
@@ -16,13 +23,17 @@
 //! WebSocket connections leave this table once upgraded; their own cap and ping/pong live in
 //! [`super::routes`].
 
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::collections::{BTreeMap, HashMap};
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
+use axum::body::Body;
 use axum::Router;
-use hyper::body::Incoming;
+use hyper::body::{Frame, Incoming, SizeHint};
 use hyper::Request;
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
 use hyper_util::server::conn::auto::Builder;
@@ -42,15 +53,120 @@ pub struct ConnConfig {
     pub header_read_timeout: Duration,
     pub tls_handshake_timeout: Duration,
     pub shutdown_drain: Duration,
+    pub response_timeout: Duration,
+    pub h2_max_streams: u32,
+}
+
+/// The peer of a request's connection (a request extension, set by the accept loop).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Peer(pub SocketAddr);
+
+/// The requests a connection has in flight (one for HTTP/1, up to `h2_max_streams` for HTTP/2),
+/// from their start until their response body is done.
+#[derive(Debug)]
+struct Inflight {
+    next: u64,
+    started: BTreeMap<u64, Instant>,
+    /// When the last request finished (or the connection opened): idle since then.
+    idle_since: Instant,
+}
+
+impl Inflight {
+    fn new(now: Instant) -> Inflight {
+        Inflight {
+            next: 0,
+            started: BTreeMap::new(),
+            idle_since: now,
+        }
+    }
+
+    /// The oldest request's start (ids grow with time, so it is the first), or None when idle.
+    fn oldest(&self) -> Option<Instant> {
+        self.started.first_key_value().map(|(_, t)| *t)
+    }
+}
+
+type SharedInflight = Arc<Mutex<Inflight>>;
+
+fn inflight(i: &SharedInflight) -> MutexGuard<'_, Inflight> {
+    i.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 struct Slot {
     opened: Instant,
-    /// A request is being served (set by the service wrapper).
-    busy: Arc<AtomicBool>,
-    /// When the request in service started (ms since `opened`), for the eviction order.
-    busy_since_ms: Arc<AtomicU64>,
+    inflight: SharedInflight,
+    /// ms since `opened` + 1 since when the socket has refused our writes; 0 while it takes them.
+    blocked: Arc<AtomicU64>,
     kill: Arc<Notify>,
+}
+
+/// The connection's socket, watched for writes the peer does not take. hyper hands a body's bytes
+/// to its write buffer and drops the body before they reach the socket, so only the socket can
+/// tell that an HTTP/1 reader stopped reading.
+struct Watched<I> {
+    inner: I,
+    opened: Instant,
+    blocked: Arc<AtomicU64>,
+}
+
+impl<I> Watched<I> {
+    fn note<T>(&self, r: &Poll<T>) {
+        match r {
+            Poll::Pending => {
+                let now = self.opened.elapsed().as_millis() as u64 + 1;
+                let _ = self
+                    .blocked
+                    .compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed);
+            }
+            Poll::Ready(_) => self.blocked.store(0, Ordering::Relaxed),
+        }
+    }
+}
+
+impl<I: AsyncRead + Unpin> AsyncRead for Watched<I> {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_read(cx, buf)
+    }
+}
+
+impl<I: AsyncWrite + Unpin> AsyncWrite for Watched<I> {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
+        let r = Pin::new(&mut self.inner).poll_write(cx, buf);
+        self.note(&r);
+        r
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        let r = Pin::new(&mut self.inner).poll_write_vectored(cx, bufs);
+        self.note(&r);
+        r
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        let r = Pin::new(&mut self.inner).poll_flush(cx);
+        self.note(&r);
+        r
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
 }
 
 /// Every open (not upgraded) connection.
@@ -60,9 +176,36 @@ pub struct Table {
     next: AtomicU64,
 }
 
+/// What the sweeper decides about one connection: its socket refused our writes, or its oldest
+/// request went unanswered, for longer than `respond_within`; or it was idle past `idle_after`.
+fn verdict(
+    s: &Slot,
+    now: Instant,
+    idle_after: Duration,
+    respond_within: Duration,
+) -> Option<&'static str> {
+    let blocked = s.blocked.load(Ordering::Relaxed);
+    if blocked > 0 {
+        let since = s.opened + Duration::from_millis(blocked - 1);
+        if now.saturating_duration_since(since) > respond_within {
+            return Some("response_timeout");
+        }
+    }
+    let f = inflight(&s.inflight);
+    match f.oldest() {
+        Some(t) if now.saturating_duration_since(t) > respond_within => Some("response_timeout"),
+        None if now.saturating_duration_since(f.idle_since) > idle_after => Some("idle_timeout"),
+        _ => None,
+    }
+}
+
 impl Table {
+    fn slots(&self) -> MutexGuard<'_, HashMap<u64, Slot>> {
+        self.slots.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     pub fn len(&self) -> usize {
-        self.slots.lock().expect("conn table").len()
+        self.slots().len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -72,44 +215,121 @@ impl Table {
     /// Makes room for one more under `max`: evicts an idle or long-running connection. False when
     /// every slot holds a young request.
     fn make_room(&self, max: usize, metrics: &Metrics) -> bool {
-        let mut slots = self.slots.lock().expect("conn table");
+        let mut slots = self.slots();
         if slots.len() < max {
             return true;
         }
         let now = Instant::now();
-        let idle = slots
+        let oldest: Vec<(u64, Instant, Option<Instant>)> = slots
             .iter()
-            .filter(|(_, s)| !s.busy.load(Ordering::Relaxed))
-            .min_by_key(|(_, s)| s.opened)
-            .map(|(k, _)| *k);
+            .map(|(k, s)| (*k, s.opened, inflight(&s.inflight).oldest()))
+            .collect();
+        let idle = oldest
+            .iter()
+            .filter(|(_, _, busy)| busy.is_none())
+            .min_by_key(|(_, opened, _)| *opened)
+            .map(|(k, _, _)| *k);
         let victim = idle.or_else(|| {
-            slots
+            oldest
                 .iter()
-                .map(|(k, s)| {
-                    let since =
-                        s.opened + Duration::from_millis(s.busy_since_ms.load(Ordering::Relaxed));
-                    (k, since)
-                })
+                .filter_map(|(k, _, busy)| busy.map(|t| (*k, t)))
                 .filter(|(_, since)| now.saturating_duration_since(*since) > Duration::from_secs(1))
                 .min_by_key(|(_, since)| *since)
-                .map(|(k, _)| *k)
+                .map(|(k, _)| k)
         });
-        match victim {
-            Some(k) => {
-                let s = slots.remove(&k).expect("present");
-                s.kill.notify_one();
-                metrics
-                    .connections_closed
-                    .with_label_values(&[if idle.is_some() {
-                        "evicted_idle"
-                    } else {
-                        "evicted_slow"
-                    }])
-                    .inc();
-                true
-            }
-            None => false,
+        let Some(k) = victim else { return false };
+        if let Some(s) = slots.remove(&k) {
+            s.kill.notify_one();
         }
+        let why = if idle.is_some() {
+            "evicted_idle"
+        } else {
+            "evicted_slow"
+        };
+        metrics.connections_closed.with_label_values(&[why]).inc();
+        true
+    }
+
+    /// Closes every connection past its response deadline or idle too long.
+    fn sweep(&self, cfg: &ConnConfig, metrics: &Metrics) {
+        let now = Instant::now();
+        let mut slots = self.slots();
+        let doomed: Vec<(u64, &'static str)> = slots
+            .iter()
+            .filter_map(|(k, s)| {
+                verdict(s, now, cfg.header_read_timeout, cfg.response_timeout).map(|v| (*k, v))
+            })
+            .collect();
+        for (k, why) in doomed {
+            if let Some(s) = slots.remove(&k) {
+                s.kill.notify_one();
+            }
+            metrics.connections_closed.with_label_values(&[why]).inc();
+        }
+    }
+}
+
+/// Sweeps the table twice a second until shutdown.
+async fn sweeper(table: Arc<Table>, cfg: Arc<ConnConfig>, metrics: Arc<Metrics>) {
+    let mut every = tokio::time::interval(Duration::from_millis(500));
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        every.tick().await;
+        table.sweep(&cfg, &metrics);
+    }
+}
+
+/// A response body that takes its request off the connection's in-flight list when it is done
+/// (written to the end, or dropped with the connection).
+struct Tracked {
+    inner: Body,
+    done: Option<(SharedInflight, u64)>,
+}
+
+impl Tracked {
+    fn wrap(mut self, body: Body) -> Tracked {
+        self.inner = body;
+        self
+    }
+
+    fn finish(&mut self) {
+        if let Some((f, id)) = self.done.take() {
+            let mut f = inflight(&f);
+            f.started.remove(&id);
+            if f.started.is_empty() {
+                f.idle_since = Instant::now();
+            }
+        }
+    }
+}
+
+impl std::ops::Drop for Tracked {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+impl hyper::body::Body for Tracked {
+    type Data = bytes::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Self::Data>, Self::Error>>> {
+        let r = Pin::new(&mut self.inner).poll_frame(cx);
+        if matches!(r, Poll::Ready(None) | Poll::Ready(Some(Err(_)))) {
+            self.finish();
+        }
+        r
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
     }
 }
 
@@ -151,10 +371,11 @@ pub fn trim_heap() {
 /// What a connection task holds of its slot.
 #[derive(Clone)]
 struct SlotHandle {
-    busy: Arc<AtomicBool>,
-    busy_since_ms: Arc<AtomicU64>,
+    inflight: SharedInflight,
+    blocked: Arc<AtomicU64>,
     opened: Instant,
     kill: Arc<Notify>,
+    peer: Peer,
 }
 
 async fn serve_io<I>(
@@ -167,20 +388,35 @@ async fn serve_io<I>(
     I: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
     let SlotHandle {
-        busy,
-        busy_since_ms,
+        inflight: flight,
+        blocked,
         opened,
         kill,
+        peer,
     } = slot;
-    let svc = hyper::service::service_fn(move |req: Request<Incoming>| {
+    let io = Watched {
+        inner: io,
+        opened,
+        blocked,
+    };
+    let svc = hyper::service::service_fn(move |mut req: Request<Incoming>| {
         let app = app.clone();
-        let busy = busy.clone();
-        busy_since_ms.store(opened.elapsed().as_millis() as u64, Ordering::Relaxed);
-        busy.store(true, Ordering::Relaxed);
+        let id = {
+            let mut f = inflight(&flight);
+            let id = f.next;
+            f.next += 1;
+            f.started.insert(id, Instant::now());
+            id
+        };
+        // dropped with the handler if the connection goes first, else handed to the body
+        let guard = Tracked {
+            inner: Body::empty(),
+            done: Some((flight.clone(), id)),
+        };
+        req.extensions_mut().insert(peer);
         async move {
             let r = app.oneshot(req).await;
-            busy.store(false, Ordering::Relaxed);
-            r
+            r.map(|resp| resp.map(|b| guard.wrap(b)))
         }
     });
     let mut b = Builder::new(TokioExecutor::new());
@@ -190,7 +426,7 @@ async fn serve_io<I>(
         .max_buf_size(64 * 1024);
     b.http2()
         .timer(TokioTimer::new())
-        .max_concurrent_streams(64)
+        .max_concurrent_streams(cfg.h2_max_streams)
         .keep_alive_interval(Some(Duration::from_secs(20)))
         .keep_alive_timeout(Duration::from_secs(20));
     let conn = b.serve_connection_with_upgrades(TokioIo::new(io), svc);
@@ -215,9 +451,10 @@ pub async fn serve(
     mut shutdown: watch::Receiver<bool>,
 ) -> anyhow::Result<()> {
     let cfg = Arc::new(cfg);
+    let sweep = tokio::spawn(sweeper(table.clone(), cfg.clone(), metrics.clone()));
     let mut last_accept_error = Instant::now() - Duration::from_secs(60);
     loop {
-        let (tcp, _peer) = tokio::select! {
+        let (tcp, peer) = tokio::select! {
             r = listener.accept() => match r {
                 Ok(c) => c,
                 Err(e) => {
@@ -243,19 +480,21 @@ pub async fn serve(
         }
         let _ = tcp.set_nodelay(true);
         let id = table.next.fetch_add(1, Ordering::Relaxed);
+        let now = Instant::now();
         let slot = Slot {
-            opened: Instant::now(),
-            busy: Arc::new(AtomicBool::new(false)),
-            busy_since_ms: Arc::new(AtomicU64::new(0)),
+            opened: now,
+            inflight: Arc::new(Mutex::new(Inflight::new(now))),
+            blocked: Arc::new(AtomicU64::new(0)),
             kill: Arc::new(Notify::new()),
         };
         let handle = SlotHandle {
-            busy: slot.busy.clone(),
-            busy_since_ms: slot.busy_since_ms.clone(),
-            opened: slot.opened,
+            inflight: slot.inflight.clone(),
+            blocked: slot.blocked.clone(),
+            opened: now,
             kill: slot.kill.clone(),
+            peer: Peer(peer),
         };
-        table.slots.lock().expect("conn table").insert(id, slot);
+        table.slots().insert(id, slot);
         metrics.connections.set(table.len() as i64);
         let (app, cfg, table, metrics, shutdown, tls) = (
             app.clone(),
@@ -283,10 +522,11 @@ pub async fn serve(
                     }
                 }
             }
-            table.slots.lock().expect("conn table").remove(&id);
+            table.slots().remove(&id);
             metrics.connections.set(table.len() as i64);
         });
     }
+    sweep.abort();
     // drain: requests in flight finish (each connection shuts down gracefully), then we go
     let deadline = Instant::now() + cfg.shutdown_drain;
     while !table.is_empty() && Instant::now() < deadline {

@@ -1,7 +1,12 @@
 //! The HTTP side: [`routes`] (handlers and the shared state), [`auth`] (tokens, roles, origins),
-//! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown) and [`tls`].
+//! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown), [`tls`], [`ws`]
+//! (WebSocket transport: bounded frames, control-frame budget, close codes) and [`slots`] (who may
+//! hold how many sockets).
 
 pub mod auth;
 pub mod conn;
 pub mod routes;
+pub mod slots;
+pub mod sockets;
 pub mod tls;
+pub mod ws;

@@ -12,19 +12,18 @@
 //! | `GET /metrics` | metrics | Prometheus text |
 //! | `GET /healthz` | — | liveness |
 //!
-//! Every refusal is JSON `{"code", "error"}` (ingest answers add `accepted` and `rejected`) with a
-//! stable reason code, counted in `deeptrack_http_refusals_total{code}` or, per update,
-//! `deeptrack_track_updates_total{result}`.
+//! Every refusal is JSON `{"code", "reason"}` with a stable reason code, counted in
+//! `deeptrack_http_refusals_total{code}` (per update: `deeptrack_track_updates_total{result}`, in the
+//! ingest answer's `rejected` list): also unknown routes and methods, a `Host` the daemon is not
+//! known by (DNS rebinding, 421), an over-long URI (414) or header block (431), and a body in an
+//! encoding or charset it does not read (415). The WebSocket routes live in [`super::sockets`].
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use axum::extract::rejection::QueryRejection;
-use axum::extract::ws::rejection::WebSocketUpgradeRejection;
-use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
-use axum::extract::{Path, Query, Request, State};
+use axum::extract::{Path, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -32,17 +31,21 @@ use axum::routing::{get, post};
 use axum::{Extension, Json, Router};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
-use tokio::sync::{broadcast, mpsc, watch, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{broadcast, mpsc, watch};
 
 use super::auth::{Auth, Principal, Roles};
+use super::conn::Peer;
+use super::slots::WsSlots;
+use super::sockets;
 use crate::config::Config;
 use crate::ingest::split::{self, BodyError, Item};
 use crate::ingest::{self, Rejected};
 use crate::metrics::Metrics;
 use crate::model::Interface;
-use crate::publish::{Health, Latest, Prediction, Published, Shared, TickResult};
+use crate::publish::{Health, Latest, Shared};
 use crate::quality::Quality;
 use crate::scene::{Counters, Scene, Source, TickJob};
+use crate::view::{Formats, Published};
 
 /// A token bucket of updates for one source.
 #[derive(Debug, Clone, Copy)]
@@ -67,9 +70,12 @@ pub struct AppState {
     pub health: Arc<Health>,
     pub auth: Arc<Auth>,
     pub started: Instant,
-    /// Update budgets per source (one entry per token name: bounded by the token file).
+    /// Update budgets per source: one per token name, and without tokens one per connection
+    /// (bounded: [`MAX_BUDGETS`], the oldest full ones pruned).
     rates: Mutex<HashMap<String, Bucket>>,
-    ws_slots: Arc<Semaphore>,
+    pub ws_slots: Arc<WsSlots>,
+    /// The stream formats clients hold.
+    pub formats: Arc<Formats>,
     pub shutdown: watch::Receiver<bool>,
     /// Live self-scoring, owned by the inference worker (`GET /v1/quality` reads it).
     pub quality: Shared<Quality>,
@@ -85,24 +91,46 @@ pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// The answer to an ingest call (HTTP body or WebSocket ack).
+/// Update budgets kept at most; past it, budgets idle for a minute are forgotten.
+const MAX_BUDGETS: usize = 4096;
+
+/// The answer to an ingest call (HTTP body or WebSocket ack); a whole message refused on a
+/// WebSocket carries the refusal's `code` and `reason` too.
 #[derive(Debug, Serialize, Deserialize, Default, PartialEq)]
 pub struct IngestResponse {
+    #[serde(default)]
     pub accepted: usize,
+    #[serde(default)]
     pub rejected: Vec<Rejected>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub code: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
+    pub reason: Option<String>,
 }
 
 impl IngestResponse {
-    fn refused(code: &str, error: String) -> IngestResponse {
+    pub fn refused(code: &str, reason: String) -> IngestResponse {
         IngestResponse {
             code: Some(code.into()),
-            error: Some(error),
+            reason: Some(reason),
             ..Default::default()
         }
+    }
+}
+
+/// The body of every whole-request refusal.
+#[derive(Debug, Serialize, Deserialize, PartialEq)]
+pub struct Refusal {
+    pub code: String,
+    pub reason: String,
+}
+
+/// The budget an update counts against: the token's name, or for the anonymous client of a daemon
+/// without tokens its connection, so one local client cannot spend another's.
+pub fn budget_key(who: &Principal, peer: Option<Peer>) -> String {
+    match (who.is_anonymous(), peer) {
+        (true, Some(p)) => format!("@{}", p.0),
+        _ => who.name.to_string(),
     }
 }
 
@@ -117,11 +145,11 @@ pub fn router(state: Arc<AppState>) -> Router {
     };
     let ingest = Router::new()
         .route("/v1/tracks", post(post_tracks))
-        .route("/v1/ingest", get(ws_ingest))
+        .route("/v1/ingest", get(sockets::ws_ingest))
         .route_layer(guard(Roles::INGEST));
     let read = Router::new()
         .route("/v1/predictions", get(get_predictions))
-        .route("/v1/predictions/stream", get(ws_stream))
+        .route("/v1/predictions/stream", get(sockets::ws_stream))
         .route("/v1/vehicles/{*id}", get(get_vehicle))
         .route("/v1/status", get(get_status))
         .route("/v1/quality", get(get_quality))
@@ -130,12 +158,79 @@ pub fn router(state: Arc<AppState>) -> Router {
     let metrics = Router::new()
         .route("/metrics", get(get_metrics))
         .route_layer(guard(Roles::METRICS));
+    let st = state.clone();
     Router::new()
         .merge(ingest)
         .merge(read)
         .merge(metrics)
         .route("/healthz", get(healthz))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(st, request_shape))
         .with_state(state)
+}
+
+/// Longest request target (path and query) answered; beyond it `414`.
+const MAX_URI_BYTES: usize = 8 * 1024;
+/// Most header fields and header bytes answered; beyond them `431` (hyper itself refuses past
+/// 64 kB of request head, before any handler runs).
+const MAX_HEADERS: usize = 64;
+const MAX_HEADER_BYTES: usize = 16 * 1024;
+
+/// Checks every request before routing: its size and its `Host` (DNS rebinding). An HTTP/2
+/// request's authority stands for its Host.
+async fn request_shape(State(st): State<Arc<AppState>>, mut req: Request, next: Next) -> Response {
+    let m = &st.metrics;
+    let target = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if target > MAX_URI_BYTES {
+        let why = format!("request target over {MAX_URI_BYTES} bytes");
+        return refuse(m, StatusCode::URI_TOO_LONG, "uri_too_long", why);
+    }
+    let h = req.headers();
+    let bytes: usize = h.iter().map(|(k, v)| k.as_str().len() + v.len()).sum();
+    if h.len() > MAX_HEADERS || bytes > MAX_HEADER_BYTES {
+        let why = format!("over {MAX_HEADERS} header fields or {MAX_HEADER_BYTES} header bytes");
+        return refuse(
+            m,
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            "headers_too_large",
+            why,
+        );
+    }
+    if !req.headers().contains_key(header::HOST) {
+        if let Some(a) = req
+            .uri()
+            .authority()
+            .and_then(|a| HeaderValue::from_str(a.as_str()).ok())
+        {
+            req.headers_mut().insert(header::HOST, a);
+        }
+    }
+    let host = match req.headers().get(header::HOST).map(|v| v.to_str()) {
+        None => None,
+        Some(Ok(h)) => Some(h),
+        Some(Err(_)) => Some(""),
+    };
+    if st.auth.check_host(host).is_err() {
+        let why = "this Host is not a name of the daemon (auth.allowed_hosts)";
+        return refuse(m, StatusCode::MISDIRECTED_REQUEST, "host_not_allowed", why);
+    }
+    next.run(req).await
+}
+
+async fn not_found(State(st): State<Arc<AppState>>, req: Request) -> Response {
+    let why = format!("no route {}", req.uri().path());
+    refuse(&st.metrics, StatusCode::NOT_FOUND, "not_found", why)
+}
+
+async fn method_not_allowed(State(st): State<Arc<AppState>>, req: Request) -> Response {
+    let why = format!("{} is not served on {}", req.method(), req.uri().path());
+    refuse(
+        &st.metrics,
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        why,
+    )
 }
 
 /// A whole-request refusal: JSON, a reason code, counted.
@@ -146,7 +241,11 @@ pub fn refuse(
     msg: impl Into<String>,
 ) -> Response {
     metrics.http_refusals.with_label_values(&[code]).inc();
-    (status, Json(IngestResponse::refused(code, msg.into()))).into_response()
+    let body = Refusal {
+        code: code.into(),
+        reason: msg.into(),
+    };
+    (status, Json(body)).into_response()
 }
 
 fn query_param<'a>(query: Option<&'a str>, name: &str) -> Option<&'a str> {
@@ -190,6 +289,7 @@ async fn authorize(st: Arc<AppState>, role: Roles, mut req: Request, next: Next)
                     super::auth::Denied::Origin => {
                         "requests from this browser origin are not allowed"
                     }
+                    super::auth::Denied::Host => "this Host is not a name of the daemon",
                 },
             );
             if status == StatusCode::UNAUTHORIZED {
@@ -202,11 +302,17 @@ async fn authorize(st: Arc<AppState>, role: Roles, mut req: Request, next: Next)
 }
 
 impl AppState {
-    /// Takes `n` updates from the source's budget; false when it is spent.
-    fn take_budget(&self, source: &str, n: usize) -> bool {
+    /// Takes `n` updates from the budget `key` (see [`budget_key`]); false when it is spent.
+    pub fn take_budget(&self, source: &str, n: usize) -> bool {
         let l = &self.cfg.limits;
         let now = Instant::now();
         let mut rates = lock(&self.rates);
+        if rates.len() >= MAX_BUDGETS && !rates.contains_key(source) {
+            rates.retain(|_, b| now.duration_since(b.at) < Duration::from_secs(60));
+            if rates.len() >= MAX_BUDGETS {
+                return false; // 4096 clients active within a minute: no budget for a new one
+            }
+        }
         let b = rates.entry(source.to_string()).or_insert(Bucket {
             tokens: l.update_burst_per_source,
             at: now,
@@ -348,10 +454,53 @@ pub async fn quiet_clock(state: Arc<AppState>) {
     }
 }
 
-/// The media type of a request, lower case, parameters dropped (`Application/JSON; charset=utf-8`).
-fn media_type(headers: &HeaderMap) -> Option<String> {
-    let v = headers.get(header::CONTENT_TYPE)?.to_str().ok()?;
-    Some(v.split(';').next()?.trim().to_ascii_lowercase())
+/// The media type of a request, lower case, and whether its `charset` (if any) is UTF-8
+/// (`Application/JSON; charset="UTF-8"`). A type that is not text is `Some("")`.
+fn media_type(headers: &HeaderMap) -> Option<(String, bool)> {
+    let Ok(v) = headers.get(header::CONTENT_TYPE)?.to_str() else {
+        return Some((String::new(), false));
+    };
+    let mut parts = v.split(';');
+    let mt = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+    let utf8 = parts
+        .filter_map(|p| p.split_once('='))
+        .filter(|(k, _)| k.trim().eq_ignore_ascii_case("charset"))
+        .all(|(_, c)| {
+            let c = c.trim().trim_matches('"');
+            c.eq_ignore_ascii_case("utf-8") || c.eq_ignore_ascii_case("utf8")
+        });
+    Some((mt, utf8))
+}
+
+/// Refuses a body in a `Content-Encoding` or a charset we do not read (415): gzip bytes are not
+/// malformed JSON, and UTF-16 read as UTF-8 would be.
+fn check_encoding(state: &AppState, headers: &HeaderMap, utf8: bool) -> Result<(), Response> {
+    let m = &state.metrics;
+    let enc = headers.get_all(header::CONTENT_ENCODING).iter().any(|v| {
+        v.to_str().map_or(true, |s| {
+            s.split(',')
+                .any(|e| !e.trim().eq_ignore_ascii_case("identity"))
+        })
+    });
+    if enc {
+        let why = "Content-Encoding is not supported: send the body uncompressed";
+        return Err(refuse(
+            m,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_encoding",
+            why,
+        ));
+    }
+    if !utf8 {
+        let why = "only charset=utf-8 is read";
+        return Err(refuse(
+            m,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            why,
+        ));
+    }
+    Ok(())
 }
 
 async fn read_body(state: &AppState, req: Request) -> Result<axum::body::Bytes, Response> {
@@ -414,9 +563,13 @@ fn body_error(state: &AppState, e: BodyError) -> Response {
 async fn post_tracks(
     State(state): State<Arc<AppState>>,
     Extension(who): Extension<Principal>,
+    peer: Option<Extension<Peer>>,
     req: Request,
 ) -> Response {
-    let mt = media_type(req.headers()).unwrap_or_else(|| "application/json".into());
+    let (mt, utf8) = media_type(req.headers()).unwrap_or_else(|| ("application/json".into(), true));
+    if let Err(r) = check_encoding(&state, req.headers(), utf8) {
+        return r;
+    }
     let ndjson = mt == "application/x-ndjson" || mt == "application/ndjson";
     if !ndjson && mt != "application/json" {
         return refuse(
@@ -440,7 +593,7 @@ async fn post_tracks(
         Ok(i) => i,
         Err(e) => return body_error(&state, e),
     };
-    if !state.take_budget(&who.name, items.len()) {
+    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), items.len()) {
         let mut r = refuse(
             &state.metrics,
             StatusCode::TOO_MANY_REQUESTS,
@@ -463,444 +616,10 @@ async fn post_tracks(
     (status, Json(resp)).into_response()
 }
 
-/// A WebSocket slot and the client gauge, released together.
-struct WsClient {
-    _permit: OwnedSemaphorePermit,
-    metrics: Arc<Metrics>,
-}
-
-impl Drop for WsClient {
-    fn drop(&mut self) {
-        self.metrics.ws_clients.dec();
-    }
-}
-
-fn ws_slot(state: &AppState) -> Result<WsClient, Response> {
-    match state.ws_slots.clone().try_acquire_owned() {
-        Ok(p) => {
-            state.metrics.ws_clients.inc();
-            Ok(WsClient {
-                _permit: p,
-                metrics: state.metrics.clone(),
-            })
-        }
-        Err(_) => Err(refuse(
-            &state.metrics,
-            StatusCode::SERVICE_UNAVAILABLE,
-            "too_many_ws_clients",
-            format!(
-                "{} WebSocket clients connected (server.max_ws_clients)",
-                state.cfg.server.max_ws_clients
-            ),
-        )),
-    }
-}
-
-async fn close(socket: &mut WebSocket, code: u16, reason: &'static str) {
-    let frame = Message::Close(Some(CloseFrame {
-        code,
-        reason: Utf8Bytes::from_static(reason),
-    }));
-    let _ = tokio::time::timeout(Duration::from_secs(1), socket.send(frame)).await;
-}
-
-/// Ping timer and dead-peer detection for one socket.
-struct Liveness {
-    ping: tokio::time::Interval,
-    last_seen: Instant,
-    timeout: Duration,
-}
-
-impl Liveness {
-    fn new(cfg: &crate::config::ServerConfig) -> Liveness {
-        let every = Duration::from_secs_f64(cfg.ws_ping_interval_s);
-        let mut ping = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
-        ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        Liveness {
-            ping,
-            last_seen: Instant::now(),
-            timeout: Duration::from_secs_f64(cfg.ws_pong_timeout_s),
-        }
-    }
-
-    fn dead(&self) -> bool {
-        self.last_seen.elapsed() > self.timeout
-    }
-}
-
-/// axum's own rejections (not a WebSocket upgrade, a bad query) as JSON with a code, like ours.
-fn rejection(state: &AppState, r: impl IntoResponse) -> Response {
-    let r = r.into_response();
-    let status = r.status();
-    refuse(
-        &state.metrics,
-        status,
-        "malformed",
-        format!(
-            "request refused: {}",
-            status.canonical_reason().unwrap_or("bad request")
-        ),
-    )
-}
-
-async fn ws_ingest(
-    State(state): State<Arc<AppState>>,
-    Extension(who): Extension<Principal>,
-    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
-) -> Response {
-    let ws = match ws {
-        Ok(w) => w,
-        Err(e) => return rejection(&state, e),
-    };
-    let slot = match ws_slot(&state) {
-        Ok(s) => s,
-        Err(r) => return r,
-    };
-    let max = state.cfg.limits.max_body_bytes;
-    ws.max_message_size(max)
-        .max_frame_size(max)
-        .on_upgrade(move |socket| ingest_socket(state, who, socket, slot))
-}
-
-async fn ingest_socket(
-    state: Arc<AppState>,
-    who: Principal,
-    mut socket: WebSocket,
-    _slot: WsClient,
-) {
-    let mut live = Liveness::new(&state.cfg.server);
-    let mut shutdown = state.shutdown.clone();
-    let l = &state.cfg.limits;
-    loop {
-        let msg = tokio::select! {
-            m = socket.recv() => m,
-            _ = live.ping.tick() => {
-                if live.dead() {
-                    state.metrics.ws_clients_dropped.with_label_values(&["dead_peer"]).inc();
-                    close(&mut socket, 1001, "no answer to pings").await;
-                    return;
-                }
-                let _ = socket.send(Message::Ping(Default::default())).await;
-                continue;
-            }
-            _ = stopped(&mut shutdown) => {
-                state.metrics.ws_clients_dropped.with_label_values(&["shutdown"]).inc();
-                close(&mut socket, 1001, "server shutting down").await;
-                return;
-            }
-        };
-        live.last_seen = Instant::now();
-        let text = match msg {
-            Some(Ok(Message::Text(t))) => t,
-            Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
-            Some(Ok(Message::Binary(_))) => {
-                let r =
-                    IngestResponse::refused("malformed", "send updates as text messages".into());
-                state
-                    .metrics
-                    .http_refusals
-                    .with_label_values(&["malformed"])
-                    .inc();
-                let _ = socket
-                    .send(Message::Text(
-                        serde_json::to_string(&r).expect("json").into(),
-                    ))
-                    .await;
-                continue;
-            }
-            Some(Ok(_)) => continue,
-        };
-        let resp = match split::split_json(text.as_bytes(), l.max_batch, l.max_json_depth) {
-            Ok(items) if !state.take_budget(&who.name, items.len()) => {
-                state
-                    .metrics
-                    .http_refusals
-                    .with_label_values(&["rate_limited"])
-                    .inc();
-                IngestResponse::refused(
-                    "rate_limited",
-                    format!(
-                        "over {} updates/s for this source",
-                        l.updates_per_s_per_source
-                    ),
-                )
-            }
-            Ok(items) => ingest_items(&state, &who, items).await,
-            Err(e) => {
-                state
-                    .metrics
-                    .http_refusals
-                    .with_label_values(&[e.code()])
-                    .inc();
-                IngestResponse::refused(e.code(), e.message())
-            }
-        };
-        if socket
-            .send(Message::Text(
-                serde_json::to_string(&resp).expect("json").into(),
-            ))
-            .await
-            .is_err()
-        {
-            break;
-        }
-    }
-}
-
-/// What a stream client asked for (query string); every part optional.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StreamQuery {
-    /// Vehicle ids, comma-separated.
-    pub ids: Option<String>,
-    /// Along-road range of the vehicle's position at t0, metres.
-    pub y_min: Option<f64>,
-    pub y_max: Option<f64>,
-    /// Horizon steps to keep (1..=25, comma-separated; 5,10,15,20,25 = the 1..5 s points).
-    pub horizons: Option<String>,
-    /// Decimal places of every number (0..=6).
-    pub decimals: Option<u32>,
-    /// Leave out the vehicles that were not predicted.
-    pub predictions_only: Option<bool>,
-    /// The WebSocket token (read by the auth layer).
-    pub access_token: Option<String>,
-}
-
-/// A parsed subscription.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct StreamFilter {
-    ids: Option<HashSet<String>>,
-    y: Option<(f64, f64)>,
-    horizons: Option<Vec<usize>>,
-    decimals: Option<u32>,
-    predictions_only: bool,
-}
-
-impl StreamFilter {
-    pub fn parse(q: &StreamQuery, fut_len: usize) -> Result<StreamFilter, String> {
-        let ids = match &q.ids {
-            None => None,
-            Some(s) => {
-                let set: HashSet<String> = s
-                    .split(',')
-                    .map(str::trim)
-                    .filter(|x| !x.is_empty())
-                    .map(String::from)
-                    .collect();
-                if set.len() > 10_000 {
-                    return Err("at most 10000 ids".into());
-                }
-                Some(set)
-            }
-        };
-        let y = match (q.y_min, q.y_max) {
-            (None, None) => None,
-            (a, b) => {
-                let (a, b) = (a.unwrap_or(f64::NEG_INFINITY), b.unwrap_or(f64::INFINITY));
-                if a.is_nan() || b.is_nan() || a > b {
-                    return Err("y_min must not exceed y_max".into());
-                }
-                Some((a, b))
-            }
-        };
-        let horizons = match &q.horizons {
-            None => None,
-            Some(s) => {
-                let mut v = Vec::new();
-                for p in s.split(',').map(str::trim).filter(|x| !x.is_empty()) {
-                    let k: usize = p
-                        .parse()
-                        .map_err(|_| format!("horizon {p:?} is not a step"))?;
-                    if !(1..=fut_len).contains(&k) {
-                        return Err(format!("horizons are steps 1..={fut_len}"));
-                    }
-                    v.push(k - 1);
-                }
-                v.sort_unstable();
-                v.dedup();
-                Some(v)
-            }
-        };
-        if q.decimals.is_some_and(|d| d > 6) {
-            return Err("decimals must be 0..=6".into());
-        }
-        Ok(StreamFilter {
-            ids,
-            y,
-            horizons,
-            decimals: q.decimals,
-            predictions_only: q.predictions_only.unwrap_or(false),
-        })
-    }
-
-    pub fn is_identity(&self) -> bool {
-        *self == StreamFilter::default()
-    }
-
-    /// The client's view of a tick.
-    pub fn apply(&self, t: &TickResult) -> TickResult {
-        let r = |x: f64| match self.decimals {
-            Some(d) => {
-                let s = 10f64.powi(d as i32);
-                (x * s).round() / s
-            }
-            None => x,
-        };
-        let keep = |id: &str| self.ids.as_ref().is_none_or(|s| s.contains(id));
-        let predictions = t
-            .predictions
-            .iter()
-            .filter(|p| keep(&p.id))
-            .filter(|p| self.y.is_none_or(|(a, b)| p.y0 >= a && p.y0 <= b))
-            .map(|p| {
-                let pts: Vec<_> = match &self.horizons {
-                    Some(h) => h.iter().filter_map(|&k| p.points.get(k).cloned()).collect(),
-                    None => p.points.clone(),
-                };
-                Prediction {
-                    id: p.id.clone(),
-                    t0: p.t0,
-                    x0: r(p.x0),
-                    y0: r(p.y0),
-                    points: pts
-                        .into_iter()
-                        .map(|mut q| {
-                            q.x = r(q.x);
-                            q.y = r(q.y);
-                            q.sigma_x = r(q.sigma_x);
-                            q.sigma_y = r(q.sigma_y);
-                            q.rho = r(q.rho);
-                            q.t = (q.t * 1e6).round() / 1e6;
-                            q
-                        })
-                        .collect(),
-                    model: p.model.clone(),
-                    coasted_s: p.coasted_s,
-                }
-            })
-            .collect();
-        TickResult {
-            tick: t.tick,
-            t0: t.t0,
-            model: t.model.clone(),
-            tracked: t.tracked,
-            predictions,
-            not_predicted: if self.predictions_only {
-                Vec::new()
-            } else {
-                t.not_predicted
-                    .iter()
-                    .filter(|n| keep(&n.id))
-                    .cloned()
-                    .collect()
-            },
-        }
-    }
-}
-
-async fn ws_stream(
-    State(state): State<Arc<AppState>>,
-    q: Result<Query<StreamQuery>, QueryRejection>,
-    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
-) -> Response {
-    let Query(q) = match q {
-        Ok(q) => q,
-        Err(e) => {
-            return refuse(
-                &state.metrics,
-                StatusCode::BAD_REQUEST,
-                "malformed",
-                format!("stream query: {}", e.body_text()),
-            )
-        }
-    };
-    let ws = match ws {
-        Ok(w) => w,
-        Err(e) => return rejection(&state, e),
-    };
-    let filter = match StreamFilter::parse(&q, state.iface.fut_len) {
-        Ok(f) => f,
-        Err(e) => return refuse(&state.metrics, StatusCode::BAD_REQUEST, "malformed", e),
-    };
-    let slot = match ws_slot(&state) {
-        Ok(s) => s,
-        Err(r) => return r,
-    };
-    ws.on_upgrade(move |socket| stream_socket(state, socket, filter, slot))
-}
-
-async fn stream_socket(
-    state: Arc<AppState>,
-    mut socket: WebSocket,
-    filter: StreamFilter,
-    _slot: WsClient,
-) {
-    let mut rx = state.stream.subscribe();
-    let mut live = Liveness::new(&state.cfg.server);
-    let mut shutdown = state.shutdown.clone();
-    let (m, cfg) = (&state.metrics, &state.cfg.server);
-    let send_timeout = Duration::from_secs_f64(cfg.ws_send_timeout_s);
-    loop {
-        tokio::select! {
-            msg = rx.recv() => match msg {
-                Ok(p) => {
-                    // too far behind: drop it before it costs more (its queue is lost, counted)
-                    if rx.len() > cfg.stream_max_lag_ticks {
-                        m.ws_dropped.inc_by(rx.len() as u64 + 1);
-                        m.ws_clients_dropped.with_label_values(&["lagging"]).inc();
-                        close(&mut socket, 1008, "too far behind the stream").await;
-                        return;
-                    }
-                    let text = if filter.is_identity() {
-                        p.text.clone()
-                    } else {
-                        serde_json::to_string(&filter.apply(&p.tick)).expect("json").into()
-                    };
-                    match tokio::time::timeout(send_timeout, socket.send(Message::Text(text))).await {
-                        Ok(Ok(())) => {}
-                        Ok(Err(_)) => return,
-                        Err(_) => {
-                            m.ws_dropped.inc_by(rx.len() as u64 + 1);
-                            m.ws_clients_dropped.with_label_values(&["send_timeout"]).inc();
-                            return; // a socket that takes no data takes no close frame either
-                        }
-                    }
-                }
-                Err(broadcast::error::RecvError::Lagged(n)) => {
-                    m.ws_dropped.inc_by(n + rx.len() as u64);
-                    m.ws_clients_dropped.with_label_values(&["lagging"]).inc();
-                    close(&mut socket, 1008, "too far behind the stream").await;
-                    return;
-                }
-                Err(broadcast::error::RecvError::Closed) => return,
-            },
-            incoming = socket.recv() => {
-                live.last_seen = Instant::now();
-                match incoming {
-                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => {}
-                }
-            },
-            _ = live.ping.tick() => {
-                if live.dead() {
-                    m.ws_clients_dropped.with_label_values(&["dead_peer"]).inc();
-                    close(&mut socket, 1001, "no answer to pings").await;
-                    return;
-                }
-                let _ = tokio::time::timeout(send_timeout, socket.send(Message::Ping(Default::default()))).await;
-            }
-            _ = stopped(&mut shutdown) => {
-                m.ws_clients_dropped.with_label_values(&["shutdown"]).inc();
-                close(&mut socket, 1001, "server shutting down").await;
-                return;
-            }
-        }
-    }
-}
-
+/// The latest tick's shared text: a reader that does not read holds a reference to it, not a copy.
 async fn get_predictions(State(state): State<Arc<AppState>>) -> Response {
-    let tick = lock(&state.latest).tick.clone();
-    Json(tick.as_ref().clone()).into_response()
+    let text = lock(&state.latest).text.clone();
+    ([(header::CONTENT_TYPE, "application/json")], text).into_response()
 }
 
 async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
@@ -926,14 +645,8 @@ async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>)
         (p, r)
     };
     if track.is_none() && prediction.is_none() {
-        return (
-            StatusCode::NOT_FOUND,
-            Json(IngestResponse::refused(
-                "not_found",
-                format!("vehicle {id:?} is not tracked"),
-            )),
-        )
-            .into_response();
+        let why = format!("vehicle {id:?} is not tracked");
+        return refuse(&state.metrics, StatusCode::NOT_FOUND, "not_found", why);
     }
     Json(json!({
         "id": id,
@@ -1044,24 +757,27 @@ async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     if state.readiness().0 {
         (StatusCode::OK, Json(json!({"ready": true}))).into_response()
     } else {
-        (
+        let why = "the inference worker is not running or is stuck on a tick";
+        refuse(
+            &state.metrics,
             StatusCode::SERVICE_UNAVAILABLE,
-            Json(json!({"ready": false, "code": "worker_not_ready",
-                "error": "the inference worker is not running or is stuck on a tick"})),
+            "worker_not_ready",
+            why,
         )
-            .into_response()
     }
 }
 
 async fn healthz(State(state): State<Arc<AppState>>) -> Response {
     if state.healthy() {
-        (StatusCode::OK, "ok").into_response()
+        (StatusCode::OK, Json(json!({"ok": true}))).into_response()
     } else {
-        (
+        let why = "inference worker dead or stuck";
+        refuse(
+            &state.metrics,
             StatusCode::SERVICE_UNAVAILABLE,
-            "inference worker dead or stuck",
+            "worker_dead",
+            why,
         )
-            .into_response()
     }
 }
 
@@ -1082,7 +798,8 @@ pub struct Parts {
 /// Creates the shared state.
 pub fn new_state(p: Parts) -> Arc<AppState> {
     let scene = Arc::new(Mutex::new(Scene::new(&p.cfg, p.iface.clone())));
-    let ws = p.cfg.server.max_ws_clients;
+    let ws_slots = WsSlots::new(&p.cfg.server, Some(p.metrics.clone()));
+    let formats = Formats::new(p.cfg.server.max_stream_formats);
     Arc::new(AppState {
         cfg: p.cfg,
         iface: p.iface,
@@ -1097,7 +814,8 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
         auth: p.auth,
         started: Instant::now(),
         rates: Mutex::new(HashMap::new()),
-        ws_slots: Arc::new(Semaphore::new(ws)),
+        ws_slots,
+        formats,
         shutdown: p.shutdown,
         quality: p.quality,
     })

@@ -60,18 +60,22 @@ impl Tls {
     }
 
     pub fn acceptor(&self) -> TlsAcceptor {
-        self.acceptor.read().expect("tls lock").clone()
+        self.acceptor
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Re-reads the pair when `force` or when a file changed; Some(result) when it read.
     pub fn reload(&self, force: bool) -> Option<Result<()>> {
         let now = (mtime(&self.cert), mtime(&self.key));
-        if !force && now == *self.mtimes.read().expect("tls lock") {
+        if !force && now == *self.mtimes.read().unwrap_or_else(|p| p.into_inner()) {
             return None;
         }
-        *self.mtimes.write().expect("tls lock") = now;
+        *self.mtimes.write().unwrap_or_else(|p| p.into_inner()) = now;
         Some(server_config(&self.cert, &self.key).map(|cfg| {
-            *self.acceptor.write().expect("tls lock") = TlsAcceptor::from(Arc::new(cfg));
+            *self.acceptor.write().unwrap_or_else(|p| p.into_inner()) =
+                TlsAcceptor::from(Arc::new(cfg));
         }))
     }
 }

@@ -448,7 +448,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
                 let r = v["rejected"].as_array().map_or(0, |a| a.len());
                 rejected += r;
                 if first_error.is_none() {
-                    first_error = v["error"].as_str().map(str::to_string).or_else(|| {
+                    first_error = v["reason"].as_str().map(str::to_string).or_else(|| {
                         v["rejected"]
                             .get(0)
                             .and_then(|x| x["reason"].as_str())

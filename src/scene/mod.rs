@@ -265,8 +265,18 @@ impl Scene {
 
     /// One update on its own (tests, benchmarks): a whole call.
     pub fn apply_one(&mut self, u: &Update, arrival: Instant) -> Result<Applied, Reject> {
+        self.apply_one_from(u, arrival, Source::ANONYMOUS)
+    }
+
+    /// One update of `src` on its own: a whole call.
+    pub fn apply_one_from(
+        &mut self,
+        u: &Update,
+        arrival: Instant,
+        src: Source,
+    ) -> Result<Applied, Reject> {
         let mut call = self.begin(arrival);
-        let r = self.apply(&mut call, u, Source::ANONYMOUS);
+        let r = self.apply(&mut call, u, src);
         self.finish(call);
         r
     }
@@ -281,6 +291,14 @@ impl Scene {
     /// never changed by a refused one.
     pub fn apply(&mut self, call: &mut Call, u: &Update, src: Source) -> Result<Applied, Reject> {
         let source = src.name;
+        if !src.drives_clock && self.clock().is_none() {
+            // no window yet to hold it to: a source that cannot start the clock could otherwise
+            // park vehicles at any time (t = 1e9) for as long as it likes
+            return Err(Reject::new(
+                "no_clock",
+                "the scene clock has not started: updates of sources without the clock role wait for the first clock update",
+            ));
+        }
         if let Err(r) = call.window.check(u.t) {
             // only clock sources can move the clock: the others' refusals cost no scan of the scene
             if src.drives_clock && {
@@ -848,7 +866,9 @@ mod tests {
                 .label,
             "source_cap"
         );
+        s.finish(call);
         // the same id from another source is another vehicle; it cannot touch radar/1
+        let mut call = s.begin(now);
         s.apply(&mut call, &upd("1", 1.0, 900.0), other).unwrap();
         s.finish(call);
         assert_eq!(s.vehicle("radar/1").unwrap().track.last().unwrap().y, 10.0);
@@ -858,6 +878,16 @@ mod tests {
         let mut c2 = Config::default();
         c2.scene.max_vehicles = 3;
         let mut s2 = Scene::new(&c2, iface());
+        // before any clock update, a source without the clock role is held off
+        assert_eq!(
+            s2.apply_one_from(&upd("0", 1.0, 0.0), now, other)
+                .unwrap_err()
+                .label,
+            "no_clock"
+        );
+        assert!(s2.is_empty());
+        s2.apply_one_from(&upd("0", 0.9, 0.0), now, radar).unwrap();
+        s2.remove("radar/0");
         let mut call = s2.begin(now);
         for id in ["1", "2", "3"] {
             s2.apply(&mut call, &upd(id, 1.0, 0.0), other).unwrap();
