@@ -671,7 +671,7 @@ impl Config {
         count(
             "server.ws_max_write_buffer_bytes",
             v.ws_max_write_buffer_bytes,
-            2 * crate::http::ws::FRAME_BYTES,
+            128 * 1024, // two frames of http::ws::FRAME_BYTES
             1 << 30,
         )?;
         count("server.max_stream_formats", v.max_stream_formats, 0, 1024)?;

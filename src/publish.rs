@@ -11,7 +11,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use serde::Serialize;
 use tokio::sync::{broadcast, mpsc};
 
 use crate::config::{Config, KinematicConfig, PlausibilityConfig};
@@ -24,59 +23,7 @@ use crate::quality::{self, Quality};
 use crate::scene::TickJob;
 use crate::view::Published;
 
-/// One predicted point in the road frame.
-#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
-pub struct Point {
-    pub t: f64,
-    pub x: f64,
-    pub y: f64,
-    pub sigma_x: f64,
-    pub sigma_y: f64,
-    pub rho: f64,
-}
-
-/// A vehicle's prediction at one tick.
-#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
-pub struct Prediction {
-    pub id: String,
-    pub t0: f64,
-    /// Position at t0 (interpolated), road frame.
-    pub x0: f64,
-    pub y0: f64,
-    pub points: Vec<Point>,
-    /// Which model produced it: `network`, or the kinematic fallback (`cv`, `decay`).
-    #[serde(default = "network")]
-    pub model: String,
-    /// Seconds the vehicle has been coasted through a tracker dropout (absent: observed at t0).
-    #[serde(default, skip_serializing_if = "is_zero")]
-    pub coasted_s: f64,
-}
-
-fn network() -> String {
-    Kind::Network.as_str().into()
-}
-
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
-}
-
-/// A vehicle tracked at a tick but not predicted, and why.
-#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
-pub struct NotPredicted {
-    pub id: String,
-    pub reason: String,
-}
-
-/// Everything published for one tick.
-#[derive(Debug, Clone, Serialize, serde::Deserialize, Default)]
-pub struct TickResult {
-    pub tick: i64,
-    pub t0: f64,
-    pub model: String,
-    pub tracked: usize,
-    pub predictions: Vec<Prediction>,
-    pub not_predicted: Vec<NotPredicted>,
-}
+pub use crate::api::{NotPredicted, Point, Prediction, TickResult};
 
 /// The latest tick, its text (shared by every `GET /v1/predictions`: a reader that does not read
 /// holds a reference count, not a copy) and a per-vehicle index into it.

@@ -20,7 +20,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 
-use crate::publish::{Prediction, TickResult};
+use crate::api::{Prediction, TickResult};
 
 /// How the numbers of a prediction are written: which horizon steps, how many decimals.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Hash)]
@@ -419,7 +419,7 @@ impl StreamFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::publish::{NotPredicted, Point};
+    use crate::api::{NotPredicted, Point};
 
     fn tick(n: usize) -> TickResult {
         TickResult {

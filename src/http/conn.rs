@@ -92,6 +92,27 @@ fn inflight(i: &SharedInflight) -> MutexGuard<'_, Inflight> {
     i.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+impl Slot {
+    /// A new connection's table entry and what its task keeps of it.
+    fn open(peer: Peer) -> (Slot, SlotHandle) {
+        let now = Instant::now();
+        let slot = Slot {
+            opened: now,
+            inflight: Arc::new(Mutex::new(Inflight::new(now))),
+            blocked: Arc::new(AtomicU64::new(0)),
+            kill: Arc::new(Notify::new()),
+        };
+        let handle = SlotHandle {
+            inflight: slot.inflight.clone(),
+            blocked: slot.blocked.clone(),
+            opened: now,
+            kill: slot.kill.clone(),
+            peer,
+        };
+        (slot, handle)
+    }
+}
+
 struct Slot {
     opened: Instant,
     inflight: SharedInflight,
@@ -480,20 +501,7 @@ pub async fn serve(
         }
         let _ = tcp.set_nodelay(true);
         let id = table.next.fetch_add(1, Ordering::Relaxed);
-        let now = Instant::now();
-        let slot = Slot {
-            opened: now,
-            inflight: Arc::new(Mutex::new(Inflight::new(now))),
-            blocked: Arc::new(AtomicU64::new(0)),
-            kill: Arc::new(Notify::new()),
-        };
-        let handle = SlotHandle {
-            inflight: slot.inflight.clone(),
-            blocked: slot.blocked.clone(),
-            opened: now,
-            kill: slot.kill.clone(),
-            peer: Peer(peer),
-        };
+        let (slot, handle) = Slot::open(Peer(peer));
         table.slots().insert(id, slot);
         metrics.connections.set(table.len() as i64);
         let (app, cfg, table, metrics, shutdown, tls) = (
