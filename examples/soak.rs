@@ -1,6 +1,8 @@
 //! Soak under attack: a tracker streams N vehicles at 10 Hz while a second source attacks the clock
-//! and the parser, 50 stream clients never read, and waves of idle and slow connections hit the
-//! port. Prints RSS, tick p50/p99 and every loss once per interval and a summary at the end.
+//! and the parser, 50 stream clients never read, waves of idle and slow connections hit the port,
+//! and the second ring's attacks (examples/common/attacks.rs: ping flood, HTTP/2 with a shut window,
+//! HTTP/1 readers that never read, 250 filtered streams, slot lockout) take turns, 20 s each every
+//! 100 s from 45 s on (`--ring2 false` leaves them out; they need `--read-attacker-tokens`). Prints RSS, tick p50/p99 and every loss once per interval and a summary at the end.
 //!   scripts/soak.sh            (starts a release daemon with tokens and runs this for 10 min)
 //! Traffic goes only to the given loopback address; every loop is bounded by --seconds.
 
@@ -18,6 +20,11 @@ use tokio_tungstenite::tungstenite::Message;
 #[path = "common/args.rs"]
 mod args;
 use args::arg;
+#[path = "common/attacks.rs"]
+mod attacks;
+#[path = "common/measure.rs"]
+mod measure;
+use measure::{buckets, metric, quantile, rss_kib};
 
 #[derive(Default)]
 struct Counts {
@@ -27,72 +34,6 @@ struct Counts {
     ticks: AtomicU64,
     missed_ticks: AtomicU64,
     last_tick: AtomicU64,
-}
-
-fn rss_kib(pid: u32) -> u64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse().ok())
-        })
-        .unwrap_or(0)
-}
-
-/// Cumulative buckets of a histogram: (upper bound, count).
-fn buckets(text: &str, name: &str) -> Vec<(f64, f64)> {
-    text.lines()
-        .filter(|l| l.starts_with(&format!("{name}_bucket{{")))
-        .filter_map(|l| {
-            let le = l.split("le=\"").nth(1)?.split('"').next()?;
-            let le = if le == "+Inf" {
-                f64::INFINITY
-            } else {
-                le.parse().ok()?
-            };
-            Some((le, l.rsplit(' ').next()?.parse().ok()?))
-        })
-        .collect()
-}
-
-/// Quantile of the observations between two bucket snapshots (linear within a bucket).
-fn quantile(now: &[(f64, f64)], before: &[(f64, f64)], q: f64) -> f64 {
-    let d: Vec<(f64, f64)> = now
-        .iter()
-        .zip(before.iter().chain(std::iter::repeat(&(0.0, 0.0))))
-        .map(|(a, b)| (a.0, a.1 - b.1))
-        .collect();
-    let total = d.last().map_or(0.0, |x| x.1);
-    if total <= 0.0 {
-        return f64::NAN;
-    }
-    let want = q * total;
-    let mut prev = (0.0, 0.0);
-    for &(le, c) in &d {
-        if c >= want {
-            if !le.is_finite() {
-                return prev.0;
-            }
-            let frac = if c > prev.1 {
-                (want - prev.1) / (c - prev.1)
-            } else {
-                1.0
-            };
-            return prev.0 + frac * (le - prev.0);
-        }
-        prev = (le, c);
-    }
-    prev.0
-}
-
-fn metric(text: &str, line: &str) -> f64 {
-    text.lines()
-        .find(|l| l.starts_with(line) && l[line.len()..].starts_with([' ', '{']))
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0.0)
 }
 
 async fn ws(
@@ -319,6 +260,44 @@ async fn main() -> anyhow::Result<()> {
         opened
     });
 
+    // the second ring, one attack at a time
+    let ring2 = {
+        let target = Arc::new(attacks::Target {
+            addr,
+            wsu: wsu.clone(),
+            tracker: tracker.clone(),
+            attackers: arg("--read-attacker-tokens", "")
+                .split(',')
+                .filter(|t| !t.is_empty())
+                .map(String::from)
+                .collect(),
+        });
+        let on = arg("--ring2", "true") == "true" && !target.attackers.is_empty();
+        tokio::spawn(async move {
+            let names = ["pingflood", "h2window", "slowread", "filters", "slots"];
+            let mut said = Vec::new();
+            for k in 0.. {
+                let at = start + Duration::from_secs(45 + 100 * k as u64);
+                if !on || at + Duration::from_secs(20) > end {
+                    break;
+                }
+                tokio::time::sleep_until(at.into()).await;
+                let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+                let name = names[k % names.len()];
+                let task = tokio::spawn(attacks::run(target.clone(), name.into(), stop.clone()));
+                tokio::time::sleep(Duration::from_secs(20)).await;
+                stop.store(true, Ordering::Relaxed);
+                let what = task.await.unwrap_or_default();
+                println!(
+                    "  ring 2 at {:.0} s: {name}: {what}",
+                    (at - start).as_secs_f64()
+                );
+                said.push(format!("{name}: {what}"));
+            }
+            said
+        })
+    };
+
     // the monitor
     let every = Duration::from_secs_f64(arg("--every", "30").parse()?);
     let m0 = get_metrics().await?;
@@ -381,6 +360,7 @@ async fn main() -> anyhow::Result<()> {
     tokio::time::sleep(Duration::from_secs(2)).await;
     let _ = attacking.await;
     let opened = flooding.await.unwrap_or(0);
+    let ring2 = ring2.await.unwrap_or_default();
     let _ = reading.await;
     let m = get_metrics().await?;
     let b = buckets(&m, "deeptrack_tick_duration_seconds");
@@ -424,6 +404,21 @@ async fn main() -> anyhow::Result<()> {
         )
     );
     println!("  attacker refusals: out_of_bounds {}, time_ahead {}, malformed {}, body_too_large {}, too_deep {}", metric(&m, "deeptrack_track_updates_total{result=\"out_of_bounds\"}"), metric(&m, "deeptrack_track_updates_total{result=\"time_ahead\"}"), metric(&m, "deeptrack_track_updates_total{result=\"malformed\"}"), metric(&m, "deeptrack_http_refusals_total{code=\"body_too_large\"}"), metric(&m, "deeptrack_http_refusals_total{code=\"too_deep\"}"));
+    println!(
+        "  ring 2 attacks: {}",
+        if ring2.is_empty() {
+            "none".into()
+        } else {
+            ring2.join("; ")
+        }
+    );
+    println!(
+        "  ring 2 refusals: control_flood {}, response_timeout {}, too_many_ws_per_source {}, too_many_ws_clients {}",
+        metric(&m, "deeptrack_ws_clients_dropped_total{reason=\"control_flood\"}"),
+        metric(&m, "deeptrack_connections_closed_total{reason=\"response_timeout\"}"),
+        metric(&m, "deeptrack_http_refusals_total{code=\"too_many_ws_per_source\"}"),
+        metric(&m, "deeptrack_http_refusals_total{code=\"too_many_ws_clients\"}"),
+    );
     println!(
         "  healthz failures {healthz_fail}, ticks skipped {}",
         metric(&m, "deeptrack_ticks_skipped_total")

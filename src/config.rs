@@ -254,6 +254,10 @@ pub struct ServerConfig {
     pub ws_max_write_buffer_bytes: usize,
     /// Distinct stream formats (`horizons` x `decimals`) served at once; the full one is free.
     pub max_stream_formats: usize,
+    /// Stream bytes per second the clients of one source may be sent together (bursts of 2 s).
+    pub stream_bytes_per_s_per_source: f64,
+    /// Kernel send buffer of each connection, bytes (0: the kernel's autotuning, up to 4 MB each).
+    pub socket_send_buffer_bytes: usize,
 }
 
 /// Bearer tokens and browser origins (`http::auth`).
@@ -377,6 +381,8 @@ impl Default for ServerConfig {
             ws_max_control_per_s: 10.0,
             ws_max_write_buffer_bytes: 256 * 1024,
             max_stream_formats: 8,
+            stream_bytes_per_s_per_source: 24.0 * 1024.0 * 1024.0,
+            socket_send_buffer_bytes: 256 * 1024,
         }
     }
 }
@@ -675,6 +681,20 @@ impl Config {
             1 << 30,
         )?;
         count("server.max_stream_formats", v.max_stream_formats, 0, 1024)?;
+        range(
+            "server.stream_bytes_per_s_per_source",
+            v.stream_bytes_per_s_per_source,
+            1024.0,
+            1e12,
+        )?;
+        if v.socket_send_buffer_bytes != 0 {
+            count(
+                "server.socket_send_buffer_bytes",
+                v.socket_send_buffer_bytes,
+                4096,
+                1 << 30,
+            )?;
+        }
         for h in &self.auth.allowed_hosts {
             if h.is_empty() || h.contains(['/', ' ', ':']) {
                 bail!("auth.allowed_hosts: {h:?} is not a host name (no scheme, port or path)");

@@ -20,6 +20,7 @@ pub struct Metrics {
     pub track_updates: IntCounterVec,
     pub predictions: IntCounter,
     pub ws_dropped: IntCounter,
+    pub stream_budget_skips: IntCounter,
     pub evictions: IntCounterVec,
     pub ticks_skipped: IntCounter,
     pub tracked_vehicles: IntGauge,
@@ -98,6 +99,10 @@ impl Metrics {
         let ws_dropped = c(
             "deeptrack_ws_dropped_messages_total",
             "Prediction-stream messages lost by clients (lagging, disconnected for lagging)",
+        );
+        let stream_budget_skips = c(
+            "deeptrack_stream_budget_skips_total",
+            "Stream messages not sent because the client's source was over server.stream_bytes_per_s_per_source",
         );
         let ticks_skipped = c(
             "deeptrack_ticks_skipped_total",
@@ -305,6 +310,7 @@ impl Metrics {
             track_updates,
             predictions,
             ws_dropped,
+            stream_budget_skips,
             evictions,
             ticks_skipped,
             tracked_vehicles,

@@ -187,6 +187,7 @@ pub async fn start(
         shutdown_drain: Duration::from_secs_f64(cfg.server.shutdown_drain_s),
         response_timeout: Duration::from_secs_f64(cfg.server.response_timeout_s),
         h2_max_streams: cfg.server.h2_max_streams,
+        send_buffer: cfg.server.socket_send_buffer_bytes,
     };
     let pipeline = publish::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
     let state = api::new_state(Parts {

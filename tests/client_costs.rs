@@ -207,6 +207,25 @@ async fn every_error_path_answers_json_with_a_code() {
         (format!("GET /v1/predictions/stream?bogus=1 HTTP/1.1\r\n{host}Connection: close\r\n\r\n"), 400, "malformed"),
         (format!("GET /v1/vehicles/ghost HTTP/1.1\r\n{host}Connection: close\r\n\r\n"), 404, "not_found"),
     ];
+    // what hyper answers on its own, before any handler: the same envelope
+    let hundreds: String = (0..120).map(|i| format!("X-H{i}: v\r\n")).collect();
+    let huge = format!("X-Big: {}\r\n", "b".repeat(70_000));
+    let cases: Vec<(String, u16, &str)> = cases
+        .into_iter()
+        .chain([
+            ("GARBAGE\r\n\r\n".to_string(), 400, "malformed"),
+            (
+                format!("GET /v1/status HTTP/1.1\r\n{host}{hundreds}\r\n"),
+                431,
+                "headers_too_large",
+            ),
+            (
+                format!("GET /v1/status HTTP/1.1\r\n{host}{huge}\r\n"),
+                431,
+                "headers_too_large",
+            ),
+        ])
+        .collect();
     for (request, status, code) in cases {
         let (s, v) = raw(&d, &request).await;
         assert_eq!(

@@ -16,6 +16,7 @@
 //!   therefore holds its responses for a bounded time; and what it holds is a reference to the tick's
 //!   shared text, not a copy (`GET /v1/predictions` serves `Latest::text`).
 //! - **HTTP/2 streams**: at most `server.h2_max_streams` at once per connection.
+//! - **Kernel send buffers** fixed at `server.socket_send_buffer_bytes` per connection.
 //! - **TLS** ([`super::tls`]) when configured, with a handshake timeout.
 //! - **Graceful shutdown**: stop accepting, let requests in flight finish, close the rest after
 //!   `server.shutdown_drain_s`.
@@ -55,6 +56,8 @@ pub struct ConnConfig {
     pub shutdown_drain: Duration,
     pub response_timeout: Duration,
     pub h2_max_streams: u32,
+    /// SO_SNDBUF of each accepted socket; 0: the kernel's autotuning.
+    pub send_buffer: usize,
 }
 
 /// The peer of a request's connection (a request extension, set by the accept loop).
@@ -94,7 +97,7 @@ fn inflight(i: &SharedInflight) -> MutexGuard<'_, Inflight> {
 
 impl Slot {
     /// A new connection's table entry and what its task keeps of it.
-    fn open(peer: Peer) -> (Slot, SlotHandle) {
+    fn open(peer: Peer, metrics: Arc<Metrics>) -> (Slot, SlotHandle) {
         let now = Instant::now();
         let slot = Slot {
             opened: now,
@@ -103,6 +106,7 @@ impl Slot {
             kill: Arc::new(Notify::new()),
         };
         let handle = SlotHandle {
+            metrics,
             inflight: slot.inflight.clone(),
             blocked: slot.blocked.clone(),
             opened: now,
@@ -124,13 +128,59 @@ struct Slot {
 /// The connection's socket, watched for writes the peer does not take. hyper hands a body's bytes
 /// to its write buffer and drops the body before they reach the socket, so only the socket can
 /// tell that an HTTP/1 reader stopped reading.
+///
+/// It also gives hyper's own answers to requests it cannot parse (400, 414, 431, written with an
+/// empty body just before hyper closes the connection) the daemon's JSON envelope: every response
+/// of the daemon itself has a body, so an HTTP/1 4xx head with `content-length: 0` is hyper's.
 struct Watched<I> {
     inner: I,
     opened: Instant,
     blocked: Arc<AtomicU64>,
+    /// Our replacement for hyper's empty answer, and how much of it is written.
+    replacement: Option<(Vec<u8>, usize)>,
+    metrics: Arc<Metrics>,
 }
 
-impl<I> Watched<I> {
+/// hyper's automatic answers to unparseable requests: (status line, code, reason).
+const HYPER_ANSWERS: [(&[u8], &str, &str); 3] = [
+    (
+        b"HTTP/1.1 400 ",
+        "malformed",
+        "the request could not be parsed as HTTP/1.1",
+    ),
+    (b"HTTP/1.1 414 ", "uri_too_long", "request target too long"),
+    (
+        b"HTTP/1.1 431 ",
+        "headers_too_large",
+        "request head over 64 kB or over 100 header fields",
+    ),
+];
+
+/// The JSON answer standing in for hyper's empty one in `head`, if it is one.
+fn json_answer(head: &[u8], metrics: &Metrics) -> Option<Vec<u8>> {
+    let empty = head
+        .windows(19)
+        .any(|w| w.eq_ignore_ascii_case(b"content-length: 0\r\n"));
+    let (line, code, reason) = HYPER_ANSWERS.iter().find(|(l, _, _)| head.starts_with(l))?;
+    if !empty {
+        return None;
+    }
+    metrics.http_refusals.with_label_values(&[*code]).inc();
+    let body = serde_json::json!({"code": code, "reason": reason}).to_string();
+    let status = String::from_utf8_lossy(&line[9..12]).to_string();
+    let status = axum::http::StatusCode::from_bytes(status.as_bytes()).ok()?;
+    Some(
+        format!(
+            "HTTP/1.1 {} {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+            status.as_u16(),
+            status.canonical_reason().unwrap_or(""),
+            body.len()
+        )
+        .into_bytes(),
+    )
+}
+
+impl<I: AsyncWrite + Unpin> Watched<I> {
     fn note<T>(&self, r: &Poll<T>) {
         match r {
             Poll::Pending => {
@@ -141,6 +191,36 @@ impl<I> Watched<I> {
             }
             Poll::Ready(_) => self.blocked.store(0, Ordering::Relaxed),
         }
+    }
+
+    /// Writes what is left of the replacement; Ready once it is all out.
+    fn drain(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        while let Some((bytes, done)) = self.replacement.as_mut() {
+            if *done >= bytes.len() {
+                self.replacement = None;
+                break;
+            }
+            let n = std::task::ready!(Pin::new(&mut self.inner).poll_write(cx, &bytes[*done..]))?;
+            if n == 0 {
+                return Poll::Ready(Err(std::io::ErrorKind::WriteZero.into()));
+            }
+            *done += n;
+        }
+        Poll::Ready(Ok(()))
+    }
+
+    /// Takes hyper's empty answer in `buf` as written and sends ours instead.
+    fn replace(
+        &mut self,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Option<Poll<std::io::Result<usize>>> {
+        let json = json_answer(buf, &self.metrics)?;
+        self.replacement = Some((json, 0));
+        Some(match self.drain(cx) {
+            Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
+            _ => Poll::Ready(Ok(buf.len())),
+        })
     }
 }
 
@@ -160,6 +240,10 @@ impl<I: AsyncWrite + Unpin> AsyncWrite for Watched<I> {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<std::io::Result<usize>> {
+        std::task::ready!(self.drain(cx))?;
+        if let Some(r) = self.replace(cx, buf) {
+            return r;
+        }
         let r = Pin::new(&mut self.inner).poll_write(cx, buf);
         self.note(&r);
         r
@@ -170,6 +254,14 @@ impl<I: AsyncWrite + Unpin> AsyncWrite for Watched<I> {
         cx: &mut Context<'_>,
         bufs: &[std::io::IoSlice<'_>],
     ) -> Poll<std::io::Result<usize>> {
+        std::task::ready!(self.drain(cx))?;
+        if let Some(first) = bufs.iter().find(|b| !b.is_empty()) {
+            if bufs.iter().filter(|b| !b.is_empty()).count() == 1 {
+                if let Some(r) = self.replace(cx, first) {
+                    return r;
+                }
+            }
+        }
         let r = Pin::new(&mut self.inner).poll_write_vectored(cx, bufs);
         self.note(&r);
         r
@@ -180,12 +272,14 @@ impl<I: AsyncWrite + Unpin> AsyncWrite for Watched<I> {
     }
 
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        std::task::ready!(self.drain(cx))?;
         let r = Pin::new(&mut self.inner).poll_flush(cx);
         self.note(&r);
         r
     }
 
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        std::task::ready!(self.drain(cx))?;
         Pin::new(&mut self.inner).poll_shutdown(cx)
     }
 }
@@ -381,6 +475,26 @@ pub fn raise_fd_limit() -> Option<u64> {
     None
 }
 
+/// Fixes a socket's kernel send buffer: autotuning grows it to 4 MB for a reader that does not read,
+/// so 300 of them hold 1.2 GB of kernel memory and the copies to fill it take the CPU from ticks.
+fn set_send_buffer(tcp: &tokio::net::TcpStream, bytes: usize) {
+    #[cfg(unix)]
+    if bytes > 0 {
+        use std::os::fd::AsRawFd;
+        let v = bytes.min(i32::MAX as usize) as libc::c_int;
+        // SAFETY: a valid socket fd and a c_int option value of the size given
+        unsafe {
+            libc::setsockopt(
+                tcp.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_SNDBUF,
+                &v as *const libc::c_int as *const libc::c_void,
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            );
+        }
+    }
+}
+
 /// Gives freed heap back to the OS (glibc keeps it in its arenas after a flood of connections).
 pub fn trim_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -392,6 +506,7 @@ pub fn trim_heap() {
 /// What a connection task holds of its slot.
 #[derive(Clone)]
 struct SlotHandle {
+    metrics: Arc<Metrics>,
     inflight: SharedInflight,
     blocked: Arc<AtomicU64>,
     opened: Instant,
@@ -409,6 +524,7 @@ async fn serve_io<I>(
     I: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
     let SlotHandle {
+        metrics,
         inflight: flight,
         blocked,
         opened,
@@ -419,6 +535,8 @@ async fn serve_io<I>(
         inner: io,
         opened,
         blocked,
+        replacement: None,
+        metrics,
     };
     let svc = hyper::service::service_fn(move |mut req: Request<Incoming>| {
         let app = app.clone();
@@ -448,6 +566,8 @@ async fn serve_io<I>(
     b.http2()
         .timer(TokioTimer::new())
         .max_concurrent_streams(cfg.h2_max_streams)
+        // what one stream may have queued beyond its window (hyper's default is ~400 kB)
+        .max_send_buf_size(64 * 1024)
         .keep_alive_interval(Some(Duration::from_secs(20)))
         .keep_alive_timeout(Duration::from_secs(20));
     let conn = b.serve_connection_with_upgrades(TokioIo::new(io), svc);
@@ -500,8 +620,9 @@ pub async fn serve(
             continue;
         }
         let _ = tcp.set_nodelay(true);
+        set_send_buffer(&tcp, cfg.send_buffer);
         let id = table.next.fetch_add(1, Ordering::Relaxed);
-        let (slot, handle) = Slot::open(Peer(peer));
+        let (slot, handle) = Slot::open(Peer(peer), metrics.clone());
         table.slots().insert(id, slot);
         metrics.connections.set(table.len() as i64);
         let (app, cfg, table, metrics, shutdown, tls) = (

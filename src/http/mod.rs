@@ -1,9 +1,10 @@
 //! The HTTP side: [`routes`] (handlers and the shared state), [`auth`] (tokens, roles, origins),
 //! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown), [`tls`], [`ws`]
-//! (WebSocket transport: bounded frames, control-frame budget, close codes) and [`slots`] (who may
-//! hold how many sockets).
+//! (WebSocket transport: bounded frames, control-frame budget, close codes) [`slots`] (who may
+//! hold how many sockets) and [`budget`] (stream bytes per source).
 
 pub mod auth;
+pub mod budget;
 pub mod conn;
 pub mod routes;
 pub mod slots;

@@ -34,6 +34,7 @@ use serde_json::json;
 use tokio::sync::{broadcast, mpsc, watch};
 
 use super::auth::{Auth, Principal, Roles};
+use super::budget::StreamBudget;
 use super::conn::Peer;
 use super::slots::WsSlots;
 use super::sockets;
@@ -76,6 +77,8 @@ pub struct AppState {
     pub ws_slots: Arc<WsSlots>,
     /// The stream formats clients hold.
     pub formats: Arc<Formats>,
+    /// Stream bytes per source.
+    pub stream_budget: Arc<StreamBudget>,
     pub shutdown: watch::Receiver<bool>,
     /// Live self-scoring, owned by the inference worker (`GET /v1/quality` reads it).
     pub quality: Shared<Quality>,
@@ -800,6 +803,7 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
     let scene = Arc::new(Mutex::new(Scene::new(&p.cfg, p.iface.clone())));
     let ws_slots = WsSlots::new(&p.cfg.server, Some(p.metrics.clone()));
     let formats = Formats::new(p.cfg.server.max_stream_formats);
+    let stream_budget = StreamBudget::new(p.cfg.server.stream_bytes_per_s_per_source);
     Arc::new(AppState {
         cfg: p.cfg,
         iface: p.iface,
@@ -816,6 +820,7 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
         rates: Mutex::new(HashMap::new()),
         ws_slots,
         formats,
+        stream_budget,
         shutdown: p.shutdown,
         quality: p.quality,
     })

@@ -6,6 +6,7 @@
 //! - for the stream, a format lease ([`crate::view::Formats`]) and the lag rule: a client more than
 //!   `server.stream_max_lag_ticks` behind, or whose message cannot be written within
 //!   `server.ws_send_timeout_s`, is dropped and what it lost is counted;
+//! - the bytes its source may be sent ([`super::budget`]): over them a client skips ticks, counted;
 //! - the token it came with: when a reload removes the token or its role, the socket is closed
 //!   (1008, `revoked`) at once.
 
@@ -19,6 +20,7 @@ use bytes::Bytes;
 use tokio::sync::broadcast;
 
 use super::auth::{Principal, Roles};
+use super::budget::BudgetLease;
 use super::conn::Peer;
 use super::routes::{refuse, stopped, AppState, IngestResponse};
 use super::slots::Slot;
@@ -193,13 +195,15 @@ pub async fn ws_stream(
             why,
         );
     };
-    let slot = match open_slot(&state, &who, peer.map(|p| p.0), false) {
+    let peer = peer.map(|p| p.0);
+    let slot = match open_slot(&state, &who, peer, false) {
         Ok(s) => s,
         Err(r) => return r,
     };
+    let budget = state.stream_budget.join(&slot_source(&who, peer));
     let cfg = state.cfg.server.clone();
     ws::upgrade(req, &cfg, 64 * 1024, move |socket| {
-        stream_socket(state, who, socket, filter, (slot, lease))
+        stream_socket(state, who, socket, filter, (slot, lease, budget))
     })
 }
 
@@ -215,8 +219,9 @@ async fn stream_socket(
     who: Principal,
     mut socket: Socket,
     filter: StreamFilter,
-    _held: (Slot, FormatLease),
+    held: (Slot, FormatLease, BudgetLease),
 ) {
+    let budget = held.2;
     let mut rx = state.stream.subscribe();
     let mut shutdown = state.shutdown.clone();
     let mut changes = state.auth.changes();
@@ -231,14 +236,23 @@ async fn stream_socket(
                     lost(&state, &rx, "lagging");
                     return socket.close(LAGGING).await;
                 }
-                Ok(p) => match socket.send_text(&p.view(&filter)).await {
+                Ok(_) if !budget.admits() => {
+                    // the source is in debt: skip this tick before building anything for it
+                    state.metrics.stream_budget_skips.inc();
+                    continue;
+                }
+                Ok(p) => {
+                    let parts = p.view(&filter);
+                    budget.pay(parts.iter().map(Bytes::len).sum());
+                    match socket.send_text(&parts).await {
                     Ok(()) => continue,
                     Err(d) if d.label == "gone" => return,
                     Err(d) => {
                         lost(&state, &rx, d.label);
                         return socket.close(d).await;
                     }
-                },
+                    }
+                }
                 Err(broadcast::error::RecvError::Lagged(n)) => {
                     state.metrics.ws_dropped.inc_by(n.saturating_sub(1));
                     lost(&state, &rx, "lagging");

@@ -1,0 +1,71 @@
+#![allow(dead_code)] // each example uses what it needs
+//! Reading a daemon from outside: its RSS from /proc, and quantiles of its Prometheus histograms
+//! between two scrapes (shared by the soak and the client-costs examples).
+
+/// Resident set size of `pid`, KiB (0 when it cannot be read).
+pub fn rss_kib(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// Cumulative buckets of a histogram: (upper bound, count).
+pub fn buckets(text: &str, name: &str) -> Vec<(f64, f64)> {
+    text.lines()
+        .filter(|l| l.starts_with(&format!("{name}_bucket{{")))
+        .filter_map(|l| {
+            let le = l.split("le=\"").nth(1)?.split('"').next()?;
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().ok()?
+            };
+            Some((le, l.rsplit(' ').next()?.parse().ok()?))
+        })
+        .collect()
+}
+
+/// Quantile of the observations between two bucket snapshots (linear within a bucket).
+pub fn quantile(now: &[(f64, f64)], before: &[(f64, f64)], q: f64) -> f64 {
+    let d: Vec<(f64, f64)> = now
+        .iter()
+        .zip(before.iter().chain(std::iter::repeat(&(0.0, 0.0))))
+        .map(|(a, b)| (a.0, a.1 - b.1))
+        .collect();
+    let total = d.last().map_or(0.0, |x| x.1);
+    if total <= 0.0 {
+        return f64::NAN;
+    }
+    let want = q * total;
+    let mut prev = (0.0, 0.0);
+    for &(le, c) in &d {
+        if c >= want {
+            if !le.is_finite() {
+                return prev.0;
+            }
+            let frac = if c > prev.1 {
+                (want - prev.1) / (c - prev.1)
+            } else {
+                1.0
+            };
+            return prev.0 + frac * (le - prev.0);
+        }
+        prev = (le, c);
+    }
+    prev.0
+}
+
+/// The value of a sample line (`name` or `name{labels}`), 0 when missing.
+pub fn metric(text: &str, line: &str) -> f64 {
+    text.lines()
+        .find(|l| l.starts_with(line) && l[line.len()..].starts_with([' ', '{']))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0)
+}
