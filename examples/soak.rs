@@ -120,15 +120,31 @@ async fn main() -> anyhow::Result<()> {
     });
     // clients that never read, on sockets with tiny receive buffers
     let mut stuck = Vec::new();
-    for _ in 0..n_stuck {
+    // spread over the attackers' read tokens (one token holds at most server.ws_per_source)
+    let stuck_tokens: Vec<String> = arg("--read-attacker-tokens", "")
+        .split(',')
+        .filter(|t| !t.is_empty())
+        .map(String::from)
+        .collect();
+    let mut stuck_refused = 0;
+    for i in 0..n_stuck {
         let sock = tokio::net::TcpSocket::new_v4()?;
         sock.set_recv_buffer_size(4096)?;
         let addr = http.trim_start_matches("http://").parse()?;
         let tcp = sock.connect(addr).await?;
         let mut req = format!("{wsu}/v1/predictions/stream").into_client_request()?;
+        let token = stuck_tokens
+            .get(i % stuck_tokens.len().max(1))
+            .unwrap_or(&reader);
         req.headers_mut()
-            .insert("authorization", format!("Bearer {reader}").parse()?);
-        stuck.push(tokio_tungstenite::client_async(req, tcp).await?.0);
+            .insert("authorization", format!("Bearer {token}").parse()?);
+        match tokio_tungstenite::client_async(req, tcp).await {
+            Ok((s, _)) => stuck.push(s),
+            Err(_) => stuck_refused += 1,
+        }
+    }
+    if stuck_refused > 0 {
+        println!("  {stuck_refused} stuck clients refused a slot");
     }
 
     // the tracker: vehicles drive 3 km and leave; each re-entry is a new id

@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Soak under attack (issue 10): a release daemon with tokens on loopback, then examples/soak.rs for
-# SECONDS (default 600): 200 vehicles at 10 Hz from the tracker, a second source attacking the clock
+# SOAK_SECONDS (default 600): 200 vehicles at 10 Hz from the tracker, a second source attacking the clock
 # and the parser, 50 stream clients that never read, 19,000 idle connections at 120 s, a slowloris
 # wave at 300 s, and the second ring's attacks in turn (issue 18: ping flood, HTTP/2 with a shut
 # window, readers that never read, 250 filtered streams, slot lockout). Prints RSS, tick p50/p99 and
 # every loss; figures in docs/hardening.md.
-#   scripts/soak.sh            SECONDS=60 scripts/soak.sh --vehicles 500 --stuck 0 --flood 0
+#   scripts/soak.sh            SOAK_SECONDS=60 scripts/soak.sh --vehicles 500 --stuck 0 --flood 0
 set -euo pipefail
 cd "$(dirname "$0")/.."
-SECONDS_RUN=${SECONDS:-600}
+# not SECONDS: that is bash's own counter of seconds since the shell started (0 here)
+SECONDS_RUN=${SOAK_SECONDS:-600}
 PORT=${PORT:-18080}
 cargo build --release --locked --bin deeptrack --example soak
 gen() { head -c 18 /dev/urandom | od -An -tx1 | tr -d ' \n'; }
