@@ -450,7 +450,7 @@ async fn idle_and_slow_connections_cannot_lock_clients_out() {
 async fn slow_bodies_deep_nesting_media_types_and_rate_limits() {
     let mut cfg = test_config();
     cfg.server.body_read_timeout_s = 0.5;
-    cfg.limits.updates_per_s_per_source = 10.0;
+    cfg.limits.updates_per_s_per_source = 1.0; // a slow machine must not refill the 10 updates between the posts
     cfg.limits.update_burst_per_source = 20.0;
     let d = start(cfg).await;
     // a body that never completes: 408, JSON

@@ -76,12 +76,7 @@ async fn raw(d: &Daemon, request: &str) -> (u16, Value) {
 }
 
 async fn metrics(d: &Daemon) -> String {
-    reqwest::get(format!("{}/metrics", d.base))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
+    metrics_text(&d.base).await
 }
 
 fn frame(n: usize, t: f64) -> Value {

@@ -26,12 +26,7 @@ async fn quality(base: &str) -> Value {
 }
 
 async fn metrics(base: &str) -> String {
-    reqwest::get(format!("{base}/metrics"))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
+    metrics_text(base).await
 }
 
 /// A synthetic vehicle: id, lane, position along the road (m) at time t (s).

@@ -34,12 +34,7 @@ async fn get(d: &Daemon, path: &str) -> (u16, Value) {
 }
 
 async fn metrics(d: &Daemon) -> String {
-    reqwest::get(format!("{}/metrics", d.base))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
+    metrics_text(&d.base).await
 }
 
 /// A prediction-stream client collecting every tick until told where to stop.

@@ -11,19 +11,19 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Instant;
+
+use super::bucket::Bucket;
 
 #[derive(Debug)]
-struct Bucket {
-    tokens: f64,
-    at: Instant,
+struct Source {
+    bucket: Bucket,
     clients: usize,
 }
 
 /// The buckets of the sources that have stream clients now.
 pub struct StreamBudget {
     rate: f64,
-    buckets: Mutex<HashMap<Arc<str>, Bucket>>,
+    buckets: Mutex<HashMap<Arc<str>, Source>>,
 }
 
 /// One stream client's share of its source's bucket; the bucket goes with the last client.
@@ -40,19 +40,17 @@ impl StreamBudget {
         })
     }
 
-    fn buckets(&self) -> MutexGuard<'_, HashMap<Arc<str>, Bucket>> {
+    fn buckets(&self) -> MutexGuard<'_, HashMap<Arc<str>, Source>> {
         self.buckets.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Counts a new stream client of `source`.
     pub fn join(self: &Arc<Self>, source: &str) -> BudgetLease {
         let key: Arc<str> = source.into();
-        let burst = 2.0 * self.rate;
         self.buckets()
             .entry(key.clone())
-            .or_insert(Bucket {
-                tokens: burst,
-                at: Instant::now(),
+            .or_insert(Source {
+                bucket: Bucket::full(self.rate, 2.0 * self.rate),
                 clients: 0,
             })
             .clients += 1;
@@ -66,22 +64,14 @@ impl StreamBudget {
 impl BudgetLease {
     /// Whether the source is out of debt (refilled to now): check before building a message.
     pub fn admits(&self) -> bool {
-        let t = &self.table;
-        let mut b = t.buckets();
-        let Some(k) = b.get_mut(&self.source) else {
-            return false;
-        };
-        let now = Instant::now();
-        let refill = now.duration_since(k.at).as_secs_f64() * t.rate;
-        k.tokens = (k.tokens + refill).min(2.0 * t.rate);
-        k.at = now;
-        k.tokens >= 0.0
+        let mut b = self.table.buckets();
+        b.get_mut(&self.source).is_some_and(|k| k.bucket.admits())
     }
 
     /// Pays for a message that went out (the bucket may go into debt).
     pub fn pay(&self, bytes: usize) {
         if let Some(k) = self.table.buckets().get_mut(&self.source) {
-            k.tokens -= bytes as f64;
+            k.bucket.pay(bytes as f64);
         }
     }
 

@@ -475,9 +475,10 @@ pub fn raise_fd_limit() -> Option<u64> {
     None
 }
 
-/// Fixes a socket's kernel send buffer: autotuning grows it to 4 MB for a reader that does not read,
-/// so 300 of them hold 1.2 GB of kernel memory and the copies to fill it take the CPU from ticks.
-fn set_send_buffer(tcp: &tokio::net::TcpStream, bytes: usize) {
+/// No Nagle delay, and a fixed kernel send buffer: autotuning lets it grow to 4 MB (tcp_wmem here)
+/// for a reader that does not read, so hundreds of them hold gigabytes of kernel memory.
+fn tune_socket(tcp: &tokio::net::TcpStream, bytes: usize) {
+    let _ = tcp.set_nodelay(true);
     #[cfg(unix)]
     if bytes > 0 {
         use std::os::fd::AsRawFd;
@@ -619,8 +620,7 @@ pub async fn serve(
             drop(tcp);
             continue;
         }
-        let _ = tcp.set_nodelay(true);
-        set_send_buffer(&tcp, cfg.send_buffer);
+        tune_socket(&tcp, cfg.send_buffer);
         let id = table.next.fetch_add(1, Ordering::Relaxed);
         let (slot, handle) = Slot::open(Peer(peer), metrics.clone());
         table.slots().insert(id, slot);

@@ -4,6 +4,7 @@
 //! hold how many sockets) and [`budget`] (stream bytes per source).
 
 pub mod auth;
+pub mod bucket;
 pub mod budget;
 pub mod conn;
 pub mod routes;

@@ -34,6 +34,7 @@ use serde_json::json;
 use tokio::sync::{broadcast, mpsc, watch};
 
 use super::auth::{Auth, Principal, Roles};
+use super::bucket::Bucket;
 use super::budget::StreamBudget;
 use super::conn::Peer;
 use super::slots::WsSlots;
@@ -47,13 +48,6 @@ use crate::publish::{Health, Latest, Shared};
 use crate::quality::Quality;
 use crate::scene::{Counters, Scene, Source, TickJob};
 use crate::view::{Formats, Published};
-
-/// A token bucket of updates for one source.
-#[derive(Debug, Clone, Copy)]
-struct Bucket {
-    tokens: f64,
-    at: Instant,
-}
 
 /// State shared by every handler.
 pub struct AppState {
@@ -316,19 +310,10 @@ impl AppState {
                 return false; // 4096 clients active within a minute: no budget for a new one
             }
         }
-        let b = rates.entry(source.to_string()).or_insert(Bucket {
-            tokens: l.update_burst_per_source,
-            at: now,
-        });
-        let refill = now.duration_since(b.at).as_secs_f64() * l.updates_per_s_per_source;
-        b.tokens = (b.tokens + refill).min(l.update_burst_per_source);
-        b.at = now;
-        if b.tokens >= n as f64 {
-            b.tokens -= n as f64;
-            true
-        } else {
-            false
-        }
+        rates
+            .entry(source.to_string())
+            .or_insert_with(|| Bucket::full(l.updates_per_s_per_source, l.update_burst_per_source))
+            .take(n as f64)
     }
 
     fn record_counters(&self, c: Counters, tracked: usize) {

@@ -3,12 +3,13 @@
 //!
 //! - **Outbound memory per socket is bounded.** Every text message goes out as frames of at most
 //!   [`FRAME_BYTES`], each flushed before the next, and tungstenite's write buffer is capped
-//!   (`server.ws_max_write_buffer_bytes`). axum's socket copies a whole message into a buffer that
-//!   keeps its capacity: 250 stream clients at 500 vehicles held ~1.9 MB each, for ever. A shared
-//!   tick is sent as slices of one reference-counted buffer.
+//!   (`server.ws_max_write_buffer_bytes`). axum's socket has tungstenite copy a whole message into
+//!   a write buffer that keeps its capacity (a `Vec` drained, not shrunk), so every stream client
+//!   kept one whole tick (1.9 MB at 500 vehicles) for as long as it stayed. A shared tick is sent as
+//!   slices of one reference-counted buffer.
 //! - **Control frames have a budget** (`server.ws_max_control_per_s`). tungstenite answers every
 //!   ping with a pong; a client that pings and never reads made its pongs pile up without bound
-//!   (1.8 GB in 9 s). Over the budget the client is closed (1008) and counted.
+//!   (+1.84 GB in about 9 s, measured in issue 18). Over the budget the client is closed (1008) and counted.
 //! - **Protocol errors end with their close code**: 1009 for a message or frame over
 //!   `limits.max_body_bytes`, 1007 for invalid UTF-8, 1002 for other protocol violations.
 //! - Pings every `server.ws_ping_interval_s`; silent for `server.ws_pong_timeout_s`: closed (1001).
@@ -29,6 +30,7 @@ use tokio_tungstenite::tungstenite::protocol::{CloseFrame, Role, WebSocketConfig
 use tokio_tungstenite::tungstenite::{Error as WsError, Message, Utf8Bytes};
 use tokio_tungstenite::WebSocketStream;
 
+use super::bucket::Bucket;
 use crate::config::ServerConfig;
 
 /// The largest frame we send; a message over it is fragmented (RFC 6455 §5.4).
@@ -169,8 +171,7 @@ pub struct Socket {
     limits: SocketLimits,
     ping: tokio::time::Interval,
     last_seen: Instant,
-    control_tokens: f64,
-    control_at: Instant,
+    control: Bucket,
 }
 
 impl Socket {
@@ -185,23 +186,7 @@ impl Socket {
             limits,
             ping,
             last_seen: Instant::now(),
-            control_tokens: 2.0 * limits.control_per_s,
-            control_at: Instant::now(),
-        }
-    }
-
-    /// Takes one control frame from the budget (`ws_max_control_per_s`, bursts of twice that).
-    fn take_control(&mut self) -> bool {
-        let now = Instant::now();
-        let burst = 2.0 * self.limits.control_per_s;
-        let refill = now.duration_since(self.control_at).as_secs_f64() * self.limits.control_per_s;
-        self.control_tokens = (self.control_tokens + refill).min(burst);
-        self.control_at = now;
-        if self.control_tokens >= 1.0 {
-            self.control_tokens -= 1.0;
-            true
-        } else {
-            false
+            control: Bucket::full(limits.control_per_s, 2.0 * limits.control_per_s),
         }
     }
 
@@ -217,7 +202,7 @@ impl Socket {
                         Some(Ok(Message::Text(t))) => return Incoming::Text(t),
                         Some(Ok(Message::Binary(_))) => return Incoming::Binary,
                         Some(Ok(Message::Ping(_) | Message::Pong(_))) => {
-                            if !self.take_control() {
+                            if !self.control.take(1.0) {
                                 return Incoming::Drop(Dismiss::close(1008, "control_flood",
                                     "too many control frames (server.ws_max_control_per_s)"));
                             }

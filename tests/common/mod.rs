@@ -152,6 +152,16 @@ pub async fn start(cfg: Config) -> Daemon {
     }
 }
 
+/// `GET /metrics` of a daemon without tokens.
+pub async fn metrics_text(base: &str) -> String {
+    reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 /// The value of a Prometheus sample line (`name` or `name{labels}`).
 pub fn metric(text: &str, name: &str) -> f64 {
     text.lines()
