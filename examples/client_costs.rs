@@ -1,10 +1,11 @@
 //! What each attack of the second hardening ring costs the daemon, at the sizes of issue 18, beside
 //! the same load without it. Throughout: the tracker streams N vehicles at 10 Hz over the ingest
 //! WebSocket, an honest reader checks that it gets every tick and how many vehicles each predicts,
-//! and a prober times `/healthz` every 100 ms. Then one phase per attack (`--phase` seconds each),
-//! with a phase without attack first and last. Per phase: RSS at start and peak, tick p50/p99 from
-//! the daemon's histogram, the slowest `/healthz`, ticks missed, the fewest vehicles predicted in a
-//! tick, the tracker's rejected updates, and what the attack got through.
+//! and a prober (a thread of its own) times `/healthz` every 100 ms. Then one phase per attack
+//! (`--phase` seconds each), a phase without attack before each (the default order). Per phase:
+//! RSS at start and peak, tick p50/p99 from the daemon's histogram and p99 over that of the last
+//! phase without attack, the slowest `/healthz`, ticks missed, the fewest vehicles predicted (or
+//! too new to be) in a tick, the tracker's rejected updates, and what the attack got through.
 //!   scripts/client-costs.sh      (starts a release daemon with tokens and runs this)
 //! Traffic goes only to the given loopback address; every loop stops with its phase.
 
@@ -31,7 +32,7 @@ use measure::{buckets, quantile, rss_kib};
 struct Load {
     ticks: AtomicU64,
     missed: AtomicU64,
-    /// Fewest vehicles predicted in one tick (u64::MAX: none seen).
+    /// Fewest vehicles predicted, or too new to be predicted, in one tick (u64::MAX: none seen).
     fewest: AtomicU64,
     rejected: AtomicU64,
     health_max_us: AtomicU64,
@@ -138,7 +139,17 @@ async fn reader(c: Arc<Ctx>, end: Instant) {
             }
             last = Some(g);
             c.load.ticks.fetch_add(1, Ordering::Relaxed);
-            let n = v["predictions"].as_array().map_or(0, |a| a.len()) as u64;
+            // predicted, or too new to be (a vehicle re-entering after its lap is a new id)
+            let new = v["not_predicted"].as_array().map_or(0, |a| {
+                a.iter()
+                    .filter(|e| {
+                        e["reason"]
+                            .as_str()
+                            .is_some_and(|r| r.starts_with("less than"))
+                    })
+                    .count()
+            });
+            let n = (v["predictions"].as_array().map_or(0, |a| a.len()) + new) as u64;
             c.load.fewest.fetch_min(n, Ordering::Relaxed);
         }
         c.load.reader_drops.fetch_add(1, Ordering::Relaxed);
@@ -172,7 +183,7 @@ async fn main() -> anyhow::Result<()> {
     let phase = Duration::from_secs_f64(arg("--phase", "30").parse()?);
     let attacks = arg(
         "--attacks",
-        "none,filters,unfiltered,h2window,slowread,pingflood,slots,none",
+        "none,filters,none,unfiltered,none,h2window,none,slowread,none,pingflood,none,slots",
     );
     let pid: u32 = arg("--pid", "0").parse()?;
     let wsu = http.replacen("http://", "ws://", 1);
@@ -202,7 +213,15 @@ async fn main() -> anyhow::Result<()> {
     let end = Instant::now() + warm + (phase + Duration::from_secs(5)) * names.len() as u32 + phase;
     tokio::spawn(tracker(c.clone(), 1000.0, end));
     tokio::spawn(reader(c.clone(), end));
-    tokio::spawn(prober(c.clone(), end));
+    // the prober on a thread of its own, so that it times the daemon, not this process's attackers
+    let pc = c.clone();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .expect("a runtime for the prober");
+        rt.block_on(prober(pc, end));
+    });
     tokio::time::sleep(warm).await;
     let client = reqwest::Client::new();
     let metrics = || {
@@ -212,9 +231,10 @@ async fn main() -> anyhow::Result<()> {
             .send()
     };
     println!(
-        "{} vehicles at 10 Hz, {} s a phase\n{:<11} {:>9} {:>9} {:>9} {:>9} {:>10} {:>6} {:>7} {:>8}  attack",
-        c.n, phase.as_secs_f64(), "phase", "rss_MiB", "peak_MiB", "tick_p50", "tick_p99", "healthz_max", "ticks", "missed", "fewest"
+        "{} vehicles at 10 Hz, {} s a phase\n{:<11} {:>9} {:>9} {:>9} {:>9} {:>8} {:>10} {:>6} {:>7} {:>8}  attack",
+        c.n, phase.as_secs_f64(), "phase", "rss_MiB", "peak_MiB", "tick_p50", "tick_p99", "p99/none", "healthz_max", "ticks", "missed", "fewest"
     );
+    let mut p99_none = f64::NAN;
     for name in names {
         let before = tick_buckets(&metrics().await?.text().await?);
         c.load.reset();
@@ -235,13 +255,18 @@ async fn main() -> anyhow::Result<()> {
         let what = task.await.unwrap_or_default();
         let l = &c.load;
         let fewest = l.fewest.load(Ordering::Relaxed);
+        let p99 = quantile(&after, &before, 0.99);
+        if name == "none" {
+            p99_none = p99;
+        }
         println!(
-            "{:<11} {:>9.1} {:>9.1} {:>7.1}ms {:>7.1}ms {:>8.1}ms {:>6} {:>7} {:>8}  {} (tracker rejected {}, reader dropped {})",
+            "{:<11} {:>9.1} {:>9.1} {:>7.1}ms {:>7.1}ms {:>8.2} {:>8.1}ms {:>6} {:>7} {:>8}  {} (tracker rejected {}, reader dropped {})",
             name,
             rss0,
             peak,
             quantile(&after, &before, 0.5) * 1e3,
-            quantile(&after, &before, 0.99) * 1e3,
+            p99 * 1e3,
+            p99 / p99_none,
             l.health_max_us.load(Ordering::Relaxed) as f64 / 1e3,
             l.ticks.load(Ordering::Relaxed),
             l.missed.load(Ordering::Relaxed),

@@ -254,6 +254,8 @@ pub struct ServerConfig {
     pub ws_max_write_buffer_bytes: usize,
     /// Distinct stream formats (`horizons` x `decimals`) served at once; the full one is free.
     pub max_stream_formats: usize,
+    /// Stream bytes per second all stream clients together may be sent (bursts of 1 s).
+    pub stream_bytes_per_s: f64,
     /// Stream bytes per second the clients of one source may be sent together (bursts of 2 s).
     pub stream_bytes_per_s_per_source: f64,
     /// Kernel send buffer of each connection, bytes (0: the kernel's autotuning, up to 4 MB each).
@@ -381,6 +383,7 @@ impl Default for ServerConfig {
             ws_max_control_per_s: 10.0,
             ws_max_write_buffer_bytes: 256 * 1024,
             max_stream_formats: 8,
+            stream_bytes_per_s: 48.0 * 1024.0 * 1024.0,
             stream_bytes_per_s_per_source: 24.0 * 1024.0 * 1024.0,
             socket_send_buffer_bytes: 256 * 1024,
         }
@@ -681,6 +684,12 @@ impl Config {
             1 << 30,
         )?;
         count("server.max_stream_formats", v.max_stream_formats, 0, 1024)?;
+        range(
+            "server.stream_bytes_per_s",
+            v.stream_bytes_per_s,
+            1024.0,
+            1e12,
+        )?;
         range(
             "server.stream_bytes_per_s_per_source",
             v.stream_bytes_per_s_per_source,

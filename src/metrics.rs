@@ -7,8 +7,11 @@ use prometheus::{
 };
 
 /// Millisecond-scale buckets, in seconds.
+/// Finer from 50 to 300 ms, around the 200 ms tick: a p99 read from 100 and 150 ms alone cannot
+/// tell a tail 10 % longer from the same one.
 const MS_BUCKETS: &[f64] = &[
-    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0,
+    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.06, 0.075, 0.09, 0.1, 0.11, 0.125,
+    0.14, 0.15, 0.175, 0.2, 0.25, 0.3, 0.5, 1.0, 2.0,
 ];
 
 pub struct Metrics {

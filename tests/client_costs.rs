@@ -5,6 +5,7 @@
 
 mod common;
 
+use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -697,5 +698,82 @@ async fn an_http1_reader_that_never_reads_is_closed() {
             }
         }
         assert!(total < 16 * size, "it never got all sixteen answers");
+    }
+}
+
+/// Without tokens every local client is one source: the stream budget serves the oldest stream
+/// first, so the reader connected before a flood of 30 readers keeps every tick, while the flood
+/// shares what the budget leaves (counted as skips) instead of what it asks for.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_oldest_reader_keeps_every_tick_while_a_flood_shares_the_rest() {
+    let mut cfg = test_config();
+    const BUDGET: f64 = 4e6; // bytes/s; a tick of 80 vehicles is about 0.3 MB, 5 a second
+    cfg.server.stream_bytes_per_s = BUDGET;
+    cfg.server.stream_bytes_per_s_per_source = BUDGET;
+    let d = start(cfg).await;
+    let mut honest = ws(&d, "/v1/predictions/stream", None).await.unwrap();
+    // what the flood got: bytes, and which ticks (a message starts `{"tick":N,`)
+    let flood_got = std::sync::Arc::new(std::sync::Mutex::new((0usize, BTreeSet::new())));
+    let mut flood = Vec::new();
+    for _ in 0..30 {
+        let mut s = ws(&d, "/v1/predictions/stream", None).await.unwrap();
+        let got = flood_got.clone();
+        flood.push(tokio::spawn(async move {
+            while let Some(Ok(Message::Text(t))) = s.next().await {
+                let g: i64 = t[8..].split(',').next().unwrap().parse().unwrap();
+                let mut got = got.lock().unwrap();
+                got.0 += t.len();
+                got.1.insert(g);
+            }
+        }));
+    }
+    let driver = {
+        let base = d.base.clone();
+        tokio::spawn(async move {
+            let c = reqwest::Client::new();
+            let t0 = Instant::now();
+            for k in 0..80 {
+                let at = t0 + Duration::from_millis(100 * k as u64);
+                tokio::time::sleep_until(at.into()).await;
+                let body = frame(80, k as f64 * 0.1);
+                let r = c.post(format!("{base}/v1/tracks")).json(&body).send();
+                assert_eq!(r.await.unwrap().status(), 200);
+            }
+        })
+    };
+    let (start_at, mut seen, mut honest_bytes) = (Instant::now(), BTreeSet::new(), 0usize);
+    while !driver.is_finished() {
+        let Ok(Some(Ok(Message::Text(t)))) =
+            tokio::time::timeout(Duration::from_secs(2), honest.next()).await
+        else {
+            continue;
+        };
+        let g = serde_json::from_str::<Value>(&t).unwrap()["tick"]
+            .as_i64()
+            .unwrap();
+        seen.insert(g);
+        honest_bytes += t.len();
+    }
+    let secs = start_at.elapsed().as_secs_f64();
+    let ticks = seen.len();
+    assert!(ticks >= 20, "{ticks} ticks in {secs:.1} s");
+    let (got, flood_ticks) = flood_got.lock().unwrap().clone();
+    // a slow (debug) build may skip ticks for inference; what anyone got, the oldest reader got
+    let missed: Vec<_> = flood_ticks.difference(&seen).collect();
+    assert!(
+        missed.is_empty(),
+        "the oldest reader missed ticks {missed:?}"
+    );
+    let asked = 30 * honest_bytes; // what the flood would have got without the budget
+                                   // the budget's bound: its rate, a one-second burst, one message over per tick
+    let bound = BUDGET * (secs + 1.0) + (ticks as f64 + 1.0) * (honest_bytes / ticks) as f64;
+    assert!(
+        (got as f64) < bound && got < asked / 2,
+        "the flood got {got} bytes of {asked} asked (bound {bound:.0}) in {secs:.1} s"
+    );
+    let skips = metric(&metrics(&d).await, "deeptrack_stream_budget_skips_total");
+    assert!(skips > 100.0, "skips counted: {skips}");
+    for f in flood {
+        f.abort();
     }
 }

@@ -40,6 +40,12 @@ impl Bucket {
         ok
     }
 
+    /// The tokens now (refilled; negative in debt).
+    pub fn level(&mut self) -> f64 {
+        self.refill();
+        self.tokens
+    }
+
     /// Whether the bucket is out of debt (see [`Bucket::pay`]).
     pub fn admits(&mut self) -> bool {
         self.refill();

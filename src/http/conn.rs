@@ -157,11 +157,15 @@ const HYPER_ANSWERS: [(&[u8], &str, &str); 3] = [
 ];
 
 /// The JSON answer standing in for hyper's empty one in `head`, if it is one.
-fn json_answer(head: &[u8], metrics: &Metrics) -> Option<Vec<u8>> {
-    let empty = head
+///
+/// Every write of every connection passes here (WebSocket frames too, after an upgrade), so the
+/// status line is checked first and only a head's first kilobyte is searched: scanning each whole
+/// buffer cost two cores for seconds when 300 readers that never read had 1.9 MB each pending.
+fn json_answer(buf: &[u8], metrics: &Metrics) -> Option<Vec<u8>> {
+    let (line, code, reason) = HYPER_ANSWERS.iter().find(|(l, _, _)| buf.starts_with(l))?;
+    let empty = buf[..buf.len().min(1024)]
         .windows(19)
         .any(|w| w.eq_ignore_ascii_case(b"content-length: 0\r\n"));
-    let (line, code, reason) = HYPER_ANSWERS.iter().find(|(l, _, _)| head.starts_with(l))?;
     if !empty {
         return None;
     }
@@ -291,8 +295,10 @@ pub struct Table {
     next: AtomicU64,
 }
 
-/// What the sweeper decides about one connection: its socket refused our writes, or its oldest
-/// request went unanswered, for longer than `respond_within`; or it was idle past `idle_after`.
+/// What the sweeper decides about one connection: its oldest request went unanswered, or its
+/// socket refused our writes, for longer than `respond_within`; or it was idle past `idle_after`.
+/// A connection whose socket refuses writes is never idle: hyper holds the whole response by then
+/// (its body is done), so only the socket tells that a reader stopped reading.
 fn verdict(
     s: &Slot,
     now: Instant,
@@ -300,17 +306,13 @@ fn verdict(
     respond_within: Duration,
 ) -> Option<&'static str> {
     let blocked = s.blocked.load(Ordering::Relaxed);
-    if blocked > 0 {
-        let since = s.opened + Duration::from_millis(blocked - 1);
-        if now.saturating_duration_since(since) > respond_within {
-            return Some("response_timeout");
-        }
-    }
+    let blocked_since = (blocked > 0).then(|| s.opened + Duration::from_millis(blocked - 1));
     let f = inflight(&s.inflight);
-    match f.oldest() {
+    match f.oldest().into_iter().chain(blocked_since).min() {
         Some(t) if now.saturating_duration_since(t) > respond_within => Some("response_timeout"),
+        Some(_) => None,
         None if now.saturating_duration_since(f.idle_since) > idle_after => Some("idle_timeout"),
-        _ => None,
+        None => None,
     }
 }
 
@@ -662,4 +664,60 @@ pub async fn serve(
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_socket_that_refuses_writes_is_not_idle_but_late() {
+        let peer = Peer("127.0.0.1:1".parse().unwrap());
+        let (slot, _handle) = Slot::open(peer, Arc::new(Metrics::new("test")));
+        let (idle, respond) = (Duration::from_secs(10), Duration::from_secs(20));
+        let at = |s: u64| slot.opened + Duration::from_secs(s);
+        assert_eq!(verdict(&slot, at(5), idle, respond), None);
+        assert_eq!(verdict(&slot, at(11), idle, respond), Some("idle_timeout"));
+        slot.blocked.store(2_001, Ordering::Relaxed); // refused since 2 s after opening
+        assert_eq!(verdict(&slot, at(11), idle, respond), None, "not idle");
+        assert_eq!(verdict(&slot, at(21), idle, respond), None);
+        assert_eq!(
+            verdict(&slot, at(23), idle, respond),
+            Some("response_timeout")
+        );
+        inflight(&slot.inflight).started.insert(0, at(1));
+        assert_eq!(
+            verdict(&slot, at(22), idle, respond),
+            Some("response_timeout"),
+            "the older of the request and the refusal counts"
+        );
+    }
+
+    #[test]
+    fn only_hypers_empty_error_heads_are_replaced() {
+        let m = Metrics::new("test");
+        let hyper =
+            b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-length: 0\r\ndate: x\r\n\r\n";
+        let ours = json_answer(hyper, &m).expect("hyper's empty 431 is replaced");
+        let text = String::from_utf8(ours).unwrap();
+        assert!(text.starts_with("HTTP/1.1 431 "), "{text}");
+        assert!(text.ends_with(r#"{"code":"headers_too_large","reason":"request head over 64 kB or over 100 header fields"}"#), "{text}");
+        let with_body =
+            b"HTTP/1.1 400 Bad Request\r\ncontent-length: 40\r\n\r\n{\"code\":\"malformed\"}";
+        assert!(
+            json_answer(with_body, &m).is_none(),
+            "our own 400 has a body"
+        );
+        // a large write that is not an error head: refused at the status line, not scanned whole
+        let mut tick = b"HTTP/1.1 200 OK\r\ncontent-length: 0\r\n\r\n".to_vec();
+        tick.resize(2 << 20, b' ');
+        assert!(json_answer(&tick, &m).is_none());
+        let mut late = b"HTTP/1.1 400 Bad Request\r\n".to_vec();
+        late.resize(4096, b'x');
+        late.extend_from_slice(b"content-length: 0\r\n");
+        assert!(
+            json_answer(&late, &m).is_none(),
+            "only a head's first kilobyte is searched"
+        );
+    }
 }

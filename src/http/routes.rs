@@ -788,7 +788,10 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
     let scene = Arc::new(Mutex::new(Scene::new(&p.cfg, p.iface.clone())));
     let ws_slots = WsSlots::new(&p.cfg.server, Some(p.metrics.clone()));
     let formats = Formats::new(p.cfg.server.max_stream_formats);
-    let stream_budget = StreamBudget::new(p.cfg.server.stream_bytes_per_s_per_source);
+    let stream_budget = StreamBudget::new(
+        p.cfg.server.stream_bytes_per_s,
+        p.cfg.server.stream_bytes_per_s_per_source,
+    );
     Arc::new(AppState {
         cfg: p.cfg,
         iface: p.iface,

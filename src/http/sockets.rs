@@ -6,7 +6,7 @@
 //! - for the stream, a format lease ([`crate::view::Formats`]) and the lag rule: a client more than
 //!   `server.stream_max_lag_ticks` behind, or whose message cannot be written within
 //!   `server.ws_send_timeout_s`, is dropped and what it lost is counted;
-//! - the bytes its source may be sent ([`super::budget`]): over them a client skips ticks, counted;
+//! - the stream budget ([`super::budget`]): a client it does not admit to a tick skips it, counted;
 //! - the token it came with: when a reload removes the token or its role, the socket is closed
 //!   (1008, `revoked`) at once.
 
@@ -236,14 +236,14 @@ async fn stream_socket(
                     lost(&state, &rx, "lagging");
                     return socket.close(LAGGING).await;
                 }
-                Ok(_) if !budget.admits() => {
-                    // the source is in debt: skip this tick before building anything for it
+                Ok(p) if !budget.admits(p.tick.tick, p.text.len()) => {
+                    // not admitted to this tick: skip it before building anything for it
                     state.metrics.stream_budget_skips.inc();
                     continue;
                 }
                 Ok(p) => {
                     let parts = p.view(&filter);
-                    budget.pay(parts.iter().map(Bytes::len).sum());
+                    budget.pay(p.tick.tick, parts.iter().map(Bytes::len).sum());
                     match socket.send_text(&parts).await {
                     Ok(()) => continue,
                     Err(d) if d.label == "gone" => return,
