@@ -8,7 +8,16 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-pub use crate::scene::clock::ClockMode;
+/// How the scene clock follows the updates (`scene.clock`; the rule is `scene::clock`'s). It
+/// lives here, not beside the clock, so that the configuration imports nothing of the daemon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// The lower median of the fresh vehicles' latest times (robust to a minority).
+    Live,
+    /// The latest time accepted (trusted replays at any speed).
+    Replay,
+}
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]

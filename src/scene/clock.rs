@@ -31,22 +31,13 @@
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
+use crate::config::ClockMode;
 use crate::ingest::Reject;
 
 /// At most this many ticks are run to catch up with a jump of the clock.
 pub const MAX_CATCHUP: i64 = 10;
 /// Distinct vehicles remembered for a candidate timeline (bounds its memory).
 const MAX_CANDIDATE_IDS: usize = 4096;
-
-/// How the clock follows the updates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ClockMode {
-    /// The lower median of the fresh vehicles' latest times (robust to a minority).
-    Live,
-    /// The latest time accepted (trusted replays at any speed).
-    Replay,
-}
 
 /// The clock's settings (from `[scene]`).
 #[derive(Debug, Clone)]

@@ -742,7 +742,7 @@ mod tests {
     #[test]
     fn clock_jumps_skip_ticks() {
         let mut c = Config::default();
-        c.scene.clock = clock::ClockMode::Replay;
+        c.scene.clock = crate::config::ClockMode::Replay;
         c.scene.max_lead_s = 200.0;
         let mut s = Scene::new(&c, iface());
         let now = Instant::now();
