@@ -25,6 +25,7 @@ mod attacks;
 #[path = "common/measure.rs"]
 mod measure;
 use attacks::{ws, Target};
+use deeptrack::grid::Skip;
 use measure::{buckets, quantile, rss_kib};
 
 /// Counters of the steady load, reset per phase.
@@ -142,11 +143,7 @@ async fn reader(c: Arc<Ctx>, end: Instant) {
             // predicted, or too new to be (a vehicle re-entering after its lap is a new id)
             let new = v["not_predicted"].as_array().map_or(0, |a| {
                 a.iter()
-                    .filter(|e| {
-                        e["reason"]
-                            .as_str()
-                            .is_some_and(|r| r.starts_with("less than"))
-                    })
+                    .filter(|e| e["reason"] == Skip::InsufficientHistory.as_str())
                     .count()
             });
             let n = (v["predictions"].as_array().map_or(0, |a| a.len()) + new) as u64;
