@@ -25,6 +25,7 @@ pub mod recording;
 pub mod replay;
 pub mod scene;
 pub mod server;
+pub mod sync;
 pub mod synth;
 pub mod tracks;
 pub mod view;

@@ -206,7 +206,7 @@ pub fn serve(
     }
     // live scoring of what this tick observes, then the decision this tick is served by
     let served: Vec<Kind> = {
-        let mut q = pl.quality.lock().unwrap_or_else(|p| p.into_inner());
+        let mut q = crate::sync::lock(&pl.quality);
         let truth: HashMap<u64, (f64, f64)> = (0..n)
             .filter(|&i| job.coasted_s.get(i).copied().unwrap_or(0.0) == 0.0)
             .map(|i| (job.serials[i], job.origins[i]))
@@ -382,7 +382,7 @@ pub fn spawn_worker(
                     .ws_message_bytes
                     .observe(published.text.len() as f64);
                 {
-                    let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
+                    let mut l = crate::sync::lock(&latest);
                     *l = Latest {
                         tick: published.tick.clone(),
                         text: published.text.clone(),

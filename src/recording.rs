@@ -217,8 +217,9 @@ mod tests {
 
     #[test]
     fn reads_raw_ngsim_whitespace_and_comma() {
-        let dir = std::env::temp_dir().join(format!("dt-rec-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        // removed when dropped, whether the test passes or panics
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let ws = dir.join("a.txt");
         std::fs::write(
             &ws,

@@ -195,7 +195,7 @@ impl Published {
             return self.full.clone();
         }
         let cell = {
-            let mut o = self.others.lock().unwrap_or_else(|p| p.into_inner());
+            let mut o = crate::sync::lock(&self.others);
             match o.iter().find(|(k, _)| k == f) {
                 Some((_, c)) => c.clone(),
                 None => {
@@ -261,7 +261,7 @@ impl Formats {
                 format: None,
             });
         }
-        let mut h = self.held.lock().unwrap_or_else(|p| p.into_inner());
+        let mut h = crate::sync::lock(&self.held);
         if !h.contains_key(f) && h.len() >= self.max {
             return None;
         }
@@ -276,7 +276,7 @@ impl Formats {
 impl Drop for FormatLease {
     fn drop(&mut self) {
         let Some(f) = self.format.take() else { return };
-        let mut h = self.table.held.lock().unwrap_or_else(|p| p.into_inner());
+        let mut h = crate::sync::lock(&self.table.held);
         if let Some(n) = h.get_mut(&f) {
             *n -= 1;
             if *n == 0 {

@@ -347,8 +347,9 @@ async fn https_get(addr: std::net::SocketAddr, der: &[u8], path: &str) -> std::i
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_with_a_self_signed_certificate_and_its_reload() {
-    let dir = std::env::temp_dir().join(format!("dt-tls-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    // removed when dropped, whether the test passes or panics
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
     let (cert, key, der1) = self_signed(&dir, "a");
     let mut cfg = test_config();
     cfg.tls.cert_file = cert.clone();
@@ -385,7 +386,6 @@ async fn tls_with_a_self_signed_certificate_and_its_reload() {
         https_get(d.addr, &der1, "/healthz").await.is_err(),
         "old one retired"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Slowloris and idle connections far past the cap: they are cut after the header timeout, evict

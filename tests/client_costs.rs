@@ -306,8 +306,9 @@ async fn a_rebinding_host_is_refused() {
 /// Removing a token from the tokens file closes its open sockets (1008) within the reload interval.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_revoked_token_has_its_sockets_closed() {
-    let dir = std::env::temp_dir().join(format!("dt-revoke-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    // removed when dropped, whether the test passes or panics
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
     let file = dir.join("tokens.toml");
     let token = |name: &str, secret: &str, roles: &str| {
         format!("[[token]]\nname = \"{name}\"\ntoken = \"{secret}\"\nroles = [{roles}]\n")
@@ -356,7 +357,6 @@ async fn a_revoked_token_has_its_sockets_closed() {
         close_code(&mut ingest, Duration::from_secs(3)).await,
         Some(1008)
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// An upgrade attempt: the status and, when refused, the code.

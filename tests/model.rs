@@ -149,9 +149,10 @@ fn missing_or_invalid_model_files_fail_clearly() {
         .unwrap()
         .to_string();
     assert!(e.contains("does not exist"), "{e}");
-    let not_onnx = std::env::temp_dir().join(format!("dt-not-onnx-{}.onnx", std::process::id()));
-    std::fs::write(&not_onnx, b"hello").unwrap();
-    assert!(Model::load(&not_onnx, &[1]).is_err());
+    // removed when dropped, whether the test passes or panics
+    let not_onnx = tempfile::Builder::new().suffix(".onnx").tempfile().unwrap();
+    std::fs::write(not_onnx.path(), b"hello").unwrap();
+    assert!(Model::load(not_onnx.path(), &[1]).is_err());
 }
 
 #[test]

@@ -34,10 +34,14 @@ type Vehicle = (i64, i32, Box<dyn Fn(f64) -> f64>);
 
 /// Writes vehicles given as (id, lane, y(t) in metres) sampled at 10 Hz over `seconds` as a raw
 /// NGSIM file (feet), the format `deeptrack replay` reads.
-fn write_ngsim(name: &str, seconds: f64, vehicles: &[Vehicle]) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("deeptrack-quality-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join(name);
+/// The file is removed when the returned handle drops, whether the test passes or panics.
+fn write_ngsim(name: &str, seconds: f64, vehicles: &[Vehicle]) -> tempfile::TempPath {
+    let path = tempfile::Builder::new()
+        .prefix(name)
+        .suffix(".csv")
+        .tempfile()
+        .unwrap()
+        .into_temp_path();
     let ft = 1.0 / 0.3048;
     let mut s = String::new();
     let frames = (seconds * 10.0).round() as i64;
@@ -150,7 +154,9 @@ async fn the_fallback_serves_constant_velocity_where_the_network_is_worse() {
     cfg.fallback.min_hold_s = 5.0;
     let d = start(cfg).await;
     let path = write_ngsim("constant.csv", 120.0, &constant_speed());
-    let r = replay::run(&args(&d.base, path)).await.unwrap();
+    let r = replay::run(&args(&d.base, path.to_path_buf()))
+        .await
+        .unwrap();
     let q = quality(&d.base).await;
     let st = &q["fallback"]["states"][0];
     assert_eq!(st["switches"], 1, "one switch, no flapping: {st}");
@@ -195,7 +201,9 @@ async fn without_the_fallback_the_network_is_served_whatever_it_scores() {
     cfg.fallback.model = FallbackModel::Cv;
     let d = start(cfg).await;
     let path = write_ngsim("constant-off.csv", 40.0, &constant_speed());
-    let r = replay::run(&args(&d.base, path)).await.unwrap();
+    let r = replay::run(&args(&d.base, path.to_path_buf()))
+        .await
+        .unwrap();
     assert_eq!(r.served_by.get("network").copied(), Some(r.n_predictions));
 }
 
@@ -203,24 +211,28 @@ async fn without_the_fallback_the_network_is_served_whatever_it_scores() {
 async fn no_served_point_runs_backwards_in_stop_and_go_traffic() {
     let d = start(test_config()).await;
     let path = write_ngsim("stopgo.csv", 60.0, &stop_and_go());
-    let clean = replay::run(&args(&d.base, path.clone())).await.unwrap();
+    let clean = replay::run(&args(&d.base, path.to_path_buf()))
+        .await
+        .unwrap();
     assert!(clean.n_scored > 1000, "{clean:?}");
     assert_eq!(clean.n_backwards_points, 0);
-    let mut a = args(&d.base, path);
+    let mut a = args(&d.base, path.to_path_buf());
     a.faults = Some(
         "drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300"
             .parse()
             .unwrap(),
     );
     let faulty = replay::run(&a).await.unwrap();
+    assert!(faulty.n_scored > 1000, "{faulty:?}");
     assert_eq!(faulty.n_backwards_points, 0);
-    // every point of every served trajectory is at or ahead of the one before it
+    // and none of them came from a trajectory the network could not give (served kinematic instead)
     let m = metrics(&d.base).await;
-    assert!(
+    assert_eq!(
         metric(
             &m,
             "deeptrack_plausibility_clamps_total{kind=\"non_finite\"}"
-        ) == 0.0
+        ),
+        0.0
     );
 }
 

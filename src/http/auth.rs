@@ -279,10 +279,7 @@ impl Auth {
     }
 
     pub fn tokens(&self) -> Arc<TokenSet> {
-        self.tokens
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
+        crate::sync::read(&self.tokens).clone()
     }
 
     /// Re-reads the tokens (when `force`, or when the file changed). Returns Some(result) when it
@@ -292,13 +289,13 @@ impl Auth {
             return None;
         }
         let m = mtime(Path::new(&self.cfg.tokens_file));
-        if !force && m == *self.file_mtime.read().unwrap_or_else(|p| p.into_inner()) {
+        if !force && m == *crate::sync::read(&self.file_mtime) {
             return None;
         }
-        *self.file_mtime.write().unwrap_or_else(|p| p.into_inner()) = m;
+        *crate::sync::write(&self.file_mtime) = m;
         Some(load(&self.cfg).map(|set| {
             let n = set.len();
-            *self.tokens.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(set);
+            *crate::sync::write(&self.tokens) = Arc::new(set);
             self.generation.send_modify(|g| *g += 1);
             n
         }))
@@ -441,6 +438,19 @@ mod tests {
     }
 
     #[test]
+    fn a_poisoned_token_table_still_checks_every_request() {
+        // `read().unwrap()` here answered every later request with a panic (a 500 at best)
+        let a = auth("tmc:read:fedcba9876543210", &[]);
+        crate::sync::poison_rw(&a.tokens);
+        let h = headers(&[("authorization", "Bearer fedcba9876543210")]);
+        assert!(a.check(&h, None, Roles::READ).is_ok());
+        assert_eq!(
+            a.check(&HeaderMap::new(), None, Roles::READ).unwrap_err(),
+            Denied::Unauthenticated
+        );
+    }
+
+    #[test]
     fn roles_and_secrets() {
         let a = auth(
             "radar:ingest+clock:0123456789abcdef; tmc:read:fedcba9876543210",
@@ -512,8 +522,9 @@ mod tests {
 
     #[test]
     fn the_file_reloads_and_a_broken_file_keeps_the_tokens() {
-        let dir = std::env::temp_dir().join(format!("dt-auth-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        // removed when dropped, whether the test passes or panics
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let p = dir.join("tokens.toml");
         let write = |text: &str| std::fs::write(&p, text).unwrap();
         write("[[token]]\nname = \"a\"\ntoken = \"aaaaaaaaaaaaaaaa\"\nroles = [\"read\"]\n");
@@ -531,7 +542,6 @@ mod tests {
         write("not toml [[[");
         assert!(a.reload(true).unwrap().is_err());
         assert!(a.tokens().lookup("bbbbbbbbbbbbbbbb").is_some(), "kept");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -569,8 +579,9 @@ mod tests {
 
     #[test]
     fn a_reload_tells_sockets_whether_their_token_still_holds() {
-        let dir = std::env::temp_dir().join(format!("dt-auth-revoke-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        // removed when dropped, whether the test passes or panics
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let file = dir.join("tokens.toml");
         let write = |roles: &str| {
             std::fs::write(
@@ -605,6 +616,5 @@ mod tests {
             "tokens are required"
         );
         assert!(auth("", &[]).still_holds(&Principal::anonymous(), Roles::INGEST));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -88,7 +88,7 @@ impl StreamBudget {
     }
 
     fn table(&self) -> MutexGuard<'_, Table> {
-        self.table.lock().unwrap_or_else(|p| p.into_inner())
+        crate::sync::lock(&self.table)
     }
 
     /// Counts a new stream client of `source`, the youngest.

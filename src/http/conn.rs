@@ -46,6 +46,7 @@ use tower::ServiceExt;
 use super::routes::stopped;
 use super::tls::Tls;
 use crate::metrics::Metrics;
+use crate::sync::lock;
 
 /// Settings of the accept loop.
 #[derive(Debug, Clone)]
@@ -90,10 +91,6 @@ impl Inflight {
 }
 
 type SharedInflight = Arc<Mutex<Inflight>>;
-
-fn inflight(i: &SharedInflight) -> MutexGuard<'_, Inflight> {
-    i.lock().unwrap_or_else(|p| p.into_inner())
-}
 
 impl Slot {
     /// A new connection's table entry and what its task keeps of it.
@@ -307,7 +304,7 @@ fn verdict(
 ) -> Option<&'static str> {
     let blocked = s.blocked.load(Ordering::Relaxed);
     let blocked_since = (blocked > 0).then(|| s.opened + Duration::from_millis(blocked - 1));
-    let f = inflight(&s.inflight);
+    let f = lock(&s.inflight);
     match f.oldest().into_iter().chain(blocked_since).min() {
         Some(t) if now.saturating_duration_since(t) > respond_within => Some("response_timeout"),
         Some(_) => None,
@@ -318,7 +315,7 @@ fn verdict(
 
 impl Table {
     fn slots(&self) -> MutexGuard<'_, HashMap<u64, Slot>> {
-        self.slots.lock().unwrap_or_else(|p| p.into_inner())
+        lock(&self.slots)
     }
 
     pub fn len(&self) -> usize {
@@ -339,7 +336,7 @@ impl Table {
         let now = Instant::now();
         let oldest: Vec<(u64, Instant, Option<Instant>)> = slots
             .iter()
-            .map(|(k, s)| (*k, s.opened, inflight(&s.inflight).oldest()))
+            .map(|(k, s)| (*k, s.opened, lock(&s.inflight).oldest()))
             .collect();
         let idle = oldest
             .iter()
@@ -411,7 +408,7 @@ impl Tracked {
 
     fn finish(&mut self) {
         if let Some((f, id)) = self.done.take() {
-            let mut f = inflight(&f);
+            let mut f = lock(&f);
             f.started.remove(&id);
             if f.started.is_empty() {
                 f.idle_since = Instant::now();
@@ -544,7 +541,7 @@ async fn serve_io<I>(
     let svc = hyper::service::service_fn(move |mut req: Request<Incoming>| {
         let app = app.clone();
         let id = {
-            let mut f = inflight(&flight);
+            let mut f = lock(&flight);
             let id = f.next;
             f.next += 1;
             f.started.insert(id, Instant::now());
@@ -685,12 +682,69 @@ mod tests {
             verdict(&slot, at(23), idle, respond),
             Some("response_timeout")
         );
-        inflight(&slot.inflight).started.insert(0, at(1));
+        lock(&slot.inflight).started.insert(0, at(1));
         assert_eq!(
             verdict(&slot, at(22), idle, respond),
             Some("response_timeout"),
             "the older of the request and the refusal counts"
         );
+    }
+
+    /// A request that is started on a connection and the guard that ends it, as `serve_io` does.
+    fn start(slot: &Slot, at: Instant) -> Tracked {
+        let mut f = lock(&slot.inflight);
+        let id = f.next;
+        f.next += 1;
+        f.started.insert(id, at);
+        Tracked {
+            inner: Body::empty(),
+            done: Some((slot.inflight.clone(), id)),
+        }
+    }
+
+    #[test]
+    fn an_http2_connection_with_one_stream_still_running_is_not_idle() {
+        // one flag per connection (the first design) said idle as soon as either of two HTTP/2
+        // streams finished; the table evicted the connection with the other still running
+        let metrics = Metrics::new("test");
+        let peer = Peer("127.0.0.1:1".parse().unwrap());
+        let table = Table::default();
+        let (h2, _h) = Slot::open(peer, Arc::new(Metrics::new("test")));
+        let (idle, _i) = Slot::open(peer, Arc::new(Metrics::new("test")));
+        let now = Instant::now();
+        let long = start(&h2, now);
+        let short = start(&h2, now);
+        drop(short); // the quick stream's response is done; the long one still runs
+        let (d10, d20) = (Duration::from_secs(10), Duration::from_secs(20));
+        assert_eq!(verdict(&h2, now + Duration::from_secs(11), d10, d20), None);
+        table.slots().insert(0, h2);
+        table.slots().insert(1, idle);
+        assert!(table.make_room(2, &metrics));
+        assert!(
+            table.slots().contains_key(&0),
+            "the connection still answering a stream stays"
+        );
+        assert!(!table.slots().contains_key(&1), "the idle one goes");
+        drop(long);
+        let h2 = table.slots().remove(&0).unwrap();
+        assert!(lock(&h2.inflight).started.is_empty());
+    }
+
+    #[test]
+    fn a_poisoned_connection_lock_does_not_take_the_sweeper_down() {
+        // `lock().unwrap()` here panicked in the sweeper and the accept loop on every later pass
+        let metrics = Metrics::new("test");
+        let peer = Peer("127.0.0.1:1".parse().unwrap());
+        let table = Table::default();
+        let (slot, _h) = Slot::open(peer, Arc::new(Metrics::new("test")));
+        crate::sync::poison(&slot.inflight);
+        let guard = start(&slot, Instant::now());
+        table.slots().insert(0, slot);
+        crate::sync::poison(&table.slots);
+        assert!(!table.make_room(1, &metrics), "one young request: no room");
+        drop(guard);
+        assert!(table.make_room(1, &metrics), "now idle: evicted");
+        assert_eq!(table.len(), 0);
     }
 
     #[test]

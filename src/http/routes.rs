@@ -20,7 +20,7 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use axum::extract::{Path, Request, State};
@@ -47,6 +47,7 @@ use crate::model::Interface;
 use crate::publish::{Health, Latest, Shared};
 use crate::quality::Quality;
 use crate::scene::{Counters, Scene, Source, TickJob};
+use crate::sync::lock;
 use crate::view::{Formats, Published};
 
 /// State shared by every handler.
@@ -81,11 +82,6 @@ pub struct AppState {
 /// Resolves once shutdown is signalled (the watch guard is not held across the caller's awaits).
 pub async fn stopped(rx: &mut watch::Receiver<bool>) {
     let _ = rx.wait_for(|s| *s).await;
-}
-
-/// Locks a mutex; a panic elsewhere must not take every later request down with it.
-pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// Update budgets kept at most; past it, budgets idle for a minute are forgotten.

@@ -66,7 +66,7 @@ impl WsSlots {
     }
 
     fn counts(&self) -> std::sync::MutexGuard<'_, Counts> {
-        self.counts.lock().unwrap_or_else(|p| p.into_inner())
+        crate::sync::lock(&self.counts)
     }
 
     /// A slot for `source`; `ingest` upgrades may use the reserve.

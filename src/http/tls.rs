@@ -60,22 +60,18 @@ impl Tls {
     }
 
     pub fn acceptor(&self) -> TlsAcceptor {
-        self.acceptor
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
+        crate::sync::read(&self.acceptor).clone()
     }
 
     /// Re-reads the pair when `force` or when a file changed; Some(result) when it read.
     pub fn reload(&self, force: bool) -> Option<Result<()>> {
         let now = (mtime(&self.cert), mtime(&self.key));
-        if !force && now == *self.mtimes.read().unwrap_or_else(|p| p.into_inner()) {
+        if !force && now == *crate::sync::read(&self.mtimes) {
             return None;
         }
-        *self.mtimes.write().unwrap_or_else(|p| p.into_inner()) = now;
+        *crate::sync::write(&self.mtimes) = now;
         Some(server_config(&self.cert, &self.key).map(|cfg| {
-            *self.acceptor.write().unwrap_or_else(|p| p.into_inner()) =
-                TlsAcceptor::from(Arc::new(cfg));
+            *crate::sync::write(&self.acceptor) = TlsAcceptor::from(Arc::new(cfg));
         }))
     }
 }

@@ -664,11 +664,11 @@ struct Pace {
 
 impl Pace {
     fn sent(&self, makes_due: i64) {
-        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let mut g = crate::sync::lock(&self.inner);
         g.0.push_back(makes_due);
     }
     fn acked(&self, accepted: bool) {
-        let mut g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let mut g = crate::sync::lock(&self.inner);
         if let Some(d) = g.0.pop_front() {
             if accepted {
                 g.1 = g.1.max(d);
@@ -676,7 +676,7 @@ impl Pace {
         }
     }
     fn too_far(&self, read_tick: i64) -> bool {
-        let g = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let g = crate::sync::lock(&self.inner);
         g.0.len() > MAX_UNACKED || (g.1 != 0 && g.1 - read_tick > MAX_IN_FLIGHT)
     }
 }
