@@ -350,7 +350,7 @@ async fn tls_with_a_self_signed_certificate_and_its_reload() {
     // removed when dropped, whether the test passes or panics
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
-    let (cert, key, der1) = self_signed(&dir, "a");
+    let (cert, key, der1) = self_signed(dir, "a");
     let mut cfg = test_config();
     cfg.tls.cert_file = cert.clone();
     cfg.tls.key_file = key.clone();
