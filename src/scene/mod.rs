@@ -97,10 +97,23 @@ pub struct Applied {
     pub late: bool,
 }
 
+/// What the motion check decided for an admitted sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Restart {
+    /// It continues the track.
+    No,
+    /// The vehicle reappeared after more than the stale timeout: a new track.
+    Gap,
+    /// An implausible jump confirmed by this sample: a new track from the two.
+    Confirmed,
+}
+
 /// One ingest call: the admission window is fixed when it starts.
 #[derive(Debug)]
 pub struct Call {
     window: Window,
+    /// Fresh clock vehicles, once a refusal needed the count ([`Scene::fresh_in`]).
+    fresh: Option<usize>,
     earliest: Option<f64>,
     latest: Option<f64>,
     arrival: Instant,
@@ -161,6 +174,8 @@ pub struct Scene {
     clock: SceneClock,
     arrivals: Vec<Instant>,
     fresh_scratch: Vec<f64>,
+    /// Scans of the scene for its fresh clock vehicles (at most one per ingest call).
+    fresh_scans: u64,
     pub last_update_wall: Instant,
     counters: Counters,
 }
@@ -194,6 +209,7 @@ impl Scene {
             clock,
             arrivals: Vec::new(),
             fresh_scratch: Vec::new(),
+            fresh_scans: 0,
             last_update_wall: Instant::now(),
             counters: Counters::default(),
         }
@@ -244,18 +260,11 @@ impl Scene {
         Some(v)
     }
 
-    fn fresh_count(&self, wall: Instant) -> usize {
-        let fresh = Duration::from_secs_f64(self.stale_timeout);
-        self.vehicles
-            .values()
-            .filter(|v| v.drives_clock && wall.saturating_duration_since(v.last_wall) <= fresh)
-            .count()
-    }
-
     /// Starts an ingest call.
     pub fn begin(&self, arrival: Instant) -> Call {
         Call {
             window: self.clock.window(),
+            fresh: None,
             earliest: None,
             latest: None,
             arrival,
@@ -288,82 +297,14 @@ impl Scene {
     }
 
     /// Adds one validated update of `source` (its id not yet namespaced). The buffer of its vehicle is
-    /// never changed by a refused one.
+    /// never changed by a refused one. Stages: the time window (which may re-anchor the clock), room
+    /// for a new vehicle, re-stitching, the motion check, the store.
     pub fn apply(&mut self, call: &mut Call, u: &Update, src: Source) -> Result<Applied, Reject> {
-        let source = src.name;
-        if !src.drives_clock && self.clock().is_none() {
-            // no window yet to hold it to: a source that cannot start the clock could otherwise
-            // park vehicles at any time (t = 1e9) for as long as it likes
-            return Err(Reject::new(
-                "no_clock",
-                "the scene clock has not started: updates of sources without the clock role wait for the first clock update",
-            ));
-        }
-        if let Err(r) = call.window.check(u.t) {
-            // only clock sources can move the clock: the others' refusals cost no scan of the scene
-            if src.drives_clock && {
-                let fresh = self.fresh_count(call.arrival);
-                self.clock
-                    .note_refused(&vehicle_key(source, &u.id), u.t, fresh, call.arrival)
-            } {
-                let old: Vec<String> = self.vehicles.keys().cloned().collect();
-                for k in &old {
-                    self.remove(k);
-                }
-                self.counters.evicted_reanchor += old.len() as u64;
-                self.clock.reanchor();
-                // the rest of this call is on the new timeline
-                call.window = self.clock.window();
-                tracing::warn!(
-                    t = u.t,
-                    "scene clock re-anchored: most vehicles agree on another time"
-                );
-            }
-            return Err(r);
-        }
-        let key = vehicle_key(source, &u.id);
+        self.admit_time(call, u, src)?;
+        let key = vehicle_key(src.name, &u.id);
         let mut applied = Applied::default();
         if !self.vehicles.contains_key(&key) {
-            if self.source_len(source) >= self.max_per_source {
-                return Err(Reject::new(
-                    "source_cap",
-                    format!(
-                        "this source already has {} vehicles tracked (limits.max_vehicles_per_source)",
-                        self.max_per_source
-                    ),
-                ));
-            }
-            if self.vehicles.len() >= self.max_vehicles {
-                // room is made at the expense of the source holding the most vehicles, so that no
-                // source can starve another by flooding ids; within it, the stalest goes
-                let (big, big_n) = self
-                    .per_source
-                    .iter()
-                    .max_by(|a, b| a.1.cmp(b.1).then_with(|| b.0.cmp(a.0)))
-                    .map(|(k, n)| (k.clone(), *n))
-                    .expect("cap >= 1");
-                let (sid, st) = self
-                    .vehicles
-                    .iter()
-                    .filter(|(_, v)| v.source == big)
-                    .map(|(k, v)| (k, v.track.last().map(|s| s.t).unwrap_or(f64::NEG_INFINITY)))
-                    .min_by(|a, b| a.1.total_cmp(&b.1))
-                    .map(|(k, t)| (k.clone(), t))
-                    .expect("the largest source has vehicles");
-                let now = self.clock.now().unwrap_or(u.t).max(u.t);
-                let smaller = big != source && self.source_len(source) < big_n;
-                if !smaller && st > now - self.tick_period {
-                    return Err(Reject::new(
-                        "vehicle_cap",
-                        format!(
-                            "vehicle cap reached ({} tracked, all current)",
-                            self.max_vehicles
-                        ),
-                    ));
-                }
-                self.remove(&sid);
-                applied.evicted_cap += 1;
-            }
+            applied.evicted_cap = self.make_room(call, src.name, u.t)?;
         }
         let sample = Sample {
             t: u.t,
@@ -372,92 +313,14 @@ impl Scene {
             lane: u.lane,
         };
         if self.tracker.restitch && call.stitch_budget > 0 {
-            applied.restitched = self.restitch(call, &key, source, &sample);
+            applied.restitched = self.restitch(call, &key, src.name, &sample);
         }
-        let (max_samples, keep, stale) = (self.max_samples, self.keep_s, self.stale_timeout);
-        let restart = match self
-            .vehicles
-            .get(&key)
-            .and_then(|v| v.track.last().map(|l| (v, *l)))
-        {
-            Some((_, last)) if u.t > last.t + stale => true, // reappeared after a long gap
-            Some((v, last)) if u.t > last.t && self.implausible(&last, u.t, u.x, u.y) => {
-                // an id switch shows as a jump confirmed by the next sample
-                let confirmed = v
-                    .pending
-                    .is_some_and(|p| u.t > p.t && !self.implausible(&p, u.t, u.x, u.y));
-                if !confirmed {
-                    self.vehicles.get_mut(&key).expect("present").pending = Some(sample);
-                    return Err(Reject::new(
-                        "implausible_motion",
-                        format!(
-                            "a jump of {:.1} m in {:.3} s from this vehicle's last sample (limits.max_speed_mps = {})",
-                            (u.x - last.x).hypot(u.y - last.y),
-                            u.t - last.t,
-                            self.max_speed
-                        ),
-                    ));
-                }
-                applied.restarted = true;
-                true
-            }
-            _ => false,
-        };
-        let is_new = !self.vehicles.contains_key(&key);
-        if is_new {
-            *self.per_source.entry(source.to_string()).or_insert(0) += 1;
-        }
-        let serial = self.next_serial;
-        if is_new || restart {
-            self.next_serial += 1;
-        }
-        let v = self.vehicles.entry(key.clone()).or_insert_with(|| Vehicle {
-            track: Track::new(max_samples),
-            class: None,
-            length: None,
-            source: source.to_string(),
-            drives_clock: src.drives_clock,
-            last_wall: call.arrival,
-            pending: None,
-            serial,
-        });
-        if restart {
-            // a restarted track is another object for scoring
-            v.serial = serial;
-            v.track.clear();
-            if applied.restarted {
-                if let Some(p) = v.pending.take() {
-                    let _ = v.track.push(p, keep);
-                }
-            }
-        }
-        match v.track.push(sample, keep) {
-            Ok(()) => {}
-            Err(PushError::NotNewer) => {
-                let last = v.track.last().map(|s| s.t).unwrap_or(f64::NAN);
-                if v.track.is_empty() {
-                    self.remove(&key);
-                }
-                return Err(Reject::new(
-                    "not_newer",
-                    format!(
-                        "t = {} s is not after this vehicle's latest sample ({last} s)",
-                        u.t
-                    ),
-                ));
-            }
-        }
-        v.pending = None;
-        v.last_wall = call.arrival;
+        let restart = self.check_motion(&key, &sample)?;
+        applied.restarted = restart == Restart::Confirmed;
+        self.store(call, &key, src, u, sample, restart)?;
         applied.late = self
             .last_tick_t
             .is_some_and(|lt| u.t <= lt + self.iface.time_eps_s);
-        if u.class.is_some() {
-            v.class = u.class.clone();
-        }
-        if u.length.is_some() {
-            v.length = u.length;
-        }
         if src.drives_clock {
             call.latest = Some(call.latest.map_or(u.t, |c| c.max(u.t)));
             call.earliest = Some(call.earliest.map_or(u.t, |c| c.min(u.t)));
@@ -467,6 +330,229 @@ impl Scene {
         }
         self.last_update_wall = call.arrival;
         Ok(applied)
+    }
+
+    /// The time window of the call; a refusal from a clock source may re-anchor the clock when most
+    /// fresh vehicles agree on another timeline ([`clock`]).
+    fn admit_time(&mut self, call: &mut Call, u: &Update, src: Source) -> Result<(), Reject> {
+        if !src.drives_clock && self.clock().is_none() {
+            // no window yet to hold it to: a source that cannot start the clock could otherwise
+            // park vehicles at any time (t = 1e9) for as long as it likes
+            return Err(Reject::new(
+                "no_clock",
+                "the scene clock has not started: updates of sources without the clock role wait for the first clock update",
+            ));
+        }
+        let Err(r) = call.window.check(u.t) else {
+            return Ok(());
+        };
+        // only clock sources can move the clock: the others' refusals cost nothing more
+        if !src.drives_clock {
+            return Err(r);
+        }
+        let fresh = self.fresh_in(call);
+        let key = vehicle_key(src.name, &u.id);
+        if self.clock.note_refused(&key, u.t, fresh, call.arrival) {
+            let old: Vec<String> = self.vehicles.keys().cloned().collect();
+            for k in &old {
+                self.remove(k);
+            }
+            self.counters.evicted_reanchor += old.len() as u64;
+            self.clock.reanchor();
+            // the rest of this call is on the new timeline, with no vehicle left
+            call.window = self.clock.window();
+            call.fresh = Some(0);
+            tracing::warn!(
+                t = u.t,
+                "scene clock re-anchored: most vehicles agree on another time"
+            );
+        }
+        Err(r)
+    }
+
+    /// Fresh clock vehicles at this call's arrival: one scan of the scene per call, kept up to date
+    /// by the stages that add, refresh or remove them. A scan per refused update, under the scene
+    /// mutex, let one client that sends a batch of refused updates cost a scan of the scene each.
+    fn fresh_in(&mut self, call: &mut Call) -> usize {
+        if let Some(n) = call.fresh {
+            return n;
+        }
+        self.fresh_scans += 1;
+        let n = self
+            .vehicles
+            .values()
+            .filter(|v| self.is_fresh(v, call.arrival))
+            .count();
+        call.fresh = Some(n);
+        n
+    }
+
+    /// A vehicle that counts for the clock at `wall`: from a clock source, heard within the stale
+    /// timeout of wall time.
+    fn is_fresh(&self, v: &Vehicle, wall: Instant) -> bool {
+        v.drives_clock
+            && wall.saturating_duration_since(v.last_wall)
+                <= Duration::from_secs_f64(self.stale_timeout)
+    }
+
+    /// Room for a new vehicle of `source` under the caps: evicts one (returns how many), or refuses.
+    fn make_room(&mut self, call: &mut Call, source: &str, t: f64) -> Result<usize, Reject> {
+        if self.source_len(source) >= self.max_per_source {
+            return Err(Reject::new(
+                "source_cap",
+                format!(
+                    "this source already has {} vehicles tracked (limits.max_vehicles_per_source)",
+                    self.max_per_source
+                ),
+            ));
+        }
+        if self.vehicles.len() < self.max_vehicles {
+            return Ok(0);
+        }
+        // room is made at the expense of the source holding the most vehicles, so that no source
+        // can starve another by flooding ids; within it, the stalest goes
+        let Some((big, big_n)) = self
+            .per_source
+            .iter()
+            .max_by(|a, b| a.1.cmp(b.1).then_with(|| b.0.cmp(a.0)))
+            .map(|(k, n)| (k.clone(), *n))
+        else {
+            return Err(Reject::new("vehicle_cap", "vehicle cap reached"));
+        };
+        let Some((sid, st)) = self
+            .vehicles
+            .iter()
+            .filter(|(_, v)| v.source == big)
+            .map(|(k, v)| (k, v.track.last().map(|s| s.t).unwrap_or(f64::NEG_INFINITY)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(k, t)| (k.clone(), t))
+        else {
+            return Err(Reject::new("vehicle_cap", "vehicle cap reached"));
+        };
+        let now = self.clock.now().unwrap_or(t).max(t);
+        let smaller = big != source && self.source_len(source) < big_n;
+        if !smaller && st > now - self.tick_period {
+            return Err(Reject::new(
+                "vehicle_cap",
+                format!(
+                    "vehicle cap reached ({} tracked, all current)",
+                    self.max_vehicles
+                ),
+            ));
+        }
+        if let Some(v) = self.remove(&sid) {
+            if self.is_fresh(&v, call.arrival) {
+                call.fresh = call.fresh.map(|n| n.saturating_sub(1));
+            }
+        }
+        Ok(1)
+    }
+
+    /// Whether `sample` continues the vehicle's track, restarts it (a long gap, or a jump confirmed
+    /// by the next sample: the tracker gave the id to another object), or is refused as implausible
+    /// (kept aside as the possible first sample of that other object).
+    fn check_motion(&mut self, key: &str, sample: &Sample) -> Result<Restart, Reject> {
+        let Some((v, last)) = self
+            .vehicles
+            .get(key)
+            .and_then(|v| v.track.last().map(|l| (v, *l)))
+        else {
+            return Ok(Restart::No);
+        };
+        let (t, x, y) = (sample.t, sample.x, sample.y);
+        if t > last.t + self.stale_timeout {
+            return Ok(Restart::Gap); // reappeared after a long gap
+        }
+        if !(t > last.t && self.implausible(&last, t, x, y)) {
+            return Ok(Restart::No);
+        }
+        let confirmed = v
+            .pending
+            .is_some_and(|p| t > p.t && !self.implausible(&p, t, x, y));
+        if confirmed {
+            return Ok(Restart::Confirmed);
+        }
+        self.vehicles.get_mut(key).expect("present").pending = Some(*sample);
+        Err(Reject::new(
+            "implausible_motion",
+            format!(
+                "a jump of {:.1} m in {:.3} s from this vehicle's last sample (limits.max_speed_mps = {})",
+                (x - last.x).hypot(y - last.y),
+                t - last.t,
+                self.max_speed
+            ),
+        ))
+    }
+
+    /// Stores an admitted sample in its vehicle (created, or restarted as another object).
+    fn store(
+        &mut self,
+        call: &mut Call,
+        key: &str,
+        src: Source,
+        u: &Update,
+        sample: Sample,
+        restart: Restart,
+    ) -> Result<(), Reject> {
+        let was_fresh = self
+            .vehicles
+            .get(key)
+            .is_some_and(|v| self.is_fresh(v, call.arrival));
+        let is_new = !self.vehicles.contains_key(key);
+        let serial = self.next_serial;
+        if is_new || restart != Restart::No {
+            self.next_serial += 1;
+        }
+        let (keep, max_samples) = (self.keep_s, self.max_samples);
+        let v = self
+            .vehicles
+            .entry(key.to_string())
+            .or_insert_with(|| Vehicle {
+                track: Track::new(max_samples),
+                class: None,
+                length: None,
+                source: src.name.to_string(),
+                drives_clock: src.drives_clock,
+                last_wall: call.arrival,
+                pending: None,
+                serial,
+            });
+        if restart != Restart::No {
+            // a restarted track is another object for scoring
+            v.serial = serial;
+            v.track.clear();
+            if let (Restart::Confirmed, Some(p)) = (restart, v.pending.take()) {
+                let _ = v.track.push(p, keep);
+            }
+        }
+        if let Err(PushError::NotNewer) = v.track.push(sample, keep) {
+            let last = v.track.last().map(|s| s.t).unwrap_or(f64::NAN);
+            if is_new {
+                self.vehicles.remove(key);
+            }
+            return Err(Reject::new(
+                "not_newer",
+                format!(
+                    "t = {} s is not after this vehicle's latest sample ({last} s)",
+                    u.t
+                ),
+            ));
+        }
+        v.pending = None;
+        v.last_wall = call.arrival;
+        if u.class.is_some() {
+            v.class = u.class.clone();
+        }
+        if u.length.is_some() {
+            v.length = u.length;
+        }
+        if is_new {
+            *self.per_source.entry(src.name.to_string()).or_insert(0) += 1;
+        }
+        if src.drives_clock && !was_fresh {
+            call.fresh = call.fresh.map(|n| n + 1);
+        }
+        Ok(())
     }
 
     /// Whether `s` falls inside the motion gate of `tr` (constant-velocity extrapolation to `s.t`);
@@ -553,15 +639,12 @@ impl Scene {
         // vehicles not heard for the stale timeout of wall time (a tracker that lost most of its
         // tracks at once) do not count: else they would hold the clock until their own eviction,
         // which needs the clock to move
-        let fresh = Duration::from_secs_f64(self.stale_timeout);
         let mut scratch = std::mem::take(&mut self.fresh_scratch);
         scratch.clear();
         scratch.extend(
             self.vehicles
                 .values()
-                .filter(|v| {
-                    v.drives_clock && call.arrival.saturating_duration_since(v.last_wall) <= fresh
-                })
+                .filter(|v| self.is_fresh(v, call.arrival))
                 .filter_map(|v| v.track.last().map(|s| s.t)),
         );
         self.clock.settle(call.earliest, call.latest, &mut scratch);
@@ -819,6 +902,70 @@ mod tests {
         let c = s.take_counters();
         assert_eq!((c.reanchors, c.evicted_reanchor), (1, 1));
         assert_eq!(s.len(), 3);
+    }
+
+    #[test]
+    fn a_batch_of_refused_clock_updates_costs_one_scan_of_the_scene() {
+        // each refusal of a clock source counted the scene's fresh vehicles anew, under the scene
+        // mutex: a batch of 500 far-off updates cost 500 scans of 400 vehicles
+        let mut s = scene(1000);
+        let now = Instant::now();
+        let mut call = s.begin(now);
+        for v in 0..400 {
+            s.apply(
+                &mut call,
+                &crate::synth::update(v, 3, 3, 10.0),
+                Source::ANONYMOUS,
+            )
+            .unwrap();
+        }
+        s.finish(call);
+        let mut call = s.begin(now);
+        for v in 0..500 {
+            let far = upd(&format!("far{}", v % 300), 5000.0 + v as f64 * 0.1, 0.0);
+            assert!(s.apply(&mut call, &far, Source::ANONYMOUS).is_err());
+        }
+        s.finish(call);
+        assert_eq!(s.fresh_scans, 1, "one scan for the whole call");
+        assert_eq!(
+            s.len(),
+            400,
+            "300 far ids do not outvote 400 fresh vehicles"
+        );
+        assert_eq!(s.take_counters().reanchors, 0);
+    }
+
+    #[test]
+    fn the_count_of_fresh_vehicles_follows_the_call() {
+        // vehicles added in the same call before the refusals count against the re-anchor, as a
+        // count taken at each refusal would
+        let mut s = scene(100);
+        let now = Instant::now();
+        s.apply_one(&upd("first", 10.0, 0.0), now).unwrap();
+        let mut call = s.begin(now);
+        assert!(s
+            .apply(&mut call, &upd("far0", 900.0, 0.0), Source::ANONYMOUS)
+            .is_err());
+        for v in 0..3 {
+            s.apply(
+                &mut call,
+                &crate::synth::update(v, 3, 3, 10.0),
+                Source::ANONYMOUS,
+            )
+            .unwrap();
+        }
+        // 4 fresh vehicles now: 4 far ids do not move the scene, a fifth does
+        for v in 1..4 {
+            let u = upd(&format!("far{v}"), 900.0, 0.0);
+            assert!(s.apply(&mut call, &u, Source::ANONYMOUS).is_err());
+        }
+        assert_eq!(s.len(), 4, "4 of 4: no majority yet");
+        assert!(s
+            .apply(&mut call, &upd("far4", 900.0, 0.0), Source::ANONYMOUS)
+            .is_err());
+        assert_eq!(s.len(), 0, "5 of 4: the scene moved to their timeline");
+        s.finish(call);
+        assert_eq!(s.take_counters().reanchors, 1);
     }
 
     #[test]
