@@ -185,7 +185,17 @@ async fn an_absurd_first_update_and_a_runaway_vehicle_are_outvoted() {
         let t = k as f64 * 0.1;
         let mut f = frame(6, t, 12.0);
         f.push(json!({"id": "runaway", "t": 12.0 + t + 4.5, "x": 9.0, "y": 50.0 + 40.0 * t}));
-        req(&d, "POST", "/v1/tracks", None, Some(json!(f).to_string())).await;
+        let (s, ack) = req(&d, "POST", "/v1/tracks", None, Some(json!(f).to_string())).await;
+        assert!(s == 200 || s == 422, "{s} {ack}");
+        // two road vehicles refused at 1e9's window are enough to move the scene to the road's
+        // time (the rest of that batch is taken); from then on every road vehicle is taken
+        let road_refused = ack["rejected"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["index"].as_u64().unwrap() < 6)
+            .count();
+        assert_eq!(road_refused, if k == 0 { 2 } else { 0 }, "post {k}: {ack}");
     }
     let tick = settle(&d, None).await;
     assert!(
@@ -421,10 +431,17 @@ async fn idle_and_slow_connections_cannot_lock_clients_out() {
     tokio::time::sleep(Duration::from_millis(2400)).await;
     for s in held.iter_mut() {
         let mut buf = [0u8; 64];
-        let n = tokio::time::timeout(Duration::from_secs(2), s.read(&mut buf))
+        // EOF or a reset: either is the daemon closing it; a timeout is a socket left hanging
+        let n = match tokio::time::timeout(Duration::from_secs(2), s.read(&mut buf))
             .await
             .expect("closed by the daemon, not left hanging")
-            .unwrap_or(0);
+        {
+            Ok(n) => n,
+            Err(e) => {
+                assert_eq!(e.kind(), std::io::ErrorKind::ConnectionReset, "{e}");
+                0
+            }
+        };
         assert!(
             n == 0 || buf.starts_with(b"HTTP/1.1 408"),
             "{:?}",
@@ -725,4 +742,17 @@ async fn a_silent_peer_is_disconnected() {
     ))
     .await
     .unwrap();
+    // and its ingest still works: the ack comes (pings may come first)
+    let ack = loop {
+        match tokio::time::timeout(Duration::from_secs(5), ws.next())
+            .await
+            .expect("an ack within 5 s")
+        {
+            Some(Ok(Message::Text(t))) => break t,
+            Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
+            other => panic!("no ack: {other:?}"),
+        }
+    };
+    let ack: serde_json::Value = serde_json::from_str(&ack).unwrap();
+    assert_eq!(ack["accepted"], 1, "{ack}");
 }

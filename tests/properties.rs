@@ -101,6 +101,33 @@ proptest! {
         }
     }
 
+    /// A batch of n elements (any mix of valid and broken ones) is split into n items when n is
+    /// within the cap and refused as a whole beyond it; a cut anywhere inside the array is malformed.
+    #[test]
+    fn batches_split_into_their_elements_or_are_refused_whole(
+        elems in prop::collection::vec(prop::sample::select(vec![
+            "{\"id\": 1, \"t\": 1.0, \"x\": 5.0, \"y\": 1.0}", "NaN", "{oops}", "[1,[2]]", "\"]\"",
+        ]), 0..80),
+        cut in 1usize..1000,
+    ) {
+        let body = format!("[{}]", elems.join(","));
+        match split::split_json(body.as_bytes(), 50, 8) {
+            Ok(items) => {
+                prop_assert!(elems.len() <= 50);
+                prop_assert_eq!(items.len(), elems.len());
+            }
+            Err(e) => {
+                prop_assert!(elems.len() > 50, "{:?}", e);
+                prop_assert_eq!(e.code(), "batch_too_large");
+            }
+        }
+        let cut = cut % body.len().max(1);
+        if cut > 0 && elems.len() <= 50 {
+            let r = split::split_json(&body.as_bytes()[..cut], 50, 8);
+            prop_assert!(r.is_err(), "a body cut at byte {} of {:?} parsed", cut, body);
+        }
+    }
+
     /// Valid updates with garbage between them: every valid one survives its neighbours.
     #[test]
     fn garbage_never_costs_the_valid_neighbours(
@@ -129,27 +156,39 @@ proptest! {
     /// never goes back except by a counted re-anchor, and no call makes more than MAX_CATCHUP ticks due.
     #[test]
     fn the_scene_survives_any_update_sequence(
-        ups in prop::collection::vec((0u8..6, prop::sample::select(vec![
+        ups in prop::collection::vec((0u8..6, 0usize..3, prop::sample::select(vec![
             0.0, 0.1, 0.2, 3.0, -1.0, 1e9, 4e9, 1e300, f64::NAN, 3599.0,
         ]), -1.0f64..8.0, -50.0f64..50.0), 1..120),
         live in any::<bool>(),
     ) {
         let mut c = Config::default();
         c.scene.clock = if live { deeptrack::config::ClockMode::Live } else { deeptrack::config::ClockMode::Replay };
+        c.scene.max_vehicles = 5;
+        c.limits.max_vehicles_per_source = 3;
         let mut sc = Scene::new(&c, iface());
+        let sources = [
+            Source::ANONYMOUS,
+            Source { name: "radar", drives_clock: true },
+            Source { name: "camera", drives_clock: false },
+        ];
         let now = Instant::now();
         let mut last_clock = f64::NEG_INFINITY;
-        for (k, (id, base, dt, y)) in ups.into_iter().enumerate() {
+        for (k, (id, src, base, dt, y)) in ups.into_iter().enumerate() {
             let v = serde_json::json!({"id": id, "t": base + dt + k as f64 * 0.05, "x": 5.0, "y": y});
             let mut call = sc.begin(now);
             if let Ok(u) = ingest::validate(v, &c.limits, &c.lanes) {
-                let _ = sc.apply(&mut call, &u, Source::ANONYMOUS);
+                let _ = sc.apply(&mut call, &u, sources[src]);
             }
             sc.finish(call);
             prop_assert!(sc.due_ticks().len() as i64 <= MAX_CATCHUP);
+            // the per-source counts add up to the scene and hold their caps
+            let counts: Vec<usize> = sources.iter().map(|s| sc.source_len(s.name)).collect();
+            prop_assert_eq!(counts.iter().sum::<usize>(), sc.len());
+            prop_assert!(counts.iter().all(|&n| n <= 3) && sc.len() <= 5, "{:?}", counts);
             let reanchored = sc.take_counters().reanchors > 0;
             if let Some(t) = sc.clock() {
-                prop_assert!(t >= last_clock || reanchored, "clock {} after {}", t, last_clock);
+                // a re-anchor drops every track of the old timeline, and the refused update is not kept
+                prop_assert!(t >= last_clock || (reanchored && sc.is_empty()), "clock {} after {}", t, last_clock);
                 last_clock = t;
             }
         }
@@ -169,8 +208,11 @@ proptest! {
         ]),
     ) {
         let mut c = Config::default();
-        if c.apply_env(vec![(key.to_string(), value.to_string())]).is_ok() {
-            let _ = c.validate();
-        }
+        let accepted = c.apply_env(vec![(key.to_string(), value.to_string())]).is_ok()
+            && c.validate().is_ok();
+        // no key of these takes a non-finite, empty or non-numeric value (the clock mode aside)
+        let absurd = ["nan", "inf", "-inf", "[nan]", "x", "", "99999999999999999999"].contains(&value)
+            || (value == "live" && key != "DEEPTRACK_SCENE_CLOCK");
+        prop_assert!(!(absurd && accepted), "{}={:?} was accepted", key, value);
     }
 }

@@ -30,7 +30,10 @@ async fn post(d: &Daemon, body: impl Into<reqwest::Body>, ctype: &str) -> (u16, 
 async fn get(d: &Daemon, path: &str) -> (u16, Value) {
     let r = reqwest::get(format!("{}{path}", d.base)).await.unwrap();
     let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
+    let text = r.text().await.unwrap();
+    let v = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("GET {path}: answer {status} is not JSON ({e}): {text:?}"));
+    (status, v)
 }
 
 async fn metrics(d: &Daemon) -> String {
