@@ -342,7 +342,7 @@ impl Default for SceneConfig {
 impl Default for LaneConfig {
     fn default() -> Self {
         LaneConfig {
-            edges_m: (0..=6).map(|k| k as f64 * 3.66).collect(),
+            edges_m: crate::ingest::ngsim_lane_edges(),
         }
     }
 }

@@ -3,7 +3,7 @@
 //! The same conventions as the Python readers (`training/deeptrack_train/ngsim.py`):
 //! * raw NGSIM, 18 columns (feet), whitespace or comma separated, optional header (our SUMO scenes
 //!   are written in this format);
-//! * the per-vehicle metric CSV directory (metres, no Lane_ID: lane = floor(x / 3.66 m) + 1, 1..=8);
+//! * the per-vehicle metric CSV directory (metres, no Lane_ID: the lane of [`crate::ingest::ngsim_lane_edges`], 1..=8);
 //! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds.
 
 use std::path::Path;
@@ -11,7 +11,6 @@ use std::path::Path;
 use anyhow::{bail, ensure, Context, Result};
 
 pub const M_PER_FT: f64 = 0.3048;
-pub const LANE_W_M: f64 = 3.66;
 
 /// One observation of a recording.
 #[derive(Debug, Clone, PartialEq)]
@@ -164,6 +163,7 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
         .collect();
     files.sort();
     ensure!(!files.is_empty(), "{}: no .csv files", path.display());
+    let edges = crate::ingest::ngsim_lane_edges();
     let mut out = Vec::new();
     for file in files {
         let text = std::fs::read_to_string(&file)
@@ -183,7 +183,7 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
                     t: 0.0,
                     x,
                     y: g(5, "local_y")?,
-                    lane: ((x / LANE_W_M).floor() as i32 + 1).clamp(1, 8),
+                    lane: crate::ingest::lane_from_x(x, &edges),
                     length: None,
                     class: None,
                 },

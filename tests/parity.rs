@@ -170,12 +170,43 @@ fn tract_outputs_equal_the_fixture() {
     assert!(d < 1e-4, "tract vs fixture: max |diff| {d}");
 }
 
+/// The lanes of tests/fixtures/lanes.json (written by the Python reader's `lane_from_x`, checked by
+/// training/tests/test_readers.py): a 1 cm grid from -5 to 35 m, every edge and the floats either side.
+fn lane_vector() -> Vec<(f64, i32)> {
+    let text = std::fs::read_to_string(root().join("tests/fixtures/lanes.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let xs = v["x_m"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap());
+    let lanes = v["lane"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l.as_i64().unwrap() as i32);
+    xs.zip(lanes).collect()
+}
+
 #[test]
-fn lane_derivation_matches_the_python_reader() {
-    // the metric directory has no Lane_ID: both sides use floor(x / 3.66) + 1
+fn lanes_match_the_python_reader_for_every_x() {
     let e = deeptrack::config::LaneConfig::default().edges_m;
-    for (x, lane) in [(0.7, 1), (3.7, 2), (12.0, 4), (20.0, 6)] {
-        assert_eq!(ingest::lane_from_x(x, &e), lane);
+    let vector = lane_vector();
+    assert!(vector.len() > 4000);
+    for &(x, lane) in &vector {
+        assert_eq!(ingest::lane_from_x(x, &e), lane, "x = {x}");
+    }
+    // the recording reader (a metric directory has no Lane_ID) gives the same lanes
+    let dir = tempfile::tempdir().unwrap();
+    let mut csv = String::from("Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y\n");
+    for (k, &(x, _)) in vector.iter().enumerate() {
+        csv += &format!("{k},1,1,1000000,{x},10.0\n"); // Display: no exponent
+    }
+    std::fs::write(dir.path().join("v.csv"), csv).unwrap();
+    let rec = deeptrack::recording::read(dir.path(), None).unwrap();
+    assert_eq!(rec.rows.len(), vector.len());
+    for r in &rec.rows {
+        assert_eq!(r.lane, vector[r.id as usize].1, "x = {}", r.x);
     }
 }
 

@@ -173,8 +173,23 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
     })
 }
 
+/// NGSIM's lane width (US-101 and I-80: 12 ft).
+pub const NGSIM_LANE_W_M: f64 = 3.66;
+/// NGSIM's Lane_ID range: US-101 has lanes 1-5, an auxiliary lane 6, an on-ramp 7 and an off-ramp 8.
+pub const NGSIM_LANES: usize = 8;
+
+/// The lane edges of NGSIM's road frame: [`NGSIM_LANES`] lanes of [`NGSIM_LANE_W_M`] from the left
+/// edge. The default `lanes.edges_m`, and the lanes of a recording without Lane_ID
+/// ([`crate::recording`]; `ngsim.py`'s `lane_from_x` is the same rule, pinned by
+/// `tests/fixtures/lanes.json`).
+pub fn ngsim_lane_edges() -> Vec<f64> {
+    (0..=NGSIM_LANES)
+        .map(|k| k as f64 * NGSIM_LANE_W_M)
+        .collect()
+}
+
 /// Lane (1 = leftmost) from the lateral position and the lane edges; outside the edges: the nearest
-/// outer lane.
+/// outer lane. The one lane rule of the daemon and its readers.
 pub fn lane_from_x(x: f64, edges: &[f64]) -> i32 {
     let n = edges.len() - 1;
     let k = edges[1..n].partition_point(|&e| e <= x);
@@ -207,7 +222,8 @@ mod tests {
         assert_eq!(lane_from_x(3.65, &e), 1);
         assert_eq!(lane_from_x(3.66, &e), 2);
         assert_eq!(lane_from_x(21.0, &e), 6);
-        assert_eq!(lane_from_x(40.0, &e), 6);
+        assert_eq!(lane_from_x(22.0, &e), 7);
+        assert_eq!(lane_from_x(99.0, &e), 8);
     }
 
     #[test]

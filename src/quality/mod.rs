@@ -674,10 +674,11 @@ mod tests {
             (
                 q.lane_band(1),
                 q.lane_band(3),
-                q.lane_band(6),
+                q.lane_band(7),
+                q.lane_band(8),
                 q.lane_band(9)
             ),
-            (0, 1, 2, 2)
+            (0, 1, 1, 2, 2)
         );
         assert_eq!(
             (q.speed_band(0.0), q.speed_band(5.0), q.speed_band(30.0)),

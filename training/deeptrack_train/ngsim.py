@@ -64,8 +64,14 @@ class Scene:
 
 
 def lane_from_x(x_m: np.ndarray, lane_w: float = LANE_W_M, n_lanes: int = 8) -> np.ndarray:
-    """Lane_ID (1 = leftmost) from the lateral position, for files without Lane_ID."""
-    return np.clip(np.floor(np.asarray(x_m) / lane_w).astype(np.int64) + 1, 1, n_lanes)
+    """Lane_ID (1 = leftmost) from the lateral position, for files without Lane_ID.
+
+    The daemon's rule (src/ingest lane_from_x): the number of inner lane edges k * lane_w at or left of
+    x, plus one; so x exactly on an edge is in the lane to its right, where floor(x / lane_w) can fall
+    an ulp short. tests/fixtures/lanes.json pins both sides to the same lanes.
+    """
+    inner = np.arange(1, n_lanes) * lane_w
+    return np.searchsorted(inner, np.asarray(x_m), side="right").astype(np.int64) + 1
 
 
 def _load_table(path: Path, usecols: tuple[int, ...] | None = None) -> np.ndarray:

@@ -26,3 +26,17 @@ def test_i80_2hz_minute(shared):
     assert 0 < sc.x.max() < 30 and set(np.unique(sc.lane)) <= set(range(1, 8))
     s = build_samples(sc)
     assert len(s) > 0
+
+
+def test_lanes_match_the_daemons_rule_for_every_x():
+    """tests/fixtures/lanes.json holds the daemon's lanes (src/ingest lane_from_x) on a 1 cm grid
+    from -5 to 35 m plus every edge and its neighbouring floats; the Rust side checks the same file."""
+    import json
+    from pathlib import Path
+
+    from deeptrack_train.ngsim import lane_from_x
+
+    fx = json.loads((Path(__file__).parents[2] / "tests/fixtures/lanes.json").read_text())
+    x = np.array(fx["x_m"])
+    assert len(x) > 4000 and x.min() < 0 and x.max() > 8 * 3.66
+    np.testing.assert_array_equal(lane_from_x(x), np.array(fx["lane"]))
