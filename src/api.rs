@@ -58,3 +58,199 @@ pub struct TickResult {
     pub predictions: Vec<Prediction>,
     pub not_predicted: Vec<NotPredicted>,
 }
+
+/// The body of every whole-request refusal (401, 403, 404, 413, 415, 421, 429, 503, ...): a
+/// machine-readable `code` (also the `code` label of `deeptrack_http_refusals_total`) and a reason.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Refusal {
+    pub code: String,
+    pub reason: String,
+}
+
+/// The answer to an ingest call (HTTP body or WebSocket ack); a whole message refused on a
+/// WebSocket carries the refusal's `code` and `reason` too.
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+pub struct IngestResponse {
+    #[serde(default)]
+    pub accepted: usize,
+    #[serde(default)]
+    pub rejected: Vec<crate::ingest::Rejected>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+impl IngestResponse {
+    pub fn refused(code: &str, reason: String) -> IngestResponse {
+        IngestResponse {
+            code: Some(code.into()),
+            reason: Some(reason),
+            ..Default::default()
+        }
+    }
+
+    /// The reason of the whole refusal, else of the first rejected update.
+    pub fn first_reason(&self) -> Option<&str> {
+        self.reason
+            .as_deref()
+            .or_else(|| self.rejected.first().map(|r| r.reason.as_str()))
+    }
+}
+
+/// `GET /readyz` (200; a 503 is a [`Refusal`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Ready {
+    pub ready: bool,
+}
+
+/// `GET /healthz` (200; a 503 is a [`Refusal`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Healthy {
+    pub ok: bool,
+}
+
+/// The model interface as `GET /v1/status` reports it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct InterfaceInfo {
+    pub dt_s: f64,
+    pub hist_len: usize,
+    pub fut_len: usize,
+    pub grid_lanes: usize,
+    pub grid_cells: usize,
+    pub cell_m: f64,
+    pub half_range_m: f64,
+    pub training_data_sha256: String,
+}
+
+/// `GET /v1/status`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Status {
+    pub version: String,
+    pub model_version: String,
+    pub interface_version: String,
+    /// The scene clock (None until the first update).
+    pub clock_s: Option<f64>,
+    pub clock_mode: crate::config::ClockMode,
+    pub tracked: usize,
+    pub next_tick: Option<i64>,
+    pub last_published_tick: i64,
+    pub tick_delay_s: f64,
+    pub max_lead_s: f64,
+    pub authenticated: bool,
+    pub uptime_s: f64,
+    pub interface: InterfaceInfo,
+}
+
+/// A tracked vehicle's latest sample.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SampleInfo {
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub lane: i32,
+}
+
+/// A vehicle's track as `GET /v1/vehicles/{id}` reports it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrackInfo {
+    pub samples: usize,
+    pub first_t: Option<f64>,
+    pub last: Option<SampleInfo>,
+    pub buffered_s: Option<f64>,
+    pub class: Option<String>,
+    pub length: Option<f64>,
+    pub source: String,
+}
+
+/// `GET /v1/vehicles/{id}` (a vehicle neither tracked nor predicted is a 404 [`Refusal`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Vehicle {
+    pub id: String,
+    pub tracked: bool,
+    pub track: Option<TrackInfo>,
+    pub prediction: Option<Prediction>,
+    pub not_predicted_reason: Option<String>,
+}
+
+/// One model's live figures per horizon (1..5 s); `None` where nothing was scored yet.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct Figures {
+    pub n: u64,
+    pub rmse_m: Vec<Option<f64>>,
+    pub rmse_lon_m: Vec<Option<f64>>,
+    pub rmse_lat_m: Vec<Option<f64>>,
+    pub inside_1sigma: Vec<Option<f64>>,
+    pub inside_95: Vec<Option<f64>>,
+    pub miss_rate_5s: Option<f64>,
+    /// The raw sums, so that a client can difference two reads (`deeptrack replay` does).
+    pub sum_se_m2: Vec<f64>,
+    pub n_inside_95: Vec<u64>,
+}
+
+/// A breakdown cell: count and RMSE per horizon.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct Brief {
+    pub n: u64,
+    pub rmse_m: Vec<Option<f64>>,
+}
+
+/// Something per predictor, and for what was served.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct ByModel<T> {
+    pub network: T,
+    pub cv: T,
+    pub decay: T,
+    pub served: T,
+}
+
+/// The figures of a window or of the totals since start.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct Summary {
+    #[serde(flatten)]
+    pub models: ByModel<Figures>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by_lane_band: Option<std::collections::BTreeMap<String, ByModel<Brief>>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by_speed_band: Option<std::collections::BTreeMap<String, ByModel<Brief>>>,
+}
+
+/// One fallback scope's state.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ScopeState {
+    pub scope: String,
+    pub serving: String,
+    pub since_s: Option<f64>,
+    pub ratio: Option<f64>,
+    pub n: u64,
+    pub switches: u64,
+    pub ticks: u64,
+    pub ticks_on_fallback: u64,
+}
+
+/// The fallback's settings and state.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct FallbackInfo {
+    pub enabled: bool,
+    pub model: crate::config::FallbackModel,
+    pub scope: crate::config::FallbackScope,
+    pub window_s: f64,
+    pub min_samples: usize,
+    pub horizons_s: Vec<usize>,
+    pub enter_margin: f64,
+    pub exit_margin: f64,
+    pub min_hold_s: f64,
+    pub states: Vec<ScopeState>,
+}
+
+/// `GET /v1/quality`: the sliding window (with breakdowns), the totals since start, the fallback.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct QualityReport {
+    pub scene_time_s: Option<f64>,
+    pub horizons_s: Vec<u32>,
+    pub window_s: f64,
+    pub miss_radius_m: f64,
+    pub window: Summary,
+    pub total: Summary,
+    pub fallback: FallbackInfo,
+}

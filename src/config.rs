@@ -339,10 +339,25 @@ impl Default for SceneConfig {
     }
 }
 
+/// NGSIM's lane width (US-101 and I-80: 12 ft).
+pub const NGSIM_LANE_W_M: f64 = 3.66;
+/// NGSIM's Lane_ID range: US-101 has lanes 1-5, an auxiliary lane 6, an on-ramp 7 and an off-ramp 8.
+pub const NGSIM_LANES: usize = 8;
+
+/// The lane edges of NGSIM's road frame: [`NGSIM_LANES`] lanes of [`NGSIM_LANE_W_M`] from the left
+/// edge. The default `lanes.edges_m`, and the lanes of a recording without Lane_ID
+/// ([`crate::recording`] through [`crate::ingest::lane_from_x`]; `ngsim.py`'s `lane_from_x` is the same rule, pinned by
+/// `tests/fixtures/lanes.json`).
+pub fn ngsim_lane_edges() -> Vec<f64> {
+    (0..=NGSIM_LANES)
+        .map(|k| k as f64 * NGSIM_LANE_W_M)
+        .collect()
+}
+
 impl Default for LaneConfig {
     fn default() -> Self {
         LaneConfig {
-            edges_m: crate::ingest::ngsim_lane_edges(),
+            edges_m: ngsim_lane_edges(),
         }
     }
 }

@@ -3,7 +3,7 @@
 //! The same conventions as the Python readers (`training/deeptrack_train/ngsim.py`):
 //! * raw NGSIM, 18 columns (feet), whitespace or comma separated, optional header (our SUMO scenes
 //!   are written in this format);
-//! * the per-vehicle metric CSV directory (metres, no Lane_ID: the lane of [`crate::ingest::ngsim_lane_edges`], 1..=8);
+//! * the per-vehicle metric CSV directory (metres, no Lane_ID: the lane of [`crate::config::ngsim_lane_edges`], 1..=8);
 //! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds.
 
 use std::path::Path;
@@ -163,7 +163,7 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
         .collect();
     files.sort();
     ensure!(!files.is_empty(), "{}: no .csv files", path.display());
-    let edges = crate::ingest::ngsim_lane_edges();
+    let edges = crate::config::ngsim_lane_edges();
     let mut out = Vec::new();
     for file in files {
         let text = std::fs::read_to_string(&file)

@@ -29,8 +29,6 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Extension, Json, Router};
-use serde::{Deserialize, Serialize};
-use serde_json::json;
 use tokio::sync::{broadcast, mpsc, watch};
 
 use super::auth::{Auth, Principal, Roles};
@@ -39,6 +37,7 @@ use super::budget::StreamBudget;
 use super::conn::Peer;
 use super::slots::WsSlots;
 use super::sockets;
+use crate::api;
 use crate::config::Config;
 use crate::ingest::split::{self, BodyError, Item};
 use crate::ingest::{self, Rejected};
@@ -87,36 +86,7 @@ pub async fn stopped(rx: &mut watch::Receiver<bool>) {
 /// Update budgets kept at most; past it, budgets idle for a minute are forgotten.
 const MAX_BUDGETS: usize = 4096;
 
-/// The answer to an ingest call (HTTP body or WebSocket ack); a whole message refused on a
-/// WebSocket carries the refusal's `code` and `reason` too.
-#[derive(Debug, Serialize, Deserialize, Default, PartialEq)]
-pub struct IngestResponse {
-    #[serde(default)]
-    pub accepted: usize,
-    #[serde(default)]
-    pub rejected: Vec<Rejected>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub code: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-}
-
-impl IngestResponse {
-    pub fn refused(code: &str, reason: String) -> IngestResponse {
-        IngestResponse {
-            code: Some(code.into()),
-            reason: Some(reason),
-            ..Default::default()
-        }
-    }
-}
-
-/// The body of every whole-request refusal.
-#[derive(Debug, Serialize, Deserialize, PartialEq)]
-pub struct Refusal {
-    pub code: String,
-    pub reason: String,
-}
+pub use crate::api::{IngestResponse, Refusal};
 
 /// The budget an update counts against: the token's name, or for the anonymous client of a daemon
 /// without tokens its connection, so one local client cannot spend another's.
@@ -611,34 +581,39 @@ async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>)
         let sc = lock(&state.scene);
         sc.vehicle(&id).map(|v| {
             let (first, last) = (v.track.first().copied(), v.track.last().copied());
-            json!({
-                "samples": v.track.len(),
-                "first_t": first.map(|s| s.t),
-                "last": last.map(|s| json!({"t": s.t, "x": s.x, "y": s.y, "lane": s.lane})),
-                "buffered_s": first.zip(last).map(|(a, b)| b.t - a.t),
-                "class": v.class,
-                "length": v.length,
-                "source": v.source,
-            })
+            api::TrackInfo {
+                samples: v.track.len(),
+                first_t: first.map(|s| s.t),
+                last: last.map(|s| api::SampleInfo {
+                    t: s.t,
+                    x: s.x,
+                    y: s.y,
+                    lane: s.lane,
+                }),
+                buffered_s: first.zip(last).map(|(a, b)| b.t - a.t),
+                class: v.class.clone(),
+                length: v.length,
+                source: v.source.clone(),
+            }
         })
     };
     let (prediction, reason) = {
         let l = lock(&state.latest);
         let p = l.index.get(&id).map(|&i| l.tick.predictions[i].clone());
-        let r = l.skipped.get(&id).map(|s| s.as_str());
+        let r = l.skipped.get(&id).map(|s| s.as_str().to_string());
         (p, r)
     };
     if track.is_none() && prediction.is_none() {
         let why = format!("vehicle {id:?} is not tracked");
         return refuse(&state.metrics, StatusCode::NOT_FOUND, "not_found", why);
     }
-    Json(json!({
-        "id": id,
-        "tracked": track.is_some(),
-        "track": track,
-        "prediction": prediction,
-        "not_predicted_reason": reason,
-    }))
+    Json(api::Vehicle {
+        id,
+        tracked: track.is_some(),
+        track,
+        prediction,
+        not_predicted_reason: reason,
+    })
     .into_response()
 }
 
@@ -650,68 +625,38 @@ async fn get_status(State(state): State<Arc<AppState>>) -> Response {
     let last_tick = lock(&state.latest).tick.tick;
     let i = &state.iface;
     let s = &state.cfg.scene;
-    Json(json!({
-        "version": env!("CARGO_PKG_VERSION"),
-        "model_version": i.model_version,
-        "interface_version": crate::model::INTERFACE_VERSION,
-        "clock_s": clock,
-        "clock_mode": s.clock,
-        "tracked": tracked,
-        "next_tick": next_tick,
-        "last_published_tick": last_tick,
-        "tick_delay_s": s.tick_delay_s,
-        "max_lead_s": s.max_lead_s,
-        "authenticated": state.auth.required,
-        "uptime_s": state.started.elapsed().as_secs_f64(),
-        "interface": {
-            "dt_s": i.dt_s, "hist_len": i.hist_len, "fut_len": i.fut_len, "grid_lanes": i.grid_lanes,
-            "grid_cells": i.grid_cells, "cell_m": i.cell_m, "half_range_m": i.half_range_m,
-            "training_data_sha256": i.training_data_sha256,
+    Json(api::Status {
+        version: env!("CARGO_PKG_VERSION").into(),
+        model_version: i.model_version.clone(),
+        interface_version: crate::model::INTERFACE_VERSION.into(),
+        clock_s: clock,
+        clock_mode: s.clock,
+        tracked,
+        next_tick,
+        last_published_tick: last_tick,
+        tick_delay_s: s.tick_delay_s,
+        max_lead_s: s.max_lead_s,
+        authenticated: state.auth.required,
+        uptime_s: state.started.elapsed().as_secs_f64(),
+        interface: api::InterfaceInfo {
+            dt_s: i.dt_s,
+            hist_len: i.hist_len,
+            fut_len: i.fut_len,
+            grid_lanes: i.grid_lanes,
+            grid_cells: i.grid_cells,
+            cell_m: i.cell_m,
+            half_range_m: i.half_range_m,
+            training_data_sha256: i.training_data_sha256.clone(),
         },
-    }))
+    })
     .into_response()
 }
 
 /// The live scores: the sliding window (`quality.window_s`) with breakdowns, the totals since start
 /// (with the raw sums, so a client can difference two reads), and the fallback's state.
 async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
-    let q = lock(&state.quality);
-    let c = &state.cfg;
-    let w = q.window(c.quality.window_s);
-    let states: Vec<_> = q
-        .fallback
-        .states
-        .iter()
-        .map(|s| {
-            json!({
-                "scope": s.scope, "serving": s.serving, "since_s": s.since_s,
-                "ratio": if s.ratio.is_finite() { Some((s.ratio * 1e4).round() / 1e4) } else { None },
-                "n": s.n, "switches": s.switches,
-                "ticks": s.ticks, "ticks_on_fallback": s.ticks_fallback,
-            })
-        })
-        .collect();
-    Json(json!({
-        "scene_time_s": if q.now_s.is_finite() { Some(q.now_s) } else { None },
-        "horizons_s": [1, 2, 3, 4, 5],
-        "window_s": c.quality.window_s,
-        "miss_radius_m": c.quality.miss_radius_m,
-        "window": q.summary(&w, true),
-        "total": q.summary(&q.total, false),
-        "fallback": {
-            "enabled": c.fallback.enabled,
-            "model": c.fallback.model,
-            "scope": c.fallback.scope,
-            "window_s": c.fallback.window_s,
-            "min_samples": c.fallback.min_samples,
-            "horizons_s": c.fallback.horizons_s,
-            "enter_margin": c.fallback.enter_margin,
-            "exit_margin": c.fallback.exit_margin,
-            "min_hold_s": c.fallback.min_hold_s,
-            "states": states,
-        },
-    }))
-    .into_response()
+    let report = lock(&state.quality).report(&state.cfg);
+    Json(report).into_response()
 }
 
 async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
@@ -739,7 +684,7 @@ impl AppState {
 
 async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     if state.readiness().0 {
-        (StatusCode::OK, Json(json!({"ready": true}))).into_response()
+        (StatusCode::OK, Json(api::Ready { ready: true })).into_response()
     } else {
         let why = "the inference worker is not running or is stuck on a tick";
         refuse(
@@ -753,7 +698,7 @@ async fn readyz(State(state): State<Arc<AppState>>) -> Response {
 
 async fn healthz(State(state): State<Arc<AppState>>) -> Response {
     if state.healthy() {
-        (StatusCode::OK, Json(json!({"ok": true}))).into_response()
+        (StatusCode::OK, Json(api::Healthy { ok: true })).into_response()
     } else {
         let why = "inference worker dead or stuck";
         refuse(

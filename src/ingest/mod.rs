@@ -31,11 +31,11 @@ pub struct WireUpdate {
     pub t: f64,
     pub x: f64,
     pub y: f64,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lane: Option<i64>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub length: Option<f64>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class: Option<String>,
 }
 
@@ -171,21 +171,6 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
         length: w.length,
         class: w.class,
     })
-}
-
-/// NGSIM's lane width (US-101 and I-80: 12 ft).
-pub const NGSIM_LANE_W_M: f64 = 3.66;
-/// NGSIM's Lane_ID range: US-101 has lanes 1-5, an auxiliary lane 6, an on-ramp 7 and an off-ramp 8.
-pub const NGSIM_LANES: usize = 8;
-
-/// The lane edges of NGSIM's road frame: [`NGSIM_LANES`] lanes of [`NGSIM_LANE_W_M`] from the left
-/// edge. The default `lanes.edges_m`, and the lanes of a recording without Lane_ID
-/// ([`crate::recording`]; `ngsim.py`'s `lane_from_x` is the same rule, pinned by
-/// `tests/fixtures/lanes.json`).
-pub fn ngsim_lane_edges() -> Vec<f64> {
-    (0..=NGSIM_LANES)
-        .map(|k| k as f64 * NGSIM_LANE_W_M)
-        .collect()
 }
 
 /// Lane (1 = leftmost) from the lateral position and the lane edges; outside the edges: the nearest

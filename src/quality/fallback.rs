@@ -14,19 +14,16 @@
 //! margin). Switches are logged and counted (`deeptrack_fallback_switches_total{scope,to}`), the state
 //! is a gauge (`deeptrack_fallback_active{scope}`), and every prediction names its model.
 
-use serde::Serialize;
-
 use super::{Table, HORIZONS, LANE_BANDS};
 use crate::config::{FallbackConfig, FallbackModel, FallbackScope};
 use crate::kinematic::Kind;
 
-/// One scope's state.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+/// One scope's state (reported as [`crate::api::ScopeState`]).
+#[derive(Debug, Clone, PartialEq)]
 pub struct State {
     pub scope: &'static str,
     /// What this scope is served: `network`, `cv` or `decay`.
     pub serving: &'static str,
-    #[serde(skip)]
     pub kind: Kind,
     /// Scene time of the latest switch (None: never switched).
     pub since_s: Option<f64>,
@@ -34,10 +31,27 @@ pub struct State {
     pub ratio: f64,
     pub n: u64,
     pub switches: u64,
-    #[serde(skip)]
     pub ticks_fallback: u64,
-    #[serde(skip)]
     pub ticks: u64,
+}
+
+impl State {
+    /// As `GET /v1/quality` reports it.
+    pub fn info(&self) -> crate::api::ScopeState {
+        crate::api::ScopeState {
+            scope: self.scope.into(),
+            serving: self.serving.into(),
+            since_s: self.since_s,
+            ratio: self
+                .ratio
+                .is_finite()
+                .then(|| (self.ratio * 1e4).round() / 1e4),
+            n: self.n,
+            switches: self.switches,
+            ticks: self.ticks,
+            ticks_on_fallback: self.ticks_fallback,
+        }
+    }
 }
 
 /// A switch made by [`Fallback::update`].

@@ -22,12 +22,13 @@
 //! `GET /v1/quality`).
 
 pub mod fallback;
+pub mod score;
 
 use std::collections::{HashMap, VecDeque};
 
 use prometheus::{Histogram, HistogramOpts, IntCounter, Opts, Registry};
-use serde::Serialize;
 
+use crate::api;
 use crate::config::Config;
 use crate::kinematic::{Kind, Pt};
 
@@ -39,42 +40,7 @@ pub const SERVED: usize = 3;
 pub const MODEL_LABELS: [&str; MODELS] = ["network", "cv", "decay", "served"];
 pub const LANE_BANDS: [&str; 3] = ["left", "middle", "right"];
 
-/// The chi-square(2) 95 % quantile.
-pub const CHI2_95: f64 = 5.991_464_547_107_979;
-
-/// Sums for one (model, horizon, band) cell.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct Acc {
-    pub n: u64,
-    pub se: f64,
-    pub se_lon: f64,
-    pub se_lat: f64,
-    pub in1: u64,
-    pub in95: u64,
-    pub miss: u64,
-}
-
-impl Acc {
-    fn add(&mut self, o: &Acc) {
-        self.n += o.n;
-        self.se += o.se;
-        self.se_lon += o.se_lon;
-        self.se_lat += o.se_lat;
-        self.in1 += o.in1;
-        self.in95 += o.in95;
-        self.miss += o.miss;
-    }
-    pub fn rmse(&self) -> f64 {
-        if self.n == 0 {
-            f64::NAN
-        } else {
-            (self.se / self.n as f64).sqrt()
-        }
-    }
-    pub fn mse(&self) -> f64 {
-        self.se / self.n.max(1) as f64
-    }
-}
+pub use score::{Acc, PointError, CHI2_95};
 
 /// Figures per lane band x speed band x model x horizon.
 #[derive(Debug, Clone, PartialEq)]
@@ -140,8 +106,8 @@ struct Pending {
     served: u8,
     /// Absolute points at the five horizons, per predictor.
     pts: [[Pt; HORIZONS]; 3],
-    /// Per predictor and horizon: squared error (lon, lat) and Mahalanobis^2, once observed.
-    obs: [[(f64, f64, f64); HORIZONS]; 3],
+    /// Per predictor and horizon: the error, once observed.
+    obs: [[PointError; HORIZONS]; 3],
     seen: u8,
 }
 
@@ -338,11 +304,7 @@ impl Quality {
                 };
                 for m in 0..3 {
                     let q = &p.pts[m][h];
-                    let (dx, dy) = (tx - q.x, ty - q.y);
-                    let omr = (1.0 - q.rho * q.rho).max(1e-12);
-                    let z = (dx / q.sx).powi(2) + (dy / q.sy).powi(2)
-                        - 2.0 * q.rho * dx * dy / (q.sx * q.sy);
-                    p.obs[m][h] = (dy * dy, dx * dx, z / omr);
+                    p.obs[m][h] = PointError::of((q.x, q.y), (q.sx, q.sy), q.rho, (tx, ty));
                 }
                 p.seen |= 1 << h;
             }
@@ -386,17 +348,10 @@ impl Quality {
             for m in 0..MODELS {
                 let src = if m == SERVED { p.served as usize } else { m };
                 for h in 0..HORIZONS {
-                    let (lon, lat, m2) = p.obs[src][h];
-                    let d2 = lon + lat;
-                    let a = Acc {
-                        n: 1,
-                        se: d2,
-                        se_lon: lon,
-                        se_lat: lat,
-                        in1: u64::from(m2 <= 1.0),
-                        in95: u64::from(m2 <= CHI2_95),
-                        miss: u64::from(h == HORIZONS - 1 && d2.sqrt() > self.miss_radius),
-                    };
+                    let e = &p.obs[src][h];
+                    let d2 = e.d2();
+                    let miss = h == HORIZONS - 1 && d2.sqrt() > self.miss_radius;
+                    let a = Acc::point(e, miss);
                     self.total.cell_mut(lane, speed, m, h).add(&a);
                     let b = &mut self.buckets.back_mut().expect("pushed").1;
                     b.cell_mut(lane, speed, m, h).add(&a);
@@ -456,7 +411,7 @@ impl Quality {
                 speed: self.speed_band(e.speed_mps) as u8,
                 served: e.served as u8,
                 pts,
-                obs: [[(0.0, 0.0, 0.0); HORIZONS]; 3],
+                obs: [[PointError::default(); HORIZONS]; 3],
                 seen: 0,
             });
         }
@@ -500,66 +455,109 @@ impl Quality {
         self.fallback.update(&table, now)
     }
 
-    /// The figures of one table as JSON (per model, with breakdowns when asked).
-    pub fn summary(&self, t: &Table, breakdown: bool) -> serde_json::Value {
-        use serde_json::json;
+    /// The figures of one table (per model, with breakdowns when asked).
+    pub fn summary(&self, t: &Table, breakdown: bool) -> api::Summary {
         let all = [0usize, 1, 2];
-        let fig = |a: &[Acc; HORIZONS]| {
-            let r = |x: f64| {
-                if x.is_finite() {
-                    (x * 1e6).round() / 1e6
-                } else {
-                    x
-                }
-            };
-            let n = a[0].n;
-            json!({
-                "n": n,
-                "rmse_m": a.iter().map(|c| r(c.rmse())).collect::<Vec<_>>(),
-                "rmse_lon_m": a.iter().map(|c| r((c.se_lon / c.n.max(1) as f64).sqrt())).collect::<Vec<_>>(),
-                "rmse_lat_m": a.iter().map(|c| r((c.se_lat / c.n.max(1) as f64).sqrt())).collect::<Vec<_>>(),
-                "inside_1sigma": a.iter().map(|c| r(c.in1 as f64 / c.n.max(1) as f64)).collect::<Vec<_>>(),
-                "inside_95": a.iter().map(|c| r(c.in95 as f64 / c.n.max(1) as f64)).collect::<Vec<_>>(),
-                "miss_rate_5s": r(a[HORIZONS - 1].miss as f64 / n.max(1) as f64),
-                "sum_se_m2": a.iter().map(|c| c.se).collect::<Vec<_>>(),
-                "n_inside_95": a.iter().map(|c| c.in95).collect::<Vec<_>>(),
-            })
-        };
-        let mut out = serde_json::Map::new();
-        for (m, label) in MODEL_LABELS.iter().enumerate() {
-            out.insert(label.to_string(), fig(&t.sum(m, &all)));
-        }
+        let models = ByModelOf(|m| figures(&t.sum(m, &all))).build();
+        let (mut by_lane, mut by_speed) = (None, None);
         if breakdown {
-            let short = |a: &[Acc; HORIZONS]| {
-                let r = |x: f64| {
-                    if x.is_finite() {
-                        (x * 1e4).round() / 1e4
-                    } else {
-                        x
-                    }
-                };
-                json!({"n": a[0].n, "rmse_m": a.iter().map(|c| r(c.rmse())).collect::<Vec<_>>()})
-            };
-            let mut lanes = serde_json::Map::new();
-            for (l, name) in LANE_BANDS.iter().enumerate() {
-                let mut o = serde_json::Map::new();
-                for (m, label) in MODEL_LABELS.iter().enumerate() {
-                    o.insert(label.to_string(), short(&t.sum(m, &[l])));
-                }
-                lanes.insert(name.to_string(), o.into());
-            }
-            let mut speeds = serde_json::Map::new();
-            for (s, name) in self.speed_labels().iter().enumerate() {
-                let mut o = serde_json::Map::new();
-                for (m, label) in MODEL_LABELS.iter().enumerate() {
-                    o.insert(label.to_string(), short(&t.sum_speed(m, s)));
-                }
-                speeds.insert(name.clone(), o.into());
-            }
-            out.insert("by_lane_band".into(), lanes.into());
-            out.insert("by_speed_band".into(), speeds.into());
+            let lanes = LANE_BANDS
+                .iter()
+                .enumerate()
+                .map(|(l, name)| {
+                    (
+                        name.to_string(),
+                        ByModelOf(|m| brief(&t.sum(m, &[l]))).build(),
+                    )
+                })
+                .collect();
+            let speeds = self
+                .speed_labels()
+                .into_iter()
+                .enumerate()
+                .map(|(s, name)| (name, ByModelOf(|m| brief(&t.sum_speed(m, s))).build()))
+                .collect();
+            (by_lane, by_speed) = (Some(lanes), Some(speeds));
         }
-        out.into()
+        api::Summary {
+            models,
+            by_lane_band: by_lane,
+            by_speed_band: by_speed,
+        }
+    }
+
+    /// `GET /v1/quality`.
+    pub fn report(&self, c: &Config) -> api::QualityReport {
+        let w = self.window(c.quality.window_s);
+        let f = &c.fallback;
+        api::QualityReport {
+            scene_time_s: self.now_s.is_finite().then_some(self.now_s),
+            horizons_s: (1..=HORIZONS as u32).collect(),
+            window_s: c.quality.window_s,
+            miss_radius_m: c.quality.miss_radius_m,
+            window: self.summary(&w, true),
+            total: self.summary(&self.total, false),
+            fallback: api::FallbackInfo {
+                enabled: f.enabled,
+                model: f.model,
+                scope: f.scope,
+                window_s: f.window_s,
+                min_samples: f.min_samples,
+                horizons_s: f.horizons_s.clone(),
+                enter_margin: f.enter_margin,
+                exit_margin: f.exit_margin,
+                min_hold_s: f.min_hold_s,
+                states: self
+                    .fallback
+                    .states
+                    .iter()
+                    .map(fallback::State::info)
+                    .collect(),
+            },
+        }
+    }
+}
+
+/// A figure rounded to `digits` decimals; None when there is none (NaN: nothing scored).
+fn rounded(x: f64, digits: i32) -> Option<f64> {
+    let k = 10f64.powi(digits);
+    x.is_finite().then(|| (x * k).round() / k)
+}
+
+fn figures(a: &[Acc; HORIZONS]) -> api::Figures {
+    let each = |f: &dyn Fn(&Acc) -> f64| a.iter().map(|c| rounded(f(c), 6)).collect();
+    api::Figures {
+        n: a[0].n,
+        rmse_m: each(&Acc::rmse),
+        rmse_lon_m: each(&Acc::rmse_lon),
+        rmse_lat_m: each(&Acc::rmse_lat),
+        // shares of nothing read 0, as they always have
+        inside_1sigma: each(&|c| score::share(c.in1, c.n.max(1))),
+        inside_95: each(&|c| score::share(c.in95, c.n.max(1))),
+        miss_rate_5s: rounded(score::share(a[HORIZONS - 1].miss, a[0].n.max(1)), 6),
+        sum_se_m2: a.iter().map(|c| c.se).collect(),
+        n_inside_95: a.iter().map(|c| c.in95).collect(),
+    }
+}
+
+fn brief(a: &[Acc; HORIZONS]) -> api::Brief {
+    api::Brief {
+        n: a[0].n,
+        rmse_m: a.iter().map(|c| rounded(c.rmse(), 4)).collect(),
+    }
+}
+
+/// Builds an [`api::ByModel`] from one function of the model row.
+struct ByModelOf<F>(F);
+
+impl<T, F: Fn(usize) -> T> ByModelOf<F> {
+    fn build(self) -> api::ByModel<T> {
+        api::ByModel {
+            network: (self.0)(Kind::Network as usize),
+            cv: (self.0)(Kind::Cv as usize),
+            decay: (self.0)(Kind::Decay as usize),
+            served: (self.0)(SERVED),
+        }
     }
 }
 

@@ -1,0 +1,135 @@
+//! What a replay sends and when its ticks are due: the daemon's model interface and clock, the
+//! recording's time shift, and the recording cut into ingest messages.
+
+use anyhow::{ensure, Context, Result};
+
+use super::faults::Injected;
+use crate::api;
+use crate::ingest::{WireId, WireUpdate};
+use crate::model::INTERFACE_VERSION;
+use crate::recording::Row;
+
+/// The replay's timeline on the daemon.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub dt: f64,
+    pub fut_len: usize,
+    pub hist_len: i64,
+    pub steps_per_s: usize,
+    pub delay: f64,
+    pub eps: f64,
+    /// Seconds added to every sample time.
+    pub base: f64,
+    /// Ids come back as `source/id` (an authenticated daemon).
+    pub namespaced: bool,
+    /// The first and the last tick the recording makes due.
+    pub first_tick: i64,
+    pub last_tick: i64,
+}
+
+impl Plan {
+    /// From the daemon's status and the recording's rows. Sensor times are shifted to start 1-2 s
+    /// after the daemon's clock, by whole seconds (which keeps the tick grid's phase): the daemon
+    /// refuses updates more than `max_lead_s` ahead of its clock.
+    pub fn new(status: &api::Status, rows: &[Row]) -> Result<Plan> {
+        ensure!(
+            status.interface_version == INTERFACE_VERSION,
+            "the daemon serves model interface {:?}, not {INTERFACE_VERSION:?}",
+            status.interface_version
+        );
+        let i = &status.interface;
+        let (dt, fut_len) = (i.dt_s, i.fut_len);
+        let steps_per_s = (1.0 / dt).round() as usize;
+        ensure!(
+            dt > 0.0
+                && ((1.0 / dt) - steps_per_s as f64).abs() < 1e-9
+                && fut_len >= 5 * steps_per_s,
+            "model interface (dt {dt} s, {fut_len} future steps) does not fit scoring at 1..5 s"
+        );
+        let r0 = rows.iter().map(|r| r.t).fold(f64::INFINITY, f64::min);
+        let t_last = rows.iter().map(|r| r.t).fold(f64::NEG_INFINITY, f64::max);
+        ensure!(r0.is_finite(), "no rows");
+        let base = match status.clock_s {
+            Some(c) => {
+                let lead = status.max_lead_s;
+                ensure!(
+                    lead >= 2.0,
+                    "the daemon's scene.max_lead_s is {lead} s; a replay on a warm daemon needs >= 2 s"
+                );
+                ((c - r0).ceil() + 1.0).max(0.0)
+            }
+            None => 0.0,
+        };
+        let (delay, eps) = (status.tick_delay_s, 1e-6);
+        Ok(Plan {
+            dt,
+            fut_len,
+            hist_len: i.hist_len as i64,
+            steps_per_s,
+            delay,
+            eps,
+            base,
+            namespaced: status.authenticated,
+            first_tick: (((r0 + base) - eps) / dt).ceil() as i64,
+            last_tick: (((t_last + base) - delay + eps) / dt).floor() as i64,
+        })
+    }
+
+    /// The tick a message of (shifted) sensor time `t` makes due.
+    pub fn makes_due(&self, t: f64) -> i64 {
+        ((t - self.delay + self.eps) / self.dt).floor() as i64
+    }
+
+    /// The wire form of a row, shifted onto the daemon's timeline.
+    pub fn update(&self, r: &Row) -> WireUpdate {
+        WireUpdate {
+            id: WireId::Int(r.id),
+            t: r.t + self.base,
+            x: r.x,
+            y: r.y,
+            lane: Some(r.lane as i64),
+            length: None,
+            class: None,
+        }
+    }
+
+    /// The messages, in order, with the (shifted) sensor or arrival time each is sent at: rows of
+    /// equal time; with faults, the rows as the faulty tracker delivers them, one message per 10 ms
+    /// of arrival time.
+    pub fn frames(&self, rows: &[Row], injected: Option<&Injected>) -> Result<Vec<Frame>> {
+        let mut frames: Vec<Frame> = Vec::new();
+        let mut push = |key: i64, at: f64, r: &Row| match frames.last_mut() {
+            Some(f) if f.key == key => f.updates.push(self.update(r)),
+            _ => frames.push(Frame {
+                key,
+                at: at + self.base,
+                updates: vec![self.update(r)],
+            }),
+        };
+        match injected {
+            None => rows.iter().for_each(|r| push(r.t.to_bits() as i64, r.t, r)),
+            Some(inj) => inj
+                .sends
+                .iter()
+                .for_each(|(a, r)| push((a / 0.01).floor() as i64, *a, r)),
+        }
+        ensure!(!frames.is_empty(), "every sample was dropped");
+        Ok(frames)
+    }
+}
+
+/// One ingest message.
+#[derive(Debug)]
+pub struct Frame {
+    /// What makes rows one message (their time, or their 10 ms of arrival).
+    key: i64,
+    /// When it is sent, on the daemon's timeline (s).
+    pub at: f64,
+    pub updates: Vec<WireUpdate>,
+}
+
+impl Frame {
+    pub fn text(&self) -> Result<String> {
+        serde_json::to_string(&self.updates).context("serializing updates")
+    }
+}

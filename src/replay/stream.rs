@@ -1,0 +1,169 @@
+//! The replay's three concurrent parts on the daemon's two sockets: the sender (paced, and held
+//! back while the daemon's stream runs ahead of this client's reading of it), the reader of the
+//! ingest acks, and the collector of the prediction stream.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use futures::stream::{SplitSink, SplitStream};
+use futures::{SinkExt, StreamExt};
+use tokio_tungstenite::tungstenite::Message;
+
+use super::client::Socket;
+use super::plan::{Frame, Plan};
+use crate::api::{IngestResponse, TickResult};
+use crate::sync::lock;
+
+/// Messages the sender may have unacknowledged.
+const MAX_UNACKED: usize = 4;
+
+/// Ticks the sender may be ahead of the stream reader (the daemon drops a client lagging
+/// `server.stream_max_lag_ticks`, 16 by default).
+const MAX_IN_FLIGHT: i64 = 6;
+
+/// The sender's pacing state: the tick each sent message can make due (in order), the latest tick
+/// made due by an accepted message, and the latest tick the collector has read.
+pub struct Pace {
+    inner: Mutex<(VecDeque<i64>, i64)>,
+    read_tick: AtomicI64,
+}
+
+impl Pace {
+    pub fn new(first_tick: i64) -> Arc<Pace> {
+        Arc::new(Pace {
+            inner: Mutex::new((VecDeque::new(), 0)),
+            read_tick: AtomicI64::new(first_tick - 1),
+        })
+    }
+    fn sent(&self, makes_due: i64) {
+        lock(&self.inner).0.push_back(makes_due);
+    }
+    fn acked(&self, accepted: bool) {
+        let mut g = lock(&self.inner);
+        if let Some(d) = g.0.pop_front() {
+            if accepted {
+                g.1 = g.1.max(d);
+            }
+        }
+    }
+    fn read(&self, tick: i64) {
+        self.read_tick.fetch_max(tick, Ordering::SeqCst);
+    }
+    fn too_far(&self) -> bool {
+        let read = self.read_tick.load(Ordering::SeqCst);
+        let g = lock(&self.inner);
+        g.0.len() > MAX_UNACKED || (g.1 != 0 && g.1 - read > MAX_IN_FLIGHT)
+    }
+}
+
+/// Collects ticks until the last one the replay makes due, with their arrival instants. Err: the
+/// stream ended first (the daemon drops a client that lags too far behind, with a close frame that
+/// says so), so a partial score is never reported as a whole one.
+pub async fn collect(
+    mut rx: SplitStream<Socket>,
+    plan: Plan,
+    pace: Arc<Pace>,
+) -> Result<Vec<(Instant, TickResult)>, String> {
+    let mut out = Vec::new();
+    let mut closed = String::from("the stream ended");
+    while let Some(msg) = rx.next().await {
+        let t = match msg {
+            Ok(Message::Text(t)) => t,
+            Ok(Message::Close(frame)) => {
+                if let Some(f) = frame {
+                    closed = format!("the daemon closed the stream: {}", f.reason);
+                }
+                break;
+            }
+            Ok(_) => continue,
+            Err(e) => {
+                closed = format!("stream error: {e}");
+                break;
+            }
+        };
+        let Ok(tick) = serde_json::from_str::<TickResult>(&t) else {
+            continue;
+        };
+        if tick.tick < plan.first_tick {
+            continue; // the daemon catching up from earlier data
+        }
+        let done = tick.tick >= plan.last_tick;
+        pace.read(tick.tick);
+        out.push((Instant::now(), tick));
+        if done {
+            return Ok(out);
+        }
+    }
+    Err(format!(
+        "{closed} after {} of the replay's ticks, before tick {}",
+        out.len(),
+        plan.last_tick
+    ))
+}
+
+/// What the daemon said to the replay's updates.
+#[derive(Debug, Default)]
+pub struct Acks {
+    pub accepted: usize,
+    pub rejected: usize,
+    pub first_error: Option<String>,
+}
+
+/// Reads the acks until the socket closes; pings and other control frames come between them (the
+/// daemon pings every `server.ws_ping_interval_s`).
+pub async fn read_acks(mut rx: SplitStream<Socket>, pace: Arc<Pace>) -> Acks {
+    let mut acks = Acks::default();
+    while let Some(Ok(m)) = rx.next().await {
+        let t = match m {
+            Message::Text(t) => t,
+            Message::Close(_) => break,
+            _ => continue,
+        };
+        let Ok(r) = serde_json::from_str::<IngestResponse>(&t) else {
+            continue;
+        };
+        pace.acked(r.accepted > 0);
+        acks.accepted += r.accepted;
+        acks.rejected += r.rejected.len();
+        if acks.first_error.is_none() {
+            acks.first_error = r.first_reason().map(str::to_string);
+        }
+    }
+    acks
+}
+
+/// Sends the frames at `speed` (None: as fast as the daemon takes them), each held back (at most
+/// 2 s) while too many are unacknowledged or the stream reader is far behind what the daemon
+/// accepted. Returns the (shifted) time and the instant each frame went out.
+pub async fn send(
+    tx: &mut SplitSink<Socket, Message>,
+    frames: &[Frame],
+    speed: Option<f64>,
+    plan: &Plan,
+    pace: &Pace,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<(f64, Instant)>> {
+    let start = Instant::now();
+    let t_first = frames.first().map_or(0.0, |f| f.at);
+    let mut sent_at = Vec::with_capacity(frames.len());
+    for f in frames {
+        if let Some(s) = speed {
+            let due = start + Duration::from_secs_f64((f.at - t_first) / s);
+            tokio::time::sleep_until(due.into()).await;
+        }
+        let wait_until = Instant::now() + Duration::from_secs(2);
+        while pace.too_far() && Instant::now() < wait_until {
+            tokio::time::sleep(Duration::from_micros(200)).await;
+        }
+        pace.sent(plan.makes_due(f.at));
+        tx.send(Message::Text(f.text()?.into()))
+            .await
+            .context("sending updates")?;
+        sent_at.push((f.at, Instant::now()));
+        bar.inc(1);
+    }
+    Ok(sent_at)
+}
