@@ -5,7 +5,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use deeptrack::config::Config;
 use deeptrack::model::Model;
-use deeptrack::publish::{run_job, Pipeline};
+use deeptrack::pipeline::{run_job, Pipeline};
 use deeptrack::synth;
 
 fn model_path() -> std::path::PathBuf {

@@ -8,7 +8,7 @@ use std::io::Write;
 use std::time::Instant;
 
 use deeptrack::model::{Model, ModelInput};
-use deeptrack::publish::{run_job, Pipeline};
+use deeptrack::pipeline::{run_job, Pipeline};
 use deeptrack::synth;
 
 #[path = "common/args.rs"]
@@ -127,7 +127,7 @@ fn main() -> anyhow::Result<()> {
             let mut job2 = sc.snapshot(g);
             let t_pipeline = median(budget / 2.0, || {
                 job2.g += 1;
-                std::hint::black_box(deeptrack::publish::serve(&m.iface, &job2, &preds, &pl));
+                std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl));
             });
             let t_json = median(budget / 2.0, || {
                 std::hint::black_box(serde_json::to_string(&r).unwrap());

@@ -8,6 +8,7 @@
 //! smaller id). Everything is relative to the ego's interpolated position at `T`.
 //! `training/deeptrack_train/data.py` is the other implementation; `tests/parity.rs` holds them equal.
 
+use crate::kinematic;
 use crate::model::{Interface, ModelInput};
 use crate::tracks::Track;
 
@@ -75,7 +76,7 @@ pub fn resample<'a>(
         return Err(Skip::InsufficientHistory);
     }
     let vel = if coasted_s > 0.0 {
-        coast_velocity(tr)
+        coast_velocity(tr, iface.dt_s, iface.time_eps_s)
     } else {
         (0.0, 0.0)
     };
@@ -99,25 +100,21 @@ pub fn resample<'a>(
     })
 }
 
-/// Velocity of a track's end: from its latest sample back to the first one at least 0.2 s older
-/// (at most 0.5 s when samples are dense), so that one noisy sample does not set the coast.
-pub fn coast_velocity(tr: &Track) -> (f64, f64) {
-    let Some(last) = tr.last() else {
+/// Velocity of a track's end: its displacement over the last model step `dt` (or over the whole
+/// track when it is shorter), read from the interpolated track. The same finite difference
+/// [`kinematic::velocity`] takes over the resampled history, so a coasted vehicle goes on at the
+/// speed its next prediction would have read; between sparse samples it is their segment's slope.
+pub fn coast_velocity(tr: &Track, dt: f64, eps: f64) -> (f64, f64) {
+    let (Some(first), Some(last)) = (tr.first(), tr.last()) else {
         return (0.0, 0.0);
     };
-    let mut from = None;
-    for s in tr.samples().rev().skip(1) {
-        from = Some(*s);
-        if last.t - s.t >= 0.2 {
-            break;
-        }
+    let span = (last.t - first.t).min(dt);
+    if !(span > 1e-6) {
+        return (0.0, 0.0);
     }
-    match from {
-        Some(a) if last.t - a.t > 1e-6 => {
-            let dt = last.t - a.t;
-            ((last.x - a.x) / dt, (last.y - a.y) / dt)
-        }
-        _ => (0.0, 0.0),
+    match tr.position_at(last.t - span, eps) {
+        Some(from) => kinematic::finite_velocity(from, (last.x, last.y), span),
+        None => (0.0, 0.0),
     }
 }
 

@@ -26,6 +26,18 @@ pub struct Pt {
     pub rho: f64,
 }
 
+impl From<&crate::model::Gaussian> for Pt {
+    fn from(g: &crate::model::Gaussian) -> Pt {
+        Pt {
+            x: g.mu_x as f64,
+            y: g.mu_y as f64,
+            sx: g.sigma_x as f64,
+            sy: g.sigma_y as f64,
+            rho: g.rho as f64,
+        }
+    }
+}
+
 /// Which predictor produced a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Kind {
@@ -46,17 +58,19 @@ impl Kind {
     }
 }
 
+/// The one velocity rule: the displacement from `from` to `to` over the `dt` seconds between them.
+pub fn finite_velocity(from: (f64, f64), to: (f64, f64), dt: f64) -> (f64, f64) {
+    ((to.0 - from.0) / dt, (to.1 - from.1) / dt)
+}
+
 /// Velocity from the last two history points (m/s), relative history in metres.
 pub fn velocity(hist: &[[f32; 2]], dt: f64) -> (f64, f64) {
     let n = hist.len();
     if n < 2 {
         return (0.0, 0.0);
     }
-    let (a, b) = (hist[n - 2], hist[n - 1]);
-    (
-        (b[0] as f64 - a[0] as f64) / dt,
-        (b[1] as f64 - a[1] as f64) / dt,
-    )
+    let p = |k: usize| (hist[k][0] as f64, hist[k][1] as f64);
+    finite_velocity(p(n - 2), p(n - 1), dt)
 }
 
 /// Second derivative of the least-squares quadratic through the last `n` points (spacing `dt`).
@@ -118,29 +132,41 @@ pub fn sigma_at(table: &[f64], t: f64, floor: f64) -> f64 {
     table[i - 1] + (table[i] - table[i - 1]) * w
 }
 
-/// A kinematic trajectory of `fut_len` points at `dt` from a relative history.
-pub fn predict(
-    kind: Kind,
-    hist: &[[f32; 2]],
-    dt: f64,
-    fut_len: usize,
-    cfg: &KinematicConfig,
-) -> Vec<Pt> {
-    let (vx, vy) = velocity(hist, dt);
-    let ay = match kind {
-        Kind::Decay => {
-            let n = ((cfg.fit_s / dt).round() as usize + 1).clamp(3, hist.len().max(3));
-            let tail = &hist[hist.len().saturating_sub(n)..];
-            let ys: Vec<f64> = tail.iter().map(|p| p[1] as f64).collect();
-            let a = ls_accel(&ys, dt);
-            if a.is_finite() {
-                a.clamp(-cfg.max_decel_mps2, cfg.max_accel_mps2)
-            } else {
-                0.0
-            }
-        }
-        _ => 0.0,
-    };
+/// What both kinematic models read of a vehicle's history, computed once per vehicle per tick and
+/// shared by every consumer (the two predictors, live scoring's speed band).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    /// Velocity at t0 (m/s): lateral, along.
+    pub vx: f64,
+    pub vy: f64,
+    /// Along-road acceleration of the decay model's fit (m/s², clamped; 0 when it cannot be fitted).
+    pub ay: f64,
+}
+
+impl State {
+    pub fn of(hist: &[[f32; 2]], dt: f64, cfg: &KinematicConfig) -> State {
+        let (vx, vy) = velocity(hist, dt);
+        let n = ((cfg.fit_s / dt).round() as usize + 1).clamp(3, hist.len().max(3));
+        let tail = &hist[hist.len().saturating_sub(n)..];
+        let ys: Vec<f64> = tail.iter().map(|p| p[1] as f64).collect();
+        let a = ls_accel(&ys, dt);
+        let ay = if a.is_finite() {
+            a.clamp(-cfg.max_decel_mps2, cfg.max_accel_mps2)
+        } else {
+            0.0
+        };
+        State { vx, vy, ay }
+    }
+
+    pub fn speed(&self) -> f64 {
+        self.vx.hypot(self.vy)
+    }
+}
+
+/// A kinematic trajectory of `fut_len` points at `dt` from a vehicle's [`State`].
+pub fn predict(kind: Kind, st: &State, dt: f64, fut_len: usize, cfg: &KinematicConfig) -> Vec<Pt> {
+    let (vx, vy) = (st.vx, st.vy);
+    let ay = if kind == Kind::Decay { st.ay } else { 0.0 };
     let tau = cfg.decay_tau_s.max(1e-3);
     let tau_lat = cfg.lateral_tau_s.max(1e-3);
     // time at which a braking vehicle stops (decay model): v(t) = vy + ay tau (1 - e^{-t/tau})
@@ -195,8 +221,8 @@ mod tests {
     fn cv_extrapolates_and_decay_equals_it_without_acceleration() {
         let cfg = KinematicConfig::default();
         let h = hist(|t| 25.0 * t, 0.2);
-        let cv = predict(Kind::Cv, &h, 0.2, 25, &cfg);
-        let dc = predict(Kind::Decay, &h, 0.2, 25, &cfg);
+        let cv = predict(Kind::Cv, &State::of(&h, 0.2, &cfg), 0.2, 25, &cfg);
+        let dc = predict(Kind::Decay, &State::of(&h, 0.2, &cfg), 0.2, 25, &cfg);
         assert!((cv[24].y - 125.0).abs() < 1e-3, "{}", cv[24].y);
         for (a, b) in cv.iter().zip(&dc) {
             assert!((a.y - b.y).abs() < 1e-3);
@@ -211,13 +237,13 @@ mod tests {
         let cfg = KinematicConfig::default();
         // 3 m/s at t0, braking at 6 m/s^2: stops within a second
         let h = hist(|t| 3.0 * t - 3.0 * t * t, 0.2);
-        let dc = predict(Kind::Decay, &h, 0.2, 25, &cfg);
+        let dc = predict(Kind::Decay, &State::of(&h, 0.2, &cfg), 0.2, 25, &cfg);
         let mut prev = 0.0;
         for p in &dc {
             assert!(p.y >= prev - 1e-9, "backwards: {} after {prev}", p.y);
             prev = p.y;
         }
-        let cv = predict(Kind::Cv, &h, 0.2, 25, &cfg);
+        let cv = predict(Kind::Cv, &State::of(&h, 0.2, &cfg), 0.2, 25, &cfg);
         assert!(
             dc[24].y < 2.0 && cv[24].y > 15.0,
             "decay stops: {} vs cv {}",

@@ -18,6 +18,7 @@ pub mod ingest;
 pub mod kinematic;
 pub mod metrics;
 pub mod model;
+pub mod pipeline;
 pub mod plausible;
 pub mod publish;
 pub mod quality;

@@ -1,4 +1,5 @@
-//! The inference worker and the publication of predictions.
+//! The inference worker and the publication of predictions (what a tick computes after its
+//! snapshot is [`crate::pipeline`]).
 //!
 //! Tick jobs come in order over a bounded channel; a dedicated OS thread runs the model (tract is
 //! CPU-bound and must not block the async executor), then stores the tick as the latest result and
@@ -13,17 +14,14 @@ use std::time::{Duration, Instant};
 use bytes::Bytes;
 use tokio::sync::{broadcast, mpsc};
 
-use crate::config::{Config, KinematicConfig, PlausibilityConfig};
 use crate::grid::Skip;
-use crate::kinematic::{self, Kind, Pt};
 use crate::metrics::Metrics;
-use crate::model::{Interface, Model};
-use crate::plausible::{self, Violations};
-use crate::quality::{self, Quality};
+use crate::model::Model;
 use crate::scene::TickJob;
 use crate::view::Published;
 
 pub use crate::api::{NotPredicted, Point, Prediction, TickResult};
+use crate::pipeline::{run_job, Pipeline};
 
 /// The latest tick, its text (shared by every `GET /v1/predictions`: a reader that does not read
 /// holds a reference count, not a copy) and a per-vehicle index into it.
@@ -111,227 +109,6 @@ struct AliveGuard(Arc<Health>);
 impl Drop for AliveGuard {
     fn drop(&mut self) {
         self.0.set_dead();
-    }
-}
-
-/// What turns the network's outputs into served predictions: the kinematic baselines, the
-/// plausibility clamps, live scoring and the fallback decision.
-pub struct Pipeline {
-    pub kinematic: KinematicConfig,
-    pub plausibility: PlausibilityConfig,
-    pub coast_sigma_mps: f64,
-    pub quality: Arc<Mutex<Quality>>,
-    pub metrics: Option<Arc<Metrics>>,
-}
-
-impl Pipeline {
-    pub fn new(cfg: &Config, iface: &Interface, metrics: Option<Arc<Metrics>>) -> Pipeline {
-        let registry = metrics
-            .as_ref()
-            .map_or_else(prometheus::Registry::new, |m| m.registry.clone());
-        Pipeline {
-            kinematic: cfg.kinematic.clone(),
-            plausibility: cfg.plausibility.clone(),
-            coast_sigma_mps: cfg.tracker.coast_sigma_mps,
-            quality: Arc::new(Mutex::new(Quality::new(cfg, iface.dt_s, &registry))),
-            metrics,
-        }
-    }
-}
-
-/// Runs the model for one job, scores what is due, decides the fallback and builds the published
-/// result.
-pub fn run_job(model: &Model, job: &TickJob, pl: &Pipeline) -> anyhow::Result<TickResult> {
-    let preds = model.predict(&job.inputs)?;
-    Ok(serve(&model.iface, job, &preds, pl))
-}
-
-/// Everything of a tick after inference: kinematic baselines, plausibility clamps, live scoring, the
-/// fallback decision and the published result (`bench_infer` times it on its own).
-pub fn serve(
-    iface: &Interface,
-    job: &TickJob,
-    preds: &[Vec<crate::model::Gaussian>],
-    pl: &Pipeline,
-) -> TickResult {
-    let dt = iface.dt_s;
-    let fut = iface.fut_len;
-    let n = job.ids.len();
-    let mut trajs: Vec<[Vec<Pt>; 3]> = Vec::with_capacity(n);
-    let mut net_ok = Vec::with_capacity(n);
-    let mut speeds = Vec::with_capacity(n);
-    let mut clamps = [0u64; Violations::LABELS.len()];
-    for (i, steps) in preds.iter().enumerate() {
-        let hist = &job.inputs[i].ego;
-        let rev = plausible::reversing(hist, dt, pl.plausibility.reverse_threshold_m);
-        let mut net: Vec<Pt> = steps
-            .iter()
-            .map(|g| Pt {
-                x: g.mu_x as f64,
-                y: g.mu_y as f64,
-                sx: g.sigma_x as f64,
-                sy: g.sigma_y as f64,
-                rho: g.rho as f64,
-            })
-            .collect();
-        let mut cv = kinematic::predict(Kind::Cv, hist, dt, fut, &pl.kinematic);
-        let mut dc = kinematic::predict(Kind::Decay, hist, dt, fut, &pl.kinematic);
-        let mut ok = true;
-        for (k, t) in [&mut net, &mut cv, &mut dc].into_iter().enumerate() {
-            let v = plausible::clamp(t, dt, rev, &pl.plausibility);
-            for (b, c) in clamps.iter_mut().enumerate() {
-                *c += u64::from(v.has(1 << b));
-            }
-            if k == 0 && v.has(Violations::NON_FINITE) {
-                ok = false;
-            }
-        }
-        if !ok {
-            net.clone_from(&cv);
-        }
-        let coast = job.coasted_s.get(i).copied().unwrap_or(0.0);
-        if coast > 0.0 {
-            let extra = pl.coast_sigma_mps * coast;
-            for t in [&mut net, &mut cv, &mut dc] {
-                for p in t.iter_mut() {
-                    p.sx = p.sx.hypot(extra);
-                    p.sy = p.sy.hypot(extra);
-                }
-            }
-        }
-        let (vx, vy) = kinematic::velocity(hist, dt);
-        speeds.push(vx.hypot(vy));
-        net_ok.push(ok);
-        trajs.push([net, cv, dc]);
-    }
-    // live scoring of what this tick observes, then the decision this tick is served by
-    let served: Vec<Kind> = {
-        let mut q = crate::sync::lock(&pl.quality);
-        let truth: HashMap<u64, (f64, f64)> = (0..n)
-            .filter(|&i| job.coasted_s.get(i).copied().unwrap_or(0.0) == 0.0)
-            .map(|i| (job.serials[i], job.origins[i]))
-            .collect();
-        q.observe(job.g, &truth);
-        for s in q.decide() {
-            tracing::warn!(
-                scope = s.scope,
-                from = s.from.as_str(),
-                to = s.to.as_str(),
-                ratio = s.ratio,
-                n = s.n,
-                "fallback: {} now served by {} (network / kinematic windowed error ratio {:.3})",
-                s.scope,
-                s.to.as_str(),
-                s.ratio
-            );
-            if let Some(m) = &pl.metrics {
-                m.fallback_switches
-                    .with_label_values(&[
-                        s.scope,
-                        if s.to == Kind::Network {
-                            "network"
-                        } else {
-                            "kinematic"
-                        },
-                    ])
-                    .inc();
-            }
-        }
-        if n > 0 {
-            q.fallback.count_tick();
-        }
-        let served: Vec<Kind> = (0..n)
-            .map(|i| {
-                let k = q.fallback.serving(q.lane_band(job.lanes[i]));
-                if k == Kind::Network && !net_ok[i] {
-                    Kind::Cv
-                } else {
-                    k
-                }
-            })
-            .collect();
-        let entries: Vec<quality::Entry> = (0..n)
-            .map(|i| quality::Entry {
-                serial: job.serials[i],
-                lane: job.lanes[i],
-                speed_mps: speeds[i],
-                served: served[i],
-                origin: job.origins[i],
-                trajs: [&trajs[i][0], &trajs[i][1], &trajs[i][2]],
-            })
-            .collect();
-        q.record(job.g, &entries);
-        if let Some(m) = &pl.metrics {
-            for st in &q.fallback.states {
-                m.fallback_active
-                    .with_label_values(&[st.scope])
-                    .set(i64::from(st.kind != Kind::Network));
-            }
-        }
-        served
-    };
-    if let Some(m) = &pl.metrics {
-        for (b, c) in clamps.iter().enumerate() {
-            if *c > 0 {
-                m.plausibility_clamps
-                    .with_label_values(&[Violations::LABELS[b]])
-                    .inc_by(*c);
-            }
-        }
-        for k in Kind::ALL {
-            let c = served.iter().filter(|&&s| s == k).count() as u64;
-            if c > 0 {
-                m.served_predictions
-                    .with_label_values(&[k.as_str()])
-                    .inc_by(c);
-            }
-        }
-        let coasted = job.coasted_s.iter().filter(|&&c| c > 0.0).count() as u64;
-        m.coasted_predictions.inc_by(coasted);
-        for a in &job.sample_age_s {
-            m.sample_age.observe(*a);
-        }
-    }
-    let predictions = (0..n)
-        .map(|i| {
-            let (ox, oy) = job.origins[i];
-            let kind = served[i];
-            Prediction {
-                id: job.ids[i].clone(),
-                t0: job.t0,
-                x0: ox,
-                y0: oy,
-                points: trajs[i][kind as usize]
-                    .iter()
-                    .enumerate()
-                    .map(|(k, g)| Point {
-                        t: job.t0 + (k + 1) as f64 * dt,
-                        x: ox + g.x,
-                        y: oy + g.y,
-                        sigma_x: g.sx,
-                        sigma_y: g.sy,
-                        rho: g.rho,
-                    })
-                    .collect(),
-                model: kind.as_str().into(),
-                coasted_s: job.coasted_s.get(i).copied().unwrap_or(0.0),
-            }
-        })
-        .collect();
-    TickResult {
-        tick: job.g,
-        t0: job.t0,
-        model: iface.model_version.clone(),
-        tracked: job.tracked,
-        predictions,
-        not_predicted: job
-            .skipped
-            .iter()
-            .map(|(id, s)| NotPredicted {
-                id: id.clone(),
-                reason: s.as_str().into(),
-            })
-            .collect(),
     }
 }
 

@@ -189,7 +189,7 @@ pub async fn start(
         h2_max_streams: cfg.server.h2_max_streams,
         send_buffer: cfg.server.socket_send_buffer_bytes,
     };
-    let pipeline = publish::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
+    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
     let state = api::new_state(Parts {
         quality: pipeline.quality.clone(),
         cfg,

@@ -563,7 +563,7 @@ impl Scene {
             return None;
         }
         let gap = s.t - last.t;
-        let (vx, vy) = grid::coast_velocity(tr);
+        let (vx, vy) = grid::coast_velocity(tr, self.iface.dt_s, self.iface.time_eps_s);
         let (px, py) = (last.x + vx * gap, last.y + vy * gap);
         let t = &self.tracker;
         let g_lon = t.gate_lon_m + t.gate_growth_mps * gap;

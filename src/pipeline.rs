@@ -1,0 +1,354 @@
+//! What a tick computes after its snapshot, as stages in the order data flows:
+//! inference ([`run_job`]) → [`candidates`] (each vehicle's kinematic state once, the network's and
+//! both kinematic trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
+//! of what this tick observes, the fallback decision, the serving choice) → [`Pipeline::count`]
+//! (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use crate::api::{NotPredicted, Point, Prediction, TickResult};
+use crate::config::{Config, KinematicConfig, PlausibilityConfig};
+use crate::kinematic::{self, Kind, Pt};
+use crate::metrics::Metrics;
+use crate::model::{Gaussian, Interface, Model};
+use crate::plausible::{self, Violations};
+use crate::quality::{self, Quality};
+use crate::scene::TickJob;
+use crate::sync::lock;
+
+/// What turns the network's outputs into served predictions: the kinematic baselines, the
+/// plausibility clamps, live scoring and the fallback decision.
+pub struct Pipeline {
+    pub kinematic: KinematicConfig,
+    pub plausibility: PlausibilityConfig,
+    pub coast_sigma_mps: f64,
+    pub quality: Arc<Mutex<Quality>>,
+    pub metrics: Option<Arc<Metrics>>,
+}
+
+/// Every vehicle's three trajectories of one tick, relative to its position at t0.
+pub struct Candidates {
+    /// Per vehicle, in [`Kind`] order.
+    pub trajs: Vec<[Vec<Pt>; 3]>,
+    /// The network's trajectory was finite (else it holds the constant-velocity one).
+    pub net_ok: Vec<bool>,
+    pub speeds: Vec<f64>,
+    /// Clamps made, per kind of violation.
+    pub clamps: [u64; Violations::LABELS.len()],
+}
+
+/// Runs the model for one job, then every later stage.
+pub fn run_job(model: &Model, job: &TickJob, pl: &Pipeline) -> anyhow::Result<TickResult> {
+    let preds = model.predict(&job.inputs)?;
+    Ok(serve(&model.iface, job, &preds, pl))
+}
+
+/// Everything of a tick after inference (`bench_infer` times it on its own).
+pub fn serve(
+    iface: &Interface,
+    job: &TickJob,
+    preds: &[Vec<Gaussian>],
+    pl: &Pipeline,
+) -> TickResult {
+    let c = candidates(iface, job, preds, pl);
+    let served = pl.choose(job, &c);
+    pl.count(job, &c, &served);
+    publication(iface, job, &c.trajs, &served)
+}
+
+impl Pipeline {
+    pub fn new(cfg: &Config, iface: &Interface, metrics: Option<Arc<Metrics>>) -> Pipeline {
+        let registry = metrics
+            .as_ref()
+            .map_or_else(prometheus::Registry::new, |m| m.registry.clone());
+        Pipeline {
+            kinematic: cfg.kinematic.clone(),
+            plausibility: cfg.plausibility.clone(),
+            coast_sigma_mps: cfg.tracker.coast_sigma_mps,
+            quality: Arc::new(Mutex::new(Quality::new(cfg, iface.dt_s, &registry))),
+            metrics,
+        }
+    }
+
+    /// Scores the predictions whose horizons this tick observes, lets the fallback decide, and
+    /// chooses what each vehicle is served (the network falls back to cv where it was not finite);
+    /// records this tick's predictions for scoring.
+    pub fn choose(&self, job: &TickJob, c: &Candidates) -> Vec<Kind> {
+        let n = job.ids.len();
+        let mut q = lock(&self.quality);
+        let truth: HashMap<u64, (f64, f64)> = (0..n)
+            .filter(|&i| job.coasted_s.get(i).copied().unwrap_or(0.0) == 0.0)
+            .map(|i| (job.serials[i], job.origins[i]))
+            .collect();
+        q.observe(job.g, &truth);
+        for s in q.decide() {
+            self.note_switch(&s);
+        }
+        if n > 0 {
+            q.fallback.count_tick();
+        }
+        let served: Vec<Kind> = (0..n)
+            .map(|i| match q.fallback.serving(q.lane_band(job.lanes[i])) {
+                Kind::Network if !c.net_ok[i] => Kind::Cv,
+                k => k,
+            })
+            .collect();
+        let entries: Vec<quality::Entry> = (0..n)
+            .map(|i| quality::Entry {
+                serial: job.serials[i],
+                lane: job.lanes[i],
+                speed_mps: c.speeds[i],
+                served: served[i],
+                origin: job.origins[i],
+                trajs: [&c.trajs[i][0], &c.trajs[i][1], &c.trajs[i][2]],
+            })
+            .collect();
+        q.record(job.g, &entries);
+        if let Some(m) = &self.metrics {
+            for st in &q.fallback.states {
+                m.fallback_active
+                    .with_label_values(&[st.scope])
+                    .set(i64::from(st.kind != Kind::Network));
+            }
+        }
+        served
+    }
+
+    fn note_switch(&self, s: &quality::fallback::Switch) {
+        tracing::warn!(
+            scope = s.scope,
+            from = s.from.as_str(),
+            to = s.to.as_str(),
+            ratio = s.ratio,
+            n = s.n,
+            "fallback: {} now served by {} (network / kinematic windowed error ratio {:.3})",
+            s.scope,
+            s.to.as_str(),
+            s.ratio
+        );
+        if let Some(m) = &self.metrics {
+            let to = if s.to == Kind::Network {
+                "network"
+            } else {
+                "kinematic"
+            };
+            m.fallback_switches.with_label_values(&[s.scope, to]).inc();
+        }
+    }
+
+    /// The tick's counters: clamps, served models, coasted vehicles, sample ages.
+    pub fn count(&self, job: &TickJob, c: &Candidates, served: &[Kind]) {
+        let Some(m) = &self.metrics else { return };
+        for (b, n) in c.clamps.iter().enumerate() {
+            if *n > 0 {
+                m.plausibility_clamps
+                    .with_label_values(&[Violations::LABELS[b]])
+                    .inc_by(*n);
+            }
+        }
+        for k in Kind::ALL {
+            let n = served.iter().filter(|&&s| s == k).count() as u64;
+            if n > 0 {
+                m.served_predictions
+                    .with_label_values(&[k.as_str()])
+                    .inc_by(n);
+            }
+        }
+        let coasted = job.coasted_s.iter().filter(|&&c| c > 0.0).count() as u64;
+        m.coasted_predictions.inc_by(coasted);
+        for a in &job.sample_age_s {
+            m.sample_age.observe(*a);
+        }
+    }
+}
+
+/// Per vehicle: its kinematic state (once), the network's trajectory and both kinematic ones, each
+/// clamped to what is physically plausible, widened by the coasting uncertainty of a vehicle
+/// coasted through a dropout. A network trajectory that is not finite is replaced by cv's.
+pub fn candidates(
+    iface: &Interface,
+    job: &TickJob,
+    preds: &[Vec<Gaussian>],
+    pl: &Pipeline,
+) -> Candidates {
+    let (dt, fut) = (iface.dt_s, iface.fut_len);
+    let n = preds.len();
+    let mut c = Candidates {
+        trajs: Vec::with_capacity(n),
+        net_ok: Vec::with_capacity(n),
+        speeds: Vec::with_capacity(n),
+        clamps: [0; Violations::LABELS.len()],
+    };
+    for (i, steps) in preds.iter().enumerate() {
+        let hist = &job.inputs[i].ego;
+        let state = kinematic::State::of(hist, dt, &pl.kinematic);
+        let rev = plausible::reversing(hist, dt, pl.plausibility.reverse_threshold_m);
+        let mut t = [
+            steps.iter().map(Pt::from).collect::<Vec<_>>(),
+            kinematic::predict(Kind::Cv, &state, dt, fut, &pl.kinematic),
+            kinematic::predict(Kind::Decay, &state, dt, fut, &pl.kinematic),
+        ];
+        let mut ok = true;
+        for (k, traj) in t.iter_mut().enumerate() {
+            let v = plausible::clamp(traj, dt, rev, &pl.plausibility);
+            for (b, n) in c.clamps.iter_mut().enumerate() {
+                *n += u64::from(v.has(1 << b));
+            }
+            ok &= !(k == 0 && v.has(Violations::NON_FINITE));
+        }
+        if !ok {
+            t[0] = t[1].clone();
+        }
+        widen_coasted(&mut t, job.coasted_s.get(i).copied().unwrap_or(0.0), pl);
+        c.speeds.push(state.speed());
+        c.net_ok.push(ok);
+        c.trajs.push(t);
+    }
+    c
+}
+
+/// A vehicle coasted for `coast` s: its position at t0 is extrapolated, so every point is less
+/// certain by `tracker.coast_sigma_mps` per second coasted.
+fn widen_coasted(trajs: &mut [Vec<Pt>; 3], coast: f64, pl: &Pipeline) {
+    if coast <= 0.0 {
+        return;
+    }
+    let extra = pl.coast_sigma_mps * coast;
+    for p in trajs.iter_mut().flatten() {
+        p.sx = p.sx.hypot(extra);
+        p.sy = p.sy.hypot(extra);
+    }
+}
+
+/// The published tick: each vehicle's served trajectory in absolute road coordinates, and the
+/// vehicles not predicted with their reasons.
+pub fn publication(
+    iface: &Interface,
+    job: &TickJob,
+    trajs: &[[Vec<Pt>; 3]],
+    served: &[Kind],
+) -> TickResult {
+    let predictions = served
+        .iter()
+        .enumerate()
+        .map(|(i, &kind)| {
+            let (ox, oy) = job.origins[i];
+            Prediction {
+                id: job.ids[i].clone(),
+                t0: job.t0,
+                x0: ox,
+                y0: oy,
+                points: trajs[i][kind as usize]
+                    .iter()
+                    .enumerate()
+                    .map(|(k, g)| Point {
+                        t: job.t0 + (k + 1) as f64 * iface.dt_s,
+                        x: ox + g.x,
+                        y: oy + g.y,
+                        sigma_x: g.sx,
+                        sigma_y: g.sy,
+                        rho: g.rho,
+                    })
+                    .collect(),
+                model: kind.as_str().into(),
+                coasted_s: job.coasted_s.get(i).copied().unwrap_or(0.0),
+            }
+        })
+        .collect();
+    TickResult {
+        tick: job.g,
+        t0: job.t0,
+        model: iface.model_version.clone(),
+        tracked: job.tracked,
+        predictions,
+        not_predicted: job
+            .skipped
+            .iter()
+            .map(|(id, s)| NotPredicted {
+                id: id.clone(),
+                reason: s.as_str().into(),
+            })
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::tests_support::iface;
+
+    /// A job of `n` synthetic vehicles (5 s of 10 Hz updates) and a network output per vehicle
+    /// that goes straight ahead at 20 m/s.
+    fn job(n: usize) -> (TickJob, Vec<Vec<Gaussian>>) {
+        let (mut sc, g) = crate::synth::loaded_scene(n, &iface());
+        let job = sc.snapshot(g);
+        let preds = job
+            .inputs
+            .iter()
+            .map(|_| {
+                (1..=25)
+                    .map(|k| Gaussian {
+                        mu_x: 0.0,
+                        mu_y: 4.0 * k as f32,
+                        sigma_x: 0.5,
+                        sigma_y: 1.0,
+                        rho: 0.0,
+                    })
+                    .collect()
+            })
+            .collect();
+        (job, preds)
+    }
+
+    fn pipeline() -> Pipeline {
+        Pipeline::new(&Config::default(), &iface(), None)
+    }
+
+    #[test]
+    fn a_network_trajectory_that_is_not_finite_is_replaced_by_cv() {
+        let (job, mut preds) = job(6);
+        assert_eq!(job.ids.len(), 6, "{:?}", job.skipped);
+        preds[2][7].mu_y = f32::NAN;
+        let pl = pipeline();
+        let c = candidates(&iface(), &job, &preds, &pl);
+        assert_eq!(c.net_ok, [true, true, false, true, true, true]);
+        assert_eq!(c.trajs[2][0], c.trajs[2][1], "cv stands in");
+        assert_eq!(c.clamps[5], 1, "one non_finite clamp");
+        // the kinematic state is the history's: 12 + 3 lane + k % 7 / 2 m/s (synth)
+        let want = 12.0 + 3.0 * 3.0 + 2.0 * 0.5;
+        assert!((c.speeds[2] - want).abs() < 0.2, "{}", c.speeds[2]);
+        assert_eq!(
+            pl.choose(&job, &c)[2],
+            Kind::Cv,
+            "served cv, not the network"
+        );
+    }
+
+    #[test]
+    fn coasted_vehicles_are_less_certain_and_published_in_road_coordinates() {
+        let (mut job, preds) = job(2);
+        job.coasted_s[1] = 1.0;
+        let pl = pipeline();
+        let c = candidates(&iface(), &job, &preds, &pl);
+        let (a, b) = (&c.trajs[0][0][0], &c.trajs[1][0][0]);
+        let extra = pl.coast_sigma_mps;
+        assert!((b.sx - a.sx.hypot(extra)).abs() < 1e-9 && (b.sy - a.sy.hypot(extra)).abs() < 1e-9);
+        let t = publication(&iface(), &job, &c.trajs, &[Kind::Network, Kind::Decay]);
+        let p = &t.predictions[0];
+        assert_eq!(
+            (p.model.as_str(), t.predictions[1].model.as_str()),
+            ("network", "decay")
+        );
+        assert!(
+            (p.points[4].t - (job.t0 + 1.0)).abs() < 1e-9,
+            "step 5 is 1 s ahead"
+        );
+        assert!(
+            (p.points[4].y - (p.y0 + 20.0)).abs() < 1e-4,
+            "absolute, not relative"
+        );
+        assert_eq!(t.predictions[1].coasted_s, 1.0);
+        assert_eq!(t.tracked, job.tracked);
+    }
+}
