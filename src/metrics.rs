@@ -47,294 +47,266 @@ pub struct Metrics {
     pub sample_age: Histogram,
 }
 
+/// A metric's name and help text.
+struct Def(&'static str, &'static str);
+
+const TICK_DURATION: Def = Def(
+    "deeptrack_tick_duration_seconds",
+    "Whole tick: resampling, grid, inference and publication",
+);
+const INFERENCE_DURATION: Def = Def(
+    "deeptrack_inference_duration_seconds",
+    "Model inference per tick",
+);
+const INFERENCE_BATCH_SIZE: Def = Def(
+    "deeptrack_inference_batch_size",
+    "Vehicles predicted per tick",
+);
+const UPDATE_TO_PREDICTION: Def = Def(
+    "deeptrack_update_to_prediction_seconds",
+    "From an update's arrival to the publication of the first prediction after it",
+);
+const TRACK_UPDATES: Def = Def(
+    "deeptrack_track_updates_total",
+    "Track updates by result (accepted or reason)",
+);
+const EVICTIONS: Def = Def("deeptrack_evictions_total", "Tracks evicted, by reason");
+const PREDICTIONS: Def = Def(
+    "deeptrack_predictions_total",
+    "Vehicle predictions published",
+);
+const WS_DROPPED: Def = Def(
+    "deeptrack_ws_dropped_messages_total",
+    "Prediction-stream messages lost by clients (lagging, disconnected for lagging)",
+);
+const STREAM_BUDGET_SKIPS: Def = Def(
+    "deeptrack_stream_budget_skips_total",
+    "Stream messages not sent because the client's source was over server.stream_bytes_per_s_per_source",
+);
+const TICKS_SKIPPED: Def = Def(
+    "deeptrack_ticks_skipped_total",
+    "Ticks skipped because the scene clock jumped ahead",
+);
+const TRACKED_VEHICLES: Def = Def("deeptrack_tracked_vehicles", "Vehicles currently tracked");
+const WS_CLIENTS: Def = Def(
+    "deeptrack_ws_clients",
+    "Connected WebSocket clients (ingest and stream)",
+);
+const BUILD_INFO: Def = Def("deeptrack_build_info", "Build and model version");
+const CONNECTIONS: Def = Def(
+    "deeptrack_connections",
+    "Open HTTP connections (not counting upgraded WebSockets)",
+);
+const CONNECTIONS_CLOSED: Def = Def(
+    "deeptrack_connections_closed_total",
+    "Connections the daemon closed or refused, by reason",
+);
+const HTTP_REFUSALS: Def = Def(
+    "deeptrack_http_refusals_total",
+    "Requests refused as a whole, by reason code",
+);
+const WS_CLIENTS_DROPPED: Def = Def(
+    "deeptrack_ws_clients_dropped_total",
+    "WebSocket clients the daemon disconnected, by reason",
+);
+const CLOCK_REANCHORS: Def = Def(
+    "deeptrack_clock_reanchors_total",
+    "Times the scene clock moved to the timeline most vehicles agree on",
+);
+const TRACK_RESTARTS: Def = Def(
+    "deeptrack_track_restarts_total",
+    "Tracks restarted after an implausible jump confirmed by the next sample (id switch)",
+);
+const RELOADS: Def = Def(
+    "deeptrack_reloads_total",
+    "Reloads of tokens and TLS certificates, by what and result",
+);
+const STREAM_MESSAGE_BYTES: Def = Def(
+    "deeptrack_stream_message_bytes",
+    "Size of each published prediction-stream message (unfiltered)",
+);
+const PLAUSIBILITY_CLAMPS: Def = Def(
+    "deeptrack_plausibility_clamps_total",
+    "Predicted trajectories clamped to physical limits (or replaced when non-finite), by violation",
+);
+const SERVED_PREDICTIONS: Def = Def(
+    "deeptrack_served_predictions_total",
+    "Predictions published, by the model that produced them (network, cv, decay)",
+);
+const FALLBACK_ACTIVE: Def = Def(
+    "deeptrack_fallback_active",
+    "1 while a scope is served by the kinematic fallback",
+);
+const FALLBACK_SWITCHES: Def = Def(
+    "deeptrack_fallback_switches_total",
+    "Switches between the network and the kinematic fallback, by scope and target",
+);
+const COASTED_PREDICTIONS: Def = Def(
+    "deeptrack_coasted_predictions_total",
+    "Predictions of vehicles coasted through a tracker dropout",
+);
+const RESTITCHES: Def = Def(
+    "deeptrack_track_restitches_total",
+    "Samples re-stitched onto the track they belong to, by kind (swap: ids exchanged; split: a new id continuing a track)",
+);
+const LATE_SAMPLES: Def = Def(
+    "deeptrack_late_samples_total",
+    "Samples that arrived after the tick of their time was built (kept for later ticks)",
+);
+const SAMPLE_AGE: Def = Def(
+    "deeptrack_sample_age_seconds",
+    "Per predicted vehicle: scene clock minus the time of its latest sample when its tick was built",
+);
+
+/// Label values that exist from the start, created at zero so that dashboards see them.
+const CLOSE_REASONS: &[&str] = &[
+    "evicted_idle",
+    "evicted_slow",
+    "refused_full",
+    "accept_error",
+    "tls_handshake",
+    "response_timeout",
+    "idle_timeout",
+];
+const REFUSAL_CODES: &[&str] = &[
+    "unauthenticated",
+    "forbidden",
+    "origin_not_allowed",
+    "malformed",
+    "too_deep",
+    "batch_too_large",
+    "body_too_large",
+    "body_timeout",
+    "unsupported_media_type",
+    "rate_limited",
+    "too_many_ws_clients",
+    "too_many_ws_per_source",
+    "too_many_stream_formats",
+    "unsupported_encoding",
+    "not_found",
+    "method_not_allowed",
+    "host_not_allowed",
+    "uri_too_long",
+    "headers_too_large",
+];
+const WS_DROP_REASONS: &[&str] = &[
+    "lagging",
+    "send_timeout",
+    "dead_peer",
+    "shutdown",
+    "control_flood",
+    "too_big",
+    "invalid_utf8",
+    "protocol_error",
+    "revoked",
+];
+const UPDATE_RESULTS: &[&str] = &[
+    "accepted",
+    "malformed",
+    "unknown_field",
+    "non_finite",
+    "out_of_bounds",
+    "bad_id",
+    "not_newer",
+    "time_ahead",
+    "time_behind",
+    "vehicle_cap",
+    "source_cap",
+    "no_clock",
+    "implausible_motion",
+    "too_deep",
+];
+
+/// Creates metrics in one registry (a name registered twice is a programming error: it panics at
+/// start, never later).
+struct Reg(Registry);
+
+impl Reg {
+    fn add<M: prometheus::core::Collector + Clone + 'static>(&self, m: M) -> M {
+        self.0.register(Box::new(m.clone())).expect("unique metric");
+        m
+    }
+    fn hist(&self, d: Def, buckets: &[f64]) -> Histogram {
+        let o = HistogramOpts::new(d.0, d.1).buckets(buckets.to_vec());
+        self.add(Histogram::with_opts(o).expect("histogram"))
+    }
+    fn counter(&self, d: Def) -> IntCounter {
+        self.add(IntCounter::new(d.0, d.1).expect("counter"))
+    }
+    fn gauge(&self, d: Def) -> IntGauge {
+        self.add(IntGauge::new(d.0, d.1).expect("gauge"))
+    }
+    /// A counter per value of `label`; the `preset` values are created at zero.
+    fn counters(&self, d: Def, label: &str, preset: &[&str]) -> IntCounterVec {
+        let m = self.add(IntCounterVec::new(Opts::new(d.0, d.1), &[label]).expect("counters"));
+        for v in preset {
+            m.with_label_values(&[v]);
+        }
+        m
+    }
+    /// The same with two labels.
+    fn counters2(&self, d: Def, labels: [&str; 2], preset: &[[&str; 2]]) -> IntCounterVec {
+        let m = self.add(IntCounterVec::new(Opts::new(d.0, d.1), &labels).expect("counters"));
+        for v in preset {
+            m.with_label_values(v);
+        }
+        m
+    }
+    fn gauges(&self, d: Def, labels: &[&str]) -> IntGaugeVec {
+        self.add(IntGaugeVec::new(Opts::new(d.0, d.1), labels).expect("gauges"))
+    }
+}
+
 impl Metrics {
     pub fn new(model_version: &str) -> Metrics {
-        let registry = Registry::new();
-        let h = |name: &str, help: &str, buckets: Vec<f64>| {
-            let m = Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets)).unwrap();
-            registry.register(Box::new(m.clone())).unwrap();
-            m
-        };
-        let tick_duration = h(
-            "deeptrack_tick_duration_seconds",
-            "Whole tick: resampling, grid, inference and publication",
-            MS_BUCKETS.to_vec(),
-        );
-        let inference_duration = h(
-            "deeptrack_inference_duration_seconds",
-            "Model inference per tick",
-            MS_BUCKETS.to_vec(),
-        );
-        let inference_batch_size = h(
-            "deeptrack_inference_batch_size",
-            "Vehicles predicted per tick",
-            vec![1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0],
-        );
-        let update_to_prediction = h(
-            "deeptrack_update_to_prediction_seconds",
-            "From an update's arrival to the publication of the first prediction after it",
-            MS_BUCKETS.to_vec(),
-        );
-        let c = |name: &str, help: &str| {
-            let m = IntCounter::new(name, help).unwrap();
-            registry.register(Box::new(m.clone())).unwrap();
-            m
-        };
-        let cv = |name: &str, help: &str, label: &str| {
-            let m = IntCounterVec::new(Opts::new(name, help), &[label]).unwrap();
-            registry.register(Box::new(m.clone())).unwrap();
-            m
-        };
-        let track_updates = cv(
-            "deeptrack_track_updates_total",
-            "Track updates by result (accepted or reason)",
-            "result",
-        );
-        let evictions = cv(
-            "deeptrack_evictions_total",
-            "Tracks evicted, by reason",
-            "reason",
-        );
-        let predictions = c(
-            "deeptrack_predictions_total",
-            "Vehicle predictions published",
-        );
-        let ws_dropped = c(
-            "deeptrack_ws_dropped_messages_total",
-            "Prediction-stream messages lost by clients (lagging, disconnected for lagging)",
-        );
-        let stream_budget_skips = c(
-            "deeptrack_stream_budget_skips_total",
-            "Stream messages not sent because the client's source was over server.stream_bytes_per_s_per_source",
-        );
-        let ticks_skipped = c(
-            "deeptrack_ticks_skipped_total",
-            "Ticks skipped because the scene clock jumped ahead",
-        );
-        let g = |name: &str, help: &str| {
-            let m = IntGauge::new(name, help).unwrap();
-            registry.register(Box::new(m.clone())).unwrap();
-            m
-        };
-        let tracked_vehicles = g("deeptrack_tracked_vehicles", "Vehicles currently tracked");
-        let ws_clients = g(
-            "deeptrack_ws_clients",
-            "Connected WebSocket clients (ingest and stream)",
-        );
-        let build_info = IntGaugeVec::new(
-            Opts::new("deeptrack_build_info", "Build and model version"),
-            &["version", "model"],
-        )
-        .unwrap();
-        registry.register(Box::new(build_info.clone())).unwrap();
+        let r = Reg(Registry::new());
+        let build_info = r.gauges(BUILD_INFO, &["version", "model"]);
         build_info
             .with_label_values(&[env!("CARGO_PKG_VERSION"), model_version])
             .set(1);
-        let connections = g(
-            "deeptrack_connections",
-            "Open HTTP connections (not counting upgraded WebSockets)",
-        );
-        let connections_closed = cv(
-            "deeptrack_connections_closed_total",
-            "Connections the daemon closed or refused, by reason",
-            "reason",
-        );
-        let http_refusals = cv(
-            "deeptrack_http_refusals_total",
-            "Requests refused as a whole, by reason code",
-            "code",
-        );
-        let ws_clients_dropped = cv(
-            "deeptrack_ws_clients_dropped_total",
-            "WebSocket clients the daemon disconnected, by reason",
-            "reason",
-        );
-        let clock_reanchors = c(
-            "deeptrack_clock_reanchors_total",
-            "Times the scene clock moved to the timeline most vehicles agree on",
-        );
-        let track_restarts = c(
-            "deeptrack_track_restarts_total",
-            "Tracks restarted after an implausible jump confirmed by the next sample (id switch)",
-        );
-        let reloads = IntCounterVec::new(
-            Opts::new(
-                "deeptrack_reloads_total",
-                "Reloads of tokens and TLS certificates, by what and result",
-            ),
-            &["what", "result"],
-        )
-        .unwrap();
-        registry.register(Box::new(reloads.clone())).unwrap();
-        let ws_message_bytes = h(
-            "deeptrack_stream_message_bytes",
-            "Size of each published prediction-stream message (unfiltered)",
-            vec![1e3, 1e4, 1e5, 3e5, 1e6, 3e6, 1e7],
-        );
-        let plausibility_clamps = cv(
-            "deeptrack_plausibility_clamps_total",
-            "Predicted trajectories clamped to physical limits (or replaced when non-finite), by violation",
-            "kind",
-        );
-        for k in crate::plausible::Violations::LABELS {
-            plausibility_clamps.with_label_values(&[k]);
-        }
-        let served_predictions = cv(
-            "deeptrack_served_predictions_total",
-            "Predictions published, by the model that produced them (network, cv, decay)",
-            "model",
-        );
-        for k in crate::kinematic::Kind::ALL {
-            served_predictions.with_label_values(&[k.as_str()]);
-        }
-        let fallback_active = IntGaugeVec::new(
-            Opts::new(
-                "deeptrack_fallback_active",
-                "1 while a scope is served by the kinematic fallback",
-            ),
-            &["scope"],
-        )
-        .unwrap();
-        registry
-            .register(Box::new(fallback_active.clone()))
-            .unwrap();
-        let fallback_switches = IntCounterVec::new(
-            Opts::new(
-                "deeptrack_fallback_switches_total",
-                "Switches between the network and the kinematic fallback, by scope and target",
-            ),
-            &["scope", "to"],
-        )
-        .unwrap();
-        registry
-            .register(Box::new(fallback_switches.clone()))
-            .unwrap();
-        let coasted_predictions = c(
-            "deeptrack_coasted_predictions_total",
-            "Predictions of vehicles coasted through a tracker dropout",
-        );
-        let restitches = cv(
-            "deeptrack_track_restitches_total",
-            "Samples re-stitched onto the track they belong to, by kind (swap: ids exchanged; split: a new id continuing a track)",
-            "kind",
-        );
-        for k in ["swap", "split"] {
-            restitches.with_label_values(&[k]);
-        }
-        let late_samples = c(
-            "deeptrack_late_samples_total",
-            "Samples that arrived after the tick of their time was built (kept for later ticks)",
-        );
-        let sample_age = h(
-            "deeptrack_sample_age_seconds",
-            "Per predicted vehicle: scene clock minus the time of its latest sample when its tick was built",
-            vec![0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
-        );
-        for r in [
-            "evicted_idle",
-            "evicted_slow",
-            "refused_full",
-            "accept_error",
-            "tls_handshake",
-            "response_timeout",
-            "idle_timeout",
-        ] {
-            connections_closed.with_label_values(&[r]);
-        }
-        for r in [
-            "unauthenticated",
-            "forbidden",
-            "origin_not_allowed",
-            "malformed",
-            "too_deep",
-            "batch_too_large",
-            "body_too_large",
-            "body_timeout",
-            "unsupported_media_type",
-            "rate_limited",
-            "too_many_ws_clients",
-            "too_many_ws_per_source",
-            "too_many_stream_formats",
-            "unsupported_encoding",
-            "not_found",
-            "method_not_allowed",
-            "host_not_allowed",
-            "uri_too_long",
-            "headers_too_large",
-        ] {
-            http_refusals.with_label_values(&[r]);
-        }
-        for r in [
-            "lagging",
-            "send_timeout",
-            "dead_peer",
-            "shutdown",
-            "control_flood",
-            "too_big",
-            "invalid_utf8",
-            "protocol_error",
-            "revoked",
-        ] {
-            ws_clients_dropped.with_label_values(&[r]);
-        }
-        for w in ["tokens", "tls"] {
-            for r in ["ok", "error"] {
-                reloads.with_label_values(&[w, r]);
-            }
-        }
-        // pre-create the label values that exist from the start, so dashboards see zeros
-        for r in [
-            "accepted",
-            "malformed",
-            "unknown_field",
-            "non_finite",
-            "out_of_bounds",
-            "bad_id",
-            "not_newer",
-            "time_ahead",
-            "time_behind",
-            "vehicle_cap",
-            "source_cap",
-            "no_clock",
-            "implausible_motion",
-            "too_deep",
-        ] {
-            track_updates.with_label_values(&[r]);
-        }
-        for r in ["stale", "cap", "reanchor"] {
-            evictions.with_label_values(&[r]);
-        }
+        let models = crate::kinematic::Kind::ALL.map(crate::kinematic::Kind::as_str);
+        let reloads = [
+            ["tokens", "ok"],
+            ["tokens", "error"],
+            ["tls", "ok"],
+            ["tls", "error"],
+        ];
+        let clamps = &crate::plausible::Violations::LABELS;
+        let batch = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
         Metrics {
-            registry,
-            tick_duration,
-            inference_duration,
-            inference_batch_size,
-            update_to_prediction,
-            track_updates,
-            predictions,
-            ws_dropped,
-            stream_budget_skips,
-            evictions,
-            ticks_skipped,
-            tracked_vehicles,
-            ws_clients,
+            tick_duration: r.hist(TICK_DURATION, MS_BUCKETS),
+            inference_duration: r.hist(INFERENCE_DURATION, MS_BUCKETS),
+            inference_batch_size: r.hist(INFERENCE_BATCH_SIZE, &batch),
+            update_to_prediction: r.hist(UPDATE_TO_PREDICTION, MS_BUCKETS),
+            track_updates: r.counters(TRACK_UPDATES, "result", UPDATE_RESULTS),
+            predictions: r.counter(PREDICTIONS),
+            ws_dropped: r.counter(WS_DROPPED),
+            stream_budget_skips: r.counter(STREAM_BUDGET_SKIPS),
+            evictions: r.counters(EVICTIONS, "reason", &["stale", "cap", "reanchor"]),
+            ticks_skipped: r.counter(TICKS_SKIPPED),
+            tracked_vehicles: r.gauge(TRACKED_VEHICLES),
+            ws_clients: r.gauge(WS_CLIENTS),
             build_info,
-            connections,
-            connections_closed,
-            http_refusals,
-            ws_clients_dropped,
-            clock_reanchors,
-            track_restarts,
-            reloads,
-            ws_message_bytes,
-            plausibility_clamps,
-            served_predictions,
-            fallback_active,
-            fallback_switches,
-            coasted_predictions,
-            restitches,
-            late_samples,
-            sample_age,
+            connections: r.gauge(CONNECTIONS),
+            connections_closed: r.counters(CONNECTIONS_CLOSED, "reason", CLOSE_REASONS),
+            http_refusals: r.counters(HTTP_REFUSALS, "code", REFUSAL_CODES),
+            ws_clients_dropped: r.counters(WS_CLIENTS_DROPPED, "reason", WS_DROP_REASONS),
+            clock_reanchors: r.counter(CLOCK_REANCHORS),
+            track_restarts: r.counter(TRACK_RESTARTS),
+            reloads: r.counters2(RELOADS, ["what", "result"], &reloads),
+            ws_message_bytes: r.hist(STREAM_MESSAGE_BYTES, &[1e3, 1e4, 1e5, 3e5, 1e6, 3e6, 1e7]),
+            plausibility_clamps: r.counters(PLAUSIBILITY_CLAMPS, "kind", clamps),
+            served_predictions: r.counters(SERVED_PREDICTIONS, "model", &models),
+            fallback_active: r.gauges(FALLBACK_ACTIVE, &["scope"]),
+            fallback_switches: r.counters2(FALLBACK_SWITCHES, ["scope", "to"], &[]),
+            coasted_predictions: r.counter(COASTED_PREDICTIONS),
+            restitches: r.counters(RESTITCHES, "kind", &["swap", "split"]),
+            late_samples: r.counter(LATE_SAMPLES),
+            sample_age: r.hist(
+                SAMPLE_AGE,
+                &[0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
+            ),
+            registry: r.0,
         }
     }
 
