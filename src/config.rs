@@ -450,8 +450,42 @@ impl Config {
     }
 
     /// Checks values that would make the daemon misbehave: every number finite and in its range.
+    /// Each section checks its own values; what ties two sections together is checked here.
     pub fn validate(&self) -> Result<()> {
-        let s = &self.scene;
+        self.scene.check()?;
+        self.lanes.check()?;
+        self.limits.check()?;
+        self.inference.check()?;
+        self.server.check()?;
+        self.validate_client_costs()?;
+        self.tracker.check()?;
+        self.kinematic.check()?;
+        self.plausibility.check()?;
+        self.quality.check()?;
+        self.fallback.check(&self.quality)?;
+        range(
+            "auth.reload_interval_s",
+            self.auth.reload_interval_s,
+            0.1,
+            3600.0,
+        )?;
+        if self.tls.cert_file.is_empty() != self.tls.key_file.is_empty() {
+            bail!("tls.cert_file and tls.key_file go together");
+        }
+        let v = &self.server;
+        if v.stream_max_lag_ticks > self.limits.ws_client_queue {
+            bail!("server.stream_max_lag_ticks must not exceed limits.ws_client_queue");
+        }
+        if !(self.tracker.coast_s < self.scene.stale_timeout_s) {
+            bail!("tracker.coast_s must be below scene.stale_timeout_s (a coasted track must still be tracked)");
+        }
+        Ok(())
+    }
+}
+
+impl SceneConfig {
+    fn check(&self) -> Result<()> {
+        let s = self;
         range("scene.tick_period_s", s.tick_period_s, 0.01, 10.0)?;
         range("scene.history_s", s.history_s, 0.01, 600.0)?;
         range("scene.tick_delay_s", s.tick_delay_s, 0.0, 5.0)?;
@@ -465,14 +499,26 @@ impl Config {
             4,
             100_000,
         )?;
-        let e = &self.lanes.edges_m;
+        Ok(())
+    }
+}
+
+impl LaneConfig {
+    fn check(&self) -> Result<()> {
+        let e = &self.edges_m;
         if e.len() < 2 || e.len() > 65 || e.iter().any(|x| !x.is_finite()) {
             bail!("lanes.edges_m must hold 2..=65 finite values");
         }
         if e.windows(2).any(|w| !(w[1] > w[0])) {
             bail!("lanes.edges_m must be increasing");
         }
-        let l = &self.limits;
+        Ok(())
+    }
+}
+
+impl Limits {
+    fn check(&self) -> Result<()> {
+        let l = self;
         for (n, v) in [
             ("limits.x_min_m", l.x_min_m),
             ("limits.x_max_m", l.x_max_m),
@@ -515,11 +561,23 @@ impl Config {
             1.0,
             1e9,
         )?;
-        let b = &self.inference.batch_buckets;
+        Ok(())
+    }
+}
+
+impl InferenceConfig {
+    fn check(&self) -> Result<()> {
+        let b = &self.batch_buckets;
         if b.is_empty() || b.iter().any(|&x| x == 0 || x > 4096) {
             bail!("inference.batch_buckets must be 1..=4096");
         }
-        let v = &self.server;
+        Ok(())
+    }
+}
+
+impl ServerConfig {
+    fn check(&self) -> Result<()> {
+        let v = self;
         count("server.max_connections", v.max_connections, 16, 1_000_000)?;
         count("server.max_ws_clients", v.max_ws_clients, 1, 100_000)?;
         count(
@@ -541,23 +599,16 @@ impl Config {
         ] {
             range(n, x, 0.05, 86_400.0)?;
         }
-        if v.stream_max_lag_ticks > self.limits.ws_client_queue {
-            bail!("server.stream_max_lag_ticks must not exceed limits.ws_client_queue");
-        }
         if !(v.ws_pong_timeout_s > v.ws_ping_interval_s) {
             bail!("server.ws_pong_timeout_s must exceed server.ws_ping_interval_s");
         }
-        self.validate_client_costs()?;
-        range(
-            "auth.reload_interval_s",
-            self.auth.reload_interval_s,
-            0.1,
-            3600.0,
-        )?;
-        if self.tls.cert_file.is_empty() != self.tls.key_file.is_empty() {
-            bail!("tls.cert_file and tls.key_file go together");
-        }
-        let t = &self.tracker;
+        Ok(())
+    }
+}
+
+impl TrackerConfig {
+    fn check(&self) -> Result<()> {
+        let t = self;
         range("tracker.coast_s", t.coast_s, 0.0, 10.0)?;
         range("tracker.coast_sigma_mps", t.coast_sigma_mps, 0.0, 100.0)?;
         range(
@@ -569,10 +620,13 @@ impl Config {
         range("tracker.gate_lon_m", t.gate_lon_m, 0.01, 100.0)?;
         range("tracker.gate_lat_m", t.gate_lat_m, 0.01, 100.0)?;
         range("tracker.gate_growth_mps", t.gate_growth_mps, 0.0, 100.0)?;
-        if !(t.coast_s < s.stale_timeout_s) {
-            bail!("tracker.coast_s must be below scene.stale_timeout_s (a coasted track must still be tracked)");
-        }
-        let k = &self.kinematic;
+        Ok(())
+    }
+}
+
+impl KinematicConfig {
+    fn check(&self) -> Result<()> {
+        let k = self;
         range("kinematic.fit_s", k.fit_s, 0.2, 60.0)?;
         range("kinematic.decay_tau_s", k.decay_tau_s, 0.01, 1000.0)?;
         range("kinematic.lateral_tau_s", k.lateral_tau_s, 0.01, 1000.0)?;
@@ -590,7 +644,13 @@ impl Config {
                 bail!("{n} must hold 1..=60 sigmas (m, at 1, 2, ... s) in [0.001, 1000]");
             }
         }
-        let p = &self.plausibility;
+        Ok(())
+    }
+}
+
+impl PlausibilityConfig {
+    fn check(&self) -> Result<()> {
+        let p = self;
         range("plausibility.max_speed_mps", p.max_speed_mps, 1.0, 1000.0)?;
         range(
             "plausibility.max_lateral_speed_mps",
@@ -608,7 +668,13 @@ impl Config {
             0.0,
             1000.0,
         )?;
-        let q = &self.quality;
+        Ok(())
+    }
+}
+
+impl QualityConfig {
+    fn check(&self) -> Result<()> {
+        let q = self;
         range("quality.bucket_s", q.bucket_s, 0.2, 3600.0)?;
         range("quality.window_s", q.window_s, q.bucket_s, 86_400.0)?;
         range("quality.miss_radius_m", q.miss_radius_m, 0.01, 1000.0)?;
@@ -619,7 +685,13 @@ impl Config {
         {
             bail!("quality.speed_bands_mps must hold up to 8 increasing speeds in (0, 1000)");
         }
-        let f = &self.fallback;
+        Ok(())
+    }
+}
+
+impl FallbackConfig {
+    fn check(&self, q: &QualityConfig) -> Result<()> {
+        let f = self;
         range("fallback.window_s", f.window_s, q.bucket_s, q.window_s)?;
         count("fallback.min_samples", f.min_samples, 1, 100_000_000)?;
         if f.horizons_s.is_empty() || f.horizons_s.iter().any(|h| !(1..=5).contains(h)) {

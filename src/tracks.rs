@@ -21,8 +21,6 @@ pub struct Sample {
 pub struct Track {
     samples: VecDeque<Sample>,
     cap: usize,
-    pub length_m: Option<f64>,
-    pub class: Option<String>,
 }
 
 /// Why a sample was not added to a track.
@@ -37,8 +35,6 @@ impl Track {
         Track {
             samples: VecDeque::with_capacity(cap.min(64)),
             cap: cap.max(2),
-            length_m: None,
-            class: None,
         }
     }
 

@@ -78,7 +78,7 @@ pub struct Fallback {
 }
 
 impl Fallback {
-    pub fn new(cfg: &FallbackConfig, _dt: f64) -> Fallback {
+    pub fn new(cfg: &FallbackConfig) -> Fallback {
         let scopes: Vec<&'static str> = match cfg.scope {
             FallbackScope::Scene => vec!["scene"],
             FallbackScope::LaneBand => LANE_BANDS.to_vec(),
@@ -249,7 +249,7 @@ mod tests {
             model: FallbackModel::Best,
             ..Default::default()
         };
-        let mut f = Fallback::new(&cfg, 0.2);
+        let mut f = Fallback::new(&cfg);
         // too few samples: no decision
         assert!(f.update(&table(2.0, 1.0, 1.5, 10), 0.0).is_empty());
         // 4 % worse: inside the margin
@@ -272,7 +272,7 @@ mod tests {
     /// the squared errors at 5 s would hide it; the mean of per-horizon ratios does not.
     #[test]
     fn a_short_horizon_failure_is_not_hidden_by_the_long_ones() {
-        let mut f = Fallback::new(&FallbackConfig::default(), 0.2);
+        let mut f = Fallback::new(&FallbackConfig::default());
         let mut t = table(1.0, 1.0, 1.0, 5000);
         let net = [1.04, 2.00, 3.16, 4.63, 6.27];
         let cv = [0.65, 1.64, 2.89, 4.40, 6.16];
@@ -298,7 +298,7 @@ mod tests {
             enabled: false,
             ..Default::default()
         };
-        let mut f = Fallback::new(&cfg, 0.2);
+        let mut f = Fallback::new(&cfg);
         assert!(f.update(&table(9.0, 1.0, 1.0, 10_000), 100.0).is_empty());
         assert_eq!(f.serving(0), Kind::Network);
     }

@@ -245,7 +245,7 @@ impl Quality {
                 unscored,
             },
             spare: Vec::new(),
-            fallback: fallback::Fallback::new(&cfg.fallback, dt),
+            fallback: fallback::Fallback::new(&cfg.fallback),
             now_s: f64::NAN,
             last_g: None,
             started_g: None,

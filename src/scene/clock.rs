@@ -144,10 +144,6 @@ impl SceneClock {
         }
     }
 
-    pub fn config(&self) -> &ClockConfig {
-        &self.cfg
-    }
-
     /// The scene's sensor time, once established.
     pub fn now(&self) -> Option<f64> {
         self.now

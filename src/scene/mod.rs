@@ -157,7 +157,6 @@ pub fn vehicle_key(source: &str, id: &str) -> String {
 
 pub struct Scene {
     pub iface: Interface,
-    tick_period: f64,
     stale_timeout: f64,
     max_vehicles: usize,
     max_per_source: usize,
@@ -185,7 +184,7 @@ impl Scene {
         let s = &cfg.scene;
         let clock = SceneClock::new(ClockConfig {
             mode: s.clock,
-            tick_period: s.tick_period_s,
+            tick_period: iface.dt_s,
             tick_delay: s.tick_delay_s,
             eps: iface.time_eps_s,
             max_lead: s.max_lead_s,
@@ -194,7 +193,6 @@ impl Scene {
         Scene {
             keep_s: iface.history_s() + s.tick_delay_s + 2.0 * iface.dt_s,
             iface,
-            tick_period: s.tick_period_s,
             stale_timeout: s.stale_timeout_s,
             max_vehicles: s.max_vehicles,
             max_per_source: cfg.limits.max_vehicles_per_source,
@@ -431,7 +429,7 @@ impl Scene {
         };
         let now = self.clock.now().unwrap_or(t).max(t);
         let smaller = big != source && self.source_len(source) < big_n;
-        if !smaller && st > now - self.tick_period {
+        if !smaller && st > now - self.iface.dt_s {
             return Err(Reject::new(
                 "vehicle_cap",
                 format!(
@@ -660,7 +658,7 @@ impl Scene {
     pub fn due_ticks(&mut self) -> Vec<TickJob> {
         let mut jobs = Vec::new();
         for g in self.clock.take_due() {
-            self.evict_stale(g as f64 * self.tick_period);
+            self.evict_stale(g as f64 * self.iface.dt_s);
             jobs.push(self.snapshot(g));
             self.last_tick_t = Some(g as f64 * self.iface.dt_s);
         }
