@@ -82,85 +82,25 @@ pub struct Rejected {
 
 /// Checks one element and turns it into an `Update`.
 pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update, Reject> {
-    if !v.is_object() {
-        return Err(Reject::new("malformed", "an update must be a JSON object"));
-    }
-    let w: WireUpdate = serde_json::from_value(v).map_err(|e| {
-        let msg = e.to_string();
-        let label = if msg.contains("unknown field") {
-            "unknown_field"
-        } else {
-            "malformed"
-        };
-        Reject::new(label, msg)
-    })?;
-    let id = w.id.canonical();
-    if id.is_empty() || id.len() > limits.max_id_len {
-        return Err(Reject::new(
-            "bad_id",
-            format!("id must be 1..={} characters", limits.max_id_len),
-        ));
-    }
-    if id.chars().any(|c| c.is_control()) {
-        return Err(Reject::new("bad_id", "id contains control characters"));
-    }
-    for (name, val) in [("t", w.t), ("x", w.x), ("y", w.y)] {
-        if !val.is_finite() {
-            return Err(Reject::new(
-                "non_finite",
-                format!("{name} is not a finite number"),
-            ));
-        }
-    }
-    if !(limits.t_min_s..=limits.t_max_s).contains(&w.t) {
-        return Err(Reject::new(
-            "out_of_bounds",
-            format!(
-                "t = {} s outside [{}, {}] (limits.t_min_s, limits.t_max_s)",
-                w.t, limits.t_min_s, limits.t_max_s
-            ),
-        ));
-    }
-    if !(limits.x_min_m..=limits.x_max_m).contains(&w.x) {
-        return Err(Reject::new(
-            "out_of_bounds",
-            format!(
-                "x = {} m outside [{}, {}]",
-                w.x, limits.x_min_m, limits.x_max_m
-            ),
-        ));
-    }
-    if !(limits.y_min_m..=limits.y_max_m).contains(&w.y) {
-        return Err(Reject::new(
-            "out_of_bounds",
-            format!(
-                "y = {} m outside [{}, {}]",
-                w.y, limits.y_min_m, limits.y_max_m
-            ),
-        ));
-    }
+    let w = parse(v)?;
+    let id = check_id(&w.id, limits)?;
+    check_position(&w, limits)?;
     let lane = match w.lane {
         Some(l) if (1..=64).contains(&l) => l as i32,
         Some(l) => {
-            return Err(Reject::new(
-                "out_of_bounds",
-                format!("lane {l} outside 1..=64"),
-            ))
+            let why = format!("lane {l} outside 1..=64");
+            return Err(Reject::new("out_of_bounds", why));
         }
         None => lane_from_x(w.x, &lanes.edges_m),
     };
     if let Some(len) = w.length {
         if !len.is_finite() || !(0.0..=40.0).contains(&len) {
-            return Err(Reject::new(
-                "out_of_bounds",
-                "length must be within 0..=40 m",
-            ));
+            let why = "length must be within 0..=40 m";
+            return Err(Reject::new("out_of_bounds", why));
         }
     }
-    if let Some(c) = &w.class {
-        if c.len() > 32 {
-            return Err(Reject::new("malformed", "class longer than 32 characters"));
-        }
+    if w.class.as_ref().is_some_and(|c| c.len() > 32) {
+        return Err(Reject::new("malformed", "class longer than 32 characters"));
     }
     Ok(Update {
         id,
@@ -171,6 +111,56 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
         length: w.length,
         class: w.class,
     })
+}
+
+/// The wire form of one element: an object with the known fields only.
+fn parse(v: Value) -> Result<WireUpdate, Reject> {
+    if !v.is_object() {
+        return Err(Reject::new("malformed", "an update must be a JSON object"));
+    }
+    serde_json::from_value(v).map_err(|e| {
+        let msg = e.to_string();
+        let label = if msg.contains("unknown field") {
+            "unknown_field"
+        } else {
+            "malformed"
+        };
+        Reject::new(label, msg)
+    })
+}
+
+fn check_id(id: &WireId, limits: &Limits) -> Result<String, Reject> {
+    let id = id.canonical();
+    if id.is_empty() || id.len() > limits.max_id_len {
+        let why = format!("id must be 1..={} characters", limits.max_id_len);
+        return Err(Reject::new("bad_id", why));
+    }
+    if id.chars().any(|c| c.is_control()) {
+        return Err(Reject::new("bad_id", "id contains control characters"));
+    }
+    Ok(id)
+}
+
+/// Time and position finite and within `limits`.
+fn check_position(w: &WireUpdate, limits: &Limits) -> Result<(), Reject> {
+    for (name, val) in [("t", w.t), ("x", w.x), ("y", w.y)] {
+        if !val.is_finite() {
+            let why = format!("{name} is not a finite number");
+            return Err(Reject::new("non_finite", why));
+        }
+    }
+    let l = limits;
+    for (name, unit, v, lo, hi) in [
+        ("t", "s", w.t, l.t_min_s, l.t_max_s),
+        ("x", "m", w.x, l.x_min_m, l.x_max_m),
+        ("y", "m", w.y, l.y_min_m, l.y_max_m),
+    ] {
+        if !(lo..=hi).contains(&v) {
+            let why = format!("{name} = {v} {unit} outside [{lo}, {hi}] (limits.{name}_min_{unit}, limits.{name}_max_{unit})");
+            return Err(Reject::new("out_of_bounds", why));
+        }
+    }
+    Ok(())
 }
 
 /// Lane (1 = leftmost) from the lateral position and the lane edges; outside the edges: the nearest

@@ -140,87 +140,88 @@ impl Fallback {
 
     /// Re-decides every scope from the windowed figures at scene time `now`.
     pub fn update(&mut self, table: &Table, now: f64) -> Vec<Switch> {
-        let mut out = Vec::new();
         if !self.enabled {
-            return out;
+            return Vec::new();
         }
-        for i in 0..self.states.len() {
-            let lanes: Vec<usize> = match self.scope {
-                FallbackScope::Scene => (0..LANE_BANDS.len()).collect(),
-                FallbackScope::LaneBand => vec![i],
-            };
-            let sums = |m: usize| table.sum(m, &lanes);
-            let (net, cv, dc) = (
-                sums(Kind::Network as usize),
-                sums(Kind::Cv as usize),
-                sums(Kind::Decay as usize),
-            );
-            let n = net[self.horizons[0]].n;
-            // the mean over the horizons of the network's RMSE relative to the kinematic model's:
-            // each horizon counts alike, so a network much worse at 1 s is not hidden by the large
-            // squared errors at 5 s
-            let rel = |a: &[super::Acc; HORIZONS], b: &[super::Acc; HORIZONS]| -> f64 {
-                let r: f64 = self
-                    .horizons
-                    .iter()
-                    .map(|&h| {
-                        let (x, y) = (a[h].rmse(), b[h].rmse());
-                        if y > 0.0 {
-                            x / y
-                        } else if x > 0.0 {
-                            f64::INFINITY
-                        } else {
-                            1.0
-                        }
-                    })
-                    .sum();
-                r / self.horizons.len() as f64
-            };
-            let kin = match self.model {
-                FallbackModel::Cv => Kind::Cv,
-                FallbackModel::Decay => Kind::Decay,
-                FallbackModel::Best => {
-                    if rel(&dc, &cv) < 1.0 {
-                        Kind::Decay
-                    } else {
-                        Kind::Cv
-                    }
-                }
-            };
-            let st = &mut self.states[i];
-            st.n = n;
-            if n == 0 {
-                continue;
-            }
-            st.ratio = rel(&net, if kin == Kind::Cv { &cv } else { &dc });
-            let held = st.since_s.is_none_or(|s| now - s >= self.hold);
-            let enough = n >= self.min_samples;
-            let from = st.kind;
-            let to = match from {
-                Kind::Network if enough && held && st.ratio > 1.0 + self.enter => kin,
-                Kind::Network => Kind::Network,
-                _ if enough && held && st.ratio < 1.0 - self.exit => Kind::Network,
-                _ => kin,
-            };
-            if to != from {
-                st.kind = to;
-                st.serving = to.as_str();
-                // a change between the two kinematic models is not a switch away from the network
-                if from == Kind::Network || to == Kind::Network {
-                    st.since_s = Some(now);
-                    st.switches += 1;
-                    out.push(Switch {
-                        scope: st.scope,
-                        from,
-                        to,
-                        ratio: st.ratio,
-                        n,
-                    });
-                }
-            }
-        }
-        out
+        (0..self.states.len())
+            .filter_map(|i| self.decide(i, table, now))
+            .collect()
     }
+
+    /// One scope's decision; Some when it switched to or from the network.
+    fn decide(&mut self, i: usize, table: &Table, now: f64) -> Option<Switch> {
+        let lanes: Vec<usize> = match self.scope {
+            FallbackScope::Scene => (0..LANE_BANDS.len()).collect(),
+            FallbackScope::LaneBand => vec![i],
+        };
+        let sums = |k: Kind| table.sum(k as usize, &lanes);
+        let (net, cv, dc) = (sums(Kind::Network), sums(Kind::Cv), sums(Kind::Decay));
+        let n = net[self.horizons[0]].n;
+        let kin = match self.model {
+            FallbackModel::Cv => Kind::Cv,
+            FallbackModel::Decay => Kind::Decay,
+            FallbackModel::Best if mean_ratio(&self.horizons, &dc, &cv) < 1.0 => Kind::Decay,
+            FallbackModel::Best => Kind::Cv,
+        };
+        let ratio = mean_ratio(
+            &self.horizons,
+            &net,
+            if kin == Kind::Cv { &cv } else { &dc },
+        );
+        let (hold, enter, exit, min_samples) = (self.hold, self.enter, self.exit, self.min_samples);
+        let st = &mut self.states[i];
+        st.n = n;
+        if n == 0 {
+            return None;
+        }
+        st.ratio = ratio;
+        let held = st.since_s.is_none_or(|s| now - s >= hold);
+        let ready = n >= min_samples && held;
+        let from = st.kind;
+        let to = match from {
+            Kind::Network if ready && ratio > 1.0 + enter => kin,
+            Kind::Network => Kind::Network,
+            _ if ready && ratio < 1.0 - exit => Kind::Network,
+            _ => kin,
+        };
+        if to == from {
+            return None;
+        }
+        st.kind = to;
+        st.serving = to.as_str();
+        // a change between the two kinematic models is not a switch away from the network
+        if from != Kind::Network && to != Kind::Network {
+            return None;
+        }
+        st.since_s = Some(now);
+        st.switches += 1;
+        Some(Switch {
+            scope: st.scope,
+            from,
+            to,
+            ratio,
+            n,
+        })
+    }
+}
+
+/// The mean over `horizons` of `a`'s RMSE relative to `b`'s: each horizon counts alike, so a
+/// network much worse at 1 s is not hidden by the large squared errors at 5 s.
+fn mean_ratio(horizons: &[usize], a: &[super::Acc; HORIZONS], b: &[super::Acc; HORIZONS]) -> f64 {
+    let r: f64 = horizons
+        .iter()
+        .map(|&h| {
+            let (x, y) = (a[h].rmse(), b[h].rmse());
+            if y > 0.0 {
+                x / y
+            } else if x > 0.0 {
+                f64::INFINITY
+            } else {
+                1.0
+            }
+        })
+        .sum();
+    r / horizons.len() as f64
 }
 
 #[cfg(test)]

@@ -134,88 +134,119 @@ impl Injected {
     }
 }
 
-/// Injects `f` into `rows` (sorted by time, then id).
+/// Injects `f` into `rows` (sorted by time, then id): frame by frame (rows of equal time), id swaps
+/// between near vehicles first, then each row dropped, jittered or delayed.
 pub fn inject(rows: &[Row], f: &Faults) -> Injected {
-    let mut rng = ChaCha8Rng::seed_from_u64(f.seed);
-    // tracker id of each true vehicle (identity at first)
-    let mut ext_of: HashMap<i64, i64> = HashMap::new();
-    let mut holders: HashMap<i64, Vec<(f64, i64)>> = HashMap::new();
-    let mut dropping: HashMap<i64, bool> = HashMap::new();
-    let mut stats = FaultStats::default();
-    let mut sends = Vec::with_capacity(rows.len());
-    // a burst of mean length B frames starts with p / (B (1 - p)) so that a share p is dropped
-    let p_start = if f.drop > 0.0 {
-        (f.drop / (f.burst * (1.0 - f.drop))).min(1.0)
-    } else {
-        0.0
-    };
-    let p_stay = 1.0 - 1.0 / f.burst;
+    let mut inj = Injector::new(f, rows.len());
     let mut i = 0;
     while i < rows.len() {
         let t = rows[i].t;
-        let mut j = i;
-        while j < rows.len() && rows[j].t == t {
-            j += 1;
-        }
-        let frame = &rows[i..j];
-        // id swaps between near vehicles of this frame
-        if f.swap > 0.0 && frame.len() > 1 {
-            let mut taken = vec![false; frame.len()];
-            for a in 0..frame.len() {
-                if taken[a] || !(rng.random::<f64>() < f.swap) {
-                    continue;
-                }
-                let near = (0..frame.len())
-                    .filter(|&b| b != a && !taken[b])
-                    .map(|b| {
-                        let d = (frame[a].x - frame[b].x).hypot(frame[a].y - frame[b].y);
-                        (d, b)
-                    })
-                    .filter(|(d, _)| *d <= f.swap_radius_m)
-                    .min_by(|x, y| x.0.total_cmp(&y.0));
-                if let Some((_, b)) = near {
-                    let (ia, ib) = (frame[a].id, frame[b].id);
-                    let ea = *ext_of.get(&ia).unwrap_or(&ia);
-                    let eb = *ext_of.get(&ib).unwrap_or(&ib);
-                    ext_of.insert(ia, eb);
-                    ext_of.insert(ib, ea);
-                    holders.entry(eb).or_default().push((t, ia));
-                    holders.entry(ea).or_default().push((t, ib));
-                    taken[a] = true;
-                    taken[b] = true;
-                    stats.swaps += 1;
-                }
-            }
-        }
-        for r in frame {
-            stats.samples += 1;
-            let d = dropping.entry(r.id).or_insert(false);
-            *d = if *d {
-                rng.random::<f64>() < p_stay
-            } else {
-                rng.random::<f64>() < p_start
-            };
-            if *d {
-                stats.dropped += 1;
-                continue;
-            }
-            let mut arrival = t + rng.random::<f64>() * f.jitter_ms / 1e3;
-            if f.delay_ms > 0.0 && rng.random::<f64>() < f.delay_share {
-                arrival += f.delay_ms / 1e3;
-                stats.delayed += 1;
-            }
-            let mut row = r.clone();
-            row.id = *ext_of.get(&r.id).unwrap_or(&r.id);
-            sends.push((arrival, row));
-        }
+        let j = i + rows[i..].iter().take_while(|r| r.t == t).count();
+        inj.swap_ids(&rows[i..j], t);
+        inj.deliver(&rows[i..j], t);
         i = j;
     }
     // stable: equal arrivals keep the recording's order
-    sends.sort_by(|a, b| a.0.total_cmp(&b.0));
+    inj.sends.sort_by(|a, b| a.0.total_cmp(&b.0));
     Injected {
-        sends,
-        holders,
-        stats,
+        sends: inj.sends,
+        holders: inj.holders,
+        stats: inj.stats,
+    }
+}
+
+/// The faulty tracker's state while it runs through a recording (one random stream, drawn in a
+/// fixed order, so a seed gives one run).
+struct Injector<'a> {
+    f: &'a Faults,
+    rng: ChaCha8Rng,
+    /// Tracker id of each true vehicle (identity at first).
+    ext_of: HashMap<i64, i64>,
+    holders: HashMap<i64, Vec<(f64, i64)>>,
+    dropping: HashMap<i64, bool>,
+    stats: FaultStats,
+    sends: Vec<(f64, Row)>,
+    /// A burst of mean length B frames starts with p / (B (1 - p)), so that a share p is dropped.
+    p_start: f64,
+    p_stay: f64,
+}
+
+impl<'a> Injector<'a> {
+    fn new(f: &'a Faults, n: usize) -> Injector<'a> {
+        let p_start = if f.drop > 0.0 {
+            (f.drop / (f.burst * (1.0 - f.drop))).min(1.0)
+        } else {
+            0.0
+        };
+        Injector {
+            f,
+            rng: ChaCha8Rng::seed_from_u64(f.seed),
+            ext_of: HashMap::new(),
+            holders: HashMap::new(),
+            dropping: HashMap::new(),
+            stats: FaultStats::default(),
+            sends: Vec::with_capacity(n),
+            p_start,
+            p_stay: 1.0 - 1.0 / f.burst,
+        }
+    }
+
+    fn ext(&self, id: i64) -> i64 {
+        *self.ext_of.get(&id).unwrap_or(&id)
+    }
+
+    /// Id swaps between near vehicles of one frame.
+    fn swap_ids(&mut self, frame: &[Row], t: f64) {
+        if !(self.f.swap > 0.0 && frame.len() > 1) {
+            return;
+        }
+        let mut taken = vec![false; frame.len()];
+        for a in 0..frame.len() {
+            if taken[a] || !(self.rng.random::<f64>() < self.f.swap) {
+                continue;
+            }
+            let near = (0..frame.len())
+                .filter(|&b| b != a && !taken[b])
+                .map(|b| {
+                    let d = (frame[a].x - frame[b].x).hypot(frame[a].y - frame[b].y);
+                    (d, b)
+                })
+                .filter(|(d, _)| *d <= self.f.swap_radius_m)
+                .min_by(|x, y| x.0.total_cmp(&y.0));
+            let Some((_, b)) = near else { continue };
+            let (ia, ib) = (frame[a].id, frame[b].id);
+            let (ea, eb) = (self.ext(ia), self.ext(ib));
+            self.ext_of.insert(ia, eb);
+            self.ext_of.insert(ib, ea);
+            self.holders.entry(eb).or_default().push((t, ia));
+            self.holders.entry(ea).or_default().push((t, ib));
+            (taken[a], taken[b]) = (true, true);
+            self.stats.swaps += 1;
+        }
+    }
+
+    /// Each row of a frame dropped (in bursts), or sent under its tracker id with jitter and,
+    /// for a share, a delay.
+    fn deliver(&mut self, frame: &[Row], t: f64) {
+        for r in frame {
+            self.stats.samples += 1;
+            let was = self.dropping.get(&r.id).copied().unwrap_or(false);
+            let p = if was { self.p_stay } else { self.p_start };
+            let d = self.rng.random::<f64>() < p;
+            self.dropping.insert(r.id, d);
+            if d {
+                self.stats.dropped += 1;
+                continue;
+            }
+            let mut arrival = t + self.rng.random::<f64>() * self.f.jitter_ms / 1e3;
+            if self.f.delay_ms > 0.0 && self.rng.random::<f64>() < self.f.delay_share {
+                arrival += self.f.delay_ms / 1e3;
+                self.stats.delayed += 1;
+            }
+            let mut row = r.clone();
+            row.id = self.ext(r.id);
+            self.sends.push((arrival, row));
+        }
     }
 }
 
