@@ -142,77 +142,23 @@ pub async fn start(
 ) -> Result<Running> {
     cfg.validate()?;
     let auth = Arc::new(Auth::new(&cfg.auth)?);
-    let tls = if cfg.tls.cert_file.is_empty() {
-        None
-    } else {
-        Some(Arc::new(Tls::load(
+    let tls = match cfg.tls.cert_file.is_empty() {
+        true => None,
+        false => Some(Arc::new(Tls::load(
             cfg.tls.cert_file.as_ref(),
             cfg.tls.key_file.as_ref(),
-        )?))
+        )?)),
     };
     let addr = bind_addr(&cfg.listen, auth.required).await?;
     let listener = TcpListener::bind(addr)
         .await
         .with_context(|| format!("binding {addr}"))?;
     let addr = listener.local_addr()?;
-    let fd_limit = conn::raise_fd_limit();
-    let max_connections = match fd_limit {
-        Some(n) => (cfg.server.max_connections as u64)
-            .min(n.saturating_sub(FD_HEADROOM + cfg.server.max_ws_clients as u64))
-            .max(16) as usize,
-        None => cfg.server.max_connections,
-    };
-    let t = std::time::Instant::now();
-    let path = cfg.model.clone();
-    let buckets = cfg.inference.batch_buckets.clone();
-    let split = cfg.inference.occupied_slots_only;
-    let model = tokio::task::spawn_blocking(move || {
-        Model::load(&path, &buckets).map(|m| if split { m } else { m.dense_only() })
-    })
-    .await??;
-    check_compatible(&cfg, &model.iface)?;
-    tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
-        load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
-        occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(), "model loaded");
+    let (conn_cfg, fd_limit) = conn_config(&cfg);
+    let model = load_model(&cfg).await?;
     let metrics = Arc::new(Metrics::new(&model.iface.model_version));
-    let (jobs_tx, jobs_rx) = mpsc::channel(JOB_QUEUE);
-    let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);
-    let latest = Arc::new(Mutex::new(Latest::default()));
-    let health = Arc::new(Health::default());
     let (stop_tx, stop_rx) = watch::channel(false);
-    let conn_cfg = ConnConfig {
-        max_connections,
-        header_read_timeout: Duration::from_secs_f64(cfg.server.header_read_timeout_s),
-        tls_handshake_timeout: Duration::from_secs_f64(cfg.server.tls_handshake_timeout_s),
-        shutdown_drain: Duration::from_secs_f64(cfg.server.shutdown_drain_s),
-        response_timeout: Duration::from_secs_f64(cfg.server.response_timeout_s),
-        h2_max_streams: cfg.server.h2_max_streams,
-        send_buffer: cfg.server.socket_send_buffer_bytes,
-    };
-    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
-    let state = api::new_state(Parts {
-        quality: pipeline.quality.clone(),
-        cfg,
-        iface: model.iface.clone(),
-        jobs: jobs_tx,
-        latest: latest.clone(),
-        stream: stream_tx.clone(),
-        metrics: metrics.clone(),
-        health: health.clone(),
-        auth,
-        shutdown: stop_rx.clone(),
-    });
-    let _worker = publish::spawn_worker(
-        Arc::new(model),
-        pipeline,
-        jobs_rx,
-        latest,
-        stream_tx,
-        metrics.clone(),
-        health,
-    );
-    state.ready.store(true, Ordering::SeqCst);
-    let table = Arc::new(Table::default());
+    let state = spawn_core(cfg, model, auth, metrics.clone(), stop_rx.clone());
     let background = [
         tokio::spawn(api::quiet_clock(state.clone())),
         tokio::spawn(reload_loop(state.clone(), tls.clone())),
@@ -223,9 +169,11 @@ pub async fn start(
         let _ = stop_tx.send(true);
     });
     let app = api::router(state.clone());
-    tracing::info!(%addr, tls = tls.is_some(), authenticated = state.auth.required, max_connections,
-        fd_limit = ?fd_limit, clock = ?state.cfg.scene.clock, "serving");
-    let handle = tokio::spawn(conn::serve(
+    tracing::info!(%addr, tls = tls.is_some(), authenticated = state.auth.required,
+        max_connections = conn_cfg.max_connections, fd_limit = ?fd_limit,
+        clock = ?state.cfg.scene.clock, "serving");
+    let table = Arc::new(Table::default());
+    let serve = conn::serve(
         listener,
         app,
         tls,
@@ -233,9 +181,10 @@ pub async fn start(
         table.clone(),
         metrics,
         stop_rx,
-    ));
+    );
+    let serve = tokio::spawn(serve);
     let handle = tokio::spawn(async move {
-        let r = handle.await.context("server task")?;
+        let r = serve.await.context("server task")?;
         for b in background {
             b.abort();
         }
@@ -247,6 +196,84 @@ pub async fn start(
         connections: table,
         handle,
     })
+}
+
+/// The accept loop's settings; the connection cap lowered to fit the file-descriptor limit.
+fn conn_config(cfg: &Config) -> (ConnConfig, Option<u64>) {
+    let fd_limit = conn::raise_fd_limit();
+    let s = &cfg.server;
+    let max_connections = match fd_limit {
+        Some(n) => (s.max_connections as u64)
+            .min(n.saturating_sub(FD_HEADROOM + s.max_ws_clients as u64))
+            .max(16) as usize,
+        None => s.max_connections,
+    };
+    let secs = Duration::from_secs_f64;
+    let c = ConnConfig {
+        max_connections,
+        header_read_timeout: secs(s.header_read_timeout_s),
+        tls_handshake_timeout: secs(s.tls_handshake_timeout_s),
+        shutdown_drain: secs(s.shutdown_drain_s),
+        response_timeout: secs(s.response_timeout_s),
+        h2_max_streams: s.h2_max_streams,
+        send_buffer: s.socket_send_buffer_bytes,
+    };
+    (c, fd_limit)
+}
+
+/// Loads the model (off the executor: seconds) and checks it against the config.
+async fn load_model(cfg: &Config) -> Result<Model> {
+    let t = std::time::Instant::now();
+    let path = cfg.model.clone();
+    let buckets = cfg.inference.batch_buckets.clone();
+    let split = cfg.inference.occupied_slots_only;
+    let model = tokio::task::spawn_blocking(move || {
+        Model::load(&path, &buckets).map(|m| if split { m } else { m.dense_only() })
+    })
+    .await??;
+    check_compatible(cfg, &model.iface)?;
+    tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
+        load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
+        occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(), "model loaded");
+    Ok(model)
+}
+
+/// The shared state and the inference worker it feeds; ready once the worker runs.
+fn spawn_core(
+    cfg: Config,
+    model: Model,
+    auth: Arc<Auth>,
+    metrics: Arc<Metrics>,
+    shutdown: watch::Receiver<bool>,
+) -> Arc<AppState> {
+    let (jobs_tx, jobs_rx) = mpsc::channel(JOB_QUEUE);
+    let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);
+    let latest = Arc::new(Mutex::new(Latest::default()));
+    let health = Arc::new(Health::default());
+    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
+    let state = api::new_state(Parts {
+        quality: pipeline.quality.clone(),
+        cfg,
+        iface: model.iface.clone(),
+        jobs: jobs_tx,
+        latest: latest.clone(),
+        stream: stream_tx.clone(),
+        metrics: metrics.clone(),
+        health: health.clone(),
+        auth,
+        shutdown,
+    });
+    let _worker = publish::spawn_worker(
+        Arc::new(model),
+        pipeline,
+        jobs_rx,
+        latest,
+        stream_tx,
+        metrics,
+        health,
+    );
+    state.ready.store(true, Ordering::SeqCst);
+    state
 }
 
 /// Resolves on SIGINT or SIGTERM.
