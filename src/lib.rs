@@ -12,6 +12,7 @@
 
 pub mod api;
 pub mod config;
+pub mod feed;
 pub mod grid;
 pub mod http;
 pub mod ingest;

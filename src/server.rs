@@ -160,7 +160,7 @@ pub async fn start(
     let (stop_tx, stop_rx) = watch::channel(false);
     let state = spawn_core(cfg, model, auth, metrics.clone(), stop_rx.clone());
     let background = [
-        tokio::spawn(api::quiet_clock(state.clone())),
+        tokio::spawn(state.feed.clone().quiet_clock()),
         tokio::spawn(reload_loop(state.clone(), tls.clone())),
         tokio::spawn(trim_loop()),
     ];

@@ -75,6 +75,14 @@ pub struct Principal {
 }
 
 impl Principal {
+    /// The scene source its updates come from: its name, driving the clock with the `clock` role.
+    pub fn source(&self) -> crate::scene::Source<'_> {
+        crate::scene::Source {
+            name: &self.name,
+            drives_clock: self.roles.has(Roles::CLOCK),
+        }
+    }
+
     pub fn anonymous() -> Principal {
         Principal {
             name: "".into(),

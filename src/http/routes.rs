@@ -39,13 +39,13 @@ use super::slots::WsSlots;
 use super::sockets;
 use crate::api;
 use crate::config::Config;
-use crate::ingest::split::{self, BodyError, Item};
-use crate::ingest::{self, Rejected};
+use crate::feed::Feed;
+use crate::ingest::split::{self, BodyError};
 use crate::metrics::Metrics;
 use crate::model::Interface;
 use crate::publish::{Health, Latest, Shared};
 use crate::quality::Quality;
-use crate::scene::{Counters, Scene, Source, TickJob};
+use crate::scene::{Scene, TickJob};
 use crate::sync::lock;
 use crate::view::{Formats, Published};
 
@@ -53,10 +53,8 @@ use crate::view::{Formats, Published};
 pub struct AppState {
     pub cfg: Config,
     pub iface: Interface,
-    pub scene: Shared<Scene>,
-    /// Serializes ingest calls so that tick jobs leave in the order their inputs were taken.
-    pub seq: tokio::sync::Mutex<()>,
-    pub jobs: mpsc::Sender<TickJob>,
+    /// The scene and what feeds it ([`crate::feed`]).
+    pub feed: Arc<Feed>,
     pub latest: Shared<Latest>,
     pub stream: broadcast::Sender<Arc<Published>>,
     pub metrics: Arc<Metrics>,
@@ -281,131 +279,6 @@ impl AppState {
             .or_insert_with(|| Bucket::full(l.updates_per_s_per_source, l.update_burst_per_source))
             .take(n as f64)
     }
-
-    fn record_counters(&self, c: Counters, tracked: usize) {
-        let m = &self.metrics;
-        m.evictions
-            .with_label_values(&["stale"])
-            .inc_by(c.evicted_stale);
-        m.evictions
-            .with_label_values(&["reanchor"])
-            .inc_by(c.evicted_reanchor);
-        m.ticks_skipped.inc_by(c.ticks_skipped);
-        m.clock_reanchors.inc_by(c.reanchors);
-        m.tracked_vehicles.set(tracked as i64);
-    }
-}
-
-/// Validates and applies a batch, then hands the due tick jobs to the inference worker (waiting for
-/// room: a replay at full speed is slowed down rather than losing ticks).
-pub async fn ingest_items(state: &AppState, who: &Principal, items: Vec<Item>) -> IngestResponse {
-    let arrival = Instant::now();
-    let _order = state.seq.lock().await;
-    let mut resp = IngestResponse::default();
-    let src = Source {
-        name: &who.name,
-        drives_clock: who.roles.has(Roles::CLOCK),
-    };
-    let jobs = {
-        let mut sc = lock(&state.scene);
-        let mut call = sc.begin(arrival);
-        for (index, item) in items.into_iter().enumerate() {
-            let r = item
-                .and_then(|v| ingest::validate(v, &state.cfg.limits, &state.cfg.lanes))
-                .and_then(|u| sc.apply(&mut call, &u, src));
-            match r {
-                Ok(a) => {
-                    resp.accepted += 1;
-                    if a.evicted_cap > 0 {
-                        state
-                            .metrics
-                            .evictions
-                            .with_label_values(&["cap"])
-                            .inc_by(a.evicted_cap as u64);
-                    }
-                    if a.restarted {
-                        state.metrics.track_restarts.inc();
-                    }
-                    if let Some(k) = a.restitched {
-                        state.metrics.restitches.with_label_values(&[k]).inc();
-                    }
-                    if a.late {
-                        state.metrics.late_samples.inc();
-                    }
-                }
-                Err(rej) => {
-                    state
-                        .metrics
-                        .track_updates
-                        .with_label_values(&[rej.label])
-                        .inc();
-                    resp.rejected.push(Rejected {
-                        index,
-                        code: rej.label.into(),
-                        reason: rej.reason,
-                    });
-                }
-            }
-        }
-        // ticks are taken once the whole batch is in: a batch may hold several vehicles' histories in
-        // any order, and every vehicle it covers must be in the ticks it makes due
-        sc.finish(call);
-        let jobs = sc.due_ticks();
-        let c = sc.take_counters();
-        state.record_counters(c, sc.len());
-        jobs
-    };
-    state
-        .metrics
-        .track_updates
-        .with_label_values(&["accepted"])
-        .inc_by(resp.accepted as u64);
-    if !resp.rejected.is_empty() {
-        tracing::debug!(accepted = resp.accepted, rejected = resp.rejected.len(), first = %resp.rejected[0].reason,
-            "updates rejected");
-    }
-    send_jobs(state, jobs).await;
-    resp
-}
-
-async fn send_jobs(state: &AppState, jobs: Vec<TickJob>) {
-    for j in jobs {
-        if state.jobs.send(j).await.is_err() {
-            tracing::error!("inference worker is gone");
-            state.health.set_dead();
-            return;
-        }
-    }
-}
-
-/// The wall-clock fallback: while no update arrives, the scene clock follows the wall clock, one
-/// timer period at a time (a stalled process resumes where it stopped, it does not jump).
-pub async fn quiet_clock(state: Arc<AppState>) {
-    let period = Duration::from_millis(100);
-    let quiet = Duration::from_secs_f64(state.cfg.scene.quiet_fallback_s);
-    let mut timer = tokio::time::interval(period);
-    timer.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut last = Instant::now();
-    loop {
-        timer.tick().await;
-        let now = Instant::now();
-        let step = now.duration_since(last).min(period * 2).as_secs_f64();
-        last = now;
-        let _order = state.seq.lock().await;
-        let jobs = {
-            let mut sc = lock(&state.scene);
-            if sc.clock().is_some() && sc.last_update_wall.elapsed() >= quiet {
-                sc.advance_quiet(step);
-                let jobs = sc.due_ticks();
-                let c = sc.take_counters();
-                state.record_counters(c, sc.len());
-                jobs
-            } else {
-                Vec::new()
-            }
-        };
-        send_jobs(&state, jobs).await;
-    }
 }
 
 /// The media type of a request, lower case, and whether its `charset` (if any) is UTF-8
@@ -561,7 +434,7 @@ async fn post_tracks(
             .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         return r;
     }
-    let resp = ingest_items(&state, &who, items).await;
+    let resp = state.feed.ingest(who.source(), items).await;
     let status = if resp.rejected.is_empty() {
         StatusCode::OK
     } else {
@@ -578,7 +451,7 @@ async fn get_predictions(State(state): State<Arc<AppState>>) -> Response {
 
 async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
     let track = {
-        let sc = lock(&state.scene);
+        let sc = lock(&state.feed.scene);
         sc.vehicle(&id).map(|v| {
             let (first, last) = (v.track.first().copied(), v.track.last().copied());
             api::TrackInfo {
@@ -619,7 +492,7 @@ async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>)
 
 async fn get_status(State(state): State<Arc<AppState>>) -> Response {
     let (clock, tracked, next_tick) = {
-        let sc = lock(&state.scene);
+        let sc = lock(&state.feed.scene);
         (sc.clock(), sc.len(), sc.next_tick())
     };
     let last_tick = lock(&state.latest).tick.tick;
@@ -726,7 +599,8 @@ pub struct Parts {
 
 /// Creates the shared state.
 pub fn new_state(p: Parts) -> Arc<AppState> {
-    let scene = Arc::new(Mutex::new(Scene::new(&p.cfg, p.iface.clone())));
+    let scene = Scene::new(&p.cfg, p.iface.clone());
+    let feed = Feed::new(&p.cfg, scene, p.jobs, p.metrics.clone(), p.health.clone());
     let ws_slots = WsSlots::new(&p.cfg.server, Some(p.metrics.clone()));
     let formats = Formats::new(p.cfg.server.max_stream_formats);
     let stream_budget = StreamBudget::new(
@@ -736,9 +610,7 @@ pub fn new_state(p: Parts) -> Arc<AppState> {
     Arc::new(AppState {
         cfg: p.cfg,
         iface: p.iface,
-        scene,
-        seq: tokio::sync::Mutex::new(()),
-        jobs: p.jobs,
+        feed: Arc::new(feed),
         latest: p.latest,
         stream: p.stream,
         metrics: p.metrics,

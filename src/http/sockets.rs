@@ -115,7 +115,7 @@ async fn ingest_message(
                 l.updates_per_s_per_source
             ),
         ),
-        Ok(items) => super::routes::ingest_items(state, who, items).await,
+        Ok(items) => state.feed.ingest(who.source(), items).await,
         Err(e) => refused(e.code(), e.message()),
     }
 }
