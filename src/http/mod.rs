@@ -1,5 +1,6 @@
 //! The HTTP side: [`routes`] (handlers and the shared state), [`auth`] (tokens, roles, origins),
-//! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown), [`tls`], [`ws`]
+//! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown) over [`watched`]
+//! sockets, [`tls`], [`ws`]
 //! (WebSocket transport: bounded frames, control-frame budget, close codes) [`slots`] (who may
 //! hold how many sockets) and [`budget`] (stream bytes per source).
 
@@ -11,4 +12,5 @@ pub mod routes;
 pub mod slots;
 pub mod sockets;
 pub mod tls;
+pub mod watched;
 pub mod ws;
