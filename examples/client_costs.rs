@@ -13,8 +13,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use deeptrack::ingest::WireUpdate;
 use futures::{SinkExt, StreamExt};
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
 
 #[path = "common/args.rs"]
@@ -99,15 +100,21 @@ async fn tracker(c: Arc<Ctx>, base: f64, end: Instant) {
             break;
         }
         tokio::time::sleep_until(at.into()).await;
-        let batch: Vec<Value> = (0..c.n)
+        let batch: Vec<WireUpdate> = (0..c.n)
             .map(|v| {
-                let u = deeptrack::synth::update(v, c.n, 5, t);
+                let mut u = deeptrack::synth::update(v, c.n, 5, t);
+                // past 3 km a vehicle comes round again as another one
                 let lap = (u.y / 3000.0).floor();
-                json!({"id": format!("{}-{lap}", u.id), "t": base + t, "x": u.x, "y": u.y - 3000.0 * lap, "lane": u.lane})
+                u.id = format!("{}-{lap}", u.id);
+                u.t = base + t;
+                u.y -= 3000.0 * lap;
+                u.wire()
             })
             .collect();
         if tx
-            .send(Message::Text(Value::Array(batch).to_string().into()))
+            .send(Message::Text(
+                serde_json::to_string(&batch).expect("json").into(),
+            ))
             .await
             .is_err()
         {

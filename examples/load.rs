@@ -5,8 +5,9 @@
 
 use std::time::{Duration, Instant};
 
+use deeptrack::ingest::WireUpdate;
 use futures::{SinkExt, StreamExt};
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
 
 #[path = "common/args.rs"]
@@ -66,13 +67,14 @@ async fn main() -> anyhow::Result<()> {
         }
         tokio::time::sleep_until((start + Duration::from_secs_f64(t_rel)).into()).await;
         let t = base + t_rel;
-        let batch: Vec<Value> = (0..n)
+        let batch: Vec<WireUpdate> = (0..n)
             .map(|v| {
-                let u = deeptrack::synth::update(v, n, 6, t_rel);
-                json!({"id": u.id, "t": t, "x": u.x, "y": u.y, "lane": u.lane})
+                let mut u = deeptrack::synth::update(v, n, 6, t_rel);
+                u.t = t;
+                u.wire()
             })
             .collect();
-        tx.send(Message::Text(Value::Array(batch).to_string().into()))
+        tx.send(Message::Text(serde_json::to_string(&batch)?.into()))
             .await?;
         sent.lock().unwrap().push((t, Instant::now()));
         frames += 1;

@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use deeptrack::ingest::WireUpdate;
 use futures::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use tokio::io::AsyncWriteExt;
@@ -173,15 +174,21 @@ async fn main() -> anyhow::Result<()> {
                 break;
             }
             tokio::time::sleep_until(at.into()).await;
-            let batch: Vec<Value> = (0..n)
+            let batch: Vec<WireUpdate> = (0..n)
                 .map(|v| {
-                    let u = deeptrack::synth::update(v, n, 5, t_rel);
+                    let mut u = deeptrack::synth::update(v, n, 5, t_rel);
+                    // past 3 km a vehicle comes round again as another one
                     let lap = (u.y / 3000.0).floor();
-                    json!({"id": format!("{}-{lap}", u.id), "t": base + t_rel, "x": u.x, "y": u.y - 3000.0 * lap, "lane": u.lane})
+                    u.id = format!("{}-{lap}", u.id);
+                    u.t = base + t_rel;
+                    u.y -= 3000.0 * lap;
+                    u.wire()
                 })
                 .collect();
             if tx
-                .send(Message::Text(Value::Array(batch).to_string().into()))
+                .send(Message::Text(
+                    serde_json::to_string(&batch).expect("json").into(),
+                ))
                 .await
                 .is_err()
             {

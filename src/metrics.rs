@@ -236,20 +236,19 @@ impl Reg {
     fn gauge(&self, d: Def) -> IntGauge {
         self.add(IntGauge::new(d.0, d.1).expect("gauge"))
     }
+    fn counter_vec(&self, d: Def, labels: &[&str]) -> IntCounterVec {
+        self.add(IntCounterVec::new(Opts::new(d.0, d.1), labels).expect("counters"))
+    }
     /// A counter per value of `label`; the `preset` values are created at zero.
     fn counters(&self, d: Def, label: &str, preset: &[&str]) -> IntCounterVec {
-        let m = self.add(IntCounterVec::new(Opts::new(d.0, d.1), &[label]).expect("counters"));
-        for v in preset {
-            m.with_label_values(&[v]);
-        }
+        let m = self.counter_vec(d, &[label]);
+        preset.iter().for_each(|v| drop(m.with_label_values(&[v])));
         m
     }
     /// The same with two labels.
     fn counters2(&self, d: Def, labels: [&str; 2], preset: &[[&str; 2]]) -> IntCounterVec {
-        let m = self.add(IntCounterVec::new(Opts::new(d.0, d.1), &labels).expect("counters"));
-        for v in preset {
-            m.with_label_values(v);
-        }
+        let m = self.counter_vec(d, &labels);
+        preset.iter().for_each(|v| drop(m.with_label_values(v)));
         m
     }
     fn gauges(&self, d: Def, labels: &[&str]) -> IntGaugeVec {

@@ -1,4 +1,5 @@
-//! The HTTP side: [`routes`] (handlers and the shared state), [`auth`] (tokens, roles, origins),
+//! The HTTP side: [`routes`] (the router, request checks, ingest and the shared state), [`read`]
+//! (the read routes), [`auth`] (tokens, roles, origins),
 //! [`conn`] (the accept loop: connection cap, timeouts, graceful shutdown) over [`watched`]
 //! sockets, [`tls`], [`ws`]
 //! (WebSocket transport: bounded frames, control-frame budget, close codes) [`slots`] (who may
@@ -8,6 +9,7 @@ pub mod auth;
 pub mod bucket;
 pub mod budget;
 pub mod conn;
+pub mod read;
 pub mod routes;
 pub mod slots;
 pub mod sockets;

@@ -19,11 +19,11 @@
 //! encoding or charset it does not read (415). The WebSocket routes live in [`super::sockets`].
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use axum::extract::{Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -35,9 +35,9 @@ use super::auth::{Auth, Principal, Roles};
 use super::bucket::Bucket;
 use super::budget::StreamBudget;
 use super::conn::Peer;
+use super::read;
 use super::slots::WsSlots;
 use super::sockets;
-use crate::api;
 use crate::config::Config;
 use crate::feed::Feed;
 use crate::ingest::split::{self, BodyError};
@@ -109,22 +109,22 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/ingest", get(sockets::ws_ingest))
         .route_layer(guard(Roles::INGEST));
     let read = Router::new()
-        .route("/v1/predictions", get(get_predictions))
+        .route("/v1/predictions", get(read::get_predictions))
         .route("/v1/predictions/stream", get(sockets::ws_stream))
-        .route("/v1/vehicles/{*id}", get(get_vehicle))
-        .route("/v1/status", get(get_status))
-        .route("/v1/quality", get(get_quality))
-        .route("/readyz", get(readyz))
+        .route("/v1/vehicles/{*id}", get(read::get_vehicle))
+        .route("/v1/status", get(read::get_status))
+        .route("/v1/quality", get(read::get_quality))
+        .route("/readyz", get(read::readyz))
         .route_layer(guard(Roles::READ));
     let metrics = Router::new()
-        .route("/metrics", get(get_metrics))
+        .route("/metrics", get(read::get_metrics))
         .route_layer(guard(Roles::METRICS));
     let st = state.clone();
     Router::new()
         .merge(ingest)
         .merge(read)
         .merge(metrics)
-        .route("/healthz", get(healthz))
+        .route("/healthz", get(read::healthz))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(st, request_shape))
@@ -441,146 +441,6 @@ async fn post_tracks(
         StatusCode::UNPROCESSABLE_ENTITY
     };
     (status, Json(resp)).into_response()
-}
-
-/// The latest tick's shared text: a reader that does not read holds a reference to it, not a copy.
-async fn get_predictions(State(state): State<Arc<AppState>>) -> Response {
-    let text = lock(&state.latest).text.clone();
-    ([(header::CONTENT_TYPE, "application/json")], text).into_response()
-}
-
-async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
-    let track = {
-        let sc = lock(&state.feed.scene);
-        sc.vehicle(&id).map(|v| {
-            let (first, last) = (v.track.first().copied(), v.track.last().copied());
-            api::TrackInfo {
-                samples: v.track.len(),
-                first_t: first.map(|s| s.t),
-                last: last.map(|s| api::SampleInfo {
-                    t: s.t,
-                    x: s.x,
-                    y: s.y,
-                    lane: s.lane,
-                }),
-                buffered_s: first.zip(last).map(|(a, b)| b.t - a.t),
-                class: v.class.clone(),
-                length: v.length,
-                source: v.source.clone(),
-            }
-        })
-    };
-    let (prediction, reason) = {
-        let l = lock(&state.latest);
-        let p = l.index.get(&id).map(|&i| l.tick.predictions[i].clone());
-        let r = l.skipped.get(&id).map(|s| s.as_str().to_string());
-        (p, r)
-    };
-    if track.is_none() && prediction.is_none() {
-        let why = format!("vehicle {id:?} is not tracked");
-        return refuse(&state.metrics, StatusCode::NOT_FOUND, "not_found", why);
-    }
-    Json(api::Vehicle {
-        id,
-        tracked: track.is_some(),
-        track,
-        prediction,
-        not_predicted_reason: reason,
-    })
-    .into_response()
-}
-
-async fn get_status(State(state): State<Arc<AppState>>) -> Response {
-    let (clock, tracked, next_tick) = {
-        let sc = lock(&state.feed.scene);
-        (sc.clock(), sc.len(), sc.next_tick())
-    };
-    let last_tick = lock(&state.latest).tick.tick;
-    let i = &state.iface;
-    let s = &state.cfg.scene;
-    Json(api::Status {
-        version: env!("CARGO_PKG_VERSION").into(),
-        model_version: i.model_version.clone(),
-        interface_version: crate::model::INTERFACE_VERSION.into(),
-        clock_s: clock,
-        clock_mode: s.clock,
-        tracked,
-        next_tick,
-        last_published_tick: last_tick,
-        tick_delay_s: s.tick_delay_s,
-        max_lead_s: s.max_lead_s,
-        authenticated: state.auth.required,
-        uptime_s: state.started.elapsed().as_secs_f64(),
-        interface: api::InterfaceInfo {
-            dt_s: i.dt_s,
-            hist_len: i.hist_len,
-            fut_len: i.fut_len,
-            grid_lanes: i.grid_lanes,
-            grid_cells: i.grid_cells,
-            cell_m: i.cell_m,
-            half_range_m: i.half_range_m,
-            training_data_sha256: i.training_data_sha256.clone(),
-        },
-    })
-    .into_response()
-}
-
-/// The live scores: the sliding window (`quality.window_s`) with breakdowns, the totals since start
-/// (with the raw sums, so a client can difference two reads), and the fallback's state.
-async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
-    let report = lock(&state.quality).report(&state.cfg);
-    Json(report).into_response()
-}
-
-async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        state.metrics.render(),
-    )
-        .into_response()
-}
-
-impl AppState {
-    /// Ready: the model is loaded and the worker runs, not stuck on a job.
-    pub fn readiness(&self) -> (bool, f64) {
-        let stall = Duration::from_secs_f64(self.cfg.server.worker_stall_s);
-        let (ok, for_s) = self.health.observe(stall);
-        (ok && self.ready.load(Ordering::SeqCst), for_s)
-    }
-
-    /// Live: not unready for longer than `server.unhealthy_after_s`.
-    pub fn healthy(&self) -> bool {
-        let (_, unready_s) = self.readiness();
-        unready_s <= self.cfg.server.unhealthy_after_s
-    }
-}
-
-async fn readyz(State(state): State<Arc<AppState>>) -> Response {
-    if state.readiness().0 {
-        (StatusCode::OK, Json(api::Ready { ready: true })).into_response()
-    } else {
-        let why = "the inference worker is not running or is stuck on a tick";
-        refuse(
-            &state.metrics,
-            StatusCode::SERVICE_UNAVAILABLE,
-            "worker_not_ready",
-            why,
-        )
-    }
-}
-
-async fn healthz(State(state): State<Arc<AppState>>) -> Response {
-    if state.healthy() {
-        (StatusCode::OK, Json(api::Healthy { ok: true })).into_response()
-    } else {
-        let why = "inference worker dead or stuck";
-        refuse(
-            &state.metrics,
-            StatusCode::SERVICE_UNAVAILABLE,
-            "worker_dead",
-            why,
-        )
-    }
 }
 
 /// What the shared state is made of (used by `server::start`).

@@ -23,6 +23,22 @@ pub struct Update {
     pub class: Option<String>,
 }
 
+impl Update {
+    /// The update as a client sends it (`deeptrack replay`, the examples and the tests use this
+    /// instead of writing JSON by hand).
+    pub fn wire(&self) -> WireUpdate {
+        WireUpdate {
+            id: WireId::Str(self.id.clone()),
+            t: self.t,
+            x: self.x,
+            y: self.y,
+            lane: Some(self.lane as i64),
+            length: self.length,
+            class: self.class.clone(),
+        }
+    }
+}
+
 /// The wire form; unknown fields are rejected so that typos (`"lan": 2`) do not pass silently.
 #[derive(Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]

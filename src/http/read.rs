@@ -1,0 +1,155 @@
+//! The read routes: the latest tick, one vehicle, status, live quality, metrics, readiness and
+//! liveness. Every body is a type of [`crate::api`]; every refusal goes through [`refuse`].
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{Path, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+
+use super::routes::{refuse, AppState};
+use crate::api;
+use crate::sync::lock;
+
+/// The latest tick's shared text: a reader that does not read holds a reference to it, not a copy.
+pub async fn get_predictions(State(state): State<Arc<AppState>>) -> Response {
+    let text = lock(&state.latest).text.clone();
+    ([(header::CONTENT_TYPE, "application/json")], text).into_response()
+}
+
+pub async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
+    let track = {
+        let sc = lock(&state.feed.scene);
+        sc.vehicle(&id).map(|v| {
+            let (first, last) = (v.track.first().copied(), v.track.last().copied());
+            api::TrackInfo {
+                samples: v.track.len(),
+                first_t: first.map(|s| s.t),
+                last: last.map(|s| api::SampleInfo {
+                    t: s.t,
+                    x: s.x,
+                    y: s.y,
+                    lane: s.lane,
+                }),
+                buffered_s: first.zip(last).map(|(a, b)| b.t - a.t),
+                class: v.class.clone(),
+                length: v.length,
+                source: v.source.clone(),
+            }
+        })
+    };
+    let (prediction, reason) = {
+        let l = lock(&state.latest);
+        let p = l.index.get(&id).map(|&i| l.tick.predictions[i].clone());
+        let r = l.skipped.get(&id).map(|s| s.as_str().to_string());
+        (p, r)
+    };
+    if track.is_none() && prediction.is_none() {
+        let why = format!("vehicle {id:?} is not tracked");
+        return refuse(&state.metrics, StatusCode::NOT_FOUND, "not_found", why);
+    }
+    Json(api::Vehicle {
+        id,
+        tracked: track.is_some(),
+        track,
+        prediction,
+        not_predicted_reason: reason,
+    })
+    .into_response()
+}
+
+pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
+    let (clock, tracked, next_tick) = {
+        let sc = lock(&state.feed.scene);
+        (sc.clock(), sc.len(), sc.next_tick())
+    };
+    let last_tick = lock(&state.latest).tick.tick;
+    let i = &state.iface;
+    let s = &state.cfg.scene;
+    Json(api::Status {
+        version: env!("CARGO_PKG_VERSION").into(),
+        model_version: i.model_version.clone(),
+        interface_version: crate::model::INTERFACE_VERSION.into(),
+        clock_s: clock,
+        clock_mode: s.clock,
+        tracked,
+        next_tick,
+        last_published_tick: last_tick,
+        tick_delay_s: s.tick_delay_s,
+        max_lead_s: s.max_lead_s,
+        authenticated: state.auth.required,
+        uptime_s: state.started.elapsed().as_secs_f64(),
+        interface: api::InterfaceInfo {
+            dt_s: i.dt_s,
+            hist_len: i.hist_len,
+            fut_len: i.fut_len,
+            grid_lanes: i.grid_lanes,
+            grid_cells: i.grid_cells,
+            cell_m: i.cell_m,
+            half_range_m: i.half_range_m,
+            training_data_sha256: i.training_data_sha256.clone(),
+        },
+    })
+    .into_response()
+}
+
+/// The live scores: the sliding window (`quality.window_s`) with breakdowns, the totals since start
+/// (with the raw sums, so a client can difference two reads), and the fallback's state.
+pub async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
+    let report = lock(&state.quality).report(&state.cfg);
+    Json(report).into_response()
+}
+
+pub async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+impl AppState {
+    /// Ready: the model is loaded and the worker runs, not stuck on a job.
+    pub fn readiness(&self) -> (bool, f64) {
+        let stall = Duration::from_secs_f64(self.cfg.server.worker_stall_s);
+        let (ok, for_s) = self.health.observe(stall);
+        (ok && self.ready.load(Ordering::SeqCst), for_s)
+    }
+
+    /// Live: not unready for longer than `server.unhealthy_after_s`.
+    pub fn healthy(&self) -> bool {
+        let (_, unready_s) = self.readiness();
+        unready_s <= self.cfg.server.unhealthy_after_s
+    }
+}
+
+pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    if state.readiness().0 {
+        (StatusCode::OK, Json(api::Ready { ready: true })).into_response()
+    } else {
+        let why = "the inference worker is not running or is stuck on a tick";
+        refuse(
+            &state.metrics,
+            StatusCode::SERVICE_UNAVAILABLE,
+            "worker_not_ready",
+            why,
+        )
+    }
+}
+
+pub async fn healthz(State(state): State<Arc<AppState>>) -> Response {
+    if state.healthy() {
+        (StatusCode::OK, Json(api::Healthy { ok: true })).into_response()
+    } else {
+        let why = "inference worker dead or stuck";
+        refuse(
+            &state.metrics,
+            StatusCode::SERVICE_UNAVAILABLE,
+            "worker_dead",
+            why,
+        )
+    }
+}
