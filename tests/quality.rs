@@ -105,21 +105,48 @@ fn untimed(r: &Report) -> (Vec<f64>, usize) {
     (r.rmse_m.clone(), r.n_scored)
 }
 
+/// The daemon's live score of a replayed stream and the replay's own score: one scorer
+/// (`quality::score`), the same vehicles and ticks, the same interpolation of the truth, so they
+/// agree to the rounding of the published JSON.
+fn live_equals_replay(r: &Report) -> deeptrack::replay::Live {
+    let live = r.live.clone().expect("live scores read from /v1/quality");
+    assert_eq!(live.n_scored, r.n_observed, "{r:?}");
+    assert!(r.n_observed > 300, "{r:?}");
+    for h in 0..5 {
+        let (a, b) = (live.rmse_m[h], r.observed_rmse_m[h]);
+        assert!(
+            (a - b).abs() <= 1e-5 * b.max(1.0),
+            "RMSE at {} s: live {a}, replay {b}",
+            h + 1
+        );
+        let (a, b) = (live.inside_95[h], r.observed_inside_95[h]);
+        assert!(
+            (a - b).abs() <= 1e-5,
+            "inside 95 % at {} s: live {a}, replay {b}",
+            h + 1
+        );
+    }
+    live
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_scores_equal_the_replay_on_real_us101_tracks() {
+    assert!(us101().is_dir(), "{} is missing", us101().display());
+    let d = start(test_config()).await;
+    let r = replay::run(&args(&d.base, us101())).await.unwrap();
+    live_equals_replay(&r);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_scores_equal_the_replay_of_the_same_stream() {
     let d = start(test_config()).await;
     let r = replay::run(&args(&d.base, parity_scene())).await.unwrap();
-    let live = r.live.clone().expect("live scores read from /v1/quality");
-    assert_eq!(live.n_scored as usize, r.n_scored, "{r:?}");
-    for h in 0..5 {
-        let (a, b) = (live.rmse_m[h], r.rmse_m[h]);
-        assert!(
-            (a - b).abs() <= 0.01 * b,
-            "RMSE at {} s: live {a}, replay {b}",
-            h + 1
-        );
-        assert!((live.inside_95[h] - r.inside_95[h]).abs() <= 0.01);
-    }
+    let live = live_equals_replay(&r);
+    // a clean scene the daemon takes whole: the recording's score is the observed one
+    assert_eq!(
+        (r.n_scored as u64, &r.rmse_m),
+        (r.n_observed, &r.observed_rmse_m)
+    );
     // the network is far better than a straight line here: it is served throughout
     assert_eq!(r.served_by.get("network").copied(), Some(r.n_predictions));
     assert!(live.cv_rmse_m[4] > 1.5 * live.network_rmse_m[4], "{live:?}");

@@ -75,6 +75,11 @@ pub struct Report {
     pub n_backwards_points: usize,
     /// The daemon's own live scores of this replay (difference of `/v1/quality` totals).
     pub live: Option<Live>,
+    /// The live rule recomputed from the published stream ([`score::observed`]): scored
+    /// predictions and their RMSE and 95 % share per horizon; `live` must equal these.
+    pub n_observed: u64,
+    pub observed_rmse_m: Vec<f64>,
+    pub observed_inside_95: Vec<f64>,
     pub faults: Option<faults::Faults>,
     pub fault_stats: Option<faults::FaultStats>,
     /// Timing fields (differ between runs).
@@ -158,6 +163,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         faults: args.faults.as_ref(),
     };
     let scores = Scores::of(ticks.iter().map(|(_, t)| t), &truth, &plan, &owners);
+    let observed = score::observed(ticks.iter().map(|(_, t)| t), &plan);
     let timing = Timing {
         latency_ms: latency(&ticks, &sent_at, &plan),
         updates_per_s: rec.rows.len() as f64 / send_s.max(1e-9),
@@ -170,6 +176,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         n_ticks: ticks.len(),
         eligible: truth.eligible(&plan),
         live,
+        observed,
         fault_stats: injected.map(|i| i.stats),
     };
     Ok(report(facts, &scores, &plan, timing))
@@ -223,6 +230,7 @@ struct Facts<'a> {
     n_ticks: usize,
     eligible: usize,
     live: Option<Live>,
+    observed: [crate::quality::Acc; 5],
     fault_stats: Option<faults::FaultStats>,
 }
 
@@ -250,6 +258,13 @@ fn report(f: Facts, s: &Scores, plan: &Plan, t: Timing) -> Report {
         n_coasted: s.n_coasted,
         n_backwards_points: s.n_backwards,
         live: f.live,
+        n_observed: f.observed[0].n,
+        observed_rmse_m: f.observed.iter().map(|a| round6(score_rmse(a))).collect(),
+        observed_inside_95: f
+            .observed
+            .iter()
+            .map(|a| round6(crate::quality::score::share(a.in95, a.n.max(1))))
+            .collect(),
         faults: f.args.faults.clone(),
         fault_stats: f.fault_stats,
         updates_per_s: t.updates_per_s,
@@ -303,6 +318,11 @@ pub fn table(r: &Report) -> String {
             .join(", "),
         r.n_coasted,
         r.n_backwards_points
+    );
+    s += &format!(
+        "  scored as the daemon observes (its stream's own positions): {}, RMSE {}\n",
+        r.n_observed,
+        share(&r.observed_rmse_m)
     );
     if let Some(l) = &r.live {
         s += &format!(

@@ -181,6 +181,40 @@ impl Scores {
     }
 }
 
+/// The daemon's live rule recomputed from its published stream alone: each prediction against the
+/// positions its vehicle is published at (`x0`, `y0`, not coasted) at the ticks of its horizons,
+/// counted once every horizon was observed ([`crate::quality`]'s rule, through the same scorer).
+/// Where the recording and the daemon's tracks differ (updates the daemon refused, vehicles coasted
+/// through gaps), this, not the recording's score, is what the live figures must equal.
+pub fn observed<'t>(ticks: impl IntoIterator<Item = &'t TickResult>, plan: &Plan) -> [Acc; 5] {
+    let ticks: Vec<&TickResult> = ticks.into_iter().collect();
+    let seen: HashMap<(i64, &str), (f64, f64)> = ticks
+        .iter()
+        .flat_map(|t| t.predictions.iter().map(move |p| (t.tick, p)))
+        .filter(|(_, p)| p.coasted_s == 0.0)
+        .map(|(g, p)| ((g, p.id.as_str()), (p.x0, p.y0)))
+        .collect();
+    let sps = plan.steps_per_s;
+    let mut out = [Acc::default(); 5];
+    for t in &ticks {
+        for p in &t.predictions {
+            let at = |h: usize| seen.get(&(t.tick + (h * sps) as i64, p.id.as_str()));
+            let pts = |h: usize| p.points.get(h * sps - 1);
+            let Some(obs) = (1..=5)
+                .map(|h| Some((at(h)?, pts(h)?)))
+                .collect::<Option<Vec<_>>>()
+            else {
+                continue;
+            };
+            for (acc, (truth, q)) in out.iter_mut().zip(obs) {
+                let e = PointError::of((q.x, q.y), (q.sigma_x, q.sigma_y), q.rho, *truth);
+                acc.add(&Acc::point(&e, false));
+            }
+        }
+    }
+    out
+}
+
 /// Live scores of the served predictions, as the daemon computed them.
 #[derive(Debug, Clone, serde::Serialize, PartialEq, Default)]
 pub struct Live {
