@@ -22,13 +22,13 @@
 //! `GET /v1/quality`).
 
 pub mod fallback;
+mod report;
 pub mod score;
 
 use std::collections::{HashMap, VecDeque};
 
 use prometheus::{Histogram, HistogramOpts, IntCounter, Opts, Registry};
 
-use crate::api;
 use crate::config::Config;
 use crate::kinematic::{Kind, Pt};
 
@@ -453,111 +453,6 @@ impl Quality {
         let table = self.window(win);
         let now = self.now_s;
         self.fallback.update(&table, now)
-    }
-
-    /// The figures of one table (per model, with breakdowns when asked).
-    pub fn summary(&self, t: &Table, breakdown: bool) -> api::Summary {
-        let all = [0usize, 1, 2];
-        let models = ByModelOf(|m| figures(&t.sum(m, &all))).build();
-        let (mut by_lane, mut by_speed) = (None, None);
-        if breakdown {
-            let lanes = LANE_BANDS
-                .iter()
-                .enumerate()
-                .map(|(l, name)| {
-                    (
-                        name.to_string(),
-                        ByModelOf(|m| brief(&t.sum(m, &[l]))).build(),
-                    )
-                })
-                .collect();
-            let speeds = self
-                .speed_labels()
-                .into_iter()
-                .enumerate()
-                .map(|(s, name)| (name, ByModelOf(|m| brief(&t.sum_speed(m, s))).build()))
-                .collect();
-            (by_lane, by_speed) = (Some(lanes), Some(speeds));
-        }
-        api::Summary {
-            models,
-            by_lane_band: by_lane,
-            by_speed_band: by_speed,
-        }
-    }
-
-    /// `GET /v1/quality`.
-    pub fn report(&self, c: &Config) -> api::QualityReport {
-        let w = self.window(c.quality.window_s);
-        let f = &c.fallback;
-        api::QualityReport {
-            scene_time_s: self.now_s.is_finite().then_some(self.now_s),
-            horizons_s: (1..=HORIZONS as u32).collect(),
-            window_s: c.quality.window_s,
-            miss_radius_m: c.quality.miss_radius_m,
-            window: self.summary(&w, true),
-            total: self.summary(&self.total, false),
-            fallback: api::FallbackInfo {
-                enabled: f.enabled,
-                model: f.model,
-                scope: f.scope,
-                window_s: f.window_s,
-                min_samples: f.min_samples,
-                horizons_s: f.horizons_s.clone(),
-                enter_margin: f.enter_margin,
-                exit_margin: f.exit_margin,
-                min_hold_s: f.min_hold_s,
-                states: self
-                    .fallback
-                    .states
-                    .iter()
-                    .map(fallback::State::info)
-                    .collect(),
-            },
-        }
-    }
-}
-
-/// A figure rounded to `digits` decimals; None when there is none (NaN: nothing scored).
-fn rounded(x: f64, digits: i32) -> Option<f64> {
-    let k = 10f64.powi(digits);
-    x.is_finite().then(|| (x * k).round() / k)
-}
-
-fn figures(a: &[Acc; HORIZONS]) -> api::Figures {
-    let each = |f: &dyn Fn(&Acc) -> f64| a.iter().map(|c| rounded(f(c), 6)).collect();
-    api::Figures {
-        n: a[0].n,
-        rmse_m: each(&Acc::rmse),
-        rmse_lon_m: each(&Acc::rmse_lon),
-        rmse_lat_m: each(&Acc::rmse_lat),
-        // shares of nothing read 0, as they always have
-        inside_1sigma: each(&|c| score::share(c.in1, c.n.max(1))),
-        inside_95: each(&|c| score::share(c.in95, c.n.max(1))),
-        miss_rate_5s: rounded(score::share(a[HORIZONS - 1].miss, a[0].n.max(1)), 6),
-        sum_se_m2: a.iter().map(|c| c.se).collect(),
-        n_inside_95: a.iter().map(|c| c.in95).collect(),
-    }
-}
-
-fn brief(a: &[Acc; HORIZONS]) -> api::Brief {
-    api::Brief {
-        n: a[0].n,
-        rmse_m: a.iter().map(|c| rounded(c.rmse(), 4)).collect(),
-    }
-}
-
-/// Builds an [`api::ByModel`] from one function of the model row.
-struct ByModelOf<F>(F);
-
-impl<T, F: Fn(usize) -> T> ByModelOf<F> {
-    fn build(self) -> api::ByModel<T> {
-        api::ByModel {
-            network: (self.0)(Kind::Network as usize),
-            cv: (self.0)(Kind::Cv as usize),
-            decay: (self.0)(Kind::Decay as usize),
-            served: (self.0)(SERVED),
-        }
     }
 }
 
