@@ -56,7 +56,11 @@ pub(super) fn json_answer(buf: &[u8], metrics: &Metrics) -> Option<Vec<u8>> {
         return None;
     }
     metrics.http_refusals.with_label_values(&[*code]).inc();
-    let body = serde_json::json!({"code": code, "reason": reason}).to_string();
+    let body = crate::api::Refusal {
+        code: code.to_string(),
+        reason: reason.to_string(),
+    };
+    let body = serde_json::to_string(&body).ok()?;
     let status = String::from_utf8_lossy(&line[9..12]).to_string();
     let status = axum::http::StatusCode::from_bytes(status.as_bytes()).ok()?;
     Some(
