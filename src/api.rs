@@ -110,19 +110,6 @@ pub struct Healthy {
     pub ok: bool,
 }
 
-/// The model interface as `GET /v1/status` reports it.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct InterfaceInfo {
-    pub dt_s: f64,
-    pub hist_len: usize,
-    pub fut_len: usize,
-    pub grid_lanes: usize,
-    pub grid_cells: usize,
-    pub cell_m: f64,
-    pub half_range_m: f64,
-    pub training_data_sha256: String,
-}
-
 /// `GET /v1/status`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Status {
@@ -139,7 +126,7 @@ pub struct Status {
     pub max_lead_s: f64,
     pub authenticated: bool,
     pub uptime_s: f64,
-    pub interface: InterfaceInfo,
+    pub interface: crate::model::Interface,
 }
 
 /// A tracked vehicle's latest sample.

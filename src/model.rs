@@ -14,8 +14,9 @@ use tract_onnx::prelude::*;
 /// The interface version this daemon implements.
 pub const INTERFACE_VERSION: &str = "deeptrack-interface/1";
 
-/// Sampling and grid geometry shared by the model and the daemon.
-#[derive(Debug, Clone, PartialEq)]
+/// Sampling and grid geometry shared by the model and the daemon (`GET /v1/status` reports it; the
+/// time tolerance and the model version are the daemon's own and stay off the wire).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Interface {
     pub dt_s: f64,
     pub hist_len: usize,
@@ -24,7 +25,9 @@ pub struct Interface {
     pub grid_cells: usize,
     pub cell_m: f64,
     pub half_range_m: f64,
+    #[serde(skip)]
     pub time_eps_s: f64,
+    #[serde(skip)]
     pub model_version: String,
     pub training_data_sha256: String,
 }

@@ -82,16 +82,7 @@ pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
         max_lead_s: s.max_lead_s,
         authenticated: state.auth.required,
         uptime_s: state.started.elapsed().as_secs_f64(),
-        interface: api::InterfaceInfo {
-            dt_s: i.dt_s,
-            hist_len: i.hist_len,
-            fut_len: i.fut_len,
-            grid_lanes: i.grid_lanes,
-            grid_cells: i.grid_cells,
-            cell_m: i.cell_m,
-            half_range_m: i.half_range_m,
-            training_data_sha256: i.training_data_sha256.clone(),
-        },
+        interface: i.clone(),
     })
     .into_response()
 }
