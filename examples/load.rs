@@ -27,11 +27,11 @@ async fn main() -> anyhow::Result<()> {
     // sensor time starts 1-2 s after whatever the daemon saw before (whole seconds: the daemon refuses
     // updates more than scene.max_lead_s ahead of its clock)
     let http = url.replacen("ws://", "http://", 1);
-    let status: Value = reqwest::get(format!("{http}/v1/status"))
+    let status: deeptrack::api::Status = reqwest::get(format!("{http}/v1/status"))
         .await?
         .json()
         .await?;
-    let base = status["clock_s"].as_f64().map_or(0.0, |c| c.ceil() + 1.0);
+    let base = status.clock_s.map_or(0.0, |c| c.ceil() + 1.0);
     let start = Instant::now();
     let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
     let sent2 = sent.clone();

@@ -83,14 +83,14 @@ async fn main() -> anyhow::Result<()> {
             }
         }
     };
-    let status: Value = client
+    let status: deeptrack::api::Status = client
         .get(format!("{http}/v1/status"))
         .bearer_auth(&reader)
         .send()
         .await?
         .json()
         .await?;
-    let base = status["clock_s"].as_f64().map_or(100.0, |c| c.ceil() + 1.0);
+    let base = status.clock_s.map_or(100.0, |c| c.ceil() + 1.0);
     let counts = Arc::new(Counts::default());
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(seconds);

@@ -474,10 +474,10 @@ async fn no_vehicles_before_the_clock_starts() {
         .await
         .unwrap();
     assert_eq!(r.status(), 422);
-    let v: Value = r.json().await.unwrap();
-    assert_eq!(v["accepted"], 0);
-    assert_eq!(v["rejected"][0]["code"], "no_clock", "{v}");
-    let s: Value = c
+    let v: deeptrack::api::IngestResponse = r.json().await.unwrap();
+    assert_eq!(v.accepted, 0);
+    assert_eq!(v.rejected[0].code, "no_clock", "{v:?}");
+    let s: deeptrack::api::Status = c
         .get(format!("{}/v1/status", d.base))
         .bearer_auth(READER)
         .send()
@@ -486,7 +486,7 @@ async fn no_vehicles_before_the_clock_starts() {
         .json()
         .await
         .unwrap();
-    assert_eq!(s["tracked"], 0, "{s}");
+    assert_eq!((s.tracked, s.clock_s), (0, None), "{s:?}");
 }
 
 async fn next_tick(s: &mut Ws) -> Value {

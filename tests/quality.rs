@@ -4,9 +4,9 @@
 mod common;
 
 use common::*;
+use deeptrack::api::QualityReport;
 use deeptrack::config::{Config, FallbackModel};
 use deeptrack::replay::{self, ReplayArgs, Report};
-use serde_json::Value;
 
 fn args(url: &str, path: std::path::PathBuf) -> ReplayArgs {
     replay_args(url, path)
@@ -16,13 +16,14 @@ fn parity_scene() -> std::path::PathBuf {
     root().join("tests/fixtures/parity_scene.csv")
 }
 
-async fn quality(base: &str) -> Value {
+/// `GET /v1/quality`, read as the typed reply clients share with the daemon.
+async fn quality(base: &str) -> QualityReport {
     reqwest::get(format!("{base}/v1/quality"))
         .await
         .unwrap()
         .json()
         .await
-        .unwrap()
+        .expect("the answer is a QualityReport")
 }
 
 async fn metrics(base: &str) -> String {
@@ -152,9 +153,9 @@ async fn live_scores_equal_the_replay_of_the_same_stream() {
     assert!(live.cv_rmse_m[4] > 1.5 * live.network_rmse_m[4], "{live:?}");
     assert_eq!(r.n_backwards_points, 0);
     let q = quality(&d.base).await;
-    let st = &q["fallback"]["states"][0];
-    assert_eq!(st["switches"], 0, "{q}");
-    assert_eq!(st["serving"], "network");
+    let st = &q.fallback.states[0];
+    assert_eq!(st.switches, 0, "{q:?}");
+    assert_eq!(st.serving, "network");
     // the same figures in Prometheus, without per-vehicle labels
     let m = metrics(&d.base).await;
     let n5: f64 = m
@@ -185,15 +186,15 @@ async fn the_fallback_serves_constant_velocity_where_the_network_is_worse() {
         .await
         .unwrap();
     let q = quality(&d.base).await;
-    let st = &q["fallback"]["states"][0];
-    assert_eq!(st["switches"], 1, "one switch, no flapping: {st}");
-    assert_ne!(st["serving"], "network", "{st}");
+    let st = &q.fallback.states[0];
+    assert_eq!(st.switches, 1, "one switch, no flapping: {st:?}");
+    assert_ne!(st.serving, "network", "{st:?}");
     // after the first window, what is served is as good as the better of network and cv
-    let w = &q["window"];
+    let w = &q.window.models;
     for h in 0..5 {
-        let served = w["served"]["rmse_m"][h].as_f64().unwrap();
-        let net = w["network"]["rmse_m"][h].as_f64().unwrap();
-        let cv = w["cv"]["rmse_m"][h].as_f64().unwrap();
+        let served = w.served.rmse_m[h].unwrap();
+        let net = w.network.rmse_m[h].unwrap();
+        let cv = w.cv.rmse_m[h].unwrap();
         assert!(
             net > cv,
             "the network is worse here ({net} vs {cv} at {} s)",
