@@ -110,8 +110,8 @@ impl Interface {
     }
 }
 
-/// Model input for one vehicle: ego history [hist_len][2], neighbour histories [n_slots][hist_len][2]
-/// and the occupancy mask [n_slots], all relative to the ego's position at t0 (metres).
+/// Model input for one vehicle: ego history `[hist_len][2]`, neighbour histories `[n_slots][hist_len][2]`
+/// and the occupancy mask `[n_slots]`, all relative to the ego's position at t0 (metres).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelInput {
     pub ego: Vec<[f32; 2]>,
