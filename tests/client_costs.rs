@@ -438,7 +438,9 @@ async fn readers_cannot_lock_the_tracker_out() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flooding_local_client_does_not_spend_the_trackers_budget() {
     let mut cfg = test_config();
-    cfg.limits.updates_per_s_per_source = 50.0;
+    // a burst of 50 that refills at 1 update/s: a loaded machine cannot refill 30 updates between
+    // two posts (at 50/s it could, in 0.6 s, and did once under the parallel test load)
+    cfg.limits.updates_per_s_per_source = 1.0;
     cfg.limits.update_burst_per_source = 50.0;
     let d = start(cfg).await;
     let flood = reqwest::Client::new();
