@@ -586,8 +586,15 @@ async fn stuck_stream_clients_are_dropped_and_their_losses_counted() {
     ) + metric(&m, "deeptrack_ws_clients_dropped_total{reason=\"lagging\"}");
     assert_eq!(dropped, 3.0, "{m}");
     assert!(metric(&m, "deeptrack_ws_dropped_messages_total") >= 3.0);
-    // the reader has gone; the stuck clients are gone too, though the test still holds their sockets
-    assert_eq!(metric(&m, "deeptrack_ws_clients"), 0.0);
+    // the reader has gone (the daemon notices its close on its next read or write); the stuck
+    // clients are gone too, though the test still holds their sockets
+    let until = Instant::now() + Duration::from_secs(5);
+    let mut clients = metric(&m, "deeptrack_ws_clients");
+    while clients > 0.0 && Instant::now() < until {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        clients = metric(&metrics_text(&d, None).await, "deeptrack_ws_clients");
+    }
+    assert_eq!(clients, 0.0);
     drop(stuck);
 }
 
