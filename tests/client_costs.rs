@@ -445,17 +445,25 @@ async fn a_flooding_local_client_does_not_spend_the_trackers_budget() {
     let d = start(cfg).await;
     let flood = reqwest::Client::new();
     let tracker = reqwest::Client::new();
+    // each answer is read to its end, so that the client keeps its one connection (an answer
+    // dropped unread can cost the connection, and a new connection is a new budget)
     let post = |c: &reqwest::Client, body: Value| {
-        c.post(format!("{}/v1/tracks", d.base)).json(&body).send()
+        let req = c.post(format!("{}/v1/tracks", d.base)).json(&body).send();
+        async move {
+            let r = req.await.unwrap();
+            let s = r.status();
+            r.bytes().await.unwrap();
+            s
+        }
     };
-    let s = post(&flood, frame(40, 0.0)).await.unwrap().status();
+    let s = post(&flood, frame(40, 0.0)).await;
     assert_eq!(s, 200);
-    let s = post(&flood, frame(40, 0.1)).await.unwrap().status();
+    let s = post(&flood, frame(40, 0.1)).await;
     assert_eq!(s, 429, "the flooder spent its own budget");
     // the same vehicles (one namespace without tokens), from the tracker's own connection
-    let s = post(&tracker, frame(40, 0.2)).await.unwrap().status();
+    let s = post(&tracker, frame(40, 0.2)).await;
     assert_eq!(s, 200, "the tracker's connection has its own budget");
-    let s = post(&flood, frame(40, 0.3)).await.unwrap().status();
+    let s = post(&flood, frame(40, 0.3)).await;
     assert_eq!(s, 429, "and the flooder's is still spent");
 }
 
