@@ -24,6 +24,22 @@ pub struct Row {
     pub class: Option<&'static str>,
 }
 
+impl Row {
+    /// The update a client sends for this row, its time shifted by `shift_s` (the one conversion
+    /// `deeptrack replay` and the tests use).
+    pub fn wire(&self, shift_s: f64) -> crate::ingest::WireUpdate {
+        crate::ingest::WireUpdate {
+            id: crate::ingest::WireId::Int(self.id),
+            t: self.t + shift_s,
+            x: self.x,
+            y: self.y,
+            lane: Some(self.lane as i64),
+            length: None,
+            class: None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     Ngsim,

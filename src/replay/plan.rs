@@ -5,7 +5,7 @@ use anyhow::{ensure, Context, Result};
 
 use super::faults::Injected;
 use crate::api;
-use crate::ingest::{WireId, WireUpdate};
+use crate::ingest::WireUpdate;
 use crate::model::INTERFACE_VERSION;
 use crate::recording::Row;
 
@@ -82,15 +82,7 @@ impl Plan {
 
     /// The wire form of a row, shifted onto the daemon's timeline.
     pub fn update(&self, r: &Row) -> WireUpdate {
-        WireUpdate {
-            id: WireId::Int(r.id),
-            t: r.t + self.base,
-            x: r.x,
-            y: r.y,
-            lane: Some(r.lane as i64),
-            length: None,
-            class: None,
-        }
+        r.wire(self.base)
     }
 
     /// The messages, in order, with the (shifted) sensor or arrival time each is sent at: rows of

@@ -36,15 +36,7 @@ pub fn scene() -> Recording {
 pub fn frames(rec: &Recording) -> Vec<(f64, Value)> {
     let mut out: Vec<(f64, Vec<Value>)> = Vec::new();
     for r in &rec.rows {
-        let u = deeptrack::ingest::WireUpdate {
-            id: deeptrack::ingest::WireId::Int(r.id),
-            t: r.t,
-            x: r.x,
-            y: r.y,
-            lane: Some(r.lane as i64),
-            length: None,
-            class: None,
-        };
+        let u = r.wire(0.0);
         let u = serde_json::to_value(u).expect("json");
         match out.last_mut() {
             Some((t, v)) if *t == r.t => v.push(u),
