@@ -5,7 +5,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::kinematic::Kind;
 
-/// One predicted point in the road frame.
+/// One predicted point in the road frame: `x` across and `y` along its carriageway (NGSIM's frame
+/// on a straight road), the Gaussian's `sigma_x`, `sigma_y`, `rho` in those axes.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Point {
     pub t: f64,
@@ -14,6 +15,24 @@ pub struct Point {
     pub sigma_x: f64,
     pub sigma_y: f64,
     pub rho: f64,
+    /// The same point on the site map (only with a site map).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<MapPoint>,
+}
+
+/// A predicted point in the site's local frame, its Gaussian rotated into (e, n), and in WGS84
+/// when the site is georeferenced.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct MapPoint {
+    pub e: f64,
+    pub n: f64,
+    pub sigma_e: f64,
+    pub sigma_n: f64,
+    pub rho: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
 }
 
 /// A vehicle's prediction at one tick.
@@ -24,6 +43,9 @@ pub struct Prediction {
     /// Position at t0 (interpolated), road frame.
     pub x0: f64,
     pub y0: f64,
+    /// Its carriageway's name on the site map (absent without a map).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub carriageway: Option<String>,
     pub points: Vec<Point>,
     /// Which model produced it: `network`, or the kinematic fallback (`cv`, `decay`).
     #[serde(default = "network")]

@@ -17,6 +17,7 @@ use crate::ingest::{self, split::Item, Rejected};
 use crate::metrics::Metrics;
 use crate::publish::Health;
 use crate::scene::{Applied, Counters, Scene, Source, TickJob};
+use crate::site::{self, Site};
 use crate::sync::lock;
 
 pub struct Feed {
@@ -27,6 +28,7 @@ pub struct Feed {
     metrics: Arc<Metrics>,
     health: Arc<Health>,
     cfg: Config,
+    site: Option<Arc<Site>>,
 }
 
 impl Feed {
@@ -36,8 +38,10 @@ impl Feed {
         jobs: mpsc::Sender<TickJob>,
         metrics: Arc<Metrics>,
         health: Arc<Health>,
+        site: Option<Arc<Site>>,
     ) -> Feed {
         Feed {
+            site,
             scene: Arc::new(Mutex::new(scene)),
             seq: tokio::sync::Mutex::new(()),
             jobs,
@@ -58,7 +62,11 @@ impl Feed {
             let mut call = sc.begin(arrival);
             for (index, item) in items.into_iter().enumerate() {
                 let r = item
-                    .and_then(|v| ingest::validate(v, &self.cfg.limits, &self.cfg.lanes))
+                    .and_then(|v| ingest::observe(v, &self.cfg.limits))
+                    .and_then(|o| {
+                        let prev = sc.carriageway_of(src, &o.id);
+                        site::place(o, self.site.as_deref(), &self.cfg.lanes, prev)
+                    })
                     .and_then(|u| sc.apply(&mut call, &u, src));
                 match r {
                     Ok(a) => {

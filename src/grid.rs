@@ -17,6 +17,8 @@ use crate::tracks::Track;
 pub struct Resampled<'a> {
     pub id: &'a str,
     pub lane: i32,
+    /// Its carriageway: neighbours are on the same one only (each is its own scene).
+    pub carriageway: u16,
     /// Positions at `T - (hist_len-1) dt ..= T`, absolute (x, y).
     pub hist: Vec<(f64, f64)>,
     /// Seconds from the track's latest sample to `T` when the track is coasted through a dropout
@@ -95,6 +97,7 @@ pub fn resample<'a>(
     Ok(Resampled {
         id,
         lane,
+        carriageway: last.carriageway,
         hist,
         coasted_s,
     })
@@ -134,20 +137,26 @@ pub fn slot_of(dy: f64, dlane: i32, iface: &Interface) -> Option<(usize, f64)> {
 
 /// Model inputs for every vehicle of `parts` (all vehicles taking part in the tick).
 pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInput> {
-    // sort indices by longitudinal position so each ego scans only vehicles within +-half_range
+    // sort indices by carriageway, then longitudinal position, so that each ego scans only the
+    // vehicles of its own carriageway within +-half_range
+    let key = |p: &Resampled| (p.carriageway, p.origin().1);
     let mut by_y: Vec<usize> = (0..parts.len()).collect();
-    let ys: Vec<f64> = parts.iter().map(|p| p.origin().1).collect();
-    by_y.sort_by(|&a, &b| ys[a].total_cmp(&ys[b]));
-    let sorted_y: Vec<f64> = by_y.iter().map(|&i| ys[i]).collect();
+    by_y.sort_by(|&a, &b| {
+        let (ka, kb) = (key(&parts[a]), key(&parts[b]));
+        ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+    });
+    let sorted: Vec<(u16, f64)> = by_y.iter().map(|&i| key(&parts[i])).collect();
     parts
         .iter()
         .map(|ego| {
             let (ox, oy) = ego.origin();
+            let cw = ego.carriageway;
             let mut inp = ModelInput::empty(iface);
             // best candidate per slot: (distance to centre, dy, id, index)
             let mut best: Vec<Option<(f64, f64, &str, usize)>> = vec![None; iface.n_slots()];
-            let lo = sorted_y.partition_point(|&y| y <= oy - iface.half_range_m);
-            let hi = sorted_y.partition_point(|&y| y < oy + iface.half_range_m);
+            let (lo_y, hi_y) = (oy - iface.half_range_m, oy + iface.half_range_m);
+            let lo = sorted.partition_point(|&(c, y)| c < cw || (c == cw && y <= lo_y));
+            let hi = sorted.partition_point(|&(c, y)| c < cw || (c == cw && y < hi_y));
             for &j in &by_y[lo..hi] {
                 let n = &parts[j];
                 if std::ptr::eq(n, ego) || n.coasted_s > 0.0 {
@@ -222,6 +231,7 @@ mod tests {
                     x: lane as f64 * 3.66 - 1.83,
                     y: y0 + v * (t - t0),
                     lane,
+                    carriageway: 0,
                 },
                 100.0,
             )

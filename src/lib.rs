@@ -3,7 +3,8 @@
 
 //! deeptrack: 5 s trajectory predictions for every vehicle on a highway section.
 //!
-//! Data flow: [`ingest`] (validate updates) → [`scene`] (tracks, clock, tracker faults) → [`grid`]
+//! Data flow: [`ingest`] (validate updates) → [`site`] (map matching: every input frame to the
+//! straightened frame of a carriageway) → [`scene`] (tracks, clock, tracker faults) → [`grid`]
 //! (13x3 neighbour grid, model inputs) → [`model`] (tract) → [`kinematic`] baselines and
 //! [`plausible`] clamps → [`quality`] (live scoring, fallback) → [`publish`] (latest tick, stream) →
 //! [`view`] (what each reader gets: one serialization per format, slices per client).
@@ -27,6 +28,7 @@ pub mod recording;
 pub mod replay;
 pub mod scene;
 pub mod server;
+pub mod site;
 pub mod sync;
 pub mod synth;
 pub mod tracks;

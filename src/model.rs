@@ -608,6 +608,7 @@ mod tests {
             .map(|(k, id)| Resampled {
                 id,
                 lane: k as i32 + 1,
+                carriageway: 0,
                 hist: (0..iface.hist_len)
                     .map(|t| {
                         (

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use crate::api::{NotPredicted, Point, Prediction, TickResult};
+use crate::api::{MapPoint, NotPredicted, Point, Prediction, TickResult};
 use crate::config::{Config, KinematicConfig, PlausibilityConfig};
 use crate::kinematic::{self, Kind, Pt};
 use crate::metrics::Metrics;
@@ -15,6 +15,7 @@ use crate::model::{Gaussian, Interface, Model};
 use crate::plausible::{self, Violations};
 use crate::quality::{self, Quality};
 use crate::scene::TickJob;
+use crate::site::Site;
 use crate::sync::lock;
 
 /// What turns the network's outputs into served predictions: the kinematic baselines, the
@@ -25,6 +26,8 @@ pub struct Pipeline {
     pub coast_sigma_mps: f64,
     pub quality: Arc<Mutex<Quality>>,
     pub metrics: Option<Arc<Metrics>>,
+    /// The site map: predictions are published on it too.
+    pub site: Option<Arc<Site>>,
 }
 
 /// Every vehicle's three trajectories of one tick, relative to its position at t0.
@@ -54,7 +57,7 @@ pub fn serve(
     let c = candidates(iface, job, preds, pl);
     let served = pl.choose(job, &c);
     pl.count(job, &c, &served);
-    publication(iface, job, &c.trajs, &served)
+    publication(iface, job, &c.trajs, &served, pl.site.as_deref())
 }
 
 impl Pipeline {
@@ -68,7 +71,13 @@ impl Pipeline {
             coast_sigma_mps: cfg.tracker.coast_sigma_mps,
             quality: Arc::new(Mutex::new(Quality::new(cfg, iface.dt_s, &registry))),
             metrics,
+            site: None,
         }
+    }
+
+    pub fn with_site(mut self, site: Option<Arc<Site>>) -> Pipeline {
+        self.site = site;
+        self
     }
 
     /// Scores the predictions whose horizons this tick observes, lets the fallback decide, and
@@ -228,17 +237,34 @@ pub fn publication(
     job: &TickJob,
     trajs: &[[Vec<Pt>; 3]],
     served: &[Kind],
+    site: Option<&Site>,
 ) -> TickResult {
     let predictions = served
         .iter()
         .enumerate()
         .map(|(i, &kind)| {
             let (ox, oy) = job.origins[i];
+            let cw = job.carriageways.get(i).copied().unwrap_or(0);
+            let on_map = |x: f64, y: f64, g: &Pt| {
+                site.map(|s| {
+                    let w = s.world(cw, x, y, (g.sx, g.sy, g.rho));
+                    MapPoint {
+                        e: w.e,
+                        n: w.n,
+                        sigma_e: w.sigma_e,
+                        sigma_n: w.sigma_n,
+                        rho: w.rho,
+                        lat: w.lat_lon.map(|l| l.0),
+                        lon: w.lat_lon.map(|l| l.1),
+                    }
+                })
+            };
             Prediction {
                 id: job.ids[i].clone(),
                 t0: job.t0,
                 x0: ox,
                 y0: oy,
+                carriageway: site.map(|s| s.carriageways[cw as usize].name.clone()),
                 points: trajs[i][kind as usize]
                     .iter()
                     .enumerate()
@@ -249,6 +275,7 @@ pub fn publication(
                         sigma_x: g.sx,
                         sigma_y: g.sy,
                         rho: g.rho,
+                        map: on_map(ox + g.x, oy + g.y, g),
                     })
                     .collect(),
                 model: kind.as_str().into(),
@@ -334,7 +361,13 @@ mod tests {
         let (a, b) = (&c.trajs[0][0][0], &c.trajs[1][0][0]);
         let extra = pl.coast_sigma_mps;
         assert!((b.sx - a.sx.hypot(extra)).abs() < 1e-9 && (b.sy - a.sy.hypot(extra)).abs() < 1e-9);
-        let t = publication(&iface(), &job, &c.trajs, &[Kind::Network, Kind::Decay]);
+        let t = publication(
+            &iface(),
+            &job,
+            &c.trajs,
+            &[Kind::Network, Kind::Decay],
+            None,
+        );
         let p = &t.predictions[0];
         assert_eq!(
             (p.model.as_str(), t.predictions[1].model.as_str()),

@@ -31,11 +31,10 @@ impl Row {
         crate::ingest::WireUpdate {
             id: crate::ingest::WireId::Int(self.id),
             t: self.t + shift_s,
-            x: self.x,
-            y: self.y,
+            x: Some(self.x),
+            y: Some(self.y),
             lane: Some(self.lane as i64),
-            length: None,
-            class: None,
+            ..Default::default()
         }
     }
 }

@@ -141,6 +141,8 @@ pub async fn start(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<Running> {
     cfg.validate()?;
+    // a bad map stops the start with the file, the feature and the reason
+    let site = crate::site::Site::load(&cfg.site)?.map(Arc::new);
     let auth = Arc::new(Auth::new(&cfg.auth)?);
     let tls = match cfg.tls.cert_file.is_empty() {
         true => None,
@@ -158,7 +160,7 @@ pub async fn start(
     let model = load_model(&cfg).await?;
     let metrics = Arc::new(Metrics::new(&model.iface.model_version));
     let (stop_tx, stop_rx) = watch::channel(false);
-    let state = spawn_core(cfg, model, auth, metrics.clone(), stop_rx.clone());
+    let state = spawn_core(cfg, model, site, auth, metrics.clone(), stop_rx.clone());
     let background = [
         tokio::spawn(state.feed.clone().quiet_clock()),
         tokio::spawn(reload_loop(state.clone(), tls.clone())),
@@ -242,6 +244,7 @@ async fn load_model(cfg: &Config) -> Result<Model> {
 fn spawn_core(
     cfg: Config,
     model: Model,
+    site: Option<Arc<crate::site::Site>>,
     auth: Arc<Auth>,
     metrics: Arc<Metrics>,
     shutdown: watch::Receiver<bool>,
@@ -250,7 +253,8 @@ fn spawn_core(
     let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);
     let latest = Arc::new(Mutex::new(Latest::default()));
     let health = Arc::new(Health::default());
-    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()));
+    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()))
+        .with_site(site.clone());
     let state = api::new_state(Parts {
         quality: pipeline.quality.clone(),
         cfg,
@@ -262,6 +266,7 @@ fn spawn_core(
         health: health.clone(),
         auth,
         shutdown,
+        site,
     });
     let _worker = publish::spawn_worker(
         Arc::new(model),

@@ -23,6 +23,7 @@ pub fn update(k: usize, n: usize, lanes: usize, t: f64) -> Update {
         x,
         y,
         lane,
+        carriageway: 0,
         length: None,
         class: None,
     }

@@ -7,13 +7,15 @@
 
 use std::collections::VecDeque;
 
-/// One raw observation (road frame, metres, front bumper).
+/// One raw observation (its carriageway's straightened frame, metres, front bumper).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
     pub t: f64,
     pub x: f64,
     pub y: f64,
     pub lane: i32,
+    /// The carriageway whose frame `x`, `y` are in (0 without a site map).
+    pub carriageway: u16,
 }
 
 /// A vehicle's recent samples, oldest first, strictly increasing in time.
@@ -143,6 +145,7 @@ mod tests {
             x: 1.0,
             y,
             lane: 2,
+            carriageway: 0,
         }
     }
 
@@ -210,6 +213,7 @@ mod tests {
                 x: 0.0,
                 y: 0.0,
                 lane: 1,
+                carriageway: 0,
             },
             10.0,
         )
@@ -220,6 +224,7 @@ mod tests {
                 x: 0.0,
                 y: 0.0,
                 lane: 2,
+                carriageway: 0,
             },
             10.0,
         )

@@ -20,7 +20,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 
-use crate::api::{Prediction, TickResult};
+use crate::api::{MapPoint, Prediction, TickResult};
 
 /// How the numbers of a prediction are written: which horizon steps, how many decimals.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Hash)]
@@ -46,6 +46,26 @@ impl Format {
         }
     }
 
+    /// Degrees keep five more decimals than metres (1e-5 degree is about a metre).
+    fn map_point(&self, m: MapPoint) -> MapPoint {
+        let deg = |x: f64| match self.decimals {
+            Some(d) => {
+                let s = 10f64.powi(d as i32 + 5);
+                (x * s).round() / s
+            }
+            None => x,
+        };
+        MapPoint {
+            e: self.round(m.e),
+            n: self.round(m.n),
+            sigma_e: self.round(m.sigma_e),
+            sigma_n: self.round(m.sigma_n),
+            rho: self.round(m.rho),
+            lat: m.lat.map(deg),
+            lon: m.lon.map(deg),
+        }
+    }
+
     /// A prediction in this format (the one place the rounding rule lives).
     pub fn prediction(&self, p: &Prediction) -> Prediction {
         if self.is_full() {
@@ -60,6 +80,7 @@ impl Format {
             t0: p.t0,
             x0: self.round(p.x0),
             y0: self.round(p.y0),
+            carriageway: p.carriageway.clone(),
             points: pts
                 .into_iter()
                 .map(|mut q| {
@@ -69,6 +90,7 @@ impl Format {
                     q.sigma_y = self.round(q.sigma_y);
                     q.rho = self.round(q.rho);
                     q.t = (q.t * 1e6).round() / 1e6;
+                    q.map = q.map.map(|m| self.map_point(m));
                     q
                 })
                 .collect(),
@@ -433,6 +455,7 @@ mod tests {
                     t0: 8.4,
                     x0: 1.0 + i as f64 / 3.0,
                     y0: 10.0 * i as f64 + 0.123456789,
+                    carriageway: None,
                     points: (1..=25)
                         .map(|k| Point {
                             t: 8.4 + 0.2 * k as f64,
@@ -441,6 +464,7 @@ mod tests {
                             sigma_x: 0.1 * k as f64 / 3.0,
                             sigma_y: 0.2 * k as f64 / 7.0,
                             rho: 0.01 * i as f64 / 3.0,
+                            map: None,
                         })
                         .collect(),
                     model: if i % 3 == 0 {

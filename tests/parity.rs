@@ -23,6 +23,7 @@ fn run_scene(model: &Model) -> BTreeMap<i64, TickJob> {
             x: r.x,
             y: r.y,
             lane: r.lane,
+            carriageway: 0,
             length: None,
             class: None,
         };

@@ -35,7 +35,7 @@ proptest! {
         let mut tr = Track::new(cap);
         for (k, &t) in ts.iter().enumerate() {
             let before: Vec<Sample> = tr.samples().copied().collect();
-            let s = Sample { t, x: k as f64, y: 2.0 * k as f64, lane: 1 };
+            let s = Sample { t, x: k as f64, y: 2.0 * k as f64, lane: 1, carriageway: 0 };
             match tr.push(s, 3.0) {
                 Ok(()) => prop_assert_eq!(tr.last().copied(), Some(s)),
                 Err(_) => {
@@ -61,7 +61,7 @@ proptest! {
         let mut pts = Vec::new();
         for (k, g) in gaps.iter().enumerate() {
             t += g;
-            let s = Sample { t, x: 0.0, y: ys[k], lane: 1 };
+            let s = Sample { t, x: 0.0, y: ys[k], lane: 1, carriageway: 0 };
             tr.push(s, 1e9).unwrap();
             pts.push(s);
         }

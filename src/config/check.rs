@@ -11,6 +11,7 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         self.scene.check()?;
         self.lanes.check()?;
+        self.site.check()?;
         self.limits.check()?;
         self.inference.check()?;
         self.server.check()?;
@@ -335,5 +336,30 @@ impl Config {
             }
         }
         Ok(())
+    }
+}
+
+impl SiteConfig {
+    fn check(&self) -> Result<()> {
+        if !matches!(self.map_frame.as_str(), "wgs84" | "local") {
+            bail!("site.map_frame must be \"wgs84\" or \"local\"");
+        }
+        if self.origin_lat_deg.is_some() != self.origin_lon_deg.is_some() {
+            bail!("site.origin_lat_deg and site.origin_lon_deg go together");
+        }
+        if let Some(lat) = self.origin_lat_deg {
+            range("site.origin_lat_deg", lat, -89.0, 89.0)?;
+        }
+        if let Some(lon) = self.origin_lon_deg {
+            range("site.origin_lon_deg", lon, -180.0, 180.0)?;
+        }
+        range("site.rotation_deg", self.rotation_deg, -360.0, 360.0)?;
+        range("site.max_offset_m", self.max_offset_m, 0.0, 20.0)?;
+        range(
+            "site.max_heading_deviation_deg",
+            self.max_heading_deviation_deg,
+            1.0,
+            180.0,
+        )
     }
 }

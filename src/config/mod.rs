@@ -29,6 +29,7 @@ pub struct Config {
     pub log_format: String,
     pub scene: SceneConfig,
     pub lanes: LaneConfig,
+    pub site: SiteConfig,
     pub limits: Limits,
     pub inference: InferenceConfig,
     pub server: ServerConfig,
@@ -214,6 +215,48 @@ pub struct LaneConfig {
     pub edges_m: Vec<f64>,
 }
 
+/// The site map and its frames ([`crate::site`]); no map: road-frame updates only.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SiteConfig {
+    /// A GeoJSON FeatureCollection, one LineString (a carriageway's left edge) a feature.
+    pub map_file: String,
+    /// The map's coordinates: `wgs84` (lon/lat) or `local` (metres in the site frame).
+    pub map_frame: String,
+    /// The site frame's origin on the earth; both absent: not georeferenced (no lat/lon).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub origin_lat_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub origin_lon_deg: Option<f64>,
+    /// Angle from east to the site frame's `e` axis, counter-clockwise.
+    pub rotation_deg: f64,
+    /// How far outside a carriageway's lanes a position still matches it.
+    pub max_offset_m: f64,
+    /// A heading further than this from the carriageway's direction is implausible.
+    pub max_heading_deviation_deg: f64,
+}
+
+impl Default for SiteConfig {
+    fn default() -> Self {
+        SiteConfig {
+            map_file: String::new(),
+            map_frame: "local".into(),
+            origin_lat_deg: None,
+            origin_lon_deg: None,
+            rotation_deg: 0.0,
+            max_offset_m: 2.0,
+            max_heading_deviation_deg: 60.0,
+        }
+    }
+}
+
+impl SiteConfig {
+    pub fn frame(&self) -> crate::site::Frame {
+        let origin = self.origin_lat_deg.zip(self.origin_lon_deg);
+        crate::site::Frame::new(origin, self.rotation_deg)
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Limits {
@@ -308,6 +351,7 @@ impl Default for Config {
             log_format: "text".into(),
             scene: SceneConfig::default(),
             lanes: LaneConfig::default(),
+            site: SiteConfig::default(),
             limits: Limits::default(),
             inference: InferenceConfig::default(),
             server: ServerConfig::default(),

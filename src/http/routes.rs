@@ -455,12 +455,20 @@ pub struct Parts {
     pub auth: Arc<Auth>,
     pub shutdown: watch::Receiver<bool>,
     pub quality: Shared<Quality>,
+    pub site: Option<Arc<crate::site::Site>>,
 }
 
 /// Creates the shared state.
 pub fn new_state(p: Parts) -> Arc<AppState> {
     let scene = Scene::new(&p.cfg, p.iface.clone());
-    let feed = Feed::new(&p.cfg, scene, p.jobs, p.metrics.clone(), p.health.clone());
+    let feed = Feed::new(
+        &p.cfg,
+        scene,
+        p.jobs,
+        p.metrics.clone(),
+        p.health.clone(),
+        p.site.clone(),
+    );
     let ws_slots = WsSlots::new(&p.cfg.server, Some(p.metrics.clone()));
     let formats = Formats::new(p.cfg.server.max_stream_formats);
     let stream_budget = StreamBudget::new(

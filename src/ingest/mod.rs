@@ -11,7 +11,8 @@ use serde_json::Value;
 
 use crate::config::{LaneConfig, Limits};
 
-/// A validated update, in the road frame (metres, seconds).
+/// A validated update, in the straightened frame of its carriageway (metres, seconds): `x` from
+/// the carriageway's left edge, `y` along it ([`crate::site`] puts every input frame there).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Update {
     pub id: String,
@@ -19,6 +20,33 @@ pub struct Update {
     pub x: f64,
     pub y: f64,
     pub lane: i32,
+    /// Index of the carriageway on the site map (0 without a map).
+    pub carriageway: u16,
+    pub length: Option<f64>,
+    pub class: Option<String>,
+}
+
+/// Where an update says its vehicle is: one of three frames, chosen per update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Position {
+    /// NGSIM's road frame: `x` lateral from the left edge, `y` along the direction of travel; the
+    /// lane when the tracker knows it.
+    Road { x: f64, y: f64, lane: Option<i32> },
+    /// The site's local metric frame (metres; [`crate::site::frames`]).
+    Local { e: f64, n: f64 },
+    /// WGS84 degrees.
+    Wgs84 { lat: f64, lon: f64 },
+}
+
+/// A checked update before map matching: its position in the frame it came in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observed {
+    pub id: String,
+    pub t: f64,
+    pub pos: Position,
+    /// Degrees clockwise from north (optional; used to choose the carriageway).
+    pub heading: Option<f64>,
+    pub speed: Option<f64>,
     pub length: Option<f64>,
     pub class: Option<String>,
 }
@@ -30,23 +58,42 @@ impl Update {
         WireUpdate {
             id: WireId::Str(self.id.clone()),
             t: self.t,
-            x: self.x,
-            y: self.y,
+            x: Some(self.x),
+            y: Some(self.y),
             lane: Some(self.lane as i64),
             length: self.length,
             class: self.class.clone(),
+            ..WireUpdate::default()
         }
     }
 }
 
 /// The wire form; unknown fields are rejected so that typos (`"lan": 2`) do not pass silently.
-#[derive(Debug, Deserialize, Serialize)]
+/// The position is `x`/`y` (road frame), `e`/`n` (local metric frame) or `lat`/`lon` (WGS84):
+/// exactly one pair.
+#[derive(Debug, Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct WireUpdate {
     pub id: WireId,
     pub t: f64,
-    pub x: f64,
-    pub y: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub x: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub e: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
+    /// Degrees clockwise from north.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading: Option<f64>,
+    /// Metres a second.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lane: Option<i64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -60,6 +107,12 @@ pub struct WireUpdate {
 pub enum WireId {
     Int(i64),
     Str(String),
+}
+
+impl Default for WireId {
+    fn default() -> WireId {
+        WireId::Str(String::new())
+    }
 }
 
 impl WireId {
@@ -96,19 +149,35 @@ pub struct Rejected {
     pub reason: String,
 }
 
-/// Checks one element and turns it into an `Update`.
+/// Checks one element of a road-frame feed and turns it into an `Update` (no site map: lanes from
+/// `lanes`); the daemon itself goes through [`observe`] and [`crate::site::place`].
 pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update, Reject> {
+    crate::site::place(observe(v, limits)?, None, lanes, None)
+}
+
+/// Checks one element: its fields, its time, its position in whichever frame it came.
+pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
     let w = parse(v)?;
     let id = check_id(&w.id, limits)?;
-    check_position(&w, limits)?;
-    let lane = match w.lane {
-        Some(l) if (1..=64).contains(&l) => l as i32,
-        Some(l) => {
-            let why = format!("lane {l} outside 1..=64");
+    check_time(w.t, limits)?;
+    let pos = position(&w, limits)?;
+    if let Some(h) = w.heading {
+        if !h.is_finite() || !(0.0..=360.0).contains(&h) {
+            return Err(Reject::new(
+                "out_of_bounds",
+                "heading must be within 0..=360 degrees",
+            ));
+        }
+    }
+    if let Some(v) = w.speed {
+        if !v.is_finite() || !(0.0..=limits.max_speed_mps).contains(&v) {
+            let why = format!(
+                "speed must be within 0..={} m/s (limits.max_speed_mps)",
+                limits.max_speed_mps
+            );
             return Err(Reject::new("out_of_bounds", why));
         }
-        None => lane_from_x(w.x, &lanes.edges_m),
-    };
+    }
     if let Some(len) = w.length {
         if !len.is_finite() || !(0.0..=40.0).contains(&len) {
             let why = "length must be within 0..=40 m";
@@ -118,15 +187,88 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
     if w.class.as_ref().is_some_and(|c| c.len() > 32) {
         return Err(Reject::new("malformed", "class longer than 32 characters"));
     }
-    Ok(Update {
+    Ok(Observed {
         id,
         t: w.t,
-        x: w.x,
-        y: w.y,
-        lane,
+        pos,
+        heading: w.heading,
+        speed: w.speed,
         length: w.length,
         class: w.class,
     })
+}
+
+/// The one position pair of an update, finite and within bounds.
+fn position(w: &WireUpdate, limits: &Limits) -> Result<Position, Reject> {
+    let pairs = [(w.x, w.y), (w.e, w.n), (w.lat, w.lon)];
+    let given: Vec<usize> = (0..3)
+        .filter(|&k| pairs[k].0.is_some() || pairs[k].1.is_some())
+        .collect();
+    let [k] = given[..] else {
+        return Err(Reject::new(
+            "malformed",
+            "an update has one position: x and y (road frame), e and n (site frame) or lat and lon (WGS84)",
+        ));
+    };
+    let names = [("x", "y"), ("e", "n"), ("lat", "lon")][k];
+    let (Some(a), Some(b)) = pairs[k] else {
+        return Err(Reject::new(
+            "malformed",
+            format!("{} and {} go together", names.0, names.1),
+        ));
+    };
+    for (name, val) in [(names.0, a), (names.1, b)] {
+        if !val.is_finite() {
+            let why = format!("{name} is not a finite number");
+            return Err(Reject::new("non_finite", why));
+        }
+    }
+    if k != 0 && w.lane.is_some() {
+        return Err(Reject::new(
+            "malformed",
+            "the lane of an e/n or lat/lon update comes from the site map",
+        ));
+    }
+    let l = limits;
+    let (bounds, unit) = match k {
+        0 => ([(l.x_min_m, l.x_max_m), (l.y_min_m, l.y_max_m)], "m"),
+        1 => ([(-LOCAL_MAX_M, LOCAL_MAX_M); 2], "m"),
+        _ => ([(-90.0, 90.0), (-180.0, 180.0)], "deg"),
+    };
+    for ((name, v), (lo, hi)) in [(names.0, a), (names.1, b)].into_iter().zip(bounds) {
+        if !(lo..=hi).contains(&v) {
+            let keys = match k {
+                0 => format!(" (limits.{name}_min_m, limits.{name}_max_m)"),
+                _ => String::new(),
+            };
+            let why = format!("{name} = {v} {unit} outside [{lo}, {hi}]{keys}");
+            return Err(Reject::new("out_of_bounds", why));
+        }
+    }
+    Ok(match k {
+        0 => Position::Road {
+            x: a,
+            y: b,
+            lane: road_lane(w.lane)?,
+        },
+        1 => Position::Local { e: a, n: b },
+        _ => Position::Wgs84 { lat: a, lon: b },
+    })
+}
+
+/// How far from its origin a local position may be: any projected grid (state plane, UTM
+/// northings) fits, and squared distances stay far from overflow.
+pub const LOCAL_MAX_M: f64 = 1e7;
+
+fn road_lane(lane: Option<i64>) -> Result<Option<i32>, Reject> {
+    match lane {
+        None => Ok(None),
+        Some(l) if (1..=64).contains(&l) => Ok(Some(l as i32)),
+        Some(l) => Err(Reject::new(
+            "out_of_bounds",
+            format!("lane {l} outside 1..=64"),
+        )),
+    }
 }
 
 /// The wire form of one element: an object with the known fields only.
@@ -157,24 +299,15 @@ fn check_id(id: &WireId, limits: &Limits) -> Result<String, Reject> {
     Ok(id)
 }
 
-/// Time and position finite and within `limits`.
-fn check_position(w: &WireUpdate, limits: &Limits) -> Result<(), Reject> {
-    for (name, val) in [("t", w.t), ("x", w.x), ("y", w.y)] {
-        if !val.is_finite() {
-            let why = format!("{name} is not a finite number");
-            return Err(Reject::new("non_finite", why));
-        }
+/// Time finite and within `limits`.
+fn check_time(t: f64, limits: &Limits) -> Result<(), Reject> {
+    if !t.is_finite() {
+        return Err(Reject::new("non_finite", "t is not a finite number"));
     }
-    let l = limits;
-    for (name, unit, v, lo, hi) in [
-        ("t", "s", w.t, l.t_min_s, l.t_max_s),
-        ("x", "m", w.x, l.x_min_m, l.x_max_m),
-        ("y", "m", w.y, l.y_min_m, l.y_max_m),
-    ] {
-        if !(lo..=hi).contains(&v) {
-            let why = format!("{name} = {v} {unit} outside [{lo}, {hi}] (limits.{name}_min_{unit}, limits.{name}_max_{unit})");
-            return Err(Reject::new("out_of_bounds", why));
-        }
+    let (lo, hi) = (limits.t_min_s, limits.t_max_s);
+    if !(lo..=hi).contains(&t) {
+        let why = format!("t = {t} s outside [{lo}, {hi}] (limits.t_min_s, limits.t_max_s)");
+        return Err(Reject::new("out_of_bounds", why));
     }
     Ok(())
 }
@@ -222,7 +355,7 @@ mod tests {
         let cases = [
             (json!({"id": 1, "t": 1.0, "x": 5.0}), "malformed"),
             (
-                json!({"id": 1, "t": 1.0, "x": 5.0, "y": 1.0, "speed": 3}),
+                json!({"id": 1, "t": 1.0, "x": 5.0, "y": 1.0, "velocity": 3}),
                 "unknown_field",
             ),
             (json!({"id": "", "t": 1.0, "x": 5.0, "y": 1.0}), "bad_id"),
@@ -249,6 +382,66 @@ mod tests {
             assert_eq!(r.label, label, "{v}: {}", r.reason);
             assert!(!r.reason.is_empty());
         }
+    }
+
+    #[test]
+    fn one_position_in_one_of_three_frames() {
+        let l = Limits::default();
+        let pos = |v: Value| observe(v, &l).map(|o| o.pos);
+        assert_eq!(
+            pos(json!({"id": 1, "t": 1.0, "e": 1.5e6, "n": -2.0})).unwrap(),
+            Position::Local { e: 1.5e6, n: -2.0 }
+        );
+        assert_eq!(
+            pos(json!({"id": 1, "t": 1.0, "lat": 37.8, "lon": -122.3, "heading": 350.0})).unwrap(),
+            Position::Wgs84 {
+                lat: 37.8,
+                lon: -122.3
+            }
+        );
+        let refused = [
+            (json!({"id": 1, "t": 1.0}), "malformed"),
+            (
+                json!({"id": 1, "t": 1.0, "x": 1.0, "y": 2.0, "e": 3.0, "n": 4.0}),
+                "malformed",
+            ),
+            (json!({"id": 1, "t": 1.0, "e": 3.0}), "malformed"),
+            (
+                json!({"id": 1, "t": 1.0, "lat": 91.0, "lon": 0.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "lon": 181.0, "lat": 0.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1e8, "n": 0.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "lane": 2}),
+                "malformed",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "heading": 400.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "speed": -1.0}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "speed": 1e9}),
+                "out_of_bounds",
+            ),
+        ];
+        for (v, label) in refused {
+            let r = observe(v.clone(), &l).unwrap_err();
+            assert_eq!(r.label, label, "{v}: {}", r.reason);
+        }
+        // without a map, only the road frame is placed
+        let r = ok(json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0})).unwrap_err();
+        assert_eq!(r.label, "no_map");
     }
 
     #[test]

@@ -35,6 +35,7 @@ impl Truth {
                         x: r.x,
                         y: r.y,
                         lane: r.lane,
+                        carriageway: 0,
                     };
                     let _ = tr.push(s, f64::INFINITY);
                 }

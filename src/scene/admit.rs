@@ -31,6 +31,7 @@ impl Scene {
             x: u.x,
             y: u.y,
             lane: u.lane,
+            carriageway: u.carriageway,
         };
         if self.tracker.restitch && call.stitch_budget > 0 {
             applied.restitched = self.restitch(call, &key, src.name, &sample);
@@ -182,6 +183,10 @@ impl Scene {
         let (t, x, y) = (sample.t, sample.x, sample.y);
         if t > last.t + self.stale_timeout {
             return Ok(Restart::Gap); // reappeared after a long gap
+        }
+        if sample.carriageway != last.carriageway && t > last.t {
+            // matched on another carriageway: positions in another frame, a new track there
+            return Ok(Restart::Gap);
         }
         if !(t > last.t && self.implausible(&last, t, x, y)) {
             return Ok(Restart::No);

@@ -75,6 +75,8 @@ pub struct TickJob {
     pub ids: Vec<String>,
     pub serials: Vec<u64>,
     pub lanes: Vec<i32>,
+    /// Per vehicle: its carriageway on the site map (0 without one).
+    pub carriageways: Vec<u16>,
     /// Per vehicle: seconds coasted through a dropout (0: observed at the tick).
     pub coasted_s: Vec<f64>,
     /// Per vehicle: scene clock minus the time of its latest sample, when the tick was built.
@@ -277,6 +279,12 @@ impl Scene {
         self.apply_one_from(u, arrival, Source::ANONYMOUS)
     }
 
+    /// The carriageway of a vehicle's latest sample (map matching prefers it).
+    pub fn carriageway_of(&self, src: Source, id: &str) -> Option<u16> {
+        let v = self.vehicles.get(&vehicle_key(src.name, id))?;
+        v.track.last().map(|s| s.carriageway)
+    }
+
     /// One update of `src` on its own: a whole call.
     pub fn apply_one_from(
         &mut self,
@@ -363,6 +371,7 @@ impl Scene {
             t0: g as f64 * self.iface.dt_s,
             serials: parts.iter().map(|p| vehicle(p).serial).collect(),
             lanes: parts.iter().map(|p| p.lane).collect(),
+            carriageways: parts.iter().map(|p| p.carriageway).collect(),
             coasted_s: parts.iter().map(|p| p.coasted_s).collect(),
             sample_age_s: parts
                 .iter()
@@ -391,6 +400,7 @@ mod tests {
             x: 5.49,
             y,
             lane: 2,
+            carriageway: 0,
             length: None,
             class: None,
         }
@@ -721,6 +731,7 @@ mod tests {
             x,
             y,
             lane: 2,
+            carriageway: 0,
             length: None,
             class: None,
         }

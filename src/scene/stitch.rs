@@ -12,7 +12,7 @@ impl Scene {
     /// returns the normalised distance (<= 1 inside).
     fn gate(&self, tr: &Track, s: &Sample) -> Option<f64> {
         let last = tr.last()?;
-        if tr.len() < 2 || !(s.t > last.t) {
+        if tr.len() < 2 || !(s.t > last.t) || s.carriageway != last.carriageway {
             return None;
         }
         let gap = s.t - last.t;

@@ -1,0 +1,127 @@
+//! Map matching of one position: the carriageway (position, then direction of motion), the
+//! straightened coordinates on it (`s` along its left edge, `d` to the right of it) and the lane.
+//!
+//! A position is on a carriageway when its foot point lies within the reference line and its
+//! offset within the lanes, give or take `site.max_offset_m` (shoulders, tracker noise). Where
+//! two carriageways qualify (they never overlap, but their tolerances may), the heading decides,
+//! then the vehicle's carriageway so far, then the nearer one. A heading more than
+//! `site.max_heading_deviation_deg` from every qualifying carriageway's direction is implausible
+//! (a wrong-way driver, or a bad heading): the update is refused with that reason, and counted.
+
+use super::map::Carriageway;
+use super::Site;
+use crate::ingest::{lane_from_x, Reject};
+
+/// A position matched on the map, in the straightened frame the model works in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Matched {
+    pub carriageway: u16,
+    /// Arc length along the carriageway's left edge (the road frame's `y`).
+    pub s: f64,
+    /// Offset from the left edge, to the right (the road frame's `x`).
+    pub d: f64,
+    /// 1 = leftmost.
+    pub lane: i32,
+}
+
+struct Candidate {
+    k: usize,
+    s: f64,
+    d: f64,
+    /// Metres outside the lanes (0 inside).
+    outside: f64,
+    /// Degrees between the heading and the carriageway's direction (0 without a heading).
+    deviation: f64,
+}
+
+impl Site {
+    /// Matches a local position; `heading` in degrees clockwise from north, `prev` the vehicle's
+    /// carriageway so far.
+    pub fn locate(
+        &self,
+        p: (f64, f64),
+        heading: Option<f64>,
+        prev: Option<u16>,
+    ) -> Result<Matched, Reject> {
+        let mut cands: Vec<Candidate> = Vec::new();
+        let mut nearest = f64::INFINITY;
+        for (k, cw) in self.carriageways.iter().enumerate() {
+            let pr = cw.line.project(p);
+            let outside = (-pr.d).max(pr.d - cw.width()).max(0.0);
+            let beyond = (-pr.s).max(pr.s - cw.line.length()).max(0.0);
+            nearest = nearest.min(outside.hypot(beyond));
+            if beyond > 0.0 || outside > self.max_offset_m {
+                continue;
+            }
+            let deviation = heading.map_or(0.0, |h| {
+                let (hx, hy) = self.frame.heading_dir(h);
+                let cos = (hx * pr.dir.0 + hy * pr.dir.1).clamp(-1.0, 1.0);
+                cos.acos().to_degrees()
+            });
+            cands.push(Candidate {
+                k,
+                s: pr.s,
+                d: pr.d,
+                outside,
+                deviation,
+            });
+        }
+        if cands.is_empty() {
+            return Err(Reject::new(
+                "off_map",
+                format!(
+                    "({:.1}, {:.1}) is {nearest:.1} m off every carriageway of the site map (site.max_offset_m = {})",
+                    p.0, p.1, self.max_offset_m
+                ),
+            ));
+        }
+        let max_dev = self.max_heading_deviation_deg;
+        if cands.iter().all(|c| c.deviation > max_dev) {
+            let c = &cands[0];
+            return Err(Reject::new(
+                "implausible_heading",
+                format!(
+                    "heading {:.0} deg is {:.0} deg off the direction of carriageway {:?} (site.max_heading_deviation_deg = {max_dev})",
+                    heading.unwrap_or(f64::NAN),
+                    c.deviation,
+                    self.carriageways[c.k].name
+                ),
+            ));
+        }
+        cands.retain(|c| c.deviation <= max_dev);
+        let best = cands
+            .iter()
+            .min_by(|a, b| {
+                let pa = prev != Some(a.k as u16);
+                let pb = prev != Some(b.k as u16);
+                pa.cmp(&pb)
+                    .then(a.outside.total_cmp(&b.outside))
+                    .then(a.deviation.total_cmp(&b.deviation))
+            })
+            .expect("non-empty");
+        let cw = &self.carriageways[best.k];
+        let lane = lane_on(cw, best.s, best.d)?;
+        Ok(Matched {
+            carriageway: best.k as u16,
+            s: best.s,
+            d: best.d,
+            lane,
+        })
+    }
+}
+
+/// The lane at (s, d): the one lane rule over the carriageway's edges, then whether that lane
+/// exists there (a ramp lane only along its stretches).
+fn lane_on(cw: &Carriageway, s: f64, d: f64) -> Result<i32, Reject> {
+    let lane = lane_from_x(d, &cw.edges);
+    if !cw.lanes[lane as usize - 1].exists_at(s) {
+        return Err(Reject::new(
+            "off_map",
+            format!(
+                "lane {lane} of carriageway {:?} does not exist at s = {s:.1} m (its stretches)",
+                cw.name
+            ),
+        ));
+    }
+    Ok(lane)
+}

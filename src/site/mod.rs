@@ -1,0 +1,166 @@
+//! The site layer, between ingest and the scene: the site map, its frames, and map matching.
+//!
+//! Updates come in one of three frames ([`crate::ingest::Position`]): the road frame (`x`, `y`,
+//! NGSIM's: already straightened), the site's local metric frame (`e`, `n`) or WGS84 (`lat`,
+//! `lon`). This layer turns every one of them into the straightened frame of one carriageway —
+//! `x` = offset from its left edge, `y` = arc length along it, its lane — which is exactly the
+//! NGSIM frame the model was trained in, so the scene and the model never see a map. Each
+//! carriageway is its own scene for the neighbour grid (no neighbours across the median). On the
+//! way out, [`Site::world`] takes a predicted point back to the local frame and WGS84, with its
+//! covariance rotated into that frame.
+//!
+//! Without a map (`site.map_file` empty) there is one carriageway, the road of `lanes.edges_m`, and
+//! only road-frame updates are accepted. With a map, road-frame updates are on its first
+//! carriageway.
+
+pub mod frames;
+pub mod line;
+pub mod map;
+pub mod matching;
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+
+use crate::config::{LaneConfig, SiteConfig};
+use crate::ingest::{lane_from_x, Observed, Position, Reject, Update};
+pub use frames::Frame;
+pub use map::{Carriageway, MapFrame};
+pub use matching::Matched;
+
+/// A loaded site map, shared read-only by ingest and publication.
+#[derive(Debug, Clone)]
+pub struct Site {
+    pub frame: Frame,
+    pub carriageways: Vec<Carriageway>,
+    pub max_offset_m: f64,
+    pub max_heading_deviation_deg: f64,
+}
+
+/// A predicted point in the local frame (and WGS84 when georeferenced), its covariance rotated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorldPoint {
+    pub e: f64,
+    pub n: f64,
+    pub sigma_e: f64,
+    pub sigma_n: f64,
+    pub rho: f64,
+    pub lat_lon: Option<(f64, f64)>,
+}
+
+impl Site {
+    /// The map of `cfg`, or None without one. Refused with the file, feature and reason.
+    pub fn load(cfg: &SiteConfig) -> Result<Option<Site>> {
+        if cfg.map_file.is_empty() {
+            return Ok(None);
+        }
+        let path = Path::new(&cfg.map_file);
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading site map {}", path.display()))?;
+        Site::from_geojson(&text, &path.display().to_string(), cfg).map(Some)
+    }
+
+    pub fn from_geojson(text: &str, what: &str, cfg: &SiteConfig) -> Result<Site> {
+        let map_frame = match cfg.map_frame.as_str() {
+            "wgs84" => MapFrame::Wgs84,
+            "local" => MapFrame::Local,
+            f => bail!("site.map_frame {f:?}: \"wgs84\" (lon/lat, RFC 7946) or \"local\" (metres)"),
+        };
+        let frame = cfg.frame();
+        let carriageways = map::read(text, what, map_frame, &frame)?;
+        Ok(Site {
+            frame,
+            carriageways,
+            max_offset_m: cfg.max_offset_m,
+            max_heading_deviation_deg: cfg.max_heading_deviation_deg,
+        })
+    }
+
+    /// The local position of an update's position (None: it is in the road frame).
+    fn local(&self, pos: &Position) -> Result<Option<(f64, f64)>, Reject> {
+        match *pos {
+            Position::Road { .. } => Ok(None),
+            Position::Local { e, n } => Ok(Some((e, n))),
+            Position::Wgs84 { lat, lon } => self
+                .frame
+                .local_of_wgs84(lat, lon)
+                .map(Some)
+                .ok_or_else(|| {
+                    Reject::new(
+                    "no_georeference",
+                    "lat/lon needs a georeferenced site (site.origin_lat_deg, site.origin_lon_deg)",
+                )
+                }),
+        }
+    }
+
+    /// Where a predicted point in carriageway `cw`'s straightened frame is: local position, the
+    /// covariance `(sigma_x, sigma_y, rho)` rotated from (across, along) into (e, n), and WGS84.
+    pub fn world(&self, cw: u16, x: f64, y: f64, cov: (f64, f64, f64)) -> WorldPoint {
+        let line = &self.carriageways[cw as usize].line;
+        let ((e, n), (ux, uy)) = line.point_at(y, x);
+        // local = R [x, y]: the across axis is the right normal (uy, -ux), the along axis (ux, uy)
+        let (sx, sy, rho) = cov;
+        let (cxx, cyy, cxy) = (sx * sx, sy * sy, rho * sx * sy);
+        let (r1, r2) = ((uy, -ux), (ux, uy));
+        let cee = r1.0 * r1.0 * cxx + 2.0 * r1.0 * r2.0 * cxy + r2.0 * r2.0 * cyy;
+        let cnn = r1.1 * r1.1 * cxx + 2.0 * r1.1 * r2.1 * cxy + r2.1 * r2.1 * cyy;
+        let cen = r1.0 * r1.1 * cxx + (r1.0 * r2.1 + r1.1 * r2.0) * cxy + r2.0 * r2.1 * cyy;
+        let (se, sn) = (cee.max(0.0).sqrt(), cnn.max(0.0).sqrt());
+        let rho = if se > 0.0 && sn > 0.0 {
+            (cen / (se * sn)).clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
+        WorldPoint {
+            e,
+            n,
+            sigma_e: se,
+            sigma_n: sn,
+            rho,
+            lat_lon: self.frame.wgs84_of_local(e, n),
+        }
+    }
+}
+
+/// The update of an observation in its carriageway's straightened frame: matched on the map, or
+/// (road frame) on the first carriageway, its lane from the lane edges when not given. `prev` is
+/// the vehicle's carriageway so far.
+pub fn place(
+    obs: Observed,
+    site: Option<&Site>,
+    lanes: &LaneConfig,
+    prev: Option<u16>,
+) -> Result<Update, Reject> {
+    let m = match (&obs.pos, site) {
+        (&Position::Road { x, y, lane }, _) => {
+            let edges = site.map_or(&lanes.edges_m[..], |s| &s.carriageways[0].edges[..]);
+            Matched {
+                carriageway: 0,
+                s: y,
+                d: x,
+                lane: lane.unwrap_or_else(|| lane_from_x(x, edges)),
+            }
+        }
+        (_, None) => {
+            return Err(Reject::new(
+                "no_map",
+                "e/n and lat/lon updates need a site map (site.map_file); without one, send x and y in the road frame",
+            ))
+        }
+        (pos, Some(site)) => {
+            let p = site.local(pos)?.expect("not the road frame");
+            site.locate(p, obs.heading, prev)?
+        }
+    };
+    Ok(Update {
+        id: obs.id,
+        t: obs.t,
+        x: m.d,
+        y: m.s,
+        lane: m.lane,
+        carriageway: m.carriageway,
+        length: obs.length,
+        class: obs.class,
+    })
+}

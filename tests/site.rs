@@ -1,0 +1,275 @@
+//! The site layer on the example site (deploy/site): map matching on a curved two-direction road
+//! with ramps, the map in either frame, predictions back on the map, and bad maps refused.
+
+mod common;
+
+use common::root;
+use deeptrack::config::{Config, SiteConfig};
+use deeptrack::site::{self, Site};
+
+fn example_cfg() -> SiteConfig {
+    let path = root().join("deploy/site/config.toml");
+    let mut c = Config::from_file(&path).expect("example config").site;
+    c.map_file = root().join(&c.map_file).display().to_string();
+    c
+}
+
+fn example() -> Site {
+    Site::load(&example_cfg()).expect("loads").expect("a map")
+}
+
+/// Where lane `lane` (1 = leftmost) of carriageway `cw` has its centre at arc length `s`.
+fn lane_centre(site: &Site, cw: u16, s: f64, lane: usize) -> (f64, f64) {
+    let edges = &site.carriageways[cw as usize].edges;
+    let d = 0.5 * (edges[lane - 1] + edges[lane]);
+    let w = site.world(cw, d, s, (1.0, 1.0, 0.0));
+    (w.e, w.n)
+}
+
+#[test]
+fn every_lane_of_both_directions_matches_back_on_the_curve() {
+    let site = example();
+    assert_eq!(site.carriageways.len(), 2);
+    let (mut n, mut right) = (0, 0);
+    for cw in [0u16, 1] {
+        let c = &site.carriageways[cw as usize];
+        let len = c.line.length();
+        assert!(len > 1300.0, "{} is {len} m", c.name);
+        for lane in 1..=3 {
+            for k in 0..=130 {
+                let s = 5.0 + k as f64 * (len - 10.0) / 130.0;
+                let p = lane_centre(&site, cw, s, lane);
+                let m = site.locate(p, None, None).unwrap();
+                n += 1;
+                // where the strips of two segments overlap inside a bend, the nearer one wins:
+                // the same point, an s a few centimetres apart
+                let back = site.world(m.carriageway, m.d, m.s, (1.0, 1.0, 0.0));
+                let same_point = (back.e - p.0).hypot(back.n - p.1) < 1e-6;
+                if m.carriageway == cw
+                    && m.lane == lane as i32
+                    && (m.s - s).abs() < 0.2
+                    && same_point
+                {
+                    right += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(
+        right, n,
+        "{right} of {n} lane centres matched to their lane and s"
+    );
+}
+
+#[test]
+fn the_ramp_lane_exists_on_its_stretches_only() {
+    let site = example();
+    let on_ramp = lane_centre(&site, 0, 300.0, 4);
+    assert_eq!(site.locate(on_ramp, None, None).unwrap().lane, 4);
+    let off_ramp = lane_centre(&site, 0, 1200.0, 4);
+    assert_eq!(site.locate(off_ramp, None, None).unwrap().lane, 4);
+    let between = lane_centre(&site, 0, 800.0, 4);
+    let r = site.locate(between, None, None).unwrap_err();
+    assert_eq!(r.label, "off_map", "{}", r.reason);
+}
+
+#[test]
+fn headings_choose_and_refuse() {
+    let site = example();
+    let p = lane_centre(&site, 0, 100.0, 2); // eastbound, on the straight: heading 90
+    assert_eq!(site.locate(p, Some(95.0), None).unwrap().carriageway, 0);
+    let r = site.locate(p, Some(270.0), None).unwrap_err();
+    assert_eq!(r.label, "implausible_heading", "{}", r.reason);
+    assert!(r.reason.contains("eastbound"), "{}", r.reason);
+    // in the median, within both carriageways' tolerance: the heading decides
+    let median = {
+        let w = site.world(0, -2.0, 200.0, (1.0, 1.0, 0.0));
+        (w.e, w.n)
+    };
+    assert_eq!(
+        site.locate(median, Some(90.0), None).unwrap().carriageway,
+        0
+    );
+    assert_eq!(
+        site.locate(median, Some(270.0), None).unwrap().carriageway,
+        1
+    );
+    // without one, the vehicle's carriageway so far
+    assert_eq!(site.locate(median, None, Some(1)).unwrap().carriageway, 1);
+    assert_eq!(site.locate(median, None, Some(0)).unwrap().carriageway, 0);
+}
+
+#[test]
+fn positions_off_every_carriageway_are_refused_with_the_distance() {
+    let site = example();
+    for p in [(200.0, -60.0), (-50.0, -5.0), (5000.0, 5000.0)] {
+        let r = site.locate(p, None, None).unwrap_err();
+        assert_eq!(r.label, "off_map", "{p:?}");
+        assert!(r.reason.contains("m off every carriageway"), "{}", r.reason);
+    }
+}
+
+#[test]
+fn a_lon_lat_map_matches_like_the_local_one() {
+    let cfg = example_cfg();
+    let local = example();
+    // the same map written in lon/lat through the site's own frame
+    let text = std::fs::read_to_string(&cfg.map_file).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for f in v["features"].as_array_mut().unwrap() {
+        for c in f["geometry"]["coordinates"].as_array_mut().unwrap() {
+            let (e, n) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
+            let (lat, lon) = local.frame.wgs84_of_local(e, n).unwrap();
+            *c = serde_json::json!([lon, lat]);
+        }
+    }
+    let wcfg = SiteConfig {
+        map_frame: "wgs84".into(),
+        ..cfg.clone()
+    };
+    let wgs = Site::from_geojson(&v.to_string(), "lon/lat map", &wcfg).unwrap();
+    let mut worst: f64 = 0.0;
+    for s in [20.0, 390.0, 650.0, 900.0, 1300.0] {
+        let p = lane_centre(&local, 0, s, 2);
+        let (a, b) = (
+            local.locate(p, None, None).unwrap(),
+            wgs.locate(p, None, None).unwrap(),
+        );
+        assert_eq!((a.carriageway, a.lane), (b.carriageway, b.lane));
+        worst = worst.max((a.s - b.s).abs()).max((a.d - b.d).abs());
+    }
+    assert!(worst < 0.005, "lon/lat map differs by {worst} m");
+}
+
+#[test]
+fn wgs84_in_and_out_round_trips_within_5_cm() {
+    let site = example();
+    let obs = |lat: f64, lon: f64| deeptrack::ingest::Observed {
+        id: "a".into(),
+        t: 1.0,
+        pos: deeptrack::ingest::Position::Wgs84 { lat, lon },
+        heading: None,
+        speed: None,
+        length: None,
+        class: None,
+    };
+    let lanes = Config::default().lanes;
+    let mut worst: f64 = 0.0;
+    for s in [10.0, 500.0, 700.0, 1250.0] {
+        for lane in 1..=3 {
+            let w = site.world(1, (lane as f64 - 0.5) * 3.66, s, (1.0, 1.0, 0.0));
+            let (lat, lon) = w.lat_lon.unwrap();
+            let u = site::place(obs(lat, lon), Some(&site), &lanes, None).unwrap();
+            assert_eq!((u.carriageway, u.lane), (1, lane));
+            let back = site.world(u.carriageway, u.x, u.y, (1.0, 1.0, 0.0));
+            worst = worst.max((back.e - w.e).hypot(back.n - w.n));
+            let (lat2, lon2) = back.lat_lon.unwrap();
+            let (e2, n2) = site.frame.local_of_wgs84(lat2, lon2).unwrap();
+            worst = worst.max((e2 - w.e).hypot(n2 - w.n));
+        }
+    }
+    assert!(worst < 0.05, "round trip off by {worst} m");
+}
+
+#[test]
+fn the_gaussian_turns_with_the_road() {
+    let site = example();
+    // on the first straight the road runs east: along-track sigma is sigma_e
+    let w = site.world(0, 5.0, 100.0, (0.5, 3.0, 0.0));
+    assert!(
+        (w.sigma_e - 3.0).abs() < 1e-9 && (w.sigma_n - 0.5).abs() < 1e-9,
+        "{w:?}"
+    );
+    // after the 60 degree curve it runs 60 degrees north of east
+    let w = site.world(0, 5.0, 1300.0, (0.5, 3.0, 0.0));
+    let (c, s) = (60f64.to_radians().cos(), 60f64.to_radians().sin());
+    let cee = (3.0 * c).powi(2) + (0.5 * s).powi(2);
+    assert!((w.sigma_e - cee.sqrt()).abs() < 1e-3, "{w:?}");
+    assert!(w.rho > 0.5, "along-track spread is north-east: {w:?}");
+}
+
+fn refused(text: &str) -> String {
+    let cfg = example_cfg();
+    format!(
+        "{:#}",
+        Site::from_geojson(text, "bad.geojson", &cfg).unwrap_err()
+    )
+}
+
+fn one(coords: &str, lanes: &str) -> String {
+    format!(
+        r#"{{"type":"FeatureCollection","features":[{{"type":"Feature","properties":{{"carriageway":"a","lanes":{lanes}}},"geometry":{{"type":"LineString","coordinates":{coords}}}}}]}}"#
+    )
+}
+
+#[test]
+fn bad_maps_are_refused_with_the_file_the_feature_and_the_reason() {
+    let lanes = r#"[{"width_m":3.66},{"width_m":3.66}]"#;
+    let cases = [
+        ("{not json".to_string(), "not GeoJSON"),
+        (
+            r#"{"type":"Feature","properties":{},"geometry":null}"#.into(),
+            "FeatureCollection",
+        ),
+        (
+            one("[[0,0],[100,0],[100,50],[50,-20]]", lanes),
+            "its reference line crosses itself",
+        ),
+        (
+            one("[[0,0],[100,0],[100,-5],[0,-5]]", lanes),
+            "its outline",
+        ),
+        (one("[[0,0],[100,0]]", r#"[{"width_m":0}]"#), "width_m"),
+        (one("[[0,0],[0,0]]", lanes), "two distinct points"),
+        (
+            one(
+                "[[0,0],[100,0]]",
+                r#"[{"width_m":3.5,"stretches":[{"from_s":50,"to_s":10}]}]"#,
+            ),
+            "from_s must be below",
+        ),
+        (
+            one("[[0,0],[100,0]]", r#"[{"width_m":3.5,"speed":3}]"#),
+            "properties",
+        ),
+        (
+            r#"{"type":"FeatureCollection","features":[
+              {"type":"Feature","properties":{"carriageway":"a","lanes":[{"width_m":3.66}]},"geometry":{"type":"LineString","coordinates":[[0,0],[100,0]]}},
+              {"type":"Feature","properties":{"carriageway":"b","lanes":[{"width_m":3.66}]},"geometry":{"type":"LineString","coordinates":[[100,-2],[0,-2]]}}]}"#
+                .into(),
+            "overlap",
+        ),
+        (
+            one("[[0,0],[100,0]]", r#"[{"width_m":3.66}]"#).replace("LineString", "Point"),
+            "",
+        ),
+    ];
+    for (text, why) in cases {
+        let e = refused(&text);
+        assert!(e.contains("bad.geojson"), "{e}");
+        assert!(e.contains(why), "expected {why:?} in: {e}");
+    }
+    let e = refused(&one("[[0,0],[100,0],[100,50],[50,-20]]", lanes));
+    assert!(e.contains("feature 0") && e.contains("\"a\""), "{e}");
+}
+
+#[test]
+fn the_daemon_refuses_to_start_on_a_bad_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("crossing.geojson");
+    let lanes = r#"[{"width_m":3.66}]"#;
+    std::fs::write(&path, one("[[0,0],[100,0],[100,50],[50,-20]]", lanes)).unwrap();
+    let mut cfg = Config::default();
+    cfg.site.map_file = path.display().to_string();
+    let e = format!("{:#}", Site::load(&cfg.site).unwrap_err());
+    assert!(
+        e.contains("crossing.geojson") && e.contains("crosses itself"),
+        "{e}"
+    );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    cfg.listen = "127.0.0.1:0".into();
+    cfg.model = common::model_path();
+    let r = rt.block_on(deeptrack::server::start(cfg, std::future::pending()));
+    let e = format!("{:#}", r.err().expect("refused"));
+    assert!(e.contains("crosses itself"), "{e}");
+}
