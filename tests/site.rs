@@ -273,3 +273,156 @@ fn the_daemon_refuses_to_start_on_a_bad_map() {
     let e = format!("{:#}", r.err().expect("refused"));
     assert!(e.contains("crosses itself"), "{e}");
 }
+
+/// A vehicle at 25 m/s along a lane centre of the example site, as an update in the site frame
+/// (eastbound) or in lat/lon (westbound), with or without a heading.
+fn on_site(site: &Site, id: &str, cw: u16, lane: usize, s0: f64, t: f64) -> serde_json::Value {
+    let s = s0 + 25.0 * t;
+    let d = (lane as f64 - 0.5) * 3.66;
+    let w = site.world(cw, d, s, (1.0, 1.0, 0.0));
+    match cw {
+        0 => serde_json::json!({"id": id, "t": t, "e": w.e, "n": w.n}),
+        _ => {
+            let (lat, lon) = w.lat_lon.unwrap();
+            serde_json::json!({"id": id, "t": t, "lat": lat, "lon": lon})
+        }
+    }
+}
+
+async fn predictions_at(base: &str, t0: f64) -> deeptrack::api::TickResult {
+    for _ in 0..100 {
+        let t: deeptrack::api::TickResult = reqwest::get(format!("{base}/v1/predictions"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap_or_default();
+        if (t.t0 - t0).abs() < 1e-6 {
+            return t;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("no tick at t0 = {t0}");
+}
+
+/// Feeds 5 s of `vehicles` (id, carriageway, lane, s at t = 0) and returns the tick at 4.8 s.
+async fn drive(vehicles: &[(&str, u16, usize, f64)]) -> deeptrack::api::TickResult {
+    let site = example();
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    let d = common::start(cfg).await;
+    let client = reqwest::Client::new();
+    for k in 0..=50 {
+        let t = k as f64 * 0.1;
+        let batch: Vec<_> = vehicles
+            .iter()
+            .map(|&(id, cw, lane, s0)| on_site(&site, id, cw, lane, s0, t))
+            .collect();
+        let r: deeptrack::api::IngestResponse = client
+            .post(format!("{}/v1/tracks", d.base))
+            .json(&batch)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(r.accepted, batch.len(), "{:?}", r.first_reason());
+    }
+    predictions_at(&d.base, 4.8).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn both_directions_in_one_daemon_never_neighbour_each_other() {
+    // e1 on the eastbound curve, w1 westbound beside it across the median at an s 5 m ahead in its
+    // own frame: one grid over both would make w1 e1's neighbour (lane 1 of each, dy = 5 m)
+    let alone = drive(&[("e1", 0, 1, 500.0), ("e2", 0, 2, 520.0)]).await;
+    let both = drive(&[
+        ("e1", 0, 1, 500.0),
+        ("e2", 0, 2, 520.0),
+        ("w1", 1, 1, 505.0),
+    ])
+    .await;
+    let pick = |t: &deeptrack::api::TickResult, id: &str| {
+        t.predictions.iter().find(|p| p.id == id).unwrap().clone()
+    };
+    for id in ["e1", "e2"] {
+        let (a, b) = (pick(&alone, id), pick(&both, id));
+        assert_eq!(
+            a.points, b.points,
+            "{id}'s prediction changed with westbound traffic"
+        );
+        assert_eq!(a.carriageway.as_deref(), Some("eastbound"));
+    }
+    assert_eq!(pick(&both, "w1").carriageway.as_deref(), Some("westbound"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn predictions_come_back_on_the_map_and_in_lat_lon() {
+    let site = example();
+    let tick = drive(&[("e1", 0, 2, 450.0), ("w1", 1, 3, 300.0)]).await;
+    assert_eq!(tick.predictions.len(), 2);
+    let mut worst_geo: f64 = 0.0;
+    for p in &tick.predictions {
+        let (cw, lane, s0) = if p.id == "e1" {
+            (0, 2, 450.0)
+        } else {
+            (1, 3, 300.0)
+        };
+        // the first step is 0.2 s ahead: the map point is next to the true position on the curve
+        let q = &p.points[0];
+        let m = q.map.expect("a map point");
+        let truth = site.world(
+            cw,
+            (lane as f64 - 0.5) * 3.66,
+            s0 + 25.0 * q.t,
+            (1.0, 1.0, 0.0),
+        );
+        let err = (m.e - truth.e).hypot(m.n - truth.n);
+        assert!(err < 0.5, "{}: 0.2 s ahead {err:.2} m from the truth", p.id);
+        for q in &p.points {
+            let m = q.map.unwrap();
+            let (e, n) = site
+                .frame
+                .local_of_wgs84(m.lat.unwrap(), m.lon.unwrap())
+                .unwrap();
+            worst_geo = worst_geo.max((e - m.e).hypot(n - m.n));
+            assert!(m.sigma_e > 0.0 && m.sigma_n > 0.0 && m.rho.abs() < 1.0);
+        }
+    }
+    assert!(worst_geo < 0.05, "lat/lon {worst_geo} m from the map point");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn off_map_and_wrong_way_updates_are_refused_with_the_reason_and_counted() {
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    let d = common::start(cfg).await;
+    let batch = serde_json::json!([
+        {"id": "ok", "t": 1.0, "e": 100.0, "n": -5.0, "heading": 90.0},
+        {"id": "off", "t": 1.0, "e": 100.0, "n": -80.0},
+        {"id": "wrong", "t": 1.0, "e": 100.0, "n": -5.0, "heading": 270.0},
+        {"id": "road", "t": 1.0, "x": 5.0, "y": 100.0},
+    ]);
+    let r: deeptrack::api::IngestResponse = reqwest::Client::new()
+        .post(format!("{}/v1/tracks", d.base))
+        .json(&batch)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(r.accepted, 2, "{r:?}");
+    let codes: Vec<(usize, &str)> = r
+        .rejected
+        .iter()
+        .map(|x| (x.index, x.code.as_str()))
+        .collect();
+    assert_eq!(codes, vec![(1, "off_map"), (2, "implausible_heading")]);
+    let m = common::metrics_text(&d.base).await;
+    for code in ["off_map", "implausible_heading"] {
+        let name = format!("deeptrack_track_updates_total{{result=\"{code}\"}}");
+        assert_eq!(common::metric(&m, &name), 1.0, "{code}");
+    }
+}
