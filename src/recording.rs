@@ -22,6 +22,9 @@ pub struct Row {
     pub lane: i32,
     pub length: Option<f64>,
     pub class: Option<&'static str>,
+    /// NGSIM's Global_X/Global_Y in metres (state-plane grid): the same position in a site frame;
+    /// None where the format has no such columns.
+    pub world: Option<(f64, f64)>,
 }
 
 impl Row {
@@ -163,6 +166,7 @@ fn read_ngsim_file(path: &Path) -> Result<Vec<(Row, i64)>> {
                 lane: g(13, "Lane_ID")? as i32,
                 length: Some(g(8, "v_Length")? * M_PER_FT),
                 class: class_name(g(10, "v_Class")?),
+                world: Some((g(6, "Global_X")? * M_PER_FT, g(7, "Global_Y")? * M_PER_FT)),
             },
             g(3, "Global_Time")? as i64,
         ));
@@ -201,6 +205,7 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
                     lane: crate::ingest::lane_from_x(x, &edges),
                     length: None,
                     class: None,
+                    world: None,
                 },
                 g(3, "Global_Time")? as i64,
             ));

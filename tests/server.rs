@@ -4,7 +4,6 @@
 mod common;
 
 use std::collections::HashMap;
-use std::time::Duration;
 
 use common::*;
 use deeptrack::publish::TickResult;
@@ -38,59 +37,6 @@ async fn get(d: &Daemon, path: &str) -> (u16, Value) {
 
 async fn metrics(d: &Daemon) -> String {
     metrics_text(&d.base).await
-}
-
-/// A prediction-stream client collecting every tick until told where to stop.
-struct Collector {
-    stop_at: tokio::sync::watch::Sender<i64>,
-    handle: tokio::task::JoinHandle<Vec<TickResult>>,
-}
-
-impl Collector {
-    /// Every tick up to and including `last`.
-    async fn until(self, last: i64) -> Vec<TickResult> {
-        self.stop_at.send(last).unwrap();
-        tokio::time::timeout(Duration::from_secs(20), self.handle)
-            .await
-            .expect("stream ended")
-            .unwrap()
-    }
-}
-
-async fn subscribe(d: &Daemon) -> Collector {
-    let (mut ws, _) = tokio_tungstenite::connect_async(format!("{}/v1/predictions/stream", d.ws))
-        .await
-        .unwrap();
-    let (tx, rx) = tokio::sync::watch::channel(i64::MAX);
-    let handle = tokio::spawn(async move {
-        let mut out: Vec<TickResult> = Vec::new();
-        while let Some(Ok(m)) = ws.next().await {
-            if let Message::Text(t) = m {
-                out.push(serde_json::from_str::<TickResult>(&t).unwrap());
-            }
-            if out.last().is_some_and(|t| t.tick >= *rx.borrow()) {
-                break;
-            }
-        }
-        out
-    });
-    Collector {
-        stop_at: tx,
-        handle,
-    }
-}
-
-/// Waits until every tick due so far has been published; returns the last one.
-async fn settle(d: &Daemon) -> i64 {
-    for _ in 0..200 {
-        let (_, s) = get(d, "/v1/status").await;
-        let next = s["next_tick"].as_i64().unwrap();
-        if Some(next - 1) == s["last_published_tick"].as_i64() {
-            return next - 1;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    panic!("ticks did not settle");
 }
 
 fn check_against_fixture(ticks: &[TickResult]) {

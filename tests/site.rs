@@ -426,3 +426,165 @@ async fn off_map_and_wrong_way_updates_are_refused_with_the_reason_and_counted()
         assert_eq!(common::metric(&m, &name), 1.0, "{code}");
     }
 }
+
+fn i80_minute() -> std::path::PathBuf {
+    root().join(
+        "../shared/data/ngsim-real/i80-1600-first-minute/smoothed_trajectories-0400-0415_deli_downsampled_by_4_0-1mins_no_overlap.csv",
+    )
+}
+
+/// Every tick of the I-80 minute fed to a daemon, each row as `update(row)`, in 0.1 s batches.
+async fn feed_i80(
+    cfg: Config,
+    update: impl Fn(&deeptrack::recording::Row) -> deeptrack::ingest::WireUpdate,
+) -> Vec<deeptrack::api::TickResult> {
+    let rec = deeptrack::recording::read(&i80_minute(), None).unwrap();
+    let d = common::start(cfg).await;
+    let stream = common::subscribe(&d).await;
+    let client = reqwest::Client::new();
+    let mut batches: Vec<Vec<deeptrack::ingest::WireUpdate>> = Vec::new();
+    let mut last_k = -1;
+    for r in &rec.rows {
+        let k = (r.t * 10.0).floor() as i64;
+        if k != last_k {
+            batches.push(Vec::new());
+            last_k = k;
+        }
+        batches.last_mut().unwrap().push(update(r));
+    }
+    for b in &batches {
+        let r: deeptrack::api::IngestResponse = client
+            .post(format!("{}/v1/tracks", d.base))
+            .json(b)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(r.accepted, b.len(), "{:?}", r.first_reason());
+    }
+    let last = common::settle(&d).await;
+    stream.until(last).await
+}
+
+fn road_update(r: &deeptrack::recording::Row) -> deeptrack::ingest::WireUpdate {
+    deeptrack::ingest::WireUpdate {
+        id: deeptrack::ingest::WireId::Int(r.id),
+        t: r.t,
+        x: Some(r.x),
+        y: Some(r.y),
+        ..Default::default()
+    }
+}
+
+fn local_update(
+    r: &deeptrack::recording::Row,
+    (e, n): (f64, f64),
+) -> deeptrack::ingest::WireUpdate {
+    deeptrack::ingest::WireUpdate {
+        id: deeptrack::ingest::WireId::Int(r.id),
+        t: r.t,
+        e: Some(e),
+        n: Some(n),
+        ..Default::default()
+    }
+}
+
+fn i80_cfg() -> Config {
+    let mut cfg = common::test_config();
+    cfg.site.map_file = root()
+        .join("tests/fixtures/i80-site.geojson")
+        .display()
+        .to_string();
+    cfg
+}
+
+/// Point distances between two feeds' predictions of the same (tick, vehicle), sorted.
+fn differences(a: &[deeptrack::api::TickResult], b: &[deeptrack::api::TickResult]) -> Vec<f64> {
+    let by_key: std::collections::HashMap<(i64, &str), &deeptrack::api::Prediction> = a
+        .iter()
+        .flat_map(|t| {
+            t.predictions
+                .iter()
+                .map(move |p| ((t.tick, p.id.as_str()), p))
+        })
+        .collect();
+    // compared on the (tick, vehicle) pairs both streams delivered: a stream client that falls
+    // behind under the test suite's load may miss a tick
+    let mut diffs: Vec<f64> = Vec::new();
+    let (mut n_b, mut both) = (0, 0);
+    for t in b {
+        for p in &t.predictions {
+            n_b += 1;
+            let Some(q) = by_key.get(&(t.tick, p.id.as_str())) else {
+                continue;
+            };
+            both += 1;
+            for (a, b) in p.points.iter().zip(&q.points) {
+                diffs.push((a.x - b.x).hypot(a.y - b.y));
+            }
+        }
+    }
+    let most = by_key.len().max(n_b);
+    assert!(
+        both as f64 >= 0.97 * most as f64,
+        "{both} of {most} predictions in both feeds"
+    );
+    diffs.sort_by(f64::total_cmp);
+    diffs
+}
+
+fn describe(what: &str, d: &[f64]) -> String {
+    let q = |f: f64| d[((d.len() - 1) as f64 * f) as usize];
+    let within = d.iter().filter(|&&x| x <= 0.1).count() as f64 / d.len() as f64;
+    format!(
+        "{what}: {} points; difference median {:.4} m, p90 {:.4} m, p99 {:.4} m, max {:.4} m; {:.1} % within 0.1 m",
+        d.len(),
+        q(0.5),
+        q(0.9),
+        q(0.99),
+        d[d.len() - 1],
+        100.0 * within
+    )
+}
+
+/// The I-80 minute in the road frame, and in state-plane metres two ways: through the map (the
+/// site layer's own error: none), and NGSIM's own Global_X/Global_Y columns (the data's error:
+/// they jitter against Local_X/Local_Y by about 4.5 cm a 0.5 s step, which the velocity estimate
+/// and 5 s of horizon multiply; `scripts/i80_site_map.py` measures the map's fit).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_i80_minute_fed_in_state_plane_coordinates_predicts_as_in_the_road_frame() {
+    assert!(
+        i80_minute().is_file(),
+        "{} is missing",
+        i80_minute().display()
+    );
+    let site = Site::load(&i80_cfg().site).unwrap().unwrap();
+    let road = feed_i80(common::test_config(), road_update).await;
+    let through_map = feed_i80(i80_cfg(), |r| {
+        let w = site.world(0, r.x, r.y, (1.0, 1.0, 0.0));
+        local_update(r, (w.e, w.n))
+    })
+    .await;
+    let global = feed_i80(i80_cfg(), |r| local_update(r, r.world.expect("Global_X/Y"))).await;
+    let exact = differences(&road, &through_map);
+    let data = differences(&road, &global);
+    eprintln!(
+        "{}",
+        describe("I-80 minute, road frame vs e/n through the map", &exact)
+    );
+    eprintln!(
+        "{}",
+        describe("I-80 minute, road frame vs NGSIM Global_X/Y", &data)
+    );
+    assert!(exact.len() > 200_000, "{} points compared", exact.len());
+    assert!(data.len() > 200_000, "{} points compared", data.len());
+    assert!(
+        exact[exact.len() - 1] < 0.01,
+        "the site layer adds {} m",
+        exact[exact.len() - 1]
+    );
+    let median = data[data.len() / 2];
+    assert!(median < 0.3, "Global_X/Y: median difference {median:.3} m");
+}

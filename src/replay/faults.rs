@@ -266,6 +266,7 @@ mod tests {
                     lane: (v % 3) as i32 + 1,
                     length: None,
                     class: None,
+                    world: None,
                 });
             }
         }

@@ -4,9 +4,14 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+use std::time::Duration;
+
+use deeptrack::api::TickResult;
 use deeptrack::config::Config;
 use deeptrack::recording::{self, Recording};
+use futures::StreamExt;
 use serde_json::Value;
+use tokio_tungstenite::tungstenite::Message;
 
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -170,4 +175,62 @@ pub fn metric(text: &str, name: &str) -> f64 {
         .and_then(|l| l.rsplit(' ').next())
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| panic!("metric {name} missing"))
+}
+
+/// A prediction-stream client collecting every tick until told where to stop.
+pub struct Collector {
+    stop_at: tokio::sync::watch::Sender<i64>,
+    handle: tokio::task::JoinHandle<Vec<TickResult>>,
+}
+
+impl Collector {
+    /// Every tick up to and including `last`.
+    pub async fn until(self, last: i64) -> Vec<TickResult> {
+        self.stop_at.send(last).unwrap();
+        tokio::time::timeout(Duration::from_secs(20), self.handle)
+            .await
+            .expect("stream ended")
+            .unwrap()
+    }
+}
+
+pub async fn subscribe(d: &Daemon) -> Collector {
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("{}/v1/predictions/stream", d.ws))
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::watch::channel(i64::MAX);
+    let handle = tokio::spawn(async move {
+        let mut out: Vec<TickResult> = Vec::new();
+        while let Some(Ok(m)) = ws.next().await {
+            if let Message::Text(t) = m {
+                out.push(serde_json::from_str::<TickResult>(&t).unwrap());
+            }
+            if out.last().is_some_and(|t| t.tick >= *rx.borrow()) {
+                break;
+            }
+        }
+        out
+    });
+    Collector {
+        stop_at: tx,
+        handle,
+    }
+}
+
+/// Waits until every tick due so far has been published; returns the last one.
+pub async fn settle(d: &Daemon) -> i64 {
+    for _ in 0..200 {
+        let s: Value = reqwest::get(format!("{}/v1/status", d.base))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let next = s["next_tick"].as_i64().unwrap();
+        if Some(next - 1) == s["last_published_tick"].as_i64() {
+            return next - 1;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("ticks did not settle");
 }
