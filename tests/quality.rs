@@ -315,6 +315,7 @@ fn the_default_config_documents_every_new_section() {
         "[plausibility]",
         "[quality]",
         "[fallback]",
+        "[site]",
     ] {
         assert!(text.contains(s), "{s}");
     }

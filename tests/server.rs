@@ -287,7 +287,7 @@ async fn bad_input_gets_4xx_with_a_reason_and_valid_data_is_kept() {
     assert_eq!(s, 200, "the valid update beside the bad one was kept");
     // unknown fields, non-finite after parsing (1e999 overflows), out of bounds, bad id
     let bad = json!([
-        {"id": "c", "t": 2.0, "x": 5.0, "y": 1.0, "speed": 3.0},
+        {"id": "c", "t": 2.0, "x": 5.0, "y": 1.0, "velocity": 3.0},
         {"id": "c", "t": 2.0, "x": 500.0, "y": 1.0},
         {"id": "", "t": 2.0, "x": 5.0, "y": 1.0},
         ok("c", 2.0)

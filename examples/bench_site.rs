@@ -1,0 +1,86 @@
+//! The 200-vehicle tick with and without a site map, side by side in one process (the issue's
+//! "with map matching on"): map matching of the tick's updates (two 10 Hz updates a vehicle per
+//! 0.2 s tick) plus the full tick, its publication carrying map points and lat/lon.
+//!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3
+
+use std::time::Instant;
+
+use deeptrack::config::Config;
+use deeptrack::ingest::{Observed, Position};
+use deeptrack::model::Model;
+use deeptrack::pipeline::{run_job, Pipeline};
+use deeptrack::site::{self, Site};
+use deeptrack::synth;
+
+#[path = "common/args.rs"]
+mod args;
+use args::arg;
+
+fn median(budget: f64, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < 5 || (start.elapsed().as_secs_f64() < budget && times.len() < 2000) {
+        let t = Instant::now();
+        f();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let model = Model::load(
+        std::path::Path::new(&arg("--model", "models/deeptrack.onnx")),
+        &[64, 256],
+    )?;
+    let budget: f64 = arg("--seconds", "3").parse()?;
+    let n: usize = arg("--vehicles", "200").parse()?;
+    let cfg: Config = Config::from_file("deploy/site/config.toml".as_ref())?;
+    let site = Site::load(&cfg.site)?.expect("the example site has a map");
+    let (mut sc, g) = synth::loaded_scene(n, &model.iface);
+    // one tick's updates (two per vehicle) in the site frame, on the example site's curve
+    let obs: Vec<Observed> = synth::scene(n, 3, 3.9, 4.0)
+        .into_iter()
+        .map(|u| {
+            let w = site.world(0, u.x.min(10.9), u.y + 300.0, (1.0, 1.0, 0.0));
+            Observed {
+                id: u.id,
+                t: u.t,
+                pos: Position::Local { e: w.e, n: w.n },
+                heading: None,
+                speed: None,
+                length: None,
+                class: None,
+            }
+        })
+        .collect();
+    let matching = median(budget, || {
+        for o in &obs {
+            let _ = std::hint::black_box(site::place(o.clone(), Some(&site), &cfg.lanes, Some(0)));
+        }
+    });
+    for (name, with) in [
+        ("road frame", None),
+        ("site map", Some(std::sync::Arc::new(site.clone()))),
+    ] {
+        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with.clone());
+        let mut next = 0;
+        let tick = median(budget, || {
+            let mut job = sc.snapshot(g);
+            job.g += next;
+            next += 1;
+            let r = run_job(&model, &job, &pl).unwrap();
+            std::hint::black_box(serde_json::to_string(&r).unwrap());
+        });
+        let m = if with.is_some() { matching } else { 0.0 };
+        println!(
+            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}}}",
+            if with.is_some() { obs.len() } else { 0 },
+            m * 1e3,
+            tick * 1e3,
+            (tick + m) * 1e3
+        );
+    }
+    Ok(())
+}
