@@ -46,6 +46,9 @@ pub struct Prediction {
     /// Its carriageway's name on the site map (absent without a map).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub carriageway: Option<String>,
+    /// The position at t0 on the site map (absent without a map).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map0: Option<MapPoint>,
     pub points: Vec<Point>,
     /// Which model produced it: `network`, or the kinematic fallback (`cv`, `decay`).
     #[serde(default = "network")]

@@ -14,6 +14,7 @@
 pub mod api;
 pub mod config;
 pub mod feed;
+pub mod geojson_out;
 pub mod grid;
 pub mod http;
 pub mod ingest;

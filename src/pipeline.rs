@@ -265,6 +265,7 @@ pub fn publication(
                 x0: ox,
                 y0: oy,
                 carriageway: site.map(|s| s.carriageways[cw as usize].name.clone()),
+                map0: on_map(ox, oy, &Pt::default()),
                 points: trajs[i][kind as usize]
                     .iter()
                     .enumerate()

@@ -28,6 +28,8 @@ use crate::pipeline::{run_job, Pipeline};
 pub struct Latest {
     pub tick: Arc<TickResult>,
     pub text: Bytes,
+    /// The tick as GeoJSON, made by the first reader that asks (None: no lon/lat to give).
+    pub geojson: Arc<std::sync::OnceLock<Option<Bytes>>>,
     pub index: HashMap<String, usize>,
     pub skipped: HashMap<String, Skip>,
 }
@@ -38,6 +40,7 @@ impl Default for Latest {
         Latest {
             text: serde_json::to_vec(&*tick).expect("serializable").into(),
             tick,
+            geojson: Default::default(),
             index: HashMap::new(),
             skipped: HashMap::new(),
         }
@@ -163,6 +166,7 @@ pub fn spawn_worker(
                     *l = Latest {
                         tick: published.tick.clone(),
                         text: published.text.clone(),
+                        geojson: Default::default(),
                         index,
                         skipped,
                     };

@@ -81,6 +81,7 @@ impl Format {
             x0: self.round(p.x0),
             y0: self.round(p.y0),
             carriageway: p.carriageway.clone(),
+            map0: p.map0.map(|m| self.map_point(m)),
             points: pts
                 .into_iter()
                 .map(|mut q| {
@@ -456,6 +457,7 @@ mod tests {
                     x0: 1.0 + i as f64 / 3.0,
                     y0: 10.0 * i as f64 + 0.123456789,
                     carriageway: None,
+                    map0: None,
                     points: (1..=25)
                         .map(|k| Point {
                             t: 8.4 + 0.2 * k as f64,

@@ -253,6 +253,17 @@ fn bad_maps_are_refused_with_the_file_the_feature_and_the_reason() {
     assert!(e.contains("feature 0") && e.contains("\"a\""), "{e}");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn geojson_needs_a_georeferenced_map() {
+    let d = common::start(common::test_config()).await;
+    let r = reqwest::get(format!("{}/v1/predictions?format=geojson", d.base))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    let body: deeptrack::api::Refusal = r.json().await.unwrap();
+    assert_eq!(body.code, "no_georeference");
+}
+
 #[test]
 fn the_daemon_refuses_to_start_on_a_bad_map() {
     let dir = tempfile::tempdir().unwrap();
@@ -307,6 +318,13 @@ async fn predictions_at(base: &str, t0: f64) -> deeptrack::api::TickResult {
 
 /// Feeds 5 s of `vehicles` (id, carriageway, lane, s at t = 0) and returns the tick at 4.8 s.
 async fn drive(vehicles: &[(&str, u16, usize, f64)]) -> deeptrack::api::TickResult {
+    drive_and_read(vehicles).await.0
+}
+
+/// [`drive`], and the same tick as GeoJSON.
+async fn drive_and_read(
+    vehicles: &[(&str, u16, usize, f64)],
+) -> (deeptrack::api::TickResult, serde_json::Value) {
     let site = example();
     let mut cfg = common::test_config();
     cfg.site = example_cfg();
@@ -329,7 +347,13 @@ async fn drive(vehicles: &[(&str, u16, usize, f64)]) -> deeptrack::api::TickResu
             .unwrap();
         assert_eq!(r.accepted, batch.len(), "{:?}", r.first_reason());
     }
-    predictions_at(&d.base, 4.8).await
+    let tick = predictions_at(&d.base, 4.8).await;
+    let r = reqwest::get(format!("{}/v1/predictions?format=geojson", d.base))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/geo+json");
+    (tick, r.json().await.unwrap())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -360,8 +384,38 @@ async fn both_directions_in_one_daemon_never_neighbour_each_other() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn predictions_come_back_on_the_map_and_in_lat_lon() {
     let site = example();
-    let tick = drive(&[("e1", 0, 2, 450.0), ("w1", 1, 3, 300.0)]).await;
+    let (tick, gj) = drive_and_read(&[("e1", 0, 2, 450.0), ("w1", 1, 3, 300.0)]).await;
     assert_eq!(tick.predictions.len(), 2);
+    // GeoJSON: a LineString a vehicle, from its position at t0 through its 25 points, in lon/lat
+    let features = gj["features"].as_array().unwrap();
+    assert_eq!(features.len(), 2);
+    for f in features {
+        let p = tick
+            .predictions
+            .iter()
+            .find(|p| f["id"] == p.id.as_str())
+            .unwrap();
+        let line = f["geometry"]["coordinates"].as_array().unwrap();
+        assert_eq!(
+            (f["geometry"]["type"].as_str(), line.len()),
+            (Some("LineString"), 26)
+        );
+        let m0 = p.map0.unwrap();
+        assert_eq!(
+            line[0],
+            serde_json::json!([m0.lon.unwrap(), m0.lat.unwrap()])
+        );
+        let last = p.points[24].map.unwrap();
+        assert_eq!(
+            line[25],
+            serde_json::json!([last.lon.unwrap(), last.lat.unwrap()])
+        );
+        assert_eq!(f["properties"]["points"].as_array().unwrap().len(), 25);
+        assert_eq!(
+            f["properties"]["carriageway"],
+            p.carriageway.as_deref().unwrap()
+        );
+    }
     let mut worst_geo: f64 = 0.0;
     for p in &tick.predictions {
         let (cw, lane, s0) = if p.id == "e1" {
@@ -420,6 +474,10 @@ async fn off_map_and_wrong_way_updates_are_refused_with_the_reason_and_counted()
         .map(|x| (x.index, x.code.as_str()))
         .collect();
     assert_eq!(codes, vec![(1, "off_map"), (2, "implausible_heading")]);
+    let r = reqwest::get(format!("{}/v1/predictions?format=kml", d.base))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
     let m = common::metrics_text(&d.base).await;
     for code in ["off_map", "implausible_heading"] {
         let name = format!("deeptrack_track_updates_total{{result=\"{code}\"}}");

@@ -5,7 +5,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::{Path, State};
+use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -14,10 +14,60 @@ use super::routes::{refuse, AppState};
 use crate::api;
 use crate::sync::lock;
 
+#[derive(serde::Deserialize)]
+pub struct PredictionsQuery {
+    format: Option<String>,
+}
+
 /// The latest tick's shared text: a reader that does not read holds a reference to it, not a copy.
-pub async fn get_predictions(State(state): State<Arc<AppState>>) -> Response {
-    let text = lock(&state.latest).text.clone();
-    ([(header::CONTENT_TYPE, "application/json")], text).into_response()
+/// `?format=geojson`: the same tick as GeoJSON, made once per tick ([`crate::geojson_out`]).
+pub async fn get_predictions(
+    State(state): State<Arc<AppState>>,
+    Query(q): Query<PredictionsQuery>,
+) -> Response {
+    match q.format.as_deref() {
+        None | Some("json") => {
+            let text = lock(&state.latest).text.clone();
+            ([(header::CONTENT_TYPE, "application/json")], text).into_response()
+        }
+        Some("geojson") if georeferenced(&state.cfg.site) => {
+            let (tick, cell) = {
+                let l = lock(&state.latest);
+                (l.tick.clone(), l.geojson.clone())
+            };
+            let text = cell.get_or_init(|| {
+                let fc = crate::geojson_out::collection(&tick)?;
+                Some(serde_json::to_vec(&fc).expect("serializable").into())
+            });
+            match text {
+                Some(t) => {
+                    ([(header::CONTENT_TYPE, "application/geo+json")], t.clone()).into_response()
+                }
+                None => refuse(
+                    &state.metrics,
+                    StatusCode::CONFLICT,
+                    "no_georeference",
+                    "format=geojson needs a georeferenced site map (site.map_file, site.origin_lat_deg, site.origin_lon_deg)",
+                ),
+            }
+        }
+        Some("geojson") => refuse(
+            &state.metrics,
+            StatusCode::CONFLICT,
+            "no_georeference",
+            "format=geojson needs a georeferenced site map (site.map_file, site.origin_lat_deg, site.origin_lon_deg)",
+        ),
+        Some(f) => refuse(
+            &state.metrics,
+            StatusCode::BAD_REQUEST,
+            "bad_format",
+            format!("format {f:?}: json or geojson"),
+        ),
+    }
+}
+
+fn georeferenced(site: &crate::config::SiteConfig) -> bool {
+    !site.map_file.is_empty() && site.frame().georeferenced()
 }
 
 pub async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
