@@ -61,28 +61,24 @@ impl Feed {
             let mut sc = lock(&self.scene);
             let mut call = sc.begin(arrival);
             for (index, item) in items.into_iter().enumerate() {
-                let r = item
-                    .and_then(|v| ingest::observe(v, &self.cfg.limits))
-                    .and_then(|o| {
-                        let prev = sc.carriageway_of(src, &o.id);
-                        site::place(o, self.site.as_deref(), &self.cfg.lanes, prev)
-                    })
-                    .and_then(|u| sc.apply(&mut call, &u, src));
-                match r {
-                    Ok(a) => {
-                        resp.accepted += 1;
-                        self.count_applied(&a);
+                let observed = match item {
+                    Ok(v) => {
+                        let (sent, obs) = ingest::observations(v, &self.cfg.limits);
+                        if let Some(sent) = sent {
+                            self.note_sender_clock(sent);
+                        }
+                        obs
                     }
-                    Err(rej) => {
-                        let m = &self.metrics.track_updates;
-                        m.with_label_values(&[rej.label]).inc();
-                        let (code, reason) = (rej.label.into(), rej.reason);
-                        resp.rejected.push(Rejected {
-                            index,
-                            code,
-                            reason,
-                        });
-                    }
+                    Err(r) => vec![Err(r)],
+                };
+                for o in observed {
+                    let r = o
+                        .and_then(|o| {
+                            let prev = sc.carriageway_of(src, &o.id);
+                            site::place(o, self.site.as_deref(), &self.cfg.lanes, prev)
+                        })
+                        .and_then(|u| sc.apply(&mut call, &u, src));
+                    self.answer(&mut resp, index, r);
                 }
             }
             // ticks are taken once the whole batch is in: a batch may hold several vehicles'
@@ -98,6 +94,34 @@ impl Feed {
         }
         self.send(jobs).await;
         resp
+    }
+
+    /// A standard message's time stamp against this machine's clock.
+    fn note_sender_clock(&self, sent_unix_s: f64) {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        self.metrics.sender_clock_offset.set(now - sent_unix_s);
+    }
+
+    /// Counts one update's outcome and adds it to the answer (`index`: its body element).
+    fn answer(&self, resp: &mut IngestResponse, index: usize, r: Result<Applied, ingest::Reject>) {
+        match r {
+            Ok(a) => {
+                resp.accepted += 1;
+                self.count_applied(&a);
+            }
+            Err(rej) => {
+                let m = &self.metrics.track_updates;
+                m.with_label_values(&[rej.label]).inc();
+                let (code, reason) = (rej.label.into(), rej.reason);
+                resp.rejected.push(Rejected {
+                    index,
+                    code,
+                    reason,
+                });
+            }
+        }
     }
 
     fn count_applied(&self, a: &Applied) {

@@ -45,6 +45,7 @@ pub struct Metrics {
     pub restitches: IntCounterVec,
     pub late_samples: IntCounter,
     pub sample_age: Histogram,
+    pub sender_clock_offset: prometheus::Gauge,
 }
 
 /// A metric's name and help text.
@@ -156,6 +157,11 @@ const LATE_SAMPLES: Def = Def(
 const SAMPLE_AGE: Def = Def(
     "deeptrack_sample_age_seconds",
     "Per predicted vehicle: scene clock minus the time of its latest sample when its tick was built",
+);
+
+const SENDER_CLOCK_OFFSET: Def = Def(
+    "deeptrack_sender_clock_offset_seconds",
+    "Receive time minus the time stamp of the latest standard message (SAE J3224 SDSM): the sender's clock offset plus the transport delay",
 );
 
 /// Label values that exist from the start, created at zero so that dashboards see them.
@@ -304,6 +310,10 @@ impl Metrics {
             sample_age: r.hist(
                 SAMPLE_AGE,
                 &[0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0],
+            ),
+            sender_clock_offset: r.add(
+                prometheus::Gauge::new(SENDER_CLOCK_OFFSET.0, SENDER_CLOCK_OFFSET.1)
+                    .expect("gauge"),
             ),
             registry: r.0,
         }

@@ -646,3 +646,203 @@ async fn the_i80_minute_fed_in_state_plane_coordinates_predicts_as_in_the_road_f
     let median = data[data.len() / 2];
     assert!(median < 0.3, "Global_X/Y: median difference {median:.3} m");
 }
+
+/// The example site's eastbound curve with NGSIM's eight lanes: room for the I-80 minute.
+fn eight_lane_site() -> (tempfile::NamedTempFile, SiteConfig) {
+    let cfg = example_cfg();
+    let text = std::fs::read_to_string(&cfg.map_file).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let mut east = v["features"][0].take();
+    east["properties"]["lanes"] = serde_json::json!(vec![serde_json::json!({"width_m": 3.66}); 8]);
+    let fc = serde_json::json!({"type": "FeatureCollection", "features": [east]});
+    let mut f = tempfile::Builder::new()
+        .suffix(".geojson")
+        .tempfile()
+        .unwrap();
+    std::io::Write::write_all(&mut f, fc.to_string().as_bytes()).unwrap();
+    let cfg = SiteConfig {
+        map_file: f.path().display().to_string(),
+        ..cfg
+    };
+    (f, cfg)
+}
+
+/// 2026-12-16 13:05:00 UTC: the I-80 minute replayed on the sender's clock.
+const T0_UNIX: f64 = 1_797_426_300.0;
+
+/// A row as sent: id, Unix time, offset east/north of the reference in 0.1 m, and that offset
+/// matched back to (x, y).
+struct Sent(i64, f64, (i64, i64), (f64, f64));
+
+/// One SDSM of objects (id, measurement time in Unix seconds, east/north offsets in 0.1 m),
+/// stamped `t_ms` (Unix milliseconds).
+fn sdsm(t_ms: i64, objects: &[(i64, f64, (i64, i64))]) -> serde_json::Value {
+    let at = time::OffsetDateTime::from_unix_timestamp(t_ms.div_euclid(1000)).unwrap();
+    let ms = at.second() as i64 * 1000 + t_ms.rem_euclid(1000);
+    let objs: Vec<_> = objects
+        .iter()
+        .map(|&(id, t, (x, y))| {
+            let dt = ((t * 1000.0).round() as i64 - t_ms) as i32;
+            serde_json::json!({"detected_object_data": {"detected_object_common_data": {
+                "object_id": id, "obj_type": 1, "measurement_time": dt,
+                "pos": {"offset_x": x, "offset_y": y, "offset_z": 0}}}})
+        })
+        .collect();
+    serde_json::json!({
+        "msg_cnt": 1, "source_id": "rsu1", "equipment_type": 1,
+        "ref_pos": {"lat": 378367000, "long": -1222994000, "elevation": 0},
+        "sdsm_time_stamp": {"year": at.year(), "month": at.month() as u8, "day": at.day(),
+            "hour": at.hour(), "minute": at.minute(), "second": ms, "offset": 0},
+        "objects": objs,
+    })
+}
+
+/// Posts `bodies` in order to a daemon and collects its ticks.
+async fn feed_bodies(cfg: Config, bodies: &[serde_json::Value]) -> Vec<deeptrack::api::TickResult> {
+    let d = common::start(cfg).await;
+    let stream = common::subscribe(&d).await;
+    let client = reqwest::Client::new();
+    for b in bodies {
+        let r: deeptrack::api::IngestResponse = client
+            .post(format!("{}/v1/tracks", d.base))
+            .json(b)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
+    }
+    let last = common::settle(&d).await;
+    stream.until(last).await
+}
+
+/// The I-80 minute on a georeferenced curve, re-encoded as SAE J3224 SDSMs (0.1 s messages, each
+/// object at its own measurement time, offsets in 0.1 m from the reference): the same predictions
+/// as the same positions sent in the road frame. The 0.1 m units round every position by up to
+/// 5 cm; the comparison uses the rounded positions in both feeds, and reports what the rounding
+/// itself costs against the unrounded road frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_i80_minute_as_sdsm_messages_predicts_as_in_the_road_frame() {
+    let (_map, site_cfg) = eight_lane_site();
+    let site = Site::load(&site_cfg).unwrap().unwrap();
+    let rec = deeptrack::recording::read(&i80_minute(), None).unwrap();
+    // each row on the curve, its offset rounded to SDSM's 0.1 m, and that offset matched back
+    let rows: Vec<Sent> = rec
+        .rows
+        .iter()
+        .map(|r| {
+            let w = site.world(0, r.x, r.y + 100.0, (1.0, 1.0, 0.0));
+            let q = ((w.e * 10.0).round() as i64, (w.n * 10.0).round() as i64);
+            let m = site
+                .locate((q.0 as f64 / 10.0, q.1 as f64 / 10.0), None, None)
+                .unwrap();
+            Sent(r.id, T0_UNIX + r.t, q, (m.d, m.s))
+        })
+        .collect();
+    let exact: std::collections::HashMap<(i64, u64), (f64, f64)> = rec
+        .rows
+        .iter()
+        .map(|r| ((r.id, (T0_UNIX + r.t).to_bits()), (r.x, r.y + 100.0)))
+        .collect();
+    let windows = |f: &dyn Fn(&[Sent], i64) -> serde_json::Value| {
+        let mut out = Vec::new();
+        let mut start = 0;
+        while start < rows.len() {
+            let k = ((rows[start].1 - T0_UNIX) * 10.0).floor() as i64;
+            let mut end = start;
+            while end < rows.len() && ((rows[end].1 - T0_UNIX) * 10.0).floor() as i64 == k {
+                end += 1;
+            }
+            out.push(f(&rows[start..end], (T0_UNIX * 1000.0) as i64 + k * 100));
+            start = end;
+        }
+        out
+    };
+    let sdsms = windows(&|w, t_ms| {
+        let objs: Vec<_> = w.iter().map(|r| (r.0, r.1, r.2)).collect();
+        sdsm(t_ms, &objs)
+    });
+    let road = windows(&|w, _| {
+        serde_json::Value::Array(
+            w.iter()
+                .map(|r| serde_json::json!({"id": format!("rsu1:{}", r.0), "t": r.1, "x": r.3 .0, "y": r.3 .1}))
+                .collect(),
+        )
+    });
+    let unrounded = windows(&|w, _| {
+        serde_json::Value::Array(
+            w.iter()
+                .map(|r| {
+                    let (x, y) = exact[&(r.0, r.1.to_bits())];
+                    serde_json::json!({"id": format!("rsu1:{}", r.0), "t": r.1, "x": x, "y": y})
+                })
+                .collect(),
+        )
+    });
+    let cfg = || {
+        let mut c = common::test_config();
+        c.site = site_cfg.clone();
+        c
+    };
+    let a = feed_bodies(cfg(), &road).await;
+    let b = feed_bodies(cfg(), &sdsms).await;
+    let c = feed_bodies(cfg(), &unrounded).await;
+    let same = differences(&a, &b);
+    let rounding = differences(&c, &a);
+    eprintln!("{}", describe("I-80 minute, road frame vs SDSM", &same));
+    eprintln!(
+        "{}",
+        describe(
+            "I-80 minute, unrounded vs 0.1 m SDSM positions (road frame)",
+            &rounding
+        )
+    );
+    assert!(same.len() > 200_000, "{} points compared", same.len());
+    assert!(
+        same[same.len() - 1] < 0.1,
+        "SDSM differs by up to {} m",
+        same[same.len() - 1]
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_senders_clock_is_measured_from_its_messages() {
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    let d = common::start(cfg).await;
+    let now_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64;
+    // a sender whose clock runs 2 s behind ours; its object 100 m east, 5.5 m south of the origin
+    let sent = now_ms - 2000;
+    let msg = sdsm(sent, &[(7, sent as f64 / 1000.0, (1000, -55))]);
+    let r: deeptrack::api::IngestResponse = reqwest::Client::new()
+        .post(format!("{}/v1/tracks", d.base))
+        .json(&serde_json::json!([msg]))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!((r.accepted, r.rejected.len()), (1, 0), "{r:?}");
+    let offset = common::metric(
+        &common::metrics_text(&d.base).await,
+        "deeptrack_sender_clock_offset_seconds",
+    );
+    assert!((1.9..3.0).contains(&offset), "offset {offset} s");
+    let v: serde_json::Value = reqwest::get(format!("{}/v1/vehicles/rsu1:7", d.base))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(v["track"]["class"], "vehicle", "{v}");
+    assert!(
+        (v["track"]["last"]["x"].as_f64().unwrap() - 5.5).abs() < 1e-6,
+        "{v}"
+    );
+}

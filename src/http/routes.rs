@@ -420,7 +420,11 @@ async fn post_tracks(
         Ok(i) => i,
         Err(e) => return body_error(&state, e),
     };
-    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), items.len()) {
+    let n = match split::updates(&items, l.max_batch) {
+        Ok(n) => n,
+        Err(e) => return body_error(&state, e),
+    };
+    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), n) {
         let mut r = refuse(
             &state.metrics,
             StatusCode::TOO_MANY_REQUESTS,

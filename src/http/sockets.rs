@@ -107,15 +107,20 @@ async fn ingest_message(
         state.metrics.http_refusals.with_label_values(&[code]).inc();
         IngestResponse::refused(code, reason)
     };
-    match crate::ingest::split::split_json(text.as_bytes(), l.max_batch, l.max_json_depth) {
-        Ok(items) if !state.take_budget(budget, items.len()) => refused(
+    let split = crate::ingest::split::split_json(text.as_bytes(), l.max_batch, l.max_json_depth)
+        .and_then(|items| {
+            let n = crate::ingest::split::updates(&items, l.max_batch)?;
+            Ok((items, n))
+        });
+    match split {
+        Ok((_, n)) if !state.take_budget(budget, n) => refused(
             "rate_limited",
             format!(
                 "over {} updates/s for this source",
                 l.updates_per_s_per_source
             ),
         ),
-        Ok(items) => state.feed.ingest(who.source(), items).await,
+        Ok((items, _)) => state.feed.ingest(who.source(), items).await,
         Err(e) => refused(e.code(), e.message()),
     }
 }

@@ -4,6 +4,7 @@
 //! [`split`] so that each element is parsed and checked on its own: one bad update never costs the
 //! valid ones beside it. Every refusal carries a stable reason code (the metrics label).
 
+pub mod sdsm;
 pub mod split;
 
 use serde::{Deserialize, Serialize};
@@ -155,6 +156,17 @@ pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update,
     crate::site::place(observe(v, limits)?, None, lanes, None)
 }
 
+/// The updates of one body element: one, or every object of a standard message (an SAE J3224
+/// SDSM, [`sdsm`]), each checked on its own; and a standard message's own time stamp (Unix
+/// seconds), which tells the sender's clock.
+pub fn observations(v: Value, limits: &Limits) -> (Option<f64>, Vec<Result<Observed, Reject>>) {
+    if sdsm::is_sdsm(&v) {
+        sdsm::observations(v, limits)
+    } else {
+        (None, vec![observe(v, limits)])
+    }
+}
+
 /// Checks one element: its fields, its time, its position in whichever frame it came.
 pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
     let w = parse(v)?;
@@ -300,7 +312,7 @@ fn check_id(id: &WireId, limits: &Limits) -> Result<String, Reject> {
 }
 
 /// Time finite and within `limits`.
-fn check_time(t: f64, limits: &Limits) -> Result<(), Reject> {
+pub(crate) fn check_time(t: f64, limits: &Limits) -> Result<(), Reject> {
     if !t.is_finite() {
         return Err(Reject::new("non_finite", "t is not a finite number"));
     }

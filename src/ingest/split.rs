@@ -44,6 +44,24 @@ impl BodyError {
 /// One element of a body: its JSON, or why it could not be read.
 pub type Item = Result<Value, Reject>;
 
+/// The updates a body's elements hold (an SDSM one per object), refused as a whole over
+/// `max_batch`: what the rate budget charges, so that a message of many objects costs them all.
+pub fn updates(items: &[Item], max_batch: usize) -> Result<usize, BodyError> {
+    let n: usize = items
+        .iter()
+        .map(|i| match i {
+            Ok(v) if super::sdsm::is_sdsm(v) => {
+                v["objects"].as_array().map_or(1, |a| a.len().max(1))
+            }
+            _ => 1,
+        })
+        .sum();
+    if n > max_batch {
+        return Err(BodyError::TooMany(max_batch));
+    }
+    Ok(n)
+}
+
 fn parse_element(text: &str, where_: impl Fn() -> String) -> Item {
     serde_json::from_str::<Value>(text)
         .map_err(|e| Reject::new("malformed", format!("malformed JSON {}: {e}", where_())))

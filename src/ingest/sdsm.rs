@@ -1,0 +1,271 @@
+//! SAE J3224 Sensor Data Sharing Messages, in the JSON form roadside stacks emit (CARMA Streets'
+//! `sensor_data_sharing_msg`): a reference position (J2735 units: 1e-7 degree), a time stamp
+//! (DDateTime: year … second in milliseconds, offset in minutes), and per object its id, type,
+//! position offset east/north of the reference (0.1 m), measurement time offset (ms), heading
+//! (0.0125 degree) and speed (0.02 m/s).
+//!
+//! Each object becomes one update in WGS84 (the offsets are east/north on the tangent plane at the
+//! reference, [`map_3d`]); its sample time is the message time plus its own measurement offset, in
+//! seconds since the Unix epoch, so the scene clock runs on the sender's time. An object's id is
+//! `source_id:object_id`. A message is recognised by its `sdsm_time_stamp` and `objects`.
+
+use serde::Deserialize;
+use serde_json::Value;
+
+use super::{check_time, Observed, Position, Reject};
+use crate::config::Limits;
+
+/// J3224 allows 255 objects a message.
+pub const MAX_OBJECTS: usize = 255;
+
+#[derive(Deserialize)]
+struct Sdsm {
+    source_id: String,
+    ref_pos: RefPos,
+    sdsm_time_stamp: DDateTime,
+    objects: Vec<Object>,
+}
+
+#[derive(Deserialize)]
+struct RefPos {
+    lat: i64,
+    long: i64,
+}
+
+#[derive(Deserialize)]
+struct DDateTime {
+    year: i32,
+    month: u8,
+    day: u8,
+    hour: u8,
+    minute: u8,
+    /// Milliseconds within the minute (0..=60999: a leap second).
+    second: u32,
+    /// Minutes from UTC.
+    #[serde(default)]
+    offset: i32,
+}
+
+#[derive(Deserialize)]
+struct Object {
+    detected_object_data: ObjectData,
+}
+
+#[derive(Deserialize)]
+struct ObjectData {
+    detected_object_common_data: Common,
+}
+
+#[derive(Deserialize)]
+struct Common {
+    object_id: u16,
+    #[serde(default)]
+    obj_type: u8,
+    measurement_time: i32,
+    pos: Offset,
+    heading: Option<u32>,
+    speed: Option<u32>,
+}
+
+#[derive(Deserialize)]
+struct Offset {
+    offset_x: i32,
+    offset_y: i32,
+}
+
+/// Whether a body element is an SDSM rather than one update.
+pub fn is_sdsm(v: &Value) -> bool {
+    v.get("sdsm_time_stamp").is_some() && v.get("objects").is_some()
+}
+
+/// The updates of one SDSM: one per object, each checked on its own; and the message's own time
+/// stamp (Unix seconds) when it has one.
+pub fn observations(v: Value, limits: &Limits) -> (Option<f64>, Vec<Result<Observed, Reject>>) {
+    let m: Sdsm = match serde_json::from_value(v) {
+        Ok(m) => m,
+        Err(e) => {
+            let r = Reject::new("malformed", format!("SDSM: {e}"));
+            return (None, vec![Err(r)]);
+        }
+    };
+    match header(&m) {
+        Ok((t0, ref_pos)) => {
+            let objects = m.objects.iter().map(|o| {
+                let c = &o.detected_object_data.detected_object_common_data;
+                object(&m.source_id, t0, ref_pos, c, limits)
+            });
+            (Some(t0), objects.collect())
+        }
+        Err(r) => (None, vec![Err(r)]),
+    }
+}
+
+/// The message time (Unix seconds) and reference position (degrees).
+fn header(m: &Sdsm) -> Result<(f64, (f64, f64)), Reject> {
+    if m.objects.len() > MAX_OBJECTS {
+        let why = format!(
+            "SDSM: {} objects, J3224 allows {MAX_OBJECTS}",
+            m.objects.len()
+        );
+        return Err(Reject::new("malformed", why));
+    }
+    if m.source_id.is_empty()
+        || m.source_id.len() > 32
+        || m.source_id.chars().any(|c| c.is_control())
+    {
+        return Err(Reject::new(
+            "bad_id",
+            "SDSM: source_id must be 1..=32 printable characters",
+        ));
+    }
+    let (lat, lon) = (m.ref_pos.lat as f64 * 1e-7, m.ref_pos.long as f64 * 1e-7);
+    if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
+        return Err(Reject::new(
+            "out_of_bounds",
+            "SDSM: ref_pos is not a position (J2735 lat/long, 1e-7 degree)",
+        ));
+    }
+    Ok((unix_seconds(&m.sdsm_time_stamp)?, (lat, lon)))
+}
+
+fn unix_seconds(d: &DDateTime) -> Result<f64, Reject> {
+    let bad = |what: &str| Reject::new("malformed", format!("SDSM: sdsm_time_stamp {what}"));
+    let month = time::Month::try_from(d.month).map_err(|_| bad("month"))?;
+    let date = time::Date::from_calendar_date(d.year, month, d.day).map_err(|_| bad("date"))?;
+    let t = time::Time::from_hms(d.hour, d.minute, 0).map_err(|_| bad("time"))?;
+    if d.second > 60_999 || !(-840..=840).contains(&d.offset) {
+        return Err(bad("second or offset"));
+    }
+    let minute = time::PrimitiveDateTime::new(date, t)
+        .assume_utc()
+        .unix_timestamp();
+    Ok((minute - d.offset as i64 * 60) as f64 + d.second as f64 / 1000.0)
+}
+
+fn object(
+    source: &str,
+    t0: f64,
+    (lat0, lon0): (f64, f64),
+    c: &Common,
+    limits: &Limits,
+) -> Result<Observed, Reject> {
+    if !(-1500..=1500).contains(&c.measurement_time) {
+        let why = "SDSM: measurement_time must be within -1500..=1500 ms";
+        return Err(Reject::new("out_of_bounds", why));
+    }
+    let t = t0 + c.measurement_time as f64 / 1000.0;
+    check_time(t, limits)?;
+    let (e, n) = (c.pos.offset_x as f64 / 10.0, c.pos.offset_y as f64 / 10.0);
+    let (lat, lon, _) = map_3d::enu2geodetic(
+        e,
+        n,
+        0.0,
+        lat0.to_radians(),
+        lon0.to_radians(),
+        0.0,
+        map_3d::Ellipsoid::WGS84,
+    );
+    // J2735: heading 28800 and speed 8191 are "unavailable"
+    let heading = c.heading.filter(|&h| h < 28_800).map(|h| h as f64 * 0.0125);
+    let speed = c.speed.filter(|&v| v < 8_191).map(|v| v as f64 * 0.02);
+    let class = match c.obj_type {
+        1 => "vehicle",
+        2 => "vru",
+        3 => "animal",
+        _ => "unknown",
+    };
+    Ok(Observed {
+        id: format!("{source}:{}", c.object_id),
+        t,
+        pos: Position::Wgs84 {
+            lat: lat.to_degrees(),
+            lon: lon.to_degrees(),
+        },
+        heading,
+        speed,
+        length: None,
+        class: Some(class.into()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn message(objects: Value) -> Value {
+        json!({
+            "equipment_type": 1, "msg_cnt": 1, "source_id": "01020304",
+            "ref_pos": {"lat": 378367000, "long": -1222994000, "elevation": 30},
+            "sdsm_time_stamp": {"year": 2026, "month": 12, "day": 16, "hour": 13,
+                                "minute": 5, "second": 7250, "offset": 0},
+            "objects": objects,
+        })
+    }
+
+    fn obj(id: u16, dt_ms: i32, x: i32, y: i32) -> Value {
+        json!({"detected_object_data": {"detected_object_common_data": {
+            "object_id": id, "obj_type": 1, "measurement_time": dt_ms,
+            "pos": {"offset_x": x, "offset_y": y, "offset_z": 0},
+            "heading": 7200, "speed": 1250, "time_confidence": 2}}})
+    }
+
+    #[test]
+    fn objects_become_updates_at_their_measurement_time() {
+        let v = message(json!([obj(7, -100, 1000, -55), obj(8, 0, 0, 0)]));
+        assert!(is_sdsm(&v));
+        let (sent, out) = observations(v, &Limits::default());
+        assert_eq!(sent, Some(1_797_426_307.25));
+        let a = out[0].as_ref().unwrap();
+        // 2026-12-16 13:05:07.250 UTC
+        assert!((a.t - (1_797_426_307.25 - 0.1)).abs() < 1e-6, "{}", a.t);
+        assert_eq!(a.id, "01020304:7");
+        assert_eq!((a.heading, a.speed), (Some(90.0), Some(25.0)));
+        assert_eq!(a.class.as_deref(), Some("vehicle"));
+        let Position::Wgs84 { lat, lon } = a.pos else {
+            panic!()
+        };
+        // 100 m east, 5.5 m south of the reference
+        let f = crate::site::Frame::new(Some((37.8367, -122.2994)), 0.0);
+        let (e, n) = f.local_of_wgs84(lat, lon).unwrap();
+        assert!(
+            (e - 100.0).abs() < 1e-6 && (n + 5.5).abs() < 1e-6,
+            "{e} {n}"
+        );
+        let Position::Wgs84 { lat, lon } = out[1].as_ref().unwrap().pos else {
+            panic!()
+        };
+        assert!((lat - 37.8367).abs() < 1e-12 && (lon + 122.2994).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_messages_and_objects_are_refused_on_their_own() {
+        let mut v = message(json!([obj(1, 2000, 0, 0), obj(2, 0, 0, 0)]));
+        let out = observations(v.clone(), &Limits::default()).1;
+        assert_eq!(out[0].as_ref().unwrap_err().label, "out_of_bounds");
+        assert!(out[1].is_ok());
+        v["sdsm_time_stamp"]["month"] = json!(13);
+        assert_eq!(
+            observations(v.clone(), &Limits::default()).1[0]
+                .as_ref()
+                .unwrap_err()
+                .label,
+            "malformed"
+        );
+        v["sdsm_time_stamp"]["month"] = json!(12);
+        v["ref_pos"]["lat"] = json!(900_000_001);
+        assert_eq!(
+            observations(v.clone(), &Limits::default()).1[0]
+                .as_ref()
+                .unwrap_err()
+                .label,
+            "out_of_bounds"
+        );
+        let many = message(Value::Array((0..256).map(|k| obj(k, 0, 0, 0)).collect()));
+        assert_eq!(
+            observations(many, &Limits::default()).1.len(),
+            1,
+            "refused whole"
+        );
+    }
+}
