@@ -846,3 +846,122 @@ async fn the_senders_clock_is_measured_from_its_messages() {
         "{v}"
     );
 }
+
+/// The curved two-direction SUMO site (`deeptrack_train.sumo_site`, run here with the training
+/// venv that scripts/test.sh sets up): its FCD samples, each with SUMO's carriageway and lane.
+struct FcdRow {
+    t: f64,
+    id: String,
+    x: f64,
+    y: f64,
+    angle: f64,
+    carriageway: u16,
+    lane: i32,
+    s_sumo: f64,
+}
+
+fn sumo_site(straight: bool) -> (tempfile::TempDir, Vec<FcdRow>) {
+    let dir = tempfile::tempdir().unwrap();
+    let py = root().join("training/.venv/bin/python");
+    assert!(
+        py.is_file(),
+        "{} is missing: run scripts/test.sh (it creates the venv)",
+        py.display()
+    );
+    let mut cmd = std::process::Command::new(py);
+    cmd.current_dir(root().join("training"))
+        .args(["-m", "deeptrack_train.sumo_site", "--out"])
+        .arg(dir.path());
+    if straight {
+        cmd.arg("--straight");
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(dir.path().join("fcd.csv")).unwrap();
+    let rows = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let n = |k: usize| f[k].parse::<f64>().unwrap();
+            FcdRow {
+                t: n(0),
+                id: f[1].to_string(),
+                x: n(2),
+                y: n(3),
+                angle: n(4),
+                carriageway: n(6) as u16,
+                lane: n(7) as i32,
+                s_sumo: n(8),
+            }
+        })
+        .collect();
+    (dir, rows)
+}
+
+#[test]
+fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
+    let (dir, rows) = sumo_site(false);
+    let cfg = SiteConfig {
+        map_file: dir.path().join("site.geojson").display().to_string(),
+        ..SiteConfig::default()
+    };
+    let site = Site::load(&cfg).unwrap().unwrap();
+    // a lane change (SUMO's lane of a vehicle changes) and 2.5 s around it are left out: SUMO moves
+    // a changing vehicle across over lanechange.duration = 2 s and names its lane at some point
+    let mut changes: std::collections::HashMap<&str, Vec<f64>> = Default::default();
+    let mut last: std::collections::HashMap<&str, (u16, i32)> = Default::default();
+    for r in &rows {
+        if let Some(&prev) = last.get(r.id.as_str()) {
+            if prev != (r.carriageway, r.lane) {
+                changes.entry(&r.id).or_default().push(r.t);
+            }
+        }
+        last.insert(&r.id, (r.carriageway, r.lane));
+    }
+    let (mut n, mut same_lane, mut same_cw) = (0usize, 0usize, 0usize);
+    let mut ds: Vec<f64> = Vec::new();
+    let mut prev: std::collections::HashMap<&str, u16> = Default::default();
+    for r in &rows {
+        let near = changes
+            .get(r.id.as_str())
+            .is_some_and(|c| c.iter().any(|&t| (t - r.t).abs() <= 2.5));
+        let m = site.locate((r.x, r.y), Some(r.angle), prev.get(r.id.as_str()).copied());
+        let Ok(m) = m else {
+            panic!("{} at t {}: {:?}", r.id, r.t, m.unwrap_err().reason)
+        };
+        prev.insert(&r.id, m.carriageway);
+        if near {
+            continue;
+        }
+        n += 1;
+        same_cw += (m.carriageway == r.carriageway) as usize;
+        same_lane += (m.carriageway == r.carriageway && m.lane == r.lane) as usize;
+        ds.push((m.s - r.s_sumo).abs());
+    }
+    ds.sort_by(f64::total_cmp);
+    let q = |f: f64| ds[((ds.len() - 1) as f64 * f) as usize];
+    let share = same_lane as f64 / n as f64;
+    eprintln!(
+        "SUMO curved site: {n} samples outside lane changes; carriageway {:.2} %, lane {:.2} %; \
+         |s - SUMO's position| median {:.2} m, p90 {:.2} m, p99 {:.2} m, max {:.2} m",
+        100.0 * same_cw as f64 / n as f64,
+        100.0 * share,
+        q(0.5),
+        q(0.9),
+        q(0.99),
+        ds[ds.len() - 1]
+    );
+    assert!(n > 40_000, "{n} samples");
+    assert_eq!(same_cw, n, "carriageway");
+    assert!(share >= 0.99, "lane agreement {share}");
+    assert!(
+        ds[ds.len() - 1] < 0.5,
+        "s off SUMO's position by {} m",
+        ds[ds.len() - 1]
+    );
+}
