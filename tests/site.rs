@@ -965,3 +965,139 @@ fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
         ds[ds.len() - 1]
     );
 }
+
+/// RMSE (m) at 1..5 s of the points `at(point)` of `ticks` against `truth` (id, 0.1 s step) at
+/// the same times; and the number of points at 5 s.
+fn rmse_against(
+    truth: &std::collections::HashMap<(&str, i64), (f64, f64)>,
+    ticks: &[deeptrack::api::TickResult],
+    at: impl Fn(&deeptrack::api::Point) -> (f64, f64),
+) -> ([f64; 5], usize) {
+    let (mut se, mut n) = ([0.0f64; 5], [0usize; 5]);
+    for t in ticks {
+        for p in &t.predictions {
+            for (h, q) in p.points.iter().enumerate() {
+                let Some(&(x, y)) = truth.get(&(p.id.as_str(), (q.t * 10.0).round() as i64)) else {
+                    continue;
+                };
+                let (px, py) = at(q);
+                se[h] += (px - x).powi(2) + (py - y).powi(2);
+                n[h] += 1;
+            }
+        }
+    }
+    let mut out = [0.0; 5];
+    for h in 0..5 {
+        out[h] = (se[h] / n[h].max(1) as f64).sqrt();
+    }
+    (out, n[4])
+}
+
+/// Posts 0.1 s frames of updates to a daemon and collects the 1..5 s points of its ticks.
+async fn replay_frames(
+    cfg: Config,
+    frames: Vec<Vec<serde_json::Value>>,
+) -> Vec<deeptrack::api::TickResult> {
+    let d = common::start(cfg).await;
+    let stream = common::subscribe_to(&d, "?horizons=4,9,14,19,24").await;
+    let client = reqwest::Client::new();
+    for batch in frames {
+        let r: deeptrack::api::IngestResponse = client
+            .post(format!("{}/v1/tracks", d.base))
+            .json(&batch)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
+    }
+    let last = common::settle(&d).await;
+    stream.until(last).await
+}
+
+/// The rows of each 0.1 s step, as `update(row)`.
+fn by_step(
+    rows: &[FcdRow],
+    update: impl Fn(&FcdRow) -> serde_json::Value,
+) -> Vec<Vec<serde_json::Value>> {
+    let mut out: Vec<Vec<serde_json::Value>> = Vec::new();
+    let mut last = f64::NAN;
+    for r in rows {
+        if r.t != last {
+            out.push(Vec::new());
+            last = r.t;
+        }
+        out.last_mut().unwrap().push(update(r));
+    }
+    out
+}
+
+/// The SUMO site's traffic twice: in world x/y through the map (scored in world coordinates), and
+/// the very same motion straightened onto a straight road in the road frame (each sample's matched
+/// s and d; westbound 5 km further on, so that nobody neighbours across), scored there. The site
+/// layer's cost on a 500 m curve is the difference.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_curved_road_predicts_as_well_as_the_same_traffic_on_a_straight_one() {
+    let (dir, rows) = sumo_site(false);
+    let mut cfg = common::test_config();
+    cfg.site.map_file = dir.path().join("site.geojson").display().to_string();
+    let site = Site::load(&cfg.site).unwrap().unwrap();
+    let world: std::collections::HashMap<(&str, i64), (f64, f64)> = rows
+        .iter()
+        .map(|r| ((r.id.as_str(), (r.t * 10.0).round() as i64), (r.x, r.y)))
+        .collect();
+    let matched: std::collections::HashMap<(&str, i64), (f64, f64, i32)> = rows
+        .iter()
+        .map(|r| {
+            let m = site
+                .locate((r.x, r.y), Some(r.angle), Some(r.carriageway))
+                .unwrap();
+            let y = m.s + 5000.0 * m.carriageway as f64;
+            (
+                (r.id.as_str(), (r.t * 10.0).round() as i64),
+                (m.d, y, m.lane),
+            )
+        })
+        .collect();
+    let curved = replay_frames(
+        cfg,
+        by_step(
+            &rows,
+            |r| serde_json::json!({"id": r.id, "t": r.t, "e": r.x, "n": r.y, "heading": r.angle}),
+        ),
+    )
+    .await;
+    let straight = replay_frames(
+        common::test_config(),
+        by_step(&rows, |r| {
+            let (x, y, lane) = matched[&(r.id.as_str(), (r.t * 10.0).round() as i64)];
+            serde_json::json!({"id": r.id, "t": r.t, "x": x, "y": y, "lane": lane})
+        }),
+    )
+    .await;
+    let truth_road: std::collections::HashMap<(&str, i64), (f64, f64)> =
+        matched.iter().map(|(k, v)| (*k, (v.0, v.1))).collect();
+    let (c, n_c) = rmse_against(&world, &curved, |q| {
+        let m = q.map.expect("a map point");
+        (m.e, m.n)
+    });
+    let (s, n_s) = rmse_against(&truth_road, &straight, |q| (q.x, q.y));
+    let f = |r: &[f64; 5]| r.map(|x| format!("{x:.3}")).join("/");
+    eprintln!(
+        "SUMO site, RMSE 1-5 s: curved in world coordinates {} m ({n_c} points at 5 s); the same traffic straightened, road frame {} m ({n_s})",
+        f(&c),
+        f(&s)
+    );
+    assert!(n_c > 10_000 && n_s > 10_000, "{n_c} {n_s}");
+    for h in 0..5 {
+        assert!(
+            c[h] <= s[h] * 1.05,
+            "{} s: curved {:.3} m against straight {:.3} m",
+            h + 1,
+            c[h],
+            s[h]
+        );
+    }
+}

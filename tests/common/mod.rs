@@ -195,9 +195,13 @@ impl Collector {
 }
 
 pub async fn subscribe(d: &Daemon) -> Collector {
-    let (mut ws, _) = tokio_tungstenite::connect_async(format!("{}/v1/predictions/stream", d.ws))
-        .await
-        .unwrap();
+    subscribe_to(d, "").await
+}
+
+/// [`subscribe`] with a stream filter (`?horizons=5,25`).
+pub async fn subscribe_to(d: &Daemon, query: &str) -> Collector {
+    let url = format!("{}/v1/predictions/stream{query}", d.ws);
+    let (mut ws, _) = tokio_tungstenite::connect_async(url).await.unwrap();
     let (tx, rx) = tokio::sync::watch::channel(i64::MAX);
     let handle = tokio::spawn(async move {
         let mut out: Vec<TickResult> = Vec::new();
