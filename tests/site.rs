@@ -860,7 +860,7 @@ struct FcdRow {
     s_sumo: f64,
 }
 
-fn sumo_site(straight: bool) -> (tempfile::TempDir, Vec<FcdRow>) {
+fn sumo_site() -> (tempfile::TempDir, Vec<FcdRow>) {
     let dir = tempfile::tempdir().unwrap();
     let py = root().join("training/.venv/bin/python");
     assert!(
@@ -872,9 +872,6 @@ fn sumo_site(straight: bool) -> (tempfile::TempDir, Vec<FcdRow>) {
     cmd.current_dir(root().join("training"))
         .args(["-m", "deeptrack_train.sumo_site", "--out"])
         .arg(dir.path());
-    if straight {
-        cmd.arg("--straight");
-    }
     let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
@@ -905,7 +902,7 @@ fn sumo_site(straight: bool) -> (tempfile::TempDir, Vec<FcdRow>) {
 
 #[test]
 fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
-    let (dir, rows) = sumo_site(false);
+    let (dir, rows) = sumo_site();
     let cfg = SiteConfig {
         map_file: dir.path().join("site.geojson").display().to_string(),
         ..SiteConfig::default()
@@ -1040,7 +1037,7 @@ fn by_step(
 /// layer's cost on a 500 m curve is the difference.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_curved_road_predicts_as_well_as_the_same_traffic_on_a_straight_one() {
-    let (dir, rows) = sumo_site(false);
+    let (dir, rows) = sumo_site();
     let mut cfg = common::test_config();
     cfg.site.map_file = dir.path().join("site.geojson").display().to_string();
     let site = Site::load(&cfg.site).unwrap().unwrap();

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import subprocess
@@ -153,12 +154,18 @@ def point_on(shape: list[tuple[float, float]], length: float, pos: float) -> tup
     return float(pts[k, 0] + f * seg[k, 0]), float(pts[k, 1] + f * seg[k, 1])
 
 
-def arc_length(p: tuple[float, float], straight: bool, west: bool = False) -> float:
-    """Arc length along a carriageway's left edge of the point nearest p (0.05 m resolution)."""
+@functools.cache
+def left_edge(straight: bool, west: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A carriageway's left edge: vertices, segments, arc length at each vertex."""
     _, _, length = carriageways()
     pts = np.array(polyline(0.0, length, straight, west))
     seg = np.diff(pts, axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+    return pts, seg, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+
+
+def arc_length(p: tuple[float, float], straight: bool, west: bool = False) -> float:
+    """Arc length along a carriageway's left edge of the point nearest p."""
+    pts, seg, cum = left_edge(straight, west)
     rel = np.asarray(p) - pts[:-1]
     t = np.clip((rel * seg).sum(1) / (seg**2).sum(1), 0.0, 1.0)
     foot = pts[:-1] + seg * t[:, None]
