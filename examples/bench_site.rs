@@ -1,6 +1,7 @@
-//! The 200-vehicle tick with and without a site map, side by side in one process (the issue's
-//! "with map matching on"): map matching of the tick's updates (two 10 Hz updates a vehicle per
-//! 0.2 s tick) plus the full tick, its publication carrying map points and lat/lon.
+//! The 200-vehicle tick with and without a site map, side by side in one process: map matching of
+//! the tick's updates (two 10 Hz updates a vehicle per 0.2 s tick) plus the full tick (snapshot,
+//! inference, pipeline, publication with map points and lat/lon, JSON); the best of three
+//! alternating medians each.
 //!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3
 
 use std::time::Instant;
@@ -30,9 +31,10 @@ fn median(budget: f64, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    let buckets = Config::default().inference.batch_buckets;
     let model = Model::load(
         std::path::Path::new(&arg("--model", "models/deeptrack.onnx")),
-        &[64, 256],
+        &buckets,
     )?;
     let budget: f64 = arg("--seconds", "3").parse()?;
     let n: usize = arg("--vehicles", "200").parse()?;
@@ -60,26 +62,31 @@ fn main() -> anyhow::Result<()> {
             let _ = std::hint::black_box(site::place(o.clone(), Some(&site), &cfg.lanes, Some(0)));
         }
     });
-    for (name, with) in [
-        ("road frame", None),
-        ("site map", Some(std::sync::Arc::new(site.clone()))),
-    ] {
-        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with.clone());
-        let mut next = 0;
-        let tick = median(budget, || {
-            let mut job = sc.snapshot(g);
-            job.g += next;
-            next += 1;
-            let r = run_job(&model, &job, &pl).unwrap();
-            std::hint::black_box(serde_json::to_string(&r).unwrap());
-        });
-        let m = if with.is_some() { matching } else { 0.0 };
+    // the two variants alternate, three rounds each, so that neither gets the warmer machine
+    let with_map = Some(std::sync::Arc::new(site.clone()));
+    let mut best = [f64::INFINITY; 2];
+    for _round in 0..3 {
+        for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
+            let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+            let mut next = 0;
+            let tick = median(budget, || {
+                let mut job = sc.snapshot(g);
+                job.g += next;
+                next += 1;
+                let r = run_job(&model, &job, &pl).unwrap();
+                std::hint::black_box(serde_json::to_string(&r).unwrap());
+            });
+            best[k] = best[k].min(tick);
+        }
+    }
+    for (k, name) in ["road frame", "site map"].into_iter().enumerate() {
+        let m = if k == 1 { matching } else { 0.0 };
         println!(
             "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}}}",
-            if with.is_some() { obs.len() } else { 0 },
+            if k == 1 { obs.len() } else { 0 },
             m * 1e3,
-            tick * 1e3,
-            (tick + m) * 1e3
+            best[k] * 1e3,
+            (best[k] + m) * 1e3
         );
     }
     Ok(())

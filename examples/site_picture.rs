@@ -1,6 +1,6 @@
 //! Draws a site map and what map matching makes of it, as an SVG (the README's picture): each
-//! carriageway's lane edges, and a grid of positions every 4 m coloured by the lane they match
-//! (grey: off the map).
+//! carriageway's lane edges, and a grid of positions every 3 m coloured by the lane they match
+//! (positions off the map are left blank).
 //!   cargo run --release --example site_picture -- --config deploy/site/config.toml --out docs/site.svg
 
 use std::fmt::Write;
@@ -40,7 +40,7 @@ fn main() -> anyhow::Result<()> {
         w * scale,
         h * scale
     )?;
-    let step = 4.0;
+    let step = 3.0;
     let mut e = lo.0 - pad;
     while e < hi.0 + pad {
         let mut n = lo.1 - pad;

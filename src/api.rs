@@ -100,6 +100,10 @@ pub struct IngestResponse {
     pub accepted: usize,
     #[serde(default)]
     pub rejected: Vec<crate::ingest::Rejected>,
+    /// Accepted updates the site map could not place (off every carriageway, heading against the
+    /// road): their vehicles are tracked, listed as not predicted with the reason.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub unplaced: Vec<crate::ingest::Rejected>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub code: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

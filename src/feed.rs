@@ -13,10 +13,12 @@ use tokio::sync::mpsc;
 
 use crate::api::IngestResponse;
 use crate::config::Config;
+use crate::grid::Skip;
+use crate::ingest::Observed;
 use crate::ingest::{self, split::Item, Rejected};
 use crate::metrics::Metrics;
 use crate::publish::Health;
-use crate::scene::{Applied, Counters, Scene, Source, TickJob};
+use crate::scene::{Applied, Call, Counters, Scene, Source, TickJob};
 use crate::site::{self, Site};
 use crate::sync::lock;
 
@@ -72,12 +74,8 @@ impl Feed {
                     Err(r) => vec![Err(r)],
                 };
                 for o in observed {
-                    let r = o
-                        .and_then(|o| {
-                            let prev = sc.carriageway_of(src, &o.id);
-                            site::place(o, self.site.as_deref(), &self.cfg.lanes, prev)
-                        })
-                        .and_then(|u| sc.apply(&mut call, &u, src));
+                    let r =
+                        o.and_then(|o| self.admit(&mut sc, &mut call, src, o, index, &mut resp));
                     self.answer(&mut resp, index, r);
                 }
             }
@@ -87,13 +85,49 @@ impl Feed {
             self.take_due(&mut sc)
         };
         let accepted = self.metrics.track_updates.with_label_values(&["accepted"]);
-        accepted.inc_by(resp.accepted as u64);
+        // an unplaced update is counted under its reason
+        accepted.inc_by((resp.accepted - resp.unplaced.len()) as u64);
         if let Some(first) = resp.rejected.first() {
             tracing::debug!(accepted = resp.accepted, rejected = resp.rejected.len(),
                 first = %first.reason, "updates rejected");
         }
         self.send(jobs).await;
         resp
+    }
+
+    /// Places one observation on the map and applies it. A vehicle the map cannot place (off every
+    /// carriageway, heading against the road) is tracked without a prediction and answered in
+    /// `unplaced`; that is not a refusal.
+    fn admit(
+        &self,
+        sc: &mut Scene,
+        call: &mut Call,
+        src: Source,
+        o: Observed,
+        index: usize,
+        resp: &mut IngestResponse,
+    ) -> Result<Applied, ingest::Reject> {
+        let prev = sc.carriageway_of(src, &o.id);
+        let m = match site::matched(&o, self.site.as_deref(), &self.cfg.lanes, prev) {
+            Ok(m) => m,
+            Err(rej) => {
+                let why = match rej.label {
+                    "off_map" => Skip::OffMap,
+                    "implausible_heading" => Skip::ImplausibleHeading,
+                    _ => return Err(rej),
+                };
+                sc.note_unplaced(call, src, &o.id, o.t, why);
+                let m = &self.metrics.track_updates;
+                m.with_label_values(&[rej.label]).inc();
+                resp.unplaced.push(Rejected {
+                    index,
+                    code: rej.label.into(),
+                    reason: rej.reason,
+                });
+                return Ok(Applied::default());
+            }
+        };
+        sc.apply(call, &o.placed(m), src)
     }
 
     /// A standard message's time stamp against this machine's clock.

@@ -39,6 +39,10 @@ pub enum Skip {
     NotAtTick,
     /// Tracked for less than the model's history.
     InsufficientHistory,
+    /// Off every carriageway of the site map ([`crate::site`]).
+    OffMap,
+    /// Heading against every carriageway it is on.
+    ImplausibleHeading,
 }
 
 impl Skip {
@@ -46,6 +50,8 @@ impl Skip {
         match self {
             Skip::NotAtTick => "no sample around the tick time",
             Skip::InsufficientHistory => "less than the model's history (3 s) tracked",
+            Skip::OffMap => "off every carriageway of the site map",
+            Skip::ImplausibleHeading => "heading against the direction of its carriageway",
         }
     }
 }

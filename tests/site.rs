@@ -448,32 +448,61 @@ async fn predictions_come_back_on_the_map_and_in_lat_lon() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn off_map_and_wrong_way_updates_are_refused_with_the_reason_and_counted() {
+async fn off_map_and_wrong_way_vehicles_are_tracked_not_predicted_with_the_reason_and_counted() {
     let mut cfg = common::test_config();
     cfg.site = example_cfg();
     let d = common::start(cfg).await;
-    let batch = serde_json::json!([
-        {"id": "ok", "t": 1.0, "e": 100.0, "n": -5.0, "heading": 90.0},
-        {"id": "off", "t": 1.0, "e": 100.0, "n": -80.0},
-        {"id": "wrong", "t": 1.0, "e": 100.0, "n": -5.0, "heading": 270.0},
-        {"id": "road", "t": 1.0, "x": 5.0, "y": 100.0},
-    ]);
-    let r: deeptrack::api::IngestResponse = reqwest::Client::new()
-        .post(format!("{}/v1/tracks", d.base))
-        .json(&batch)
-        .send()
+    let client = reqwest::Client::new();
+    let mut last = deeptrack::api::IngestResponse::default();
+    for k in 0..=10 {
+        let t = 1.0 + k as f64 * 0.1;
+        let batch = serde_json::json!([
+            {"id": "ok", "t": t, "e": 100.0 + 25.0 * t, "n": -5.0, "heading": 90.0},
+            {"id": "off", "t": t, "e": 100.0 + 25.0 * t, "n": -80.0},
+            {"id": "wrong", "t": t, "e": 100.0 - 25.0 * t, "n": -5.0, "heading": 270.0},
+            {"id": "road", "t": t, "x": 5.0, "y": 100.0 + 25.0 * t},
+        ]);
+        last = client
+            .post(format!("{}/v1/tracks", d.base))
+            .json(&batch)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+    }
+    assert_eq!((last.accepted, last.rejected.len()), (4, 0), "{last:?}");
+    let codes: Vec<(usize, &str)> = last
+        .unplaced
+        .iter()
+        .map(|x| (x.index, x.code.as_str()))
+        .collect();
+    assert_eq!(codes, vec![(1, "off_map"), (2, "implausible_heading")]);
+    let tick = predictions_at(&d.base, 1.8).await;
+    let why = |id: &str| {
+        tick.not_predicted
+            .iter()
+            .find(|n| n.id == id)
+            .map(|n| n.reason.clone())
+            .unwrap_or_default()
+    };
+    assert_eq!(tick.tracked, 4, "{tick:?}");
+    assert!(why("off").contains("off every carriageway"), "{tick:?}");
+    assert!(why("wrong").contains("heading"), "{tick:?}");
+    let v: serde_json::Value = reqwest::get(format!("{}/v1/vehicles/off", d.base))
         .await
         .unwrap()
         .json()
         .await
         .unwrap();
-    assert_eq!(r.accepted, 2, "{r:?}");
-    let codes: Vec<(usize, &str)> = r
-        .rejected
-        .iter()
-        .map(|x| (x.index, x.code.as_str()))
-        .collect();
-    assert_eq!(codes, vec![(1, "off_map"), (2, "implausible_heading")]);
+    assert!(
+        v["not_predicted_reason"]
+            .as_str()
+            .unwrap()
+            .contains("off every"),
+        "{v}"
+    );
     let r = reqwest::get(format!("{}/v1/predictions?format=kml", d.base))
         .await
         .unwrap();
@@ -481,8 +510,10 @@ async fn off_map_and_wrong_way_updates_are_refused_with_the_reason_and_counted()
     let m = common::metrics_text(&d.base).await;
     for code in ["off_map", "implausible_heading"] {
         let name = format!("deeptrack_track_updates_total{{result=\"{code}\"}}");
-        assert_eq!(common::metric(&m, &name), 1.0, "{code}");
+        assert_eq!(common::metric(&m, &name), 11.0, "{code}");
     }
+    let ok = common::metric(&m, "deeptrack_track_updates_total{result=\"accepted\"}");
+    assert_eq!(ok, 22.0, "ok and road only");
 }
 
 fn i80_minute() -> std::path::PathBuf {

@@ -97,13 +97,14 @@ pub async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<Stri
         let r = l.skipped.get(&id).map(|s| s.as_str().to_string());
         (p, r)
     };
-    if track.is_none() && prediction.is_none() {
+    // a vehicle off the site map is tracked with its reason, without a track in the scene
+    if track.is_none() && prediction.is_none() && reason.is_none() {
         let why = format!("vehicle {id:?} is not tracked");
         return refuse(&state.metrics, StatusCode::NOT_FOUND, "not_found", why);
     }
     Json(api::Vehicle {
         id,
-        tracked: track.is_some(),
+        tracked: track.is_some() || reason.is_some(),
         track,
         prediction,
         not_predicted_reason: reason,

@@ -265,6 +265,7 @@ impl Scene {
         }
         v.pending = None;
         v.last_wall = call.arrival;
+        self.unplaced.forget(key);
         if u.class.is_some() {
             v.class = u.class.clone();
         }

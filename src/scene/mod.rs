@@ -31,6 +31,7 @@
 mod admit;
 pub mod clock;
 mod stitch;
+pub mod unplaced;
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -173,6 +174,8 @@ pub struct Scene {
     /// Time of the latest tick built.
     last_tick_t: Option<f64>,
     vehicles: HashMap<String, Vehicle>,
+    /// Vehicles heard off the site map: tracked, not predicted ([`unplaced`]).
+    unplaced: unplaced::Unplaced,
     per_source: HashMap<String, usize>,
     clock: SceneClock,
     arrivals: Vec<Instant>,
@@ -207,6 +210,7 @@ impl Scene {
             next_serial: 0,
             last_tick_t: None,
             vehicles: HashMap::new(),
+            unplaced: Default::default(),
             per_source: HashMap::new(),
             clock,
             arrivals: Vec::new(),
@@ -365,6 +369,7 @@ impl Scene {
         }
         let inputs = grid::build_inputs(&parts, &self.iface);
         let now = self.clock.now().unwrap_or(g as f64 * self.iface.dt_s);
+        skipped.extend(self.unplaced.current(now - self.stale_timeout));
         let vehicle = |p: &grid::Resampled| &self.vehicles[p.id];
         TickJob {
             g,
@@ -381,7 +386,7 @@ impl Scene {
             origins: parts.iter().map(|p| p.origin()).collect(),
             inputs,
             skipped,
-            tracked: self.vehicles.len(),
+            tracked: self.vehicles.len() + self.unplaced.len(),
             arrivals: std::mem::take(&mut self.arrivals),
             started,
         }

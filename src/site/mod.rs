@@ -123,44 +123,60 @@ impl Site {
     }
 }
 
-/// The update of an observation in its carriageway's straightened frame: matched on the map, or
-/// (road frame) on the first carriageway, its lane from the lane edges when not given. `prev` is
-/// the vehicle's carriageway so far.
+/// The update of an observation in its carriageway's straightened frame ([`matched`], then
+/// [`Observed::placed`]).
 pub fn place(
     obs: Observed,
     site: Option<&Site>,
     lanes: &LaneConfig,
     prev: Option<u16>,
 ) -> Result<Update, Reject> {
-    let m = match (&obs.pos, site) {
+    let m = matched(&obs, site, lanes, prev)?;
+    Ok(obs.placed(m))
+}
+
+/// Where an observation is in its carriageway's straightened frame: matched on the map, or (road
+/// frame) on the first carriageway, its lane from the lane edges when not given. `prev` is the
+/// vehicle's carriageway so far.
+pub fn matched(
+    obs: &Observed,
+    site: Option<&Site>,
+    lanes: &LaneConfig,
+    prev: Option<u16>,
+) -> Result<Matched, Reject> {
+    match (&obs.pos, site) {
         (&Position::Road { x, y, lane }, _) => {
             let edges = site.map_or(&lanes.edges_m[..], |s| &s.carriageways[0].edges[..]);
-            Matched {
+            Ok(Matched {
                 carriageway: 0,
                 s: y,
                 d: x,
                 lane: lane.unwrap_or_else(|| lane_from_x(x, edges)),
-            }
+            })
         }
-        (_, None) => {
-            return Err(Reject::new(
-                "no_map",
-                "e/n and lat/lon updates need a site map (site.map_file); without one, send x and y in the road frame",
-            ))
-        }
+        (_, None) => Err(Reject::new(
+            "no_map",
+            "e/n and lat/lon updates need a site map (site.map_file); without one, send x and y in the road frame",
+        )),
         (pos, Some(site)) => {
             let p = site.local(pos)?.expect("not the road frame");
-            site.locate(p, obs.heading, prev)?
+            site.locate(p, obs.heading, prev)
         }
-    };
-    Ok(Update {
-        id: obs.id,
-        t: obs.t,
-        x: m.d,
-        y: m.s,
-        lane: m.lane,
-        carriageway: m.carriageway,
-        length: obs.length,
-        class: obs.class,
-    })
+    }
+}
+
+impl Observed {
+    /// The update of this observation at its matched place.
+    pub fn placed(self, m: Matched) -> Update {
+        Update {
+            id: self.id,
+            t: self.t,
+            x: m.d,
+            y: m.s,
+            lane: m.lane,
+            carriageway: m.carriageway,
+            length: self.length,
+            class: self.class,
+        }
+    }
 }
