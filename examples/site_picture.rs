@@ -1,6 +1,6 @@
 //! Draws a site map and what map matching makes of it, as an SVG (the README's picture): each
-//! carriageway's lane edges, and a grid of positions every 3 m coloured by the lane they match
-//! (positions off the map are left blank).
+//! carriageway's lane edges (the left edge bold), and a grid of positions every metre coloured by
+//! the carriageway and lane they match (positions off the map are left blank).
 //!   cargo run --release --example site_picture -- --config deploy/site/config.toml --out docs/site.svg
 
 use std::fmt::Write;
@@ -12,27 +12,23 @@ use deeptrack::site::Site;
 mod args;
 use args::arg;
 
-const COLOURS: [&str; 6] = [
-    "#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02",
+const COLOURS: [&str; 8] = [
+    "#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d", "#666666",
 ];
 
 fn main() -> anyhow::Result<()> {
     let cfg = Config::from_file(arg("--config", "deploy/site/config.toml").as_ref())?;
     let site = Site::load(&cfg.site)?.expect("a site map");
-    let (mut lo, mut hi) = (
-        (f64::INFINITY, f64::INFINITY),
-        (f64::NEG_INFINITY, f64::NEG_INFINITY),
-    );
-    for c in &site.carriageways {
-        for (e, n) in c.line.points() {
-            lo = (lo.0.min(e), lo.1.min(n));
-            hi = (hi.0.max(e), hi.1.max(n));
-        }
-    }
-    let pad = 30.0;
-    let (w, h) = (hi.0 - lo.0 + 2.0 * pad, hi.1 - lo.1 + 2.0 * pad);
+    // the window drawn, in site metres: e0,n0,e1,n1 (default: where the on-ramp lane joins the
+    // curve, both carriageways)
+    let win: Vec<f64> = arg("--window", "300,-30,640,80")
+        .split(',')
+        .map(|v| v.parse().expect("--window e0,n0,e1,n1"))
+        .collect();
+    let (lo, hi) = ((win[0], win[1]), (win[2], win[3]));
+    let (w, h) = (hi.0 - lo.0, hi.1 - lo.1);
     let scale = 1200.0 / w;
-    let px = |e: f64, n: f64| ((e - lo.0 + pad) * scale, (hi.1 + pad - n) * scale);
+    let px = |e: f64, n: f64| ((e - lo.0) * scale, (hi.1 - n) * scale);
     let mut svg = String::new();
     writeln!(
         svg,
@@ -40,17 +36,16 @@ fn main() -> anyhow::Result<()> {
         w * scale,
         h * scale
     )?;
-    let step = 3.0;
-    let mut e = lo.0 - pad;
-    while e < hi.0 + pad {
-        let mut n = lo.1 - pad;
-        while n < hi.1 + pad {
-            let fill = match site.locate((e, n), None, None) {
-                Ok(m) => {
-                    COLOURS[(m.lane as usize - 1 + 3 * m.carriageway as usize) % COLOURS.len()]
-                }
-                Err(_) => "#dddddd",
+    let step = 1.0;
+    let mut e = lo.0;
+    while e < hi.0 {
+        let mut n = lo.1;
+        while n < hi.1 {
+            let Ok(m) = site.locate((e, n), None, None) else {
+                n += step;
+                continue;
             };
+            let fill = COLOURS[(m.lane as usize - 1 + 4 * m.carriageway as usize) % COLOURS.len()];
             let (x, y) = px(e, n);
             writeln!(
                 svg,
@@ -78,13 +73,21 @@ fn main() -> anyhow::Result<()> {
                 pts.join(" ")
             )?;
         }
-        let ((e, n), _) = c.line.point_at(c.line.length() * 0.1, -8.0);
-        let (x, y) = px(e, n);
-        writeln!(
-            svg,
-            r#"<text x="{x:.0}" y="{y:.0}" font-family="sans-serif" font-size="16">{} →</text>"#,
-            c.name
-        )?;
+        // the name on the carriageway, where the window shows it
+        let len = c.line.length();
+        let at = (0..100)
+            .map(|k| c.line.point_at(len * k as f64 / 100.0, c.width() * 0.4).0)
+            .find(|&(e, n)| {
+                e > lo.0 + 20.0 && e < hi.0 - 150.0 && n > lo.1 + 5.0 && n < hi.1 - 5.0
+            });
+        if let Some((e, n)) = at {
+            let (x, y) = px(e, n);
+            writeln!(
+                svg,
+                r#"<text x="{x:.0}" y="{y:.0}" font-family="sans-serif" font-size="18">{}</text>"#,
+                c.name
+            )?;
+        }
     }
     writeln!(svg, "</svg>")?;
     std::fs::write(arg("--out", "docs/site.svg"), svg)?;

@@ -245,20 +245,7 @@ pub fn publication(
         .map(|(i, &kind)| {
             let (ox, oy) = job.origins[i];
             let cw = job.carriageways.get(i).copied().unwrap_or(0);
-            let on_map = |x: f64, y: f64, g: &Pt| {
-                site.map(|s| {
-                    let w = s.world(cw, x, y, (g.sx, g.sy, g.rho));
-                    MapPoint {
-                        e: w.e,
-                        n: w.n,
-                        sigma_e: w.sigma_e,
-                        sigma_n: w.sigma_n,
-                        rho: w.rho,
-                        lat: w.lat_lon.map(|l| l.0),
-                        lon: w.lat_lon.map(|l| l.1),
-                    }
-                })
-            };
+            let on_map = |x: f64, y: f64, g: &Pt| site.map(|s| map_point(s, cw, x, y, g));
             Prediction {
                 id: job.ids[i].clone(),
                 t0: job.t0,
@@ -298,6 +285,22 @@ pub fn publication(
                 reason: s.as_str().into(),
             })
             .collect(),
+    }
+}
+
+/// A point on the site map, rounded to the millimetre (lat/lon to 1e-8 degree, about a millimetre;
+/// rho to 1e-4): a tenth of the model's best error, and a third less text to publish.
+fn map_point(site: &Site, cw: u16, x: f64, y: f64, g: &Pt) -> MapPoint {
+    let w = site.world(cw, x, y, (g.sx, g.sy, g.rho));
+    let r = |v: f64, scale: f64| (v * scale).round() / scale;
+    MapPoint {
+        e: r(w.e, 1e3),
+        n: r(w.n, 1e3),
+        sigma_e: r(w.sigma_e, 1e3).max(1e-3),
+        sigma_n: r(w.sigma_n, 1e3).max(1e-3),
+        rho: r(w.rho, 1e4),
+        lat: w.lat_lon.map(|l| r(l.0, 1e8)),
+        lon: w.lat_lon.map(|l| r(l.1, 1e8)),
     }
 }
 
