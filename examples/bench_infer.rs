@@ -5,7 +5,6 @@
 //!   cargo run --release --example bench_infer -- --inputs /tmp/bench_inputs.bin > /tmp/tract.jsonl
 
 use std::io::Write;
-use std::time::Instant;
 
 use deeptrack::model::{Model, ModelInput};
 use deeptrack::pipeline::{run_job, Pipeline};
@@ -14,20 +13,9 @@ use deeptrack::synth;
 #[path = "common/args.rs"]
 mod args;
 use args::arg;
-
-/// Median seconds of `f` over repeated runs (at least 5, about `budget` seconds in all).
-fn median(budget: f64, mut f: impl FnMut()) -> f64 {
-    f(); // warm-up
-    let mut times = Vec::new();
-    let start = Instant::now();
-    while times.len() < 5 || (start.elapsed().as_secs_f64() < budget && times.len() < 500) {
-        let t = Instant::now();
-        f();
-        times.push(t.elapsed().as_secs_f64());
-    }
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
+#[path = "common/measure.rs"]
+mod measure;
+use measure::median;
 
 fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);

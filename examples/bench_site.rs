@@ -4,8 +4,6 @@
 //! alternating medians each.
 //!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3
 
-use std::time::Instant;
-
 use deeptrack::config::Config;
 use deeptrack::ingest::{Observed, Position};
 use deeptrack::model::Model;
@@ -16,19 +14,9 @@ use deeptrack::synth;
 #[path = "common/args.rs"]
 mod args;
 use args::arg;
-
-fn median(budget: f64, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut times = Vec::new();
-    let start = Instant::now();
-    while times.len() < 5 || (start.elapsed().as_secs_f64() < budget && times.len() < 2000) {
-        let t = Instant::now();
-        f();
-        times.push(t.elapsed().as_secs_f64());
-    }
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
+#[path = "common/measure.rs"]
+mod measure;
+use measure::median;
 
 fn main() -> anyhow::Result<()> {
     let buckets = Config::default().inference.batch_buckets;

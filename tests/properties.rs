@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use common::*;
 use deeptrack::config::{Config, LaneConfig, Limits};
-use deeptrack::ingest::{self, split};
+use deeptrack::ingest::split;
 use deeptrack::model::{read_metadata, Interface};
 use deeptrack::scene::{Scene, Source, MAX_CATCHUP};
 use deeptrack::tracks::{Sample, Track};
@@ -147,7 +147,7 @@ proptest! {
         let valid = items
             .into_iter()
             .filter_map(|i| i.ok())
-            .filter(|v| ingest::validate(v.clone(), &Limits::default(), &LaneConfig::default()).is_ok())
+            .filter(|v| deeptrack::site::validate(v.clone(), &Limits::default(), &LaneConfig::default()).is_ok())
             .count();
         prop_assert_eq!(valid, n_valid);
     }
@@ -176,7 +176,7 @@ proptest! {
         for (k, (id, src, base, dt, y)) in ups.into_iter().enumerate() {
             let v = serde_json::json!({"id": id, "t": base + dt + k as f64 * 0.05, "x": 5.0, "y": y});
             let mut call = sc.begin(now);
-            if let Ok(u) = ingest::validate(v, &c.limits, &c.lanes) {
+            if let Ok(u) = deeptrack::site::validate(v, &c.limits, &c.lanes) {
                 let _ = sc.apply(&mut call, &u, sources[src]);
             }
             sc.finish(call);

@@ -336,15 +336,7 @@ async fn drive_and_read(
             .iter()
             .map(|&(id, cw, lane, s0)| on_site(&site, id, cw, lane, s0, t))
             .collect();
-        let r: deeptrack::api::IngestResponse = client
-            .post(format!("{}/v1/tracks", d.base))
-            .json(&batch)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let r = common::post_updates(&client, &d.base, &batch).await;
         assert_eq!(r.accepted, batch.len(), "{:?}", r.first_reason());
     }
     let tick = predictions_at(&d.base, 4.8).await;
@@ -462,15 +454,7 @@ async fn off_map_and_wrong_way_vehicles_are_tracked_not_predicted_with_the_reaso
             {"id": "wrong", "t": t, "e": 100.0 - 25.0 * t, "n": -5.0, "heading": 270.0},
             {"id": "road", "t": t, "x": 5.0, "y": 100.0 + 25.0 * t},
         ]);
-        last = client
-            .post(format!("{}/v1/tracks", d.base))
-            .json(&batch)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        last = common::post_updates(&client, &d.base, &batch).await;
     }
     assert_eq!((last.accepted, last.rejected.len()), (4, 0), "{last:?}");
     let codes: Vec<(usize, &str)> = last
@@ -528,9 +512,6 @@ async fn feed_i80(
     update: impl Fn(&deeptrack::recording::Row) -> deeptrack::ingest::WireUpdate,
 ) -> Vec<deeptrack::api::TickResult> {
     let rec = deeptrack::recording::read(&i80_minute(), None).unwrap();
-    let d = common::start(cfg).await;
-    let stream = common::subscribe(&d).await;
-    let client = reqwest::Client::new();
     let mut batches: Vec<Vec<deeptrack::ingest::WireUpdate>> = Vec::new();
     let mut last_k = -1;
     for r in &rec.rows {
@@ -541,17 +522,26 @@ async fn feed_i80(
         }
         batches.last_mut().unwrap().push(update(r));
     }
-    for b in &batches {
-        let r: deeptrack::api::IngestResponse = client
-            .post(format!("{}/v1/tracks", d.base))
-            .json(b)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        assert_eq!(r.accepted, b.len(), "{:?}", r.first_reason());
+    let bodies: Vec<serde_json::Value> = batches
+        .iter()
+        .map(|b| serde_json::to_value(b).unwrap())
+        .collect();
+    ticks_of(cfg, &bodies, "").await
+}
+
+/// Posts `bodies` in order to a daemon of `cfg` (none refused) and collects every tick of its
+/// stream (`query`: a stream filter).
+async fn ticks_of(
+    cfg: Config,
+    bodies: &[serde_json::Value],
+    query: &str,
+) -> Vec<deeptrack::api::TickResult> {
+    let d = common::start(cfg).await;
+    let stream = common::subscribe_to(&d, query).await;
+    let client = reqwest::Client::new();
+    for b in bodies {
+        let r = common::post_updates(&client, &d.base, b).await;
+        assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
     }
     let last = common::settle(&d).await;
     stream.until(last).await
@@ -728,27 +718,6 @@ fn sdsm(t_ms: i64, objects: &[(i64, f64, (i64, i64))]) -> serde_json::Value {
     })
 }
 
-/// Posts `bodies` in order to a daemon and collects its ticks.
-async fn feed_bodies(cfg: Config, bodies: &[serde_json::Value]) -> Vec<deeptrack::api::TickResult> {
-    let d = common::start(cfg).await;
-    let stream = common::subscribe(&d).await;
-    let client = reqwest::Client::new();
-    for b in bodies {
-        let r: deeptrack::api::IngestResponse = client
-            .post(format!("{}/v1/tracks", d.base))
-            .json(b)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
-    }
-    let last = common::settle(&d).await;
-    stream.until(last).await
-}
-
 /// The I-80 minute on a georeferenced curve, re-encoded as SAE J3224 SDSMs (0.1 s messages, each
 /// object at its own measurement time, offsets in 0.1 m from the reference): the same predictions
 /// as the same positions sent in the road frame. The 0.1 m units round every position by up to
@@ -817,9 +786,9 @@ async fn the_i80_minute_as_sdsm_messages_predicts_as_in_the_road_frame() {
         c.site = site_cfg.clone();
         c
     };
-    let a = feed_bodies(cfg(), &road).await;
-    let b = feed_bodies(cfg(), &sdsms).await;
-    let c = feed_bodies(cfg(), &unrounded).await;
+    let a = ticks_of(cfg(), &road, "").await;
+    let b = ticks_of(cfg(), &sdsms, "").await;
+    let c = ticks_of(cfg(), &unrounded, "").await;
     let same = differences(&a, &b);
     let rounding = differences(&c, &a);
     eprintln!("{}", describe("I-80 minute, road frame vs SDSM", &same));
@@ -850,15 +819,8 @@ async fn the_senders_clock_is_measured_from_its_messages() {
     // a sender whose clock runs 2 s behind ours; its object 100 m east, 5.5 m south of the origin
     let sent = now_ms - 2000;
     let msg = sdsm(sent, &[(7, sent as f64 / 1000.0, (1000, -55))]);
-    let r: deeptrack::api::IngestResponse = reqwest::Client::new()
-        .post(format!("{}/v1/tracks", d.base))
-        .json(&serde_json::json!([msg]))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let client = reqwest::Client::new();
+    let r = common::post_updates(&client, &d.base, &serde_json::json!([msg])).await;
     assert_eq!((r.accepted, r.rejected.len()), (1, 0), "{r:?}");
     let offset = common::metric(
         &common::metrics_text(&d.base).await,
@@ -1026,23 +988,8 @@ async fn replay_frames(
     cfg: Config,
     frames: Vec<Vec<serde_json::Value>>,
 ) -> Vec<deeptrack::api::TickResult> {
-    let d = common::start(cfg).await;
-    let stream = common::subscribe_to(&d, "?horizons=4,9,14,19,24").await;
-    let client = reqwest::Client::new();
-    for batch in frames {
-        let r: deeptrack::api::IngestResponse = client
-            .post(format!("{}/v1/tracks", d.base))
-            .json(&batch)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
-    }
-    let last = common::settle(&d).await;
-    stream.until(last).await
+    let bodies: Vec<serde_json::Value> = frames.into_iter().map(serde_json::Value::Array).collect();
+    ticks_of(cfg, &bodies, "?horizons=4,9,14,19,24").await
 }
 
 /// The rows of each 0.1 s step, as `update(row)`.

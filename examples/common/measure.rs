@@ -1,6 +1,21 @@
 #![allow(dead_code)] // each example uses what it needs
 //! Reading a daemon from outside: its RSS from /proc, and quantiles of its Prometheus histograms
-//! between two scrapes (shared by the soak and the client-costs examples).
+//! between two scrapes (shared by the soak and the client-costs examples); the benchmarks' median.
+
+/// Median seconds of `f` over repeated runs (at least 5, about `budget` seconds in all; 500 runs
+/// at most).
+pub fn median(budget: f64, mut f: impl FnMut()) -> f64 {
+    f(); // warm-up
+    let mut times = Vec::new();
+    let start = std::time::Instant::now();
+    while times.len() < 5 || (start.elapsed().as_secs_f64() < budget && times.len() < 500) {
+        let t = std::time::Instant::now();
+        f();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
 
 /// Resident set size of `pid`, KiB (0 when it cannot be read).
 pub fn rss_kib(pid: u32) -> u64 {

@@ -215,7 +215,7 @@ pub struct LaneConfig {
     pub edges_m: Vec<f64>,
 }
 
-/// The site map and its frames ([`crate::site`]); no map: road-frame updates only.
+/// The site map and its frames (the site layer, `src/site`); no map: road-frame updates only.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SiteConfig {
@@ -247,13 +247,6 @@ impl Default for SiteConfig {
             max_offset_m: 2.0,
             max_heading_deviation_deg: 60.0,
         }
-    }
-}
-
-impl SiteConfig {
-    pub fn frame(&self) -> crate::site::Frame {
-        let origin = self.origin_lat_deg.zip(self.origin_lon_deg);
-        crate::site::Frame::new(origin, self.rotation_deg)
     }
 }
 

@@ -67,7 +67,7 @@ pub async fn get_predictions(
 }
 
 fn georeferenced(site: &crate::config::SiteConfig) -> bool {
-    !site.map_file.is_empty() && site.frame().georeferenced()
+    !site.map_file.is_empty() && crate::site::Frame::of(site).georeferenced()
 }
 
 pub async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {

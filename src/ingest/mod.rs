@@ -10,10 +10,10 @@ pub mod split;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::config::{LaneConfig, Limits};
+use crate::config::Limits;
 
 /// A validated update, in the straightened frame of its carriageway (metres, seconds): `x` from
-/// the carriageway's left edge, `y` along it ([`crate::site`] puts every input frame there).
+/// the carriageway's left edge, `y` along it (the site layer, `src/site`, puts every input frame there).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Update {
     pub id: String,
@@ -33,7 +33,7 @@ pub enum Position {
     /// NGSIM's road frame: `x` lateral from the left edge, `y` along the direction of travel; the
     /// lane when the tracker knows it.
     Road { x: f64, y: f64, lane: Option<i32> },
-    /// The site's local metric frame (metres; [`crate::site::frames`]).
+    /// The site's local metric frame (metres; `src/site/frames.rs`).
     Local { e: f64, n: f64 },
     /// WGS84 degrees.
     Wgs84 { lat: f64, lon: f64 },
@@ -148,12 +148,6 @@ pub struct Rejected {
     /// Stable reason code (`malformed`, `time_ahead`, ...; the metrics label).
     pub code: String,
     pub reason: String,
-}
-
-/// Checks one element of a road-frame feed and turns it into an `Update` (no site map: lanes from
-/// `lanes`); the daemon itself goes through [`observe`] and [`crate::site::place`].
-pub fn validate(v: Value, limits: &Limits, lanes: &LaneConfig) -> Result<Update, Reject> {
-    crate::site::place(observe(v, limits)?, None, lanes, None)
 }
 
 /// The updates of one body element: one, or every object of a standard message (an SAE J3224
@@ -337,23 +331,13 @@ mod tests {
     use super::*;
     use serde_json::json;
 
-    fn ok(v: Value) -> Result<Update, Reject> {
-        validate(v, &Limits::default(), &LaneConfig::default())
-    }
-
-    #[test]
-    fn accepts_int_and_string_ids_and_derives_lanes() {
-        let u = ok(json!({"id": 7, "t": 1.0, "x": 5.0, "y": 10.0})).unwrap();
-        assert_eq!((u.id.as_str(), u.lane), ("7", 2));
-        let u =
-            ok(json!({"id": "car-1", "t": 1.0, "x": 0.5, "y": 10.0, "lane": 4, "class": "car"}))
-                .unwrap();
-        assert_eq!((u.id.as_str(), u.lane), ("car-1", 4));
+    fn ok(v: Value) -> Result<Observed, Reject> {
+        observe(v, &Limits::default())
     }
 
     #[test]
     fn lane_edges() {
-        let e = LaneConfig::default().edges_m;
+        let e = crate::config::ngsim_lane_edges();
         assert_eq!(lane_from_x(-1.0, &e), 1);
         assert_eq!(lane_from_x(3.65, &e), 1);
         assert_eq!(lane_from_x(3.66, &e), 2);
@@ -451,9 +435,6 @@ mod tests {
             let r = observe(v.clone(), &l).unwrap_err();
             assert_eq!(r.label, label, "{v}: {}", r.reason);
         }
-        // without a map, only the road frame is placed
-        let r = ok(json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0})).unwrap_err();
-        assert_eq!(r.label, "no_map");
     }
 
     #[test]

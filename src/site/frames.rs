@@ -31,6 +31,11 @@ impl Frame {
         }
     }
 
+    /// The frame `[site]` describes.
+    pub fn of(cfg: &crate::config::SiteConfig) -> Frame {
+        Frame::new(cfg.origin_lat_deg.zip(cfg.origin_lon_deg), cfg.rotation_deg)
+    }
+
     pub fn georeferenced(&self) -> bool {
         self.origin.is_some()
     }

@@ -22,7 +22,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
-use crate::config::{LaneConfig, SiteConfig};
+use crate::config::{LaneConfig, Limits, SiteConfig};
 use crate::ingest::{lane_from_x, Observed, Position, Reject, Update};
 pub use frames::Frame;
 pub use map::{Carriageway, MapFrame};
@@ -66,7 +66,7 @@ impl Site {
             "local" => MapFrame::Local,
             f => bail!("site.map_frame {f:?}: \"wgs84\" (lon/lat, RFC 7946) or \"local\" (metres)"),
         };
-        let frame = cfg.frame();
+        let frame = Frame::of(cfg);
         let carriageways = map::read(text, what, map_frame, &frame)?;
         Ok(Site {
             frame,
@@ -121,6 +121,17 @@ impl Site {
             lat_lon: self.frame.wgs84_of_local(e, n),
         }
     }
+}
+
+/// Checks one element of a road-frame feed and turns it into an `Update` without a site map
+/// (lanes from `lanes`): what the tests and readers use; the daemon goes through
+/// [`crate::ingest::observations`] and [`matched`].
+pub fn validate(
+    v: serde_json::Value,
+    limits: &Limits,
+    lanes: &LaneConfig,
+) -> Result<Update, Reject> {
+    place(crate::ingest::observe(v, limits)?, None, lanes, None)
 }
 
 /// The update of an observation in its carriageway's straightened frame ([`matched`], then
@@ -178,5 +189,28 @@ impl Observed {
             length: self.length,
             class: self.class,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn ok(v: serde_json::Value) -> Result<Update, Reject> {
+        validate(v, &Limits::default(), &LaneConfig::default())
+    }
+
+    #[test]
+    fn road_frame_updates_take_their_lane_or_the_lane_of_their_x() {
+        let u = ok(json!({"id": 7, "t": 1.0, "x": 5.0, "y": 10.0})).unwrap();
+        assert_eq!((u.id.as_str(), u.lane, u.carriageway), ("7", 2, 0));
+        let u =
+            ok(json!({"id": "car-1", "t": 1.0, "x": 0.5, "y": 10.0, "lane": 4, "class": "car"}))
+                .unwrap();
+        assert_eq!((u.id.as_str(), u.lane), ("car-1", 4));
+        // without a map, only the road frame is placed
+        let r = ok(json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0})).unwrap_err();
+        assert_eq!(r.label, "no_map");
     }
 }

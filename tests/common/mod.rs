@@ -158,6 +158,23 @@ pub async fn start(cfg: Config) -> Daemon {
     }
 }
 
+/// Posts one body of updates to `POST /v1/tracks` and reads the answer.
+pub async fn post_updates<T: serde::Serialize + ?Sized>(
+    client: &reqwest::Client,
+    base: &str,
+    body: &T,
+) -> deeptrack::api::IngestResponse {
+    client
+        .post(format!("{base}/v1/tracks"))
+        .json(body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
 /// `GET /metrics` of a daemon without tokens.
 pub async fn metrics_text(base: &str) -> String {
     reqwest::get(format!("{base}/metrics"))

@@ -147,6 +147,17 @@ def _pairs(a: Edge, b: Edge) -> list[tuple[int, int]]:
     return out
 
 
+def netconvert(work: Path, stem: str, net: Path) -> Path:
+    """Runs netconvert on `stem`.nod/.edg/.con.xml in `work` (coordinates kept as written)."""
+    subprocess.run(
+        [sumo_binary("netconvert"), "-n", str(work / f"{stem}.nod.xml"), "-e", str(work / f"{stem}.edg.xml"),
+         "-x", str(work / f"{stem}.con.xml"), "-o", str(net), "--no-turnarounds", "true",
+         "--offset.disable-normalization", "true", "--no-warnings", "true"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return net
+
+
 def build_network(sc: Scenario, work: Path) -> tuple[Path, list[Edge], dict[str, float]]:
     """Writes nodes/edges/connections and runs netconvert; returns (net, main line, edge start x)."""
     edges = main_line(sc)
@@ -185,13 +196,7 @@ def build_network(sc: Scenario, work: Path) -> tuple[Path, list[Edge], dict[str,
     (work / "net.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (work / "net.edg.xml").write_text("<edges>\n" + "\n".join(exml) + "\n</edges>\n")
     (work / "net.con.xml").write_text("<connections>\n" + "\n".join(conns) + "\n</connections>\n")
-    net = work / "freeway.net.xml"
-    subprocess.run(
-        [sumo_binary("netconvert"), "-n", str(work / "net.nod.xml"), "-e", str(work / "net.edg.xml"),
-         "-x", str(work / "net.con.xml"), "-o", str(net), "--no-turnarounds", "true",
-         "--offset.disable-normalization", "true", "--no-warnings", "true"],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    net = netconvert(work, "net", work / "freeway.net.xml")
     work.joinpath("ramps.json").write_text(json.dumps(ramps))
     return net, edges, starts
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sumo_scenes import Scenario, sumo_binary, vtypes
+from .sumo_scenes import Scenario, netconvert, sumo_binary, vtypes
 
 RADIUS_M = 500.0
 CURVE_DEG = 60.0
@@ -117,13 +117,7 @@ def build_net(work: Path, straight: bool) -> Path:
     (work / "n.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (work / "n.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     (work / "n.con.xml").write_text("<connections>\n" + "\n".join(conns) + "\n</connections>\n")
-    net = work / "site.net.xml"
-    subprocess.run(
-        [sumo_binary("netconvert"), "-n", str(work / "n.nod.xml"), "-e", str(work / "n.edg.xml"),
-         "-x", str(work / "n.con.xml"), "-o", str(net), "--no-turnarounds", "true",
-         "--offset.disable-normalization", "true", "--no-warnings", "true"],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    net = netconvert(work, "n", work / "site.net.xml")
     return net
 
 
