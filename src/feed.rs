@@ -13,9 +13,8 @@ use tokio::sync::mpsc;
 
 use crate::api::IngestResponse;
 use crate::config::Config;
-use crate::grid::Skip;
-use crate::ingest::Observed;
 use crate::ingest::{self, split::Item, Rejected};
+use crate::ingest::{Observed, Position};
 use crate::metrics::Metrics;
 use crate::publish::Health;
 use crate::scene::{Applied, Call, Counters, Scene, Source, TickJob};
@@ -107,23 +106,18 @@ impl Feed {
         index: usize,
         resp: &mut IngestResponse,
     ) -> Result<Applied, ingest::Reject> {
-        let prev = sc.carriageway_of(src, &o.id);
+        // the vehicle's carriageway so far matters only to matching on a map: no second key
+        // lookup per road-frame update
+        let on_map = self.site.is_some() && !matches!(o.pos, Position::Road { .. });
+        let prev = on_map.then(|| sc.carriageway_of(src, &o.id)).flatten();
         let m = match site::matched(&o, self.site.as_deref(), &self.cfg.lanes, prev) {
             Ok(m) => m,
             Err(rej) => {
-                let why = match rej.label {
-                    "off_map" => Skip::OffMap,
-                    "implausible_heading" => Skip::ImplausibleHeading,
-                    _ => return Err(rej),
+                let Some(why) = site::unplaced(&rej) else {
+                    return Err(rej);
                 };
                 sc.note_unplaced(call, src, &o.id, o.t, why);
-                let m = &self.metrics.track_updates;
-                m.with_label_values(&[rej.label]).inc();
-                resp.unplaced.push(Rejected {
-                    index,
-                    code: rej.label.into(),
-                    reason: rej.reason,
-                });
+                self.note_refused(&mut resp.unplaced, index, rej);
                 return Ok(Applied::default());
             }
         };
@@ -145,17 +139,19 @@ impl Feed {
                 resp.accepted += 1;
                 self.count_applied(&a);
             }
-            Err(rej) => {
-                let m = &self.metrics.track_updates;
-                m.with_label_values(&[rej.label]).inc();
-                let (code, reason) = (rej.label.into(), rej.reason);
-                resp.rejected.push(Rejected {
-                    index,
-                    code,
-                    reason,
-                });
-            }
+            Err(rej) => self.note_refused(&mut resp.rejected, index, rej),
         }
+    }
+
+    /// Counts an update's reason and lists it in the answer (refused, or unplaced).
+    fn note_refused(&self, list: &mut Vec<Rejected>, index: usize, rej: ingest::Reject) {
+        let m = &self.metrics.track_updates;
+        m.with_label_values(&[rej.label]).inc();
+        list.push(Rejected {
+            index,
+            code: rej.label.into(),
+            reason: rej.reason,
+        });
     }
 
     fn count_applied(&self, a: &Applied) {

@@ -17,6 +17,7 @@ use crate::quality::{self, Quality};
 use crate::scene::TickJob;
 use crate::site::Site;
 use crate::sync::lock;
+use crate::view::round_to;
 
 /// What turns the network's outputs into served predictions: the kinematic baselines, the
 /// plausibility clamps, live scoring and the fallback decision.
@@ -292,15 +293,15 @@ pub fn publication(
 /// rho to 1e-4): a tenth of the model's best error, and a third less text to publish.
 fn map_point(site: &Site, cw: u16, x: f64, y: f64, g: &Pt) -> MapPoint {
     let w = site.world(cw, x, y, (g.sx, g.sy, g.rho));
-    let r = |v: f64, scale: f64| (v * scale).round() / scale;
+    let mm = |v: f64| round_to(v, 3);
     MapPoint {
-        e: r(w.e, 1e3),
-        n: r(w.n, 1e3),
-        sigma_e: r(w.sigma_e, 1e3).max(1e-3),
-        sigma_n: r(w.sigma_n, 1e3).max(1e-3),
-        rho: r(w.rho, 1e4),
-        lat: w.lat_lon.map(|l| r(l.0, 1e8)),
-        lon: w.lat_lon.map(|l| r(l.1, 1e8)),
+        e: mm(w.e),
+        n: mm(w.n),
+        sigma_e: mm(w.sigma_e).max(1e-3),
+        sigma_n: mm(w.sigma_n).max(1e-3),
+        rho: round_to(w.rho, 4),
+        lat: w.lat_lon.map(|l| round_to(l.0, 8)),
+        lon: w.lat_lon.map(|l| round_to(l.1, 8)),
     }
 }
 

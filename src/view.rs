@@ -37,24 +37,12 @@ impl Format {
     }
 
     fn round(&self, x: f64) -> f64 {
-        match self.decimals {
-            Some(d) => {
-                let s = 10f64.powi(d as i32);
-                (x * s).round() / s
-            }
-            None => x,
-        }
+        self.decimals.map_or(x, |d| round_to(x, d as i32))
     }
 
     /// Degrees keep five more decimals than metres (1e-5 degree is about a metre).
     fn map_point(&self, m: MapPoint) -> MapPoint {
-        let deg = |x: f64| match self.decimals {
-            Some(d) => {
-                let s = 10f64.powi(d as i32 + 5);
-                (x * s).round() / s
-            }
-            None => x,
-        };
+        let deg = |x: f64| self.decimals.map_or(x, |d| round_to(x, d as i32 + 5));
         MapPoint {
             e: self.round(m.e),
             n: self.round(m.n),
@@ -99,6 +87,13 @@ impl Format {
             coasted_s: p.coasted_s,
         }
     }
+}
+
+/// `x` rounded to `decimals` decimal places: the one rounding rule of published numbers (stream
+/// formats here, the site map's millimetres in [`crate::pipeline`]).
+pub fn round_to(x: f64, decimals: i32) -> f64 {
+    let s = 10f64.powi(decimals);
+    (x * s).round() / s
 }
 
 /// One tick in one format: every prediction and every not-predicted entry serialized into one

@@ -30,19 +30,20 @@ pub async fn get_predictions(
             let text = lock(&state.latest).text.clone();
             ([(header::CONTENT_TYPE, "application/json")], text).into_response()
         }
-        Some("geojson") if georeferenced(&state.cfg.site) => {
-            let (tick, cell) = {
-                let l = lock(&state.latest);
-                (l.tick.clone(), l.geojson.clone())
-            };
-            let text = cell.get_or_init(|| {
-                let fc = crate::geojson_out::collection(&tick)?;
-                Some(serde_json::to_vec(&fc).expect("serializable").into())
+        Some("geojson") => {
+            let text = georeferenced(&state.cfg.site).then(|| {
+                let (tick, cell) = {
+                    let l = lock(&state.latest);
+                    (l.tick.clone(), l.geojson.clone())
+                };
+                let text = cell.get_or_init(|| {
+                    let fc = crate::geojson_out::collection(&tick)?;
+                    Some(serde_json::to_vec(&fc).expect("serializable").into())
+                });
+                text.clone()
             });
-            match text {
-                Some(t) => {
-                    ([(header::CONTENT_TYPE, "application/geo+json")], t.clone()).into_response()
-                }
+            match text.flatten() {
+                Some(t) => ([(header::CONTENT_TYPE, "application/geo+json")], t).into_response(),
                 None => refuse(
                     &state.metrics,
                     StatusCode::CONFLICT,
@@ -51,12 +52,6 @@ pub async fn get_predictions(
                 ),
             }
         }
-        Some("geojson") => refuse(
-            &state.metrics,
-            StatusCode::CONFLICT,
-            "no_georeference",
-            "format=geojson needs a georeferenced site map (site.map_file, site.origin_lat_deg, site.origin_lon_deg)",
-        ),
         Some(f) => refuse(
             &state.metrics,
             StatusCode::BAD_REQUEST,

@@ -201,6 +201,28 @@ pub fn split_ndjson(
 mod tests {
     use super::*;
 
+    #[test]
+    fn an_sdsm_costs_its_objects_and_a_body_of_them_is_bounded() {
+        let sdsm = |n: usize| serde_json::json!({"sdsm_time_stamp": {}, "objects": vec![serde_json::json!({}); n]});
+        let items: Vec<Item> = vec![
+            Ok(sdsm(200)),
+            Ok(serde_json::json!({"id": 1})),
+            Err(Reject::new("malformed", "x")),
+        ];
+        assert_eq!(updates(&items, 5000), Ok(202));
+        assert_eq!(
+            updates(&[Ok(sdsm(0))], 5000),
+            Ok(1),
+            "an empty message still costs one"
+        );
+        let many: Vec<Item> = (0..30).map(|_| Ok(sdsm(255))).collect();
+        assert_eq!(
+            updates(&many, 5000),
+            Err(BodyError::TooMany(5000)),
+            "30 x 255 objects"
+        );
+    }
+
     fn labels(items: &[Item]) -> Vec<&'static str> {
         items
             .iter()

@@ -10,6 +10,7 @@
 
 use super::map::Carriageway;
 use super::Site;
+use crate::grid::Skip;
 use crate::ingest::{lane_from_x, Reject};
 
 /// A position matched on the map, in the straightened frame the model works in.
@@ -107,6 +108,16 @@ impl Site {
             d: best.d,
             lane,
         })
+    }
+}
+
+/// Why a refusal of [`Site::locate`] leaves its vehicle tracked but unpredicted (off the map, or
+/// heading against the road), None for a refusal of the update itself.
+pub fn unplaced(r: &Reject) -> Option<Skip> {
+    match r.label {
+        "off_map" => Some(Skip::OffMap),
+        "implausible_heading" => Some(Skip::ImplausibleHeading),
+        _ => None,
     }
 }
 

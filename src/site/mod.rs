@@ -26,7 +26,7 @@ use crate::config::{LaneConfig, Limits, SiteConfig};
 use crate::ingest::{lane_from_x, Observed, Position, Reject, Update};
 pub use frames::Frame;
 pub use map::{Carriageway, MapFrame};
-pub use matching::Matched;
+pub use matching::{unplaced, Matched};
 
 /// A loaded site map, shared read-only by ingest and publication.
 #[derive(Debug, Clone)]
