@@ -243,6 +243,19 @@ fn bad_maps_are_refused_with_the_file_the_feature_and_the_reason() {
             one("[[0,0],[100,0]]", r#"[{"width_m":3.66}]"#).replace("LineString", "Point"),
             "",
         ),
+        (
+            // a huge map: 20,001 vertices on one line
+            one(
+                &serde_json::to_string(&(0..=20_000).map(|k| [k as f64, 0.0]).collect::<Vec<_>>())
+                    .unwrap(),
+                r#"[{"width_m":3.66}]"#,
+            ),
+            "vertices",
+        ),
+        (
+            one("[[0,0],[1e308,1e308]]", r#"[{"width_m":3.66}]"#),
+            "outside the local frame",
+        ),
     ];
     for (text, why) in cases {
         let e = refused(&text);

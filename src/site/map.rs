@@ -181,7 +181,15 @@ fn carriageway(f: &geojson::Feature, map_frame: MapFrame, frame: &Frame) -> Resu
 fn to_local(a: f64, b: f64, map_frame: MapFrame, frame: &Frame) -> Result<(f64, f64)> {
     ensure!(a.is_finite() && b.is_finite(), "a coordinate is not finite");
     match map_frame {
-        MapFrame::Local => Ok((a, b)),
+        MapFrame::Local => {
+            // the bound of local positions in updates: squared distances stay far from overflow
+            let max = crate::ingest::LOCAL_MAX_M;
+            ensure!(
+                a.abs() <= max && b.abs() <= max,
+                "[{a}, {b}] is outside the local frame's ±{max} m"
+            );
+            Ok((a, b))
+        }
         MapFrame::Wgs84 => {
             ensure!(
                 (-180.0..=180.0).contains(&a) && (-90.0..=90.0).contains(&b),
