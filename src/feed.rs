@@ -13,7 +13,7 @@ use tokio::sync::mpsc;
 
 use crate::api::IngestResponse;
 use crate::config::Config;
-use crate::ingest::{self, split::Item, Rejected};
+use crate::ingest::{self, Message, Rejected};
 use crate::ingest::{Observed, Position};
 use crate::metrics::Metrics;
 use crate::publish::Health;
@@ -52,27 +52,21 @@ impl Feed {
         }
     }
 
-    /// Validates and applies a batch of `src`, then hands the due tick jobs to the inference
+    /// Applies a batch of `src`, its messages checked already ([`ingest::message`]: no scene is
+    /// needed for that, so it runs before the lock), then hands the due tick jobs to the inference
     /// worker (waiting for room: a replay at full speed is slowed down rather than losing ticks).
-    pub async fn ingest(&self, src: Source<'_>, items: Vec<Item>) -> IngestResponse {
+    pub async fn ingest(&self, src: Source<'_>, messages: Vec<Message>) -> IngestResponse {
         let arrival = Instant::now();
         let _order = self.seq.lock().await;
         let mut resp = IngestResponse::default();
         let jobs = {
             let mut sc = lock(&self.scene);
             let mut call = sc.begin(arrival);
-            for (index, item) in items.into_iter().enumerate() {
-                let observed = match item {
-                    Ok(v) => {
-                        let (sent, obs) = ingest::observations(v, &self.cfg.limits);
-                        if let Some(sent) = sent {
-                            self.note_sender_clock(sent);
-                        }
-                        obs
-                    }
-                    Err(r) => vec![Err(r)],
-                };
-                for o in observed {
+            for (index, m) in messages.into_iter().enumerate() {
+                if let Some(sent) = m.sent {
+                    self.note_sender_clock(sent);
+                }
+                for o in m.updates {
                     let r =
                         o.and_then(|o| self.admit(&mut sc, &mut call, src, o, index, &mut resp));
                     self.answer(&mut resp, index, r);

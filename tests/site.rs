@@ -5,7 +5,10 @@ mod common;
 
 use common::root;
 use deeptrack::config::{Config, SiteConfig};
+use deeptrack::ingest::cpm;
 use deeptrack::site::{self, Site};
+use futures::{SinkExt, StreamExt};
+use tokio_tungstenite::tungstenite::Message;
 
 fn example_cfg() -> SiteConfig {
     let path = root().join("deploy/site/config.toml");
@@ -542,18 +545,44 @@ async fn feed_i80(
     ticks_of(cfg, &bodies, "").await
 }
 
+/// A body the tests post: JSON, or a UPER CPM (`application/octet-stream`).
+trait Body {
+    fn post(&self, c: &reqwest::Client, base: &str) -> reqwest::RequestBuilder;
+}
+
+impl Body for serde_json::Value {
+    fn post(&self, c: &reqwest::Client, base: &str) -> reqwest::RequestBuilder {
+        c.post(format!("{base}/v1/tracks")).json(self)
+    }
+}
+
+impl Body for Vec<u8> {
+    fn post(&self, c: &reqwest::Client, base: &str) -> reqwest::RequestBuilder {
+        c.post(format!("{base}/v1/tracks"))
+            .header("content-type", "application/octet-stream")
+            .body(self.clone())
+    }
+}
+
 /// Posts `bodies` in order to a daemon of `cfg` (none refused) and collects every tick of its
 /// stream (`query`: a stream filter).
-async fn ticks_of(
+async fn ticks_of<B: Body>(
     cfg: Config,
-    bodies: &[serde_json::Value],
+    bodies: &[B],
     query: &str,
 ) -> Vec<deeptrack::api::TickResult> {
     let d = common::start(cfg).await;
     let stream = common::subscribe_to(&d, query).await;
     let client = reqwest::Client::new();
     for b in bodies {
-        let r = common::post_updates(&client, &d.base, b).await;
+        let r: deeptrack::api::IngestResponse = b
+            .post(&client, &d.base)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
         assert!(r.rejected.is_empty(), "{:?}", r.first_reason());
     }
     let last = common::settle(&d).await;
@@ -704,9 +733,52 @@ fn eight_lane_site() -> (tempfile::NamedTempFile, SiteConfig) {
 /// 2026-12-16 13:05:00 UTC: the I-80 minute replayed on the sender's clock.
 const T0_UNIX: f64 = 1_797_426_300.0;
 
-/// A row as sent: id, Unix time, offset east/north of the reference in 0.1 m, and that offset
-/// matched back to (x, y).
+/// A row as sent: id, Unix time, offset east/north of the reference in the message's units, and
+/// that offset matched back to (x, y).
 struct Sent(i64, f64, (i64, i64), (f64, f64));
+
+/// The I-80 minute on the georeferenced curve as a standard message carries it: each row's offset
+/// from the reference (the site's origin) rounded to `unit` metres, and matched back.
+fn quantized(site: &Site, unit: f64) -> Vec<Sent> {
+    let rec = deeptrack::recording::read(&i80_minute(), None).unwrap();
+    rec.rows
+        .iter()
+        .map(|r| {
+            let w = site.world(0, r.x, r.y + 100.0, (1.0, 1.0, 0.0));
+            let q = ((w.e / unit).round() as i64, (w.n / unit).round() as i64);
+            let at = (q.0 as f64 * unit, q.1 as f64 * unit);
+            let m = site.locate(at, None, None).unwrap();
+            Sent(r.id, T0_UNIX + r.t, q, (m.d, m.s))
+        })
+        .collect()
+}
+
+/// One message a 0.1 s window of rows, stamped with the window's start (Unix ms).
+fn windows<T>(rows: &[Sent], f: &dyn Fn(&[Sent], i64) -> T) -> Vec<T> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < rows.len() {
+        let k = ((rows[start].1 - T0_UNIX) * 10.0).floor() as i64;
+        let mut end = start;
+        while end < rows.len() && ((rows[end].1 - T0_UNIX) * 10.0).floor() as i64 == k {
+            end += 1;
+        }
+        out.push(f(&rows[start..end], (T0_UNIX * 1000.0) as i64 + k * 100));
+        start = end;
+    }
+    out
+}
+
+/// The same rows in the road frame, as `source:id` (how a standard message names its objects).
+fn road_windows(rows: &[Sent], source: &str) -> Vec<serde_json::Value> {
+    windows(rows, &|w, _| {
+        serde_json::Value::Array(
+            w.iter()
+                .map(|r| serde_json::json!({"id": format!("{source}:{}", r.0), "t": r.1, "x": r.3 .0, "y": r.3 .1}))
+                .collect(),
+        )
+    })
+}
 
 /// One SDSM of objects (id, measurement time in Unix seconds, east/north offsets in 0.1 m),
 /// stamped `t_ms` (Unix milliseconds).
@@ -731,93 +803,155 @@ fn sdsm(t_ms: i64, objects: &[(i64, f64, (i64, i64))]) -> serde_json::Value {
     })
 }
 
-/// The I-80 minute on a georeferenced curve, re-encoded as SAE J3224 SDSMs (0.1 s messages, each
-/// object at its own measurement time, offsets in 0.1 m from the reference): the same predictions
-/// as the same positions sent in the road frame. The 0.1 m units round every position by up to
-/// 5 cm; the comparison uses the rounded positions in both feeds, and reports what the rounding
-/// itself costs against the unrounded road frame.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_i80_minute_as_sdsm_messages_predicts_as_in_the_road_frame() {
-    let (_map, site_cfg) = eight_lane_site();
-    let site = Site::load(&site_cfg).unwrap().unwrap();
-    let rec = deeptrack::recording::read(&i80_minute(), None).unwrap();
-    // each row on the curve, its offset rounded to SDSM's 0.1 m, and that offset matched back
-    let rows: Vec<Sent> = rec
-        .rows
-        .iter()
-        .map(|r| {
-            let w = site.world(0, r.x, r.y + 100.0, (1.0, 1.0, 0.0));
-            let q = ((w.e * 10.0).round() as i64, (w.n * 10.0).round() as i64);
-            let m = site
-                .locate((q.0 as f64 / 10.0, q.1 as f64 / 10.0), None, None)
-                .unwrap();
-            Sent(r.id, T0_UNIX + r.t, q, (m.d, m.s))
-        })
-        .collect();
-    let exact: std::collections::HashMap<(i64, u64), (f64, f64)> = rec
-        .rows
-        .iter()
-        .map(|r| ((r.id, (T0_UNIX + r.t).to_bits()), (r.x, r.y + 100.0)))
-        .collect();
-    let windows = |f: &dyn Fn(&[Sent], i64) -> serde_json::Value| {
-        let mut out = Vec::new();
-        let mut start = 0;
-        while start < rows.len() {
-            let k = ((rows[start].1 - T0_UNIX) * 10.0).floor() as i64;
-            let mut end = start;
-            while end < rows.len() && ((rows[end].1 - T0_UNIX) * 10.0).floor() as i64 == k {
-                end += 1;
-            }
-            out.push(f(&rows[start..end], (T0_UNIX * 1000.0) as i64 + k * 100));
-            start = end;
-        }
-        out
-    };
-    let sdsms = windows(&|w, t_ms| {
-        let objs: Vec<_> = w.iter().map(|r| (r.0, r.1, r.2)).collect();
-        sdsm(t_ms, &objs)
-    });
-    let road = windows(&|w, _| {
-        serde_json::Value::Array(
-            w.iter()
-                .map(|r| serde_json::json!({"id": format!("rsu1:{}", r.0), "t": r.1, "x": r.3 .0, "y": r.3 .1}))
-                .collect(),
-        )
-    });
-    let unrounded = windows(&|w, _| {
-        serde_json::Value::Array(
-            w.iter()
-                .map(|r| {
-                    let (x, y) = exact[&(r.0, r.1.to_bits())];
-                    serde_json::json!({"id": format!("rsu1:{}", r.0), "t": r.1, "x": x, "y": y})
-                })
-                .collect(),
-        )
-    });
+/// The I-80 minute as sent in a standard message against the same positions in the road frame:
+/// every predicted point's distance, and what the message's rounding itself costs against the
+/// unrounded road frame.
+async fn standard_against_road<B: Body>(
+    what: &str,
+    site_cfg: &SiteConfig,
+    messages: &[B],
+    rows: &[Sent],
+    source: &str,
+) -> Vec<f64> {
     let cfg = || {
         let mut c = common::test_config();
         c.site = site_cfg.clone();
         c
     };
-    let a = ticks_of(cfg(), &road, "").await;
-    let b = ticks_of(cfg(), &sdsms, "").await;
+    let exact: std::collections::HashMap<(i64, u64), (f64, f64)> =
+        deeptrack::recording::read(&i80_minute(), None)
+            .unwrap()
+            .rows
+            .iter()
+            .map(|r| ((r.id, (T0_UNIX + r.t).to_bits()), (r.x, r.y + 100.0)))
+            .collect();
+    let unrounded = windows(rows, &|w, _| {
+        serde_json::Value::Array(
+            w.iter()
+                .map(|r| {
+                    let (x, y) = exact[&(r.0, r.1.to_bits())];
+                    serde_json::json!({"id": format!("{source}:{}", r.0), "t": r.1, "x": x, "y": y})
+                })
+                .collect(),
+        )
+    });
+    let a = ticks_of(cfg(), &road_windows(rows, source), "").await;
+    let b = ticks_of(cfg(), messages, "").await;
     let c = ticks_of(cfg(), &unrounded, "").await;
     let same = differences(&a, &b);
-    let rounding = differences(&c, &a);
-    eprintln!("{}", describe("I-80 minute, road frame vs SDSM", &same));
     eprintln!(
         "{}",
-        describe(
-            "I-80 minute, unrounded vs 0.1 m SDSM positions (road frame)",
-            &rounding
-        )
+        describe(&format!("I-80 minute, road frame vs {what}"), &same)
     );
+    let rounding = differences(&c, &a);
+    let why = format!("I-80 minute, unrounded vs {what} positions (road frame)");
+    eprintln!("{}", describe(&why, &rounding));
     assert!(same.len() > 200_000, "{} points compared", same.len());
-    assert!(
-        same[same.len() - 1] < 0.1,
-        "SDSM differs by up to {} m",
-        same[same.len() - 1]
+    same
+}
+
+/// The I-80 minute on a georeferenced curve, re-encoded as SAE J3224 SDSMs (0.1 s messages, each
+/// object at its own measurement time, offsets in 0.1 m from the reference): the same predictions
+/// as the same positions sent in the road frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_i80_minute_as_sdsm_messages_predicts_as_in_the_road_frame() {
+    let (_map, site_cfg) = eight_lane_site();
+    let site = Site::load(&site_cfg).unwrap().unwrap();
+    let rows = quantized(&site, 0.1);
+    let sdsms = windows(&rows, &|w, t_ms| {
+        let objs: Vec<_> = w.iter().map(|r| (r.0, r.1, r.2)).collect();
+        sdsm(t_ms, &objs)
+    });
+    let same = standard_against_road("SDSM", &site_cfg, &sdsms, &rows, "rsu1").await;
+    let worst = same[same.len() - 1];
+    assert!(worst < 0.1, "SDSM differs by up to {worst} m");
+}
+
+/// The I-80 minute re-encoded as ETSI CPMs in UPER (0.1 s messages, positions in centimetres east
+/// and north of the reference, each object at its own measurement time), posted as
+/// `application/octet-stream`: the same predictions as the same positions in the road frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_i80_minute_as_cpm_messages_predicts_as_in_the_road_frame() {
+    let (_map, site_cfg) = eight_lane_site();
+    let site = Site::load(&site_cfg).unwrap().unwrap();
+    let rows = quantized(&site, 0.01);
+    let cpms = windows(&rows, &|w, t_ms| cpm_of(w, t_ms));
+    let same = standard_against_road("CPM (UPER)", &site_cfg, &cpms, &rows, "4242").await;
+    let worst = same[same.len() - 1];
+    assert!(worst < 0.1, "CPM differs by up to {worst} m");
+}
+
+/// A CPM of station 4242 at the example site's origin: its objects' offsets in centimetres.
+fn cpm_of(w: &[Sent], t_ms: i64) -> Vec<u8> {
+    let objs: Vec<cpm::Object> = w
+        .iter()
+        .map(|r| cpm::Object {
+            id: u16::try_from(r.0).unwrap(),
+            t: r.1,
+            east: r.2 .0 as f64 / 100.0,
+            north: r.2 .1 as f64 / 100.0,
+            velocity: None,
+        })
+        .collect();
+    cpm::encode(4242, t_ms as f64 / 1000.0, (37.8367, -122.2994), &objs)
+}
+
+/// A CPM arrives as a binary WebSocket message too, and one that does not decode is refused
+/// with its reason and counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cpm_over_the_ingest_socket_is_read_and_a_broken_one_refused() {
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    let d = common::start(cfg).await;
+    let url = format!("{}/v1/ingest", d.base.replace("http", "ws"));
+    let (mut ws, _) = tokio_tungstenite::connect_async(url).await.unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    // 100 m east, 5.5 m south of the origin: the eastbound carriageway's lane 2
+    let obj = cpm::Object {
+        id: 9,
+        t: now,
+        east: 100.0,
+        north: -5.5,
+        velocity: Some((25.0, 0.0)),
+    };
+    let good = cpm::encode(7, now, (37.8367, -122.2994), &[obj]);
+    let mut answers = Vec::new();
+    for msg in [good.clone(), good[..good.len() / 2].to_vec()] {
+        ws.send(Message::Binary(msg.into())).await.unwrap();
+        let Some(Ok(Message::Text(t))) = ws.next().await else {
+            panic!("no answer")
+        };
+        answers.push(serde_json::from_str::<serde_json::Value>(&t).unwrap());
+    }
+    assert_eq!(answers[0]["accepted"], 1, "{}", answers[0]);
+    assert_eq!(
+        answers[0]["rejected"],
+        serde_json::json!([]),
+        "{}",
+        answers[0]
     );
+    assert_eq!(
+        answers[1]["rejected"][0]["code"], "malformed",
+        "{}",
+        answers[1]
+    );
+    let v: serde_json::Value = reqwest::get(format!("{}/v1/vehicles/7:9", d.base))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(v["track"]["last"]["lane"], 2, "{v}");
+    assert!(
+        (v["track"]["last"]["x"].as_f64().unwrap() - 5.5).abs() < 0.01,
+        "{v}"
+    );
+    let m = common::metrics_text(&d.base).await;
+    let refused = common::metric(&m, "deeptrack_track_updates_total{result=\"malformed\"}");
+    assert!(refused >= 1.0, "{refused}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

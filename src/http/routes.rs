@@ -41,6 +41,7 @@ use super::sockets;
 use crate::config::Config;
 use crate::feed::Feed;
 use crate::ingest::split::{self, BodyError};
+use crate::ingest::{self, Message};
 use crate::metrics::Metrics;
 use crate::model::Interface;
 use crate::publish::{Health, Latest, Shared};
@@ -398,12 +399,13 @@ async fn post_tracks(
         return r;
     }
     let ndjson = mt == "application/x-ndjson" || mt == "application/ndjson";
-    if !ndjson && mt != "application/json" {
+    let cpm = mt == "application/octet-stream";
+    if !ndjson && !cpm && mt != "application/json" {
         return refuse(
             &state.metrics,
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",
-            format!("content type {mt:?}: use application/json or application/x-ndjson"),
+            format!("content type {mt:?}: use application/json, application/x-ndjson or application/octet-stream (a UPER CPM)"),
         );
     }
     let body = match read_body(&state, req).await {
@@ -411,20 +413,16 @@ async fn post_tracks(
         Err(r) => return r,
     };
     let l = &state.cfg.limits;
-    let items = if ndjson {
-        split::split_ndjson(&body, l.max_batch, l.max_json_depth)
+    let read = if cpm {
+        Ok(vec![ingest::cpm::message(&body, l)])
     } else {
-        split::split_json(&body, l.max_batch, l.max_json_depth)
+        json_messages(&body, ndjson, l)
     };
-    let items = match items {
-        Ok(i) => i,
+    let messages = match read {
+        Ok(m) => m,
         Err(e) => return body_error(&state, e),
     };
-    let n = match split::updates(&items, l.max_batch) {
-        Ok(n) => n,
-        Err(e) => return body_error(&state, e),
-    };
-    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), n) {
+    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), cost(&messages)) {
         let mut r = refuse(
             &state.metrics,
             StatusCode::TOO_MANY_REQUESTS,
@@ -438,13 +436,35 @@ async fn post_tracks(
             .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         return r;
     }
-    let resp = state.feed.ingest(who.source(), items).await;
+    let resp = state.feed.ingest(who.source(), messages).await;
     let status = if resp.rejected.is_empty() {
         StatusCode::OK
     } else {
         StatusCode::UNPROCESSABLE_ENTITY
     };
     (status, Json(resp)).into_response()
+}
+
+/// The messages of a JSON (or NDJSON) body, each element checked on its own; the body refused as
+/// a whole when its structure is broken or it holds more than `max_batch` updates (an SDSM counts
+/// its objects).
+pub(super) fn json_messages(
+    body: &[u8],
+    ndjson: bool,
+    l: &crate::config::Limits,
+) -> Result<Vec<Message>, BodyError> {
+    let items = if ndjson {
+        split::split_ndjson(body, l.max_batch, l.max_json_depth)
+    } else {
+        split::split_json(body, l.max_batch, l.max_json_depth)
+    }?;
+    split::updates(&items, l.max_batch)?;
+    Ok(items.into_iter().map(|i| ingest::message(i, l)).collect())
+}
+
+/// What a batch costs of the sender's rate budget: every update it holds, a refused message one.
+pub(super) fn cost(messages: &[Message]) -> usize {
+    messages.iter().map(|m| m.updates.len().max(1)).sum()
 }
 
 /// What the shared state is made of (used by `server::start`).

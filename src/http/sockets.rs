@@ -22,9 +22,11 @@ use tokio::sync::broadcast;
 use super::auth::{Principal, Roles};
 use super::budget::BudgetLease;
 use super::conn::Peer;
-use super::routes::{refuse, stopped, AppState, IngestResponse};
+use super::routes::{cost, json_messages, refuse, stopped, AppState, IngestResponse};
 use super::slots::Slot;
 use super::ws::{self, Dismiss, Incoming, Socket};
+use crate::ingest::split::BodyError;
+use crate::ingest::{cpm, Message};
 use crate::view::{FormatLease, StreamFilter, StreamQuery};
 
 /// Who a slot is counted against: the token's name, or without tokens the peer's IP address.
@@ -95,32 +97,28 @@ pub async fn ws_ingest(
     })
 }
 
-/// One message's answer: its updates applied, or why the message was refused.
+/// One message's answer: its updates applied, or why the message was refused. A text message is
+/// JSON like a POST body; a binary one is a UPER CPM.
 async fn ingest_message(
     state: &AppState,
     who: &Principal,
     budget: &str,
-    text: &str,
+    read: Result<Vec<Message>, BodyError>,
 ) -> IngestResponse {
     let l = &state.cfg.limits;
     let refused = |code: &'static str, reason: String| {
         state.metrics.http_refusals.with_label_values(&[code]).inc();
         IngestResponse::refused(code, reason)
     };
-    let split = crate::ingest::split::split_json(text.as_bytes(), l.max_batch, l.max_json_depth)
-        .and_then(|items| {
-            let n = crate::ingest::split::updates(&items, l.max_batch)?;
-            Ok((items, n))
-        });
-    match split {
-        Ok((_, n)) if !state.take_budget(budget, n) => refused(
+    match read {
+        Ok(m) if !state.take_budget(budget, cost(&m)) => refused(
             "rate_limited",
             format!(
                 "over {} updates/s for this source",
                 l.updates_per_s_per_source
             ),
         ),
-        Ok((items, _)) => state.feed.ingest(who.source(), items).await,
+        Ok(m) => state.feed.ingest(who.source(), m).await,
         Err(e) => refused(e.code(), e.message()),
     }
 }
@@ -147,14 +145,13 @@ async fn ingest_socket(
             _ = stopped(&mut shutdown) => Incoming::Drop(SHUTDOWN),
         };
         let resp = match ev {
-            Incoming::Text(t) => ingest_message(&state, &who, &budget, &t).await,
-            Incoming::Binary => {
-                state
-                    .metrics
-                    .http_refusals
-                    .with_label_values(&["malformed"])
-                    .inc();
-                IngestResponse::refused("malformed", "send updates as text messages".into())
+            Incoming::Text(t) => {
+                let read = json_messages(t.as_bytes(), false, &state.cfg.limits);
+                ingest_message(&state, &who, &budget, read).await
+            }
+            Incoming::Binary(b) => {
+                let read = Ok(vec![cpm::message(&b, &state.cfg.limits)]);
+                ingest_message(&state, &who, &budget, read).await
             }
             Incoming::Gone => return socket.finish().await,
             Incoming::Drop(d) => return end(&state, socket, d).await,
@@ -266,7 +263,7 @@ async fn stream_socket(
                 Err(broadcast::error::RecvError::Closed) => return,
             },
             ev = socket.recv() => match ev {
-                Incoming::Text(_) | Incoming::Binary => continue,
+                Incoming::Text(_) | Incoming::Binary(_) => continue,
                 Incoming::Gone => return socket.finish().await,
                 Incoming::Drop(d) => d,
             },

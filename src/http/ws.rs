@@ -158,7 +158,7 @@ impl Dismiss {
 #[derive(Debug)]
 pub enum Incoming {
     Text(Utf8Bytes),
-    Binary,
+    Binary(Bytes),
     /// The client closed, or the connection failed.
     Gone,
     /// The client broke a rule: drop it.
@@ -200,7 +200,7 @@ impl Socket {
                     match m {
                         None | Some(Ok(Message::Close(_))) => return Incoming::Gone,
                         Some(Ok(Message::Text(t))) => return Incoming::Text(t),
-                        Some(Ok(Message::Binary(_))) => return Incoming::Binary,
+                        Some(Ok(Message::Binary(b))) => return Incoming::Binary(b),
                         Some(Ok(Message::Ping(_) | Message::Pong(_))) => {
                             if !self.control.take(1.0) {
                                 return Incoming::Drop(Dismiss::close(1008, "control_flood",

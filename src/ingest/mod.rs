@@ -4,6 +4,7 @@
 //! [`split`] so that each element is parsed and checked on its own: one bad update never costs the
 //! valid ones beside it. Every refusal carries a stable reason code (the metrics label).
 
+pub mod cpm;
 pub mod sdsm;
 pub mod split;
 
@@ -150,14 +151,34 @@ pub struct Rejected {
     pub reason: String,
 }
 
+/// What one body element (or one binary message) holds: its updates, each checked on its own,
+/// and a standard message's own time stamp (Unix seconds), which tells the sender's clock.
+#[derive(Debug, Default)]
+pub struct Message {
+    pub sent: Option<f64>,
+    pub updates: Vec<Result<Observed, Reject>>,
+}
+
+impl Message {
+    /// A message that is refused as a whole.
+    pub fn refused(r: Reject) -> Message {
+        Message {
+            sent: None,
+            updates: vec![Err(r)],
+        }
+    }
+}
+
 /// The updates of one body element: one, or every object of a standard message (an SAE J3224
-/// SDSM, [`sdsm`]), each checked on its own; and a standard message's own time stamp (Unix
-/// seconds), which tells the sender's clock.
-pub fn observations(v: Value, limits: &Limits) -> (Option<f64>, Vec<Result<Observed, Reject>>) {
-    if sdsm::is_sdsm(&v) {
-        sdsm::observations(v, limits)
-    } else {
-        (None, vec![observe(v, limits)])
+/// SDSM, [`sdsm`]). Checking needs no scene, so it runs before the scene is locked.
+pub fn message(item: split::Item, limits: &Limits) -> Message {
+    match item {
+        Ok(v) if sdsm::is_sdsm(&v) => sdsm::message(v, limits),
+        Ok(v) => Message {
+            sent: None,
+            updates: vec![observe(v, limits)],
+        },
+        Err(r) => Message::refused(r),
     }
 }
 
@@ -167,7 +188,26 @@ pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
     let id = check_id(&w.id, limits)?;
     check_time(w.t, limits)?;
     let pos = position(&w, limits)?;
-    if let Some(h) = w.heading {
+    if w.class.as_ref().is_some_and(|c| c.len() > 32) {
+        return Err(Reject::new("malformed", "class longer than 32 characters"));
+    }
+    let o = Observed {
+        id,
+        t: w.t,
+        pos,
+        heading: w.heading,
+        speed: w.speed,
+        length: w.length,
+        class: w.class,
+    };
+    check_motion(&o, limits)?;
+    Ok(o)
+}
+
+/// Heading, speed and length, where given, are numbers a vehicle can have: the one rule for every
+/// input form.
+pub(crate) fn check_motion(o: &Observed, limits: &Limits) -> Result<(), Reject> {
+    if let Some(h) = o.heading {
         if !h.is_finite() || !(0.0..=360.0).contains(&h) {
             return Err(Reject::new(
                 "out_of_bounds",
@@ -175,7 +215,7 @@ pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
             ));
         }
     }
-    if let Some(v) = w.speed {
+    if let Some(v) = o.speed {
         if !v.is_finite() || !(0.0..=limits.max_speed_mps).contains(&v) {
             let why = format!(
                 "speed must be within 0..={} m/s (limits.max_speed_mps)",
@@ -184,24 +224,31 @@ pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
             return Err(Reject::new("out_of_bounds", why));
         }
     }
-    if let Some(len) = w.length {
+    if let Some(len) = o.length {
         if !len.is_finite() || !(0.0..=40.0).contains(&len) {
             let why = "length must be within 0..=40 m";
             return Err(Reject::new("out_of_bounds", why));
         }
     }
-    if w.class.as_ref().is_some_and(|c| c.len() > 32) {
-        return Err(Reject::new("malformed", "class longer than 32 characters"));
+    Ok(())
+}
+
+/// The WGS84 position `e` metres east and `n` north of a reference, on the tangent plane there
+/// ([`map_3d`]): how SDSM and CPM give their objects.
+pub(crate) fn offset_position((lat0, lon0): (f64, f64), e: f64, n: f64) -> Position {
+    let (lat, lon, _) = map_3d::enu2geodetic(
+        e,
+        n,
+        0.0,
+        lat0.to_radians(),
+        lon0.to_radians(),
+        0.0,
+        map_3d::Ellipsoid::WGS84,
+    );
+    Position::Wgs84 {
+        lat: lat.to_degrees(),
+        lon: lon.to_degrees(),
     }
-    Ok(Observed {
-        id,
-        t: w.t,
-        pos,
-        heading: w.heading,
-        speed: w.speed,
-        length: w.length,
-        class: w.class,
-    })
 }
 
 /// The one position pair of an update, finite and within bounds.

@@ -12,7 +12,7 @@
 use serde::Deserialize;
 use serde_json::Value;
 
-use super::{check_time, Observed, Position, Reject};
+use super::{check_motion, check_time, offset_position, Message, Observed, Reject};
 use crate::config::Limits;
 
 /// J3224 allows 255 objects a message.
@@ -79,14 +79,11 @@ pub fn is_sdsm(v: &Value) -> bool {
 }
 
 /// The updates of one SDSM: one per object, each checked on its own; and the message's own time
-/// stamp (Unix seconds) when it has one.
-pub fn observations(v: Value, limits: &Limits) -> (Option<f64>, Vec<Result<Observed, Reject>>) {
+/// stamp (Unix seconds).
+pub fn message(v: Value, limits: &Limits) -> Message {
     let m: Sdsm = match serde_json::from_value(v) {
         Ok(m) => m,
-        Err(e) => {
-            let r = Reject::new("malformed", format!("SDSM: {e}"));
-            return (None, vec![Err(r)]);
-        }
+        Err(e) => return Message::refused(Reject::new("malformed", format!("SDSM: {e}"))),
     };
     match header(&m) {
         Ok((t0, ref_pos)) => {
@@ -94,9 +91,12 @@ pub fn observations(v: Value, limits: &Limits) -> (Option<f64>, Vec<Result<Obser
                 let c = &o.detected_object_data.detected_object_common_data;
                 object(&m.source_id, t0, ref_pos, c, limits)
             });
-            (Some(t0), objects.collect())
+            Message {
+                sent: Some(t0),
+                updates: objects.collect(),
+            }
         }
-        Err(r) => (None, vec![Err(r)]),
+        Err(r) => Message::refused(r),
     }
 }
 
@@ -145,7 +145,7 @@ fn unix_seconds(d: &DDateTime) -> Result<f64, Reject> {
 fn object(
     source: &str,
     t0: f64,
-    (lat0, lon0): (f64, f64),
+    ref_pos: (f64, f64),
     c: &Common,
     limits: &Limits,
 ) -> Result<Observed, Reject> {
@@ -156,15 +156,6 @@ fn object(
     let t = t0 + c.measurement_time as f64 / 1000.0;
     check_time(t, limits)?;
     let (e, n) = (c.pos.offset_x as f64 / 10.0, c.pos.offset_y as f64 / 10.0);
-    let (lat, lon, _) = map_3d::enu2geodetic(
-        e,
-        n,
-        0.0,
-        lat0.to_radians(),
-        lon0.to_radians(),
-        0.0,
-        map_3d::Ellipsoid::WGS84,
-    );
     // J2735: heading 28800 and speed 8191 are "unavailable"
     let heading = c.heading.filter(|&h| h < 28_800).map(|h| h as f64 * 0.0125);
     let speed = c.speed.filter(|&v| v < 8_191).map(|v| v as f64 * 0.02);
@@ -174,26 +165,26 @@ fn object(
         3 => "animal",
         _ => "unknown",
     };
-    Ok(Observed {
+    let o = Observed {
         id: format!("{source}:{}", c.object_id),
         t,
-        pos: Position::Wgs84 {
-            lat: lat.to_degrees(),
-            lon: lon.to_degrees(),
-        },
+        pos: offset_position(ref_pos, e, n),
         heading,
         speed,
         length: None,
         class: Some(class.into()),
-    })
+    };
+    check_motion(&o, limits)?;
+    Ok(o)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ingest::Position;
     use serde_json::json;
 
-    fn message(objects: Value) -> Value {
+    fn sdsm(objects: Value) -> Value {
         json!({
             "equipment_type": 1, "msg_cnt": 1, "source_id": "01020304",
             "ref_pos": {"lat": 378367000, "long": -1222994000, "elevation": 30},
@@ -212,9 +203,9 @@ mod tests {
 
     #[test]
     fn objects_become_updates_at_their_measurement_time() {
-        let v = message(json!([obj(7, -100, 1000, -55), obj(8, 0, 0, 0)]));
+        let v = sdsm(json!([obj(7, -100, 1000, -55), obj(8, 0, 0, 0)]));
         assert!(is_sdsm(&v));
-        let (sent, out) = observations(v, &Limits::default());
+        let Message { sent, updates: out } = message(v, &Limits::default());
         assert_eq!(sent, Some(1_797_426_307.25));
         let a = out[0].as_ref().unwrap();
         // 2026-12-16 13:05:07.250 UTC
@@ -240,13 +231,13 @@ mod tests {
 
     #[test]
     fn bad_messages_and_objects_are_refused_on_their_own() {
-        let mut v = message(json!([obj(1, 2000, 0, 0), obj(2, 0, 0, 0)]));
-        let out = observations(v.clone(), &Limits::default()).1;
+        let mut v = sdsm(json!([obj(1, 2000, 0, 0), obj(2, 0, 0, 0)]));
+        let out = message(v.clone(), &Limits::default()).updates;
         assert_eq!(out[0].as_ref().unwrap_err().label, "out_of_bounds");
         assert!(out[1].is_ok());
         v["sdsm_time_stamp"]["month"] = json!(13);
         assert_eq!(
-            observations(v.clone(), &Limits::default()).1[0]
+            message(v.clone(), &Limits::default()).updates[0]
                 .as_ref()
                 .unwrap_err()
                 .label,
@@ -255,15 +246,15 @@ mod tests {
         v["sdsm_time_stamp"]["month"] = json!(12);
         v["ref_pos"]["lat"] = json!(900_000_001);
         assert_eq!(
-            observations(v.clone(), &Limits::default()).1[0]
+            message(v.clone(), &Limits::default()).updates[0]
                 .as_ref()
                 .unwrap_err()
                 .label,
             "out_of_bounds"
         );
-        let many = message(Value::Array((0..256).map(|k| obj(k, 0, 0, 0)).collect()));
+        let many = sdsm(Value::Array((0..256).map(|k| obj(k, 0, 0, 0)).collect()));
         assert_eq!(
-            observations(many, &Limits::default()).1.len(),
+            message(many, &Limits::default()).updates.len(),
             1,
             "refused whole"
         );
