@@ -32,9 +32,10 @@ enum Cmd {
 
 #[derive(clap::Args)]
 struct ReplayCli {
-    /// Recording: raw NGSIM file (also our SUMO scenes) or a per-vehicle metric CSV directory.
+    /// Recording: raw NGSIM file (also our SUMO scenes), a per-vehicle metric CSV directory, or
+    /// SUMO FCD (`--fcd-output`, XML or CSV) in the frame of the daemon's site map.
     path: PathBuf,
-    /// ngsim | ngsim-metric-dir | auto
+    /// ngsim | ngsim-metric-dir | sumo-fcd | auto
     #[arg(long, default_value = "auto")]
     format: String,
     /// The daemon's base URL.

@@ -1223,3 +1223,32 @@ async fn a_curved_road_predicts_as_well_as_the_same_traffic_on_a_straight_one() 
         );
     }
 }
+
+/// `deeptrack replay` of SUMO's own FCD (the XML `--fcd-output` writes, ramps and all) against a
+/// daemon on the network's map: every update accepted (the ramps' vehicles tracked off the map),
+/// the predictions scored in world coordinates, as well as the same traffic scores in the road
+/// frame by the daemon's own live rule.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sumo_fcd_replay_on_its_map_is_scored_in_world_coordinates() {
+    let (dir, _) = sumo_site();
+    let mut cfg = common::test_config();
+    cfg.site.map_file = dir.path().join("site.geojson").display().to_string();
+    let d = common::start(cfg).await;
+    let r = deeptrack::replay::run(&common::replay_args(&d.base, dir.path().join("fcd.xml")))
+        .await
+        .unwrap();
+    eprint!("{}", deeptrack::replay::table(&r));
+    assert_eq!(r.format, "SumoFcd");
+    assert_eq!(r.n_rejected, 0, "{r:?}");
+    assert!(r.n_scored > 20_000, "{} scored", r.n_scored);
+    let live = r.live.as_ref().expect("live scores");
+    for h in 0..5 {
+        let (world, road) = (r.rmse_m[h], live.rmse_m[h]);
+        assert!(
+            (world - road).abs() <= 0.1 * road,
+            "{} s: {world} m in world coordinates, {road} m live in the road frame",
+            h + 1
+        );
+    }
+    assert!(r.rmse_m[4] < 4.5 && r.rmse_m[0] < 0.5, "{:?}", r.rmse_m);
+}

@@ -4,7 +4,10 @@
 //! * raw NGSIM, 18 columns (feet), whitespace or comma separated, optional header (our SUMO scenes
 //!   are written in this format);
 //! * the per-vehicle metric CSV directory (metres, no Lane_ID: the lane of [`crate::config::ngsim_lane_edges`], 1..=8);
-//! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds.
+//! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds;
+//! * SUMO floating car data ([`fcd`]), in the site frame of a map drawn from the same network.
+
+pub mod fcd;
 
 use std::path::Path;
 
@@ -12,14 +15,18 @@ use anyhow::{bail, ensure, Context, Result};
 
 pub const M_PER_FT: f64 = 0.3048;
 
-/// One observation of a recording.
-#[derive(Debug, Clone, PartialEq)]
+/// One observation of a recording: `x`, `y` in the recording's [`Coords`].
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Row {
     pub id: i64,
     pub t: f64,
     pub x: f64,
     pub y: f64,
+    /// The lane in the road frame (0 in the site frame: the map assigns it).
     pub lane: i32,
+    /// Degrees clockwise from north, m/s (where the recording has them).
+    pub heading: Option<f64>,
+    pub speed: Option<f64>,
     pub length: Option<f64>,
     pub class: Option<&'static str>,
     /// NGSIM's Global_X/Global_Y in metres (state-plane grid): the same position in a site frame;
@@ -27,17 +34,38 @@ pub struct Row {
     pub world: Option<(f64, f64)>,
 }
 
+/// Which frame a recording's `x`, `y` are in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Coords {
+    /// NGSIM's road frame: lateral from the left edge, along the direction of travel.
+    Road,
+    /// The site's local metric frame (`e`, `n`): the daemon's map matches it.
+    Site,
+}
+
 impl Row {
     /// The update a client sends for this row, its time shifted by `shift_s` (the one conversion
     /// `deeptrack replay` and the tests use).
-    pub fn wire(&self, shift_s: f64) -> crate::ingest::WireUpdate {
-        crate::ingest::WireUpdate {
+    pub fn wire(&self, shift_s: f64, coords: Coords) -> crate::ingest::WireUpdate {
+        let u = crate::ingest::WireUpdate {
             id: crate::ingest::WireId::Int(self.id),
             t: self.t + shift_s,
-            x: Some(self.x),
-            y: Some(self.y),
-            lane: Some(self.lane as i64),
+            heading: self.heading,
+            speed: self.speed,
             ..Default::default()
+        };
+        match coords {
+            Coords::Road => crate::ingest::WireUpdate {
+                x: Some(self.x),
+                y: Some(self.y),
+                lane: Some(self.lane as i64),
+                ..u
+            },
+            Coords::Site => crate::ingest::WireUpdate {
+                e: Some(self.x),
+                n: Some(self.y),
+                ..u
+            },
         }
     }
 }
@@ -46,6 +74,16 @@ impl Row {
 pub enum Format {
     Ngsim,
     NgsimMetricDir,
+    SumoFcd,
+}
+
+impl Format {
+    pub fn coords(self) -> Coords {
+        match self {
+            Format::Ngsim | Format::NgsimMetricDir => Coords::Road,
+            Format::SumoFcd => Coords::Site,
+        }
+    }
 }
 
 impl std::str::FromStr for Format {
@@ -54,7 +92,8 @@ impl std::str::FromStr for Format {
         match s {
             "ngsim" => Ok(Format::Ngsim),
             "ngsim-metric-dir" => Ok(Format::NgsimMetricDir),
-            _ => bail!("unknown format {s:?} (ngsim, ngsim-metric-dir, auto)"),
+            "sumo-fcd" => Ok(Format::SumoFcd),
+            _ => bail!("unknown format {s:?} (ngsim, ngsim-metric-dir, sumo-fcd, auto)"),
         }
     }
 }
@@ -64,18 +103,26 @@ impl std::str::FromStr for Format {
 pub struct Recording {
     pub rows: Vec<Row>,
     pub format: Format,
+    /// The frame of every row's `x`, `y`.
+    pub coords: Coords,
     /// Global_Time (ms) of t = 0.
     pub t0_ms: i64,
 }
 
-/// Detects the format: a directory is the metric per-vehicle format; a file with 18 columns raw NGSIM.
+/// Detects the format: a directory is the metric per-vehicle format; SUMO FCD by its start
+/// ([`fcd::is_fcd`]); a file with 18 columns raw NGSIM.
 pub fn detect(path: &Path) -> Result<Format> {
     if path.is_dir() {
         return Ok(Format::NgsimMetricDir);
     }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let first_data = text
+    let mut head = Vec::with_capacity(4096);
+    let f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    std::io::Read::read_to_end(&mut std::io::Read::take(f, 4096), &mut head)?;
+    let head = String::from_utf8_lossy(&head);
+    if fcd::is_fcd(&head) {
+        return Ok(Format::SumoFcd);
+    }
+    let first_data = head
         .lines()
         .find(|l| !l.trim().is_empty() && !l.chars().any(|c| c.is_ascii_alphabetic()));
     let Some(line) = first_data else {
@@ -113,6 +160,7 @@ pub fn read(path: &Path, format: Option<Format>) -> Result<Recording> {
     let mut raw = match format {
         Format::Ngsim => read_ngsim_file(path)?,
         Format::NgsimMetricDir => read_metric_dir(path)?,
+        Format::SumoFcd => fcd::read(path)?,
     };
     ensure!(!raw.is_empty(), "{}: no rows", path.display());
     let t0_ms = raw.iter().map(|r| r.1).min().unwrap();
@@ -127,6 +175,7 @@ pub fn read(path: &Path, format: Option<Format>) -> Result<Recording> {
     Ok(Recording {
         rows,
         format,
+        coords: format.coords(),
         t0_ms,
     })
 }
@@ -167,6 +216,7 @@ fn read_ngsim_file(path: &Path) -> Result<Vec<(Row, i64)>> {
                 length: Some(g(8, "v_Length")? * M_PER_FT),
                 class: class_name(g(10, "v_Class")?),
                 world: Some((g(6, "Global_X")? * M_PER_FT, g(7, "Global_Y")? * M_PER_FT)),
+                ..Row::default()
             },
             g(3, "Global_Time")? as i64,
         ));
@@ -206,6 +256,7 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
                     length: None,
                     class: None,
                     world: None,
+                    ..Row::default()
                 },
                 g(3, "Global_Time")? as i64,
             ));

@@ -267,6 +267,7 @@ mod tests {
                     length: None,
                     class: None,
                     world: None,
+                    ..Row::default()
                 });
             }
         }

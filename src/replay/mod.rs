@@ -6,6 +6,10 @@
 //! 1000 s past the daemon's clock, so a replay never collides with earlier data and keeps the daemon's
 //! tick grid; at `--speed max` the daemon ticks on sensor time only, so scores are reproducible.
 //!
+//! A recording in site coordinates (SUMO FCD, [`recording::fcd`]) is sent as `e`/`n` with its
+//! heading and speed, and scored on the map: each predicted point's `map` position and Gaussian
+//! against the recording's own world position.
+//!
 //! With `--faults` ([`faults`]) the recording is sent with tracker faults (drops, id swaps, delivery
 //! jitter and delay) and still scored against the clean recording. The daemon's own live scores
 //! (`GET /v1/quality`, read before and after) are reported beside the replay's.
@@ -123,7 +127,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let rec = load(args)?;
     let client = Client::new(&args.url, args.token.clone())?;
     // a replay starts on an empty scene
-    let plan = Plan::new(&client.status_on_empty_scene().await?, &rec.rows)?;
+    let plan = Plan::new(&client.status_on_empty_scene().await?, &rec)?;
     let quality_before = client.quality().await;
     let injected = args.faults.as_ref().map(|f| faults::inject(&rec.rows, f));
     let frames = plan.frames(&rec.rows, injected.as_ref())?;
@@ -146,6 +150,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         ),
     };
     let wall_s = start.elapsed().as_secs_f64();
+    let unmapped = |t: &(Instant, TickResult)| t.1.predictions.iter().all(|p| p.map0.is_none());
+    if plan.coords == recording::Coords::Site && ticks.iter().all(unmapped) {
+        bail!("no prediction came back on a map: a recording in site coordinates (SUMO FCD) needs a daemon with a [site] map of the same network");
+    }
     let _ = tx.send(Message::Close(None)).await;
     let acks = tokio::time::timeout(Duration::from_secs(5), ack_reader)
         .await

@@ -7,7 +7,7 @@ use super::faults::Injected;
 use crate::api;
 use crate::ingest::WireUpdate;
 use crate::model::INTERFACE_VERSION;
-use crate::recording::Row;
+use crate::recording::{Coords, Recording, Row};
 
 /// The replay's timeline on the daemon.
 #[derive(Debug, Clone)]
@@ -25,13 +25,16 @@ pub struct Plan {
     /// The first and the last tick the recording makes due.
     pub first_tick: i64,
     pub last_tick: i64,
+    /// The frame the recording is sent and scored in.
+    pub coords: Coords,
 }
 
 impl Plan {
     /// From the daemon's status and the recording's rows. Sensor times are shifted to start 1-2 s
     /// after the daemon's clock, by whole seconds (which keeps the tick grid's phase): the daemon
     /// refuses updates more than `max_lead_s` ahead of its clock.
-    pub fn new(status: &api::Status, rows: &[Row]) -> Result<Plan> {
+    pub fn new(status: &api::Status, rec: &Recording) -> Result<Plan> {
+        let rows = &rec.rows;
         ensure!(
             status.interface_version == INTERFACE_VERSION,
             "the daemon serves model interface {:?}, not {INTERFACE_VERSION:?}",
@@ -72,6 +75,7 @@ impl Plan {
             namespaced: status.authenticated,
             first_tick: (((r0 + base) - eps) / dt).ceil() as i64,
             last_tick: (((t_last + base) - delay + eps) / dt).floor() as i64,
+            coords: rec.coords,
         })
     }
 
@@ -82,7 +86,7 @@ impl Plan {
 
     /// The wire form of a row, shifted onto the daemon's timeline.
     pub fn update(&self, r: &Row) -> WireUpdate {
-        r.wire(self.base)
+        r.wire(self.base, self.coords)
     }
 
     /// The messages, in order, with the (shifted) sensor or arrival time each is sent at: rows of

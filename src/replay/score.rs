@@ -8,7 +8,7 @@ use super::faults::{Faults, Injected};
 use super::plan::Plan;
 use crate::api::{self, Prediction, TickResult};
 use crate::quality::score::{self, Acc, PointError};
-use crate::recording::Row;
+use crate::recording::{Coords, Row};
 use crate::tracks::{Sample, Track};
 
 /// The recording's trajectories, interpolated and spanned by the daemon's own rules
@@ -107,7 +107,8 @@ impl Owners<'_> {
             .iter()
             .filter_map(|c| {
                 let (x, y) = truth.at(&c.to_string(), t, plan)?;
-                Some(((x - p.x0).hypot(y - p.y0), *c))
+                let (x0, y0) = origin(p, plan.coords)?;
+                Some(((x - x0).hypot(y - y0), *c))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map_or(cands[0], |b| b.1)
@@ -167,7 +168,9 @@ impl Scores {
             let Some(obs) = truth.at(id, t, plan) else {
                 return;
             };
-            let e = PointError::of((pt.x, pt.y), (pt.sigma_x, pt.sigma_y), pt.rho, obs);
+            let Some(e) = error_of(pt, plan.coords, obs) else {
+                return;
+            };
             d_sum += e.d2().sqrt();
             if k == f - 1 {
                 self.fde += e.d2().sqrt();
@@ -180,6 +183,26 @@ impl Scores {
         self.ade += d_sum / f as f64;
         self.n += 1;
     }
+}
+
+/// A prediction's origin in the recording's frame (on the map for a site-frame recording).
+fn origin(p: &Prediction, coords: Coords) -> Option<(f64, f64)> {
+    match coords {
+        Coords::Road => Some((p.x0, p.y0)),
+        Coords::Site => p.map0.as_ref().map(|m| (m.e, m.n)),
+    }
+}
+
+/// A predicted point against the truth, both in the recording's frame: a site-frame recording is
+/// scored on the map (world coordinates), its Gaussian as the daemon rotated it there.
+fn error_of(pt: &api::Point, coords: Coords, truth: (f64, f64)) -> Option<PointError> {
+    Some(match coords {
+        Coords::Road => PointError::of((pt.x, pt.y), (pt.sigma_x, pt.sigma_y), pt.rho, truth),
+        Coords::Site => {
+            let m = pt.map.as_ref()?;
+            PointError::of((m.e, m.n), (m.sigma_e, m.sigma_n), m.rho, truth)
+        }
+    })
 }
 
 /// The daemon's live rule recomputed from its published stream alone: each prediction against the

@@ -5,7 +5,8 @@ feeds an acceleration lane on the first 250 m of the curve, a deceleration lane 
 on the last straight. Westbound runs the same path the other way, 4 m across the median. Every edge
 is built with spreadType="right", so its shape is the carriageway's left edge: the site map
 (`site.geojson`, metres, the site frame = SUMO's x/y) is that path, with the auxiliary lane on its
-two stretches. SUMO writes FCD (x, y, angle, speed, lane, pos) at 0.1 s; `fcd.csv` keeps it with
+two stretches. SUMO writes FCD (x, y, angle, speed, lane, pos) at 0.1 s to `fcd.xml` (what
+`deeptrack replay` reads); `fcd.csv` keeps it with
 each sample's carriageway, lane (1 = leftmost) and arc length along the map (`s_sumo`: the edge's
 start plus SUMO's lane position). A straight twin (`--straight`) has the same edges unbent.
 
@@ -220,7 +221,6 @@ def run(work: Path, straight: bool, seed: int = 1, duration_s: float = 200.0) ->
     shapes = lanes(net)
     (work / "site.geojson").write_text(json.dumps(site_map(straight, lane_shapes(net))) + "\n")
     write_csv(fcd, work / "fcd.csv", shapes, straight)
-    fcd.unlink()
     return work / "fcd.csv"
 
 
