@@ -67,14 +67,40 @@ fn main() -> anyhow::Result<()> {
             best[k] = best[k].min(tick);
         }
     }
+    // the map's two costs on their own: the points placed on the map, and the JSON they add
+    let mut json = [0.0; 2];
+    let mut placed = 0.0;
+    for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
+        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+        let r = run_job(&model, &sc.snapshot(g), &pl)?;
+        json[k] = median(budget, || {
+            std::hint::black_box(serde_json::to_string(&r).unwrap());
+        });
+        if k == 1 {
+            placed = median(budget, || {
+                for p in &r.predictions {
+                    for q in &p.points {
+                        std::hint::black_box(site.world(
+                            0,
+                            q.x,
+                            q.y,
+                            (q.sigma_x, q.sigma_y, q.rho),
+                        ));
+                    }
+                }
+            });
+        }
+    }
     for (k, name) in ["road frame", "site map"].into_iter().enumerate() {
         let m = if k == 1 { matching } else { 0.0 };
         println!(
-            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}}}",
+            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}, \"json_ms\": {:.2}, \"map_points_ms\": {:.2}}}",
             if k == 1 { obs.len() } else { 0 },
             m * 1e3,
             best[k] * 1e3,
-            (best[k] + m) * 1e3
+            (best[k] + m) * 1e3,
+            json[k] * 1e3,
+            if k == 1 { placed * 1e3 } else { 0.0 },
         );
     }
     Ok(())

@@ -92,7 +92,12 @@ impl Format {
 /// `x` rounded to `decimals` decimal places: the one rounding rule of published numbers (stream
 /// formats here, the site map's millimetres in [`crate::pipeline`]).
 pub fn round_to(x: f64, decimals: i32) -> f64 {
-    let s = 10f64.powi(decimals);
+    // the usual precisions from a table: this runs for every field of every published point
+    const SCALES: [f64; 11] = [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10];
+    let s = match usize::try_from(decimals) {
+        Ok(d) if d < SCALES.len() => SCALES[d],
+        _ => 10f64.powi(decimals),
+    };
     (x * s).round() / s
 }
 
