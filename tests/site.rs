@@ -1225,14 +1225,26 @@ async fn a_curved_road_predicts_as_well_as_the_same_traffic_on_a_straight_one() 
 }
 
 /// `deeptrack replay` of SUMO's own FCD (the XML `--fcd-output` writes, ramps and all) against a
-/// daemon on the network's map: every update accepted (the ramps' vehicles tracked off the map),
-/// the predictions scored in world coordinates, as well as the same traffic scores in the road
-/// frame by the daemon's own live rule.
+/// daemon on a map drawn from the network by `deeptrack_train.net_map` (what an operator does for
+/// their own site): every update accepted (the ramps' vehicles tracked off the map), the
+/// predictions scored in world coordinates, as well as the same traffic scores in the road frame
+/// by the daemon's own live rule.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_sumo_fcd_replay_on_its_map_is_scored_in_world_coordinates() {
     let (dir, _) = sumo_site();
+    let map = dir.path().join("net-map.geojson");
+    let out = std::process::Command::new(root().join("training/.venv/bin/python"))
+        .current_dir(root().join("training"))
+        .args(["-m", "deeptrack_train.net_map"])
+        .arg(dir.path().join("site.net.xml"))
+        .args(["--carriageway", "eastbound=e_up,e_acc,e_mid,e_dec,e_out"])
+        .args(["--carriageway", "westbound=w_a,w_b", "--out"])
+        .arg(&map)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut cfg = common::test_config();
-    cfg.site.map_file = dir.path().join("site.geojson").display().to_string();
+    cfg.site.map_file = map.display().to_string();
     let d = common::start(cfg).await;
     let r = deeptrack::replay::run(&common::replay_args(&d.base, dir.path().join("fcd.xml")))
         .await

@@ -1,0 +1,53 @@
+"""The site map drawn from a SUMO network (`net_map`) against the map the site's generator writes
+from its own geometry (`sumo_site.site_map`): the same carriageways, lanes and stretches."""
+
+import json
+
+import numpy as np
+import pytest
+
+from deeptrack_train import net_map, sumo_site
+
+CHAINS = {"eastbound": ["e_up", "e_acc", "e_mid", "e_dec", "e_out"], "westbound": ["w_a", "w_b"]}
+
+
+def distance_to(line: np.ndarray, p: np.ndarray) -> float:
+    seg = np.diff(line, axis=0)
+    t = np.clip(((p - line[:-1]) * seg).sum(1) / (seg**2).sum(1), 0.0, 1.0)
+    return float(np.min(np.hypot(*(line[:-1] + seg * t[:, None] - p).T)))
+
+
+def test_the_map_of_the_network_is_the_site_map(tmp_path):
+    net = sumo_site.build_net(tmp_path, straight=False)
+    got = net_map.site_map(net_map.read_net(net), CHAINS)
+    want = sumo_site.site_map(False, sumo_site.lane_shapes(net))
+    assert [f["properties"]["carriageway"] for f in got["features"]] == ["eastbound", "westbound"]
+    for g, w in zip(got["features"], want["features"], strict=True):
+        gl, wl = g["properties"]["lanes"], w["properties"]["lanes"]
+        assert [ln["width_m"] for ln in gl] == [ln["width_m"] for ln in wl]
+        for a, b in zip(gl, wl, strict=True):
+            sa, sb = a.get("stretches", []), b.get("stretches", [])
+            assert [s["kind"] for s in sa] == [s["kind"] for s in sb]
+            for x, y in zip(sa, sb, strict=True):
+                assert abs(x["from_s"] - y["from_s"]) < 0.5 and abs(x["to_s"] - y["to_s"]) < 0.5, (x, y)
+        line, pts = np.array(w["geometry"]["coordinates"]), np.array(g["geometry"]["coordinates"])
+        worst = max(distance_to(line, p) for p in pts)
+        assert worst < 0.3, f"{g['properties']['carriageway']}: {worst:.3f} m off the site's left edge"
+        heading = np.degrees(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
+        turns = np.abs((np.diff(heading) + 180.0) % 360.0 - 180.0)
+        assert turns.max() < 10.0, f"a {turns.max():.0f} degree kink"
+
+
+def test_a_missing_edge_is_named(tmp_path):
+    net = net_map.read_net(sumo_site.build_net(tmp_path, straight=False))
+    with pytest.raises(ValueError, match="no edge e_nowhere"):
+        net_map.site_map(net, {"eastbound": ["e_up", "e_nowhere"]})
+
+
+def test_the_command_writes_geojson(tmp_path):
+    net = sumo_site.build_net(tmp_path, straight=False)
+    out = tmp_path / "map.geojson"
+    net_map.main([str(net), "--carriageway", "westbound=w_a,w_b", "--out", str(out)])
+    fc = json.loads(out.read_text())
+    assert fc["type"] == "FeatureCollection" and len(fc["features"]) == 1
+    assert fc["features"][0]["geometry"]["type"] == "LineString"
