@@ -6,7 +6,9 @@ the junctions; its lanes are counted from the left (SUMO counts from the right),
 only some of the edges have (an acceleration or deceleration lane) exists on `stretches`: from where
 its lane shape starts to where it ends, projected on the reference line. A stretch is `on_ramp`
 where an edge off the chain feeds it, `off_ramp` where it leads off the chain, `auxiliary` otherwise.
-Coordinates are the network's x/y (the site frame of a replay of its FCD, `deeptrack replay`).
+Coordinates are the network's x/y (the site frame of a replay of its FCD, `deeptrack replay`). An
+OpenDRIVE `.xodr` map is read through SUMO's own importer (netconvert): its roads become edges
+named `-<road id>` (lanes along the road's reference line) and `<road id>` (against it).
 
     python -m deeptrack_train.net_map site.net.xml \
         --carriageway eastbound=e_up,e_acc,e_mid,e_dec,e_out --carriageway westbound=w_a,w_b
@@ -16,12 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .sumo_scenes import sumo_binary
 
 
 @dataclass
@@ -57,6 +63,25 @@ def read_net(path: Path) -> Net:
         if not c.get("from", "").startswith(":")
     }
     return Net(edges, conns)
+
+
+def read_xodr(path: Path) -> Net:
+    """An OpenDRIVE map, imported by SUMO's netconvert (coordinates kept as written): each road's
+    side becomes an edge, `-<road id>` for the lanes that travel along the road's reference line and
+    `<road id>` for those against it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        net = Path(tmp) / "imported.net.xml"
+        subprocess.run(
+            [sumo_binary("netconvert"), "--opendrive-files", str(path), "-o", str(net),
+             "--opendrive.internal-shapes", "true", "--offset.disable-normalization", "true",
+             "--no-warnings", "true"],
+            check=True, capture_output=True,
+        )  # fmt: skip
+        return read_net(net)
+
+
+def read_any(path: Path) -> Net:
+    return read_xodr(path) if path.suffix == ".xodr" else read_net(path)
 
 
 def shape(text: str) -> np.ndarray:
@@ -165,7 +190,8 @@ def site_map(net: Net, carriageways: dict[str, list[str]]) -> dict:
     for name, chain in carriageways.items():
         missing = [e for e in chain if e not in net.edges]
         if missing:
-            raise ValueError(f"carriageway {name}: no edge {', '.join(missing)} in the network")
+            known = ", ".join(sorted(net.edges)[:40])
+            raise ValueError(f"carriageway {name}: no edge {', '.join(missing)} in the network (it has {known})")
         line = reference_line(net, chain)
         features.append({
             "type": "Feature",
@@ -184,12 +210,12 @@ def parse_carriageway(text: str) -> tuple[str, list[str]]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("net", type=Path)
+    ap.add_argument("net", type=Path, help="SUMO .net.xml, or OpenDRIVE .xodr (imported by netconvert)")
     ap.add_argument("--carriageway", type=parse_carriageway, action="append", required=True,
                     help="NAME=EDGE,EDGE,... in the direction of travel (once per carriageway)")  # fmt: skip
     ap.add_argument("--out", type=Path, help="GeoJSON file (default: standard output)")
     a = ap.parse_args(argv)
-    text = json.dumps(site_map(read_net(a.net), dict(a.carriageway))) + "\n"
+    text = json.dumps(site_map(read_any(a.net), dict(a.carriageway))) + "\n"
     if a.out:
         a.out.write_text(text)
     else:
