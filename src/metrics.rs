@@ -161,7 +161,7 @@ const SAMPLE_AGE: Def = Def(
 
 const SENDER_CLOCK_OFFSET: Def = Def(
     "deeptrack_sender_clock_offset_seconds",
-    "Receive time minus the time stamp of the latest standard message (SAE J3224 SDSM): the sender's clock offset plus the transport delay",
+    "Receive time minus the time stamp of the latest standard message (SAE J3224 SDSM, ETSI CPM): the sender's clock offset plus the transport delay",
 );
 
 /// Label values that exist from the start, created at zero so that dashboards see them.

@@ -896,12 +896,13 @@ fn cpm_of(w: &[Sent], t_ms: i64) -> Vec<u8> {
     cpm::encode(4242, t_ms as f64 / 1000.0, (37.8367, -122.2994), &objs)
 }
 
-/// A CPM arrives as a binary WebSocket message too, and one that does not decode is refused
-/// with its reason and counted.
+/// A CPM arrives as a binary WebSocket message too; one that does not decode is refused with its
+/// reason and counted, and its objects count against `limits.max_batch`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cpm_over_the_ingest_socket_is_read_and_a_broken_one_refused() {
     let mut cfg = common::test_config();
     cfg.site = example_cfg();
+    cfg.limits.max_batch = 1; // a CPM of two objects is two updates: over the batch limit
     let d = common::start(cfg).await;
     let url = format!("{}/v1/ingest", d.base.replace("http", "ws"));
     let (mut ws, _) = tokio_tungstenite::connect_async(url).await.unwrap();
@@ -919,7 +920,13 @@ async fn a_cpm_over_the_ingest_socket_is_read_and_a_broken_one_refused() {
     };
     let good = cpm::encode(7, now, (37.8367, -122.2994), &[obj]);
     let mut answers = Vec::new();
-    for msg in [good.clone(), good[..good.len() / 2].to_vec()] {
+    let two = cpm::encode(
+        7,
+        now,
+        (37.8367, -122.2994),
+        &[obj, cpm::Object { id: 10, ..obj }],
+    );
+    for msg in [good.clone(), good[..good.len() / 2].to_vec(), two] {
         ws.send(Message::Binary(msg.into())).await.unwrap();
         let Some(Ok(Message::Text(t))) = ws.next().await else {
             panic!("no answer")
@@ -1242,7 +1249,11 @@ async fn a_sumo_fcd_replay_on_its_map_is_scored_in_world_coordinates() {
         .arg(&map)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut cfg = common::test_config();
     cfg.site.map_file = map.display().to_string();
     let d = common::start(cfg).await;

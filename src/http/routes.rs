@@ -414,7 +414,7 @@ async fn post_tracks(
     };
     let l = &state.cfg.limits;
     let read = if cpm {
-        Ok(vec![ingest::cpm::message(&body, l)])
+        cpm_messages(&body, l)
     } else {
         json_messages(&body, ndjson, l)
     };
@@ -460,6 +460,18 @@ pub(super) fn json_messages(
     }?;
     split::updates(&items, l.max_batch)?;
     Ok(items.into_iter().map(|i| ingest::message(i, l)).collect())
+}
+
+/// The one message of a binary body (a UPER CPM), refused as a whole over `max_batch` objects.
+pub(super) fn cpm_messages(
+    body: &[u8],
+    l: &crate::config::Limits,
+) -> Result<Vec<Message>, BodyError> {
+    let m = ingest::cpm::message(body, l);
+    if m.updates.len() > l.max_batch {
+        return Err(BodyError::TooMany(l.max_batch));
+    }
+    Ok(vec![m])
 }
 
 /// What a batch costs of the sender's rate budget: every update it holds, a refused message one.

@@ -22,11 +22,11 @@ use tokio::sync::broadcast;
 use super::auth::{Principal, Roles};
 use super::budget::BudgetLease;
 use super::conn::Peer;
-use super::routes::{cost, json_messages, refuse, stopped, AppState, IngestResponse};
+use super::routes::{cost, cpm_messages, json_messages, refuse, stopped, AppState, IngestResponse};
 use super::slots::Slot;
 use super::ws::{self, Dismiss, Incoming, Socket};
 use crate::ingest::split::BodyError;
-use crate::ingest::{cpm, Message};
+use crate::ingest::Message;
 use crate::view::{FormatLease, StreamFilter, StreamQuery};
 
 /// Who a slot is counted against: the token's name, or without tokens the peer's IP address.
@@ -150,7 +150,7 @@ async fn ingest_socket(
                 ingest_message(&state, &who, &budget, read).await
             }
             Incoming::Binary(b) => {
-                let read = Ok(vec![cpm::message(&b, &state.cfg.limits)]);
+                let read = cpm_messages(&b, &state.cfg.limits);
                 ingest_message(&state, &who, &budget, read).await
             }
             Incoming::Gone => return socket.finish().await,

@@ -2,7 +2,9 @@
 //!
 //! A body is a JSON array of updates, one JSON object, or NDJSON (one update a line), split by
 //! [`split`] so that each element is parsed and checked on its own: one bad update never costs the
-//! valid ones beside it. Every refusal carries a stable reason code (the metrics label).
+//! valid ones beside it. An element may be an SAE J3224 SDSM ([`sdsm`]); a binary body is an ETSI
+//! CPM in UPER ([`cpm`]). Each becomes a [`Message`] of checked updates before the scene is locked.
+//! Every refusal carries a stable reason code (the metrics label).
 
 pub mod cpm;
 pub mod sdsm;
