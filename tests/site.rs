@@ -893,7 +893,7 @@ fn cpm_of(w: &[Sent], t_ms: i64) -> Vec<u8> {
             velocity: None,
         })
         .collect();
-    cpm::encode(4242, t_ms as f64 / 1000.0, (37.8367, -122.2994), &objs)
+    cpm::encode(4242, t_ms as f64 / 1000.0, (37.8367, -122.2994), &objs).unwrap()
 }
 
 /// A CPM arrives as a binary WebSocket message too; one that does not decode is refused with its
@@ -918,14 +918,15 @@ async fn a_cpm_over_the_ingest_socket_is_read_and_a_broken_one_refused() {
         north: -5.5,
         velocity: Some((25.0, 0.0)),
     };
-    let good = cpm::encode(7, now, (37.8367, -122.2994), &[obj]);
+    let good = cpm::encode(7, now, (37.8367, -122.2994), &[obj]).unwrap();
     let mut answers = Vec::new();
     let two = cpm::encode(
         7,
         now,
         (37.8367, -122.2994),
         &[obj, cpm::Object { id: 10, ..obj }],
-    );
+    )
+    .unwrap();
     for msg in [good.clone(), good[..good.len() / 2].to_vec(), two] {
         ws.send(Message::Binary(msg.into())).await.unwrap();
         let Some(Ok(Message::Text(t))) = ws.next().await else {

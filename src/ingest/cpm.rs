@@ -212,9 +212,24 @@ pub struct Object {
     pub velocity: Option<(f64, f64)>,
 }
 
-/// A UPER CPM of a roadside station at `ref_pos` (degrees), reference time `t0` (Unix s). The
-/// caller keeps each object within ±1310 m and ±2 s of the reference (the CPM's ranges).
-pub fn encode(station: u32, t0: f64, ref_pos: (f64, f64), objects: &[Object]) -> Vec<u8> {
+/// A UPER CPM of a roadside station at `ref_pos` (degrees), reference time `t0` (Unix s); an error
+/// where the objects do not fit a CPM (more than 255, beyond ±1310 m or ±2 s of the reference).
+pub fn encode(
+    station: u32,
+    t0: f64,
+    ref_pos: (f64, f64),
+    objects: &[Object],
+) -> anyhow::Result<Vec<u8>> {
+    anyhow::ensure!(objects.len() <= 255, "a CPM holds at most 255 objects");
+    let cm = |m: f64| (-131_072.0..=131_071.0).contains(&(m * 100.0).round());
+    for o in objects {
+        let ms = ((o.t - t0) * 1000.0).round();
+        anyhow::ensure!(
+            cm(o.east) && cm(o.north) && (-2048.0..=2047.0).contains(&ms),
+            "object {} is beyond a CPM's ±1310 m and ±2 s of its reference",
+            o.id
+        );
+    }
     let cm = |m: f64| {
         let c = cdd::CoordinateConfidence(10);
         cdd::CartesianCoordinateWithConfidence::new(
@@ -245,7 +260,7 @@ pub fn encode(station: u32, t0: f64, ref_pos: (f64, f64), objects: &[Object]) ->
         .collect();
     let n = objs.len() as u8;
     let poc = PerceivedObjectContainer::new(cdd::CardinalNumber1B(n), PerceivedObjects(objs));
-    let data = rasn::uper::encode(&poc).expect("a perceived object container encodes");
+    let data = rasn::uper::encode(&poc).map_err(|e| anyhow::anyhow!("CPM objects: {e}"))?;
     let wrapped = pdu::WrappedCpmContainer::new(
         pdu::CpmContainerId(PERCEIVED_OBJECT_CONTAINER),
         rasn::types::Any::new(data),
@@ -262,7 +277,7 @@ pub fn encode(station: u32, t0: f64, ref_pos: (f64, f64), objects: &[Object]) ->
             pdu::ConstraintWrappedCpmContainers(pdu::WrappedCpmContainers(vec![wrapped])),
         ),
     );
-    rasn::uper::encode(&cpm).expect("a CPM encodes")
+    rasn::uper::encode(&cpm).map_err(|e| anyhow::anyhow!("CPM: {e}"))
 }
 
 fn management(t0: f64, (lat, lon): (f64, f64)) -> pdu::ManagementContainer {
@@ -352,7 +367,7 @@ mod tests {
                 velocity: Some((0.1, 0.1)),
             },
         ];
-        let bytes = encode(4242, t0, REF, &objects);
+        let bytes = encode(4242, t0, REF, &objects).unwrap();
         let m = message(&bytes, &Limits::default());
         assert_eq!(m.sent, Some(t0));
         let a = m.updates[0].as_ref().unwrap();
@@ -377,7 +392,7 @@ mod tests {
     #[test]
     fn hostile_bytes_are_refused_not_panicked_on() {
         let l = Limits::default();
-        let good = encode(1, 1.8e9, REF, &[]);
+        let good = encode(1, 1.8e9, REF, &[]).unwrap();
         let label = |b: &[u8]| {
             let m = message(b, &l);
             m.updates[0].as_ref().map(|_| ()).unwrap_err().label
@@ -422,7 +437,15 @@ mod tests {
             east: 3.0,
             ..far
         };
-        let m = message(&encode(1, t0, REF, &[far, near]), &Limits::default());
+        let m = message(
+            &encode(1, t0, REF, &[far, near]).unwrap(),
+            &Limits::default(),
+        );
+        let beyond = Object {
+            east: 1320.0,
+            ..far
+        };
+        assert!(encode(1, t0, REF, &[beyond]).is_err());
         assert_eq!(m.updates[0].as_ref().unwrap_err().label, "out_of_bounds");
         assert!(m.updates[1].is_ok());
     }
