@@ -42,6 +42,7 @@ fn main() -> anyhow::Result<()> {
                 speed: None,
                 length: None,
                 class: None,
+                pos_sigma_m: None,
             }
         })
         .collect();

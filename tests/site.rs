@@ -144,6 +144,32 @@ fn a_lon_lat_map_matches_like_the_local_one() {
     assert!(worst < 0.005, "lon/lat map differs by {worst} m");
 }
 
+/// A sender that reports its position error gets that much more room: 3.5 m beyond the
+/// westbound carriageway's right edge is off the map (the default tolerance is 2 m), but not for a
+/// position with a 1 m sigma (2 sigma more), which lands in the outer lane.
+#[test]
+fn a_reported_position_error_widens_the_tolerance() {
+    let site = example();
+    let cw = &site.carriageways[1];
+    assert!(cw.lanes.iter().all(|l| l.stretches.is_empty()));
+    let s = 0.3 * cw.line.length();
+    let at = |d: f64| {
+        let w = site.world(1, d, s, (1.0, 1.0, 0.0));
+        (w.e, w.n)
+    };
+    let r = site.locate(at(cw.width() + 3.5), None, None).unwrap_err();
+    assert_eq!(r.label, "off_map", "{}", r.reason);
+    let m = site
+        .locate_within(at(cw.width() + 3.5), None, None, Some(1.0))
+        .unwrap();
+    assert_eq!((m.carriageway, m.lane), (1, 3));
+    assert!((m.d - (cw.width() + 3.5)).abs() < 1e-6, "{m:?}");
+    let r = site
+        .locate_within(at(cw.width() + 12.5), None, None, Some(20.0))
+        .unwrap_err();
+    assert!(r.reason.contains("plus 10.0 m"), "{}", r.reason);
+}
+
 #[test]
 fn wgs84_in_and_out_round_trips_within_5_cm() {
     let site = example();
@@ -155,6 +181,7 @@ fn wgs84_in_and_out_round_trips_within_5_cm() {
         speed: None,
         length: None,
         class: None,
+        pos_sigma_m: None,
     };
     let lanes = Config::default().lanes;
     let mut worst: f64 = 0.0;

@@ -143,9 +143,17 @@ fn object(
         speed,
         length,
         class: Some(class(o.classification.as_ref()).into()),
+        pos_sigma_m: sigma(&o.position),
     };
     check_motion(&ob, limits)?;
     Ok(ob)
+}
+
+/// The 1-sigma position error of a CPM position: its larger 95 % confidence (cm; 4095 is "out of
+/// range", 4096 "unavailable") over 1.96.
+fn sigma(p: &cdd::CartesianPosition3dWithConfidence) -> Option<f64> {
+    let c = p.x_coordinate.confidence.0.max(p.y_coordinate.confidence.0);
+    (c < 4095).then(|| c as f64 / 100.0 / 1.96)
 }
 
 /// Below this speed a velocity's direction is noise, not a heading.
@@ -374,6 +382,8 @@ mod tests {
         assert_eq!(a.id, "4242:7");
         assert!((a.t - (t0 - 0.1)).abs() < 1e-6, "{}", a.t);
         assert_eq!((a.heading, a.speed), (Some(90.0), Some(25.0)));
+        // encode writes a 10 cm 95 % confidence
+        assert!((a.pos_sigma_m.unwrap() - 0.1 / 1.96).abs() < 1e-12);
         let Position::Wgs84 { lat, lon } = a.pos else {
             panic!()
         };

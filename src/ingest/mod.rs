@@ -53,6 +53,9 @@ pub struct Observed {
     pub speed: Option<f64>,
     pub length: Option<f64>,
     pub class: Option<String>,
+    /// The sender's 1-sigma horizontal position error (m), where it gives one: matching on a map
+    /// allows a position that far further off the lanes ([`crate::site::Site::locate_within`]).
+    pub pos_sigma_m: Option<f64>,
 }
 
 impl Update {
@@ -98,6 +101,9 @@ pub struct WireUpdate {
     /// Metres a second.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub speed: Option<f64>,
+    /// 1-sigma horizontal position error (m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pos_sigma_m: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lane: Option<i64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -201,12 +207,16 @@ pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
         speed: w.speed,
         length: w.length,
         class: w.class,
+        pos_sigma_m: w.pos_sigma_m,
     };
     check_motion(&o, limits)?;
     Ok(o)
 }
 
-/// Heading, speed and length, where given, are numbers a vehicle can have: the one rule for every
+/// The largest position error an update may report: past it a position says nothing a map can use.
+pub const MAX_POS_SIGMA_M: f64 = 20.0;
+
+/// Heading, speed, length and position error, where given, are numbers a vehicle can have: the one rule for every
 /// input form.
 pub(crate) fn check_motion(o: &Observed, limits: &Limits) -> Result<(), Reject> {
     if let Some(h) = o.heading {
@@ -229,6 +239,12 @@ pub(crate) fn check_motion(o: &Observed, limits: &Limits) -> Result<(), Reject> 
     if let Some(len) = o.length {
         if !len.is_finite() || !(0.0..=40.0).contains(&len) {
             let why = "length must be within 0..=40 m";
+            return Err(Reject::new("out_of_bounds", why));
+        }
+    }
+    if let Some(s) = o.pos_sigma_m {
+        if !s.is_finite() || !(0.0..=MAX_POS_SIGMA_M).contains(&s) {
+            let why = format!("pos_sigma_m must be within 0..={MAX_POS_SIGMA_M} m");
             return Err(Reject::new("out_of_bounds", why));
         }
     }
@@ -477,6 +493,14 @@ mod tests {
             ),
             (
                 json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "speed": 1e9}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "pos_sigma_m": -0.5}),
+                "out_of_bounds",
+            ),
+            (
+                json!({"id": 1, "t": 1.0, "e": 1.0, "n": 0.0, "pos_sigma_m": 25.0}),
                 "out_of_bounds",
             ),
         ];

@@ -173,6 +173,7 @@ fn object(
         speed,
         length: None,
         class: Some(class.into()),
+        pos_sigma_m: None,
     };
     check_motion(&o, limits)?;
     Ok(o)

@@ -2,7 +2,8 @@
 //! straightened coordinates on it (`s` along its left edge, `d` to the right of it) and the lane.
 //!
 //! A position is on a carriageway when its foot point lies within the reference line and its
-//! offset within the lanes, give or take `site.max_offset_m` (shoulders, tracker noise). Where
+//! offset within the lanes, give or take `site.max_offset_m` (shoulders, tracker noise), and two
+//! sigma more where the sender reports its position error. Where
 //! two carriageways qualify (they never overlap, but their tolerances may), the heading decides,
 //! then the vehicle's carriageway so far, then the nearer one. A heading more than
 //! `site.max_heading_deviation_deg` from every qualifying carriageway's direction is implausible
@@ -35,6 +36,9 @@ struct Candidate {
     deviation: f64,
 }
 
+/// How far a sender's position error may widen the tolerance: two sigma, at most this.
+pub const MAX_EXTRA_OFFSET_M: f64 = 10.0;
+
 impl Site {
     /// Matches a local position; `heading` in degrees clockwise from north, `prev` the vehicle's
     /// carriageway so far.
@@ -44,6 +48,21 @@ impl Site {
         heading: Option<f64>,
         prev: Option<u16>,
     ) -> Result<Matched, Reject> {
+        self.locate_within(p, heading, prev, None)
+    }
+
+    /// [`Site::locate`] for a position whose sender reports its 1-sigma error: a position that
+    /// uncertain may lie two sigma further off the lanes (at most [`MAX_EXTRA_OFFSET_M`]) and
+    /// still be on the carriageway.
+    pub fn locate_within(
+        &self,
+        p: (f64, f64),
+        heading: Option<f64>,
+        prev: Option<u16>,
+        pos_sigma_m: Option<f64>,
+    ) -> Result<Matched, Reject> {
+        let extra = pos_sigma_m.map_or(0.0, |s| (2.0 * s).clamp(0.0, MAX_EXTRA_OFFSET_M));
+        let tolerance = self.max_offset_m + extra;
         let mut cands: Vec<Candidate> = Vec::new();
         let mut nearest = f64::INFINITY;
         for (k, cw) in self.carriageways.iter().enumerate() {
@@ -51,7 +70,7 @@ impl Site {
             let outside = (-pr.d).max(pr.d - cw.width()).max(0.0);
             let beyond = (-pr.s).max(pr.s - cw.line.length()).max(0.0);
             nearest = nearest.min(outside.hypot(beyond));
-            if beyond > 0.0 || outside > self.max_offset_m {
+            if beyond > 0.0 || outside > tolerance {
                 continue;
             }
             let deviation = heading.map_or(0.0, |h| {
@@ -68,10 +87,14 @@ impl Site {
             });
         }
         if cands.is_empty() {
+            let error = match extra > 0.0 {
+                true => format!(", plus {extra:.1} m for the position's error"),
+                false => String::new(),
+            };
             return Err(Reject::new(
                 "off_map",
                 format!(
-                    "({:.1}, {:.1}) is {nearest:.1} m off every carriageway of the site map (site.max_offset_m = {})",
+                    "({:.1}, {:.1}) is {nearest:.1} m off every carriageway of the site map (site.max_offset_m = {}{error})",
                     p.0, p.1, self.max_offset_m
                 ),
             ));

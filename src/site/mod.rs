@@ -171,7 +171,7 @@ pub fn matched(
         )),
         (pos, Some(site)) => {
             let p = site.local(pos)?.expect("not the road frame");
-            site.locate(p, obs.heading, prev)
+            site.locate_within(p, obs.heading, prev, obs.pos_sigma_m)
         }
     }
 }
