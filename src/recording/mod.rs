@@ -103,10 +103,15 @@ impl std::str::FromStr for Format {
 pub struct Recording {
     pub rows: Vec<Row>,
     pub format: Format,
-    /// The frame of every row's `x`, `y`.
-    pub coords: Coords,
     /// Global_Time (ms) of t = 0.
     pub t0_ms: i64,
+}
+
+impl Recording {
+    /// The frame of every row's `x`, `y` (its format's).
+    pub fn coords(&self) -> Coords {
+        self.format.coords()
+    }
 }
 
 /// Detects the format: a directory is the metric per-vehicle format; SUMO FCD by its start
@@ -175,7 +180,6 @@ pub fn read(path: &Path, format: Option<Format>) -> Result<Recording> {
     Ok(Recording {
         rows,
         format,
-        coords: format.coords(),
         t0_ms,
     })
 }
@@ -253,9 +257,6 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
                     x,
                     y: g(5, "local_y")?,
                     lane: crate::ingest::lane_from_x(x, &edges),
-                    length: None,
-                    class: None,
-                    world: None,
                     ..Row::default()
                 },
                 g(3, "Global_Time")? as i64,

@@ -264,9 +264,6 @@ mod tests {
                     x: 1.8 + 3.7 * (v % 3) as f64,
                     y: 10.0 * v as f64 + 25.0 * k as f64 * 0.1,
                     lane: (v % 3) as i32 + 1,
-                    length: None,
-                    class: None,
-                    world: None,
                     ..Row::default()
                 });
             }

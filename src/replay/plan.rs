@@ -75,7 +75,7 @@ impl Plan {
             namespaced: status.authenticated,
             first_tick: (((r0 + base) - eps) / dt).ceil() as i64,
             last_tick: (((t_last + base) - delay + eps) / dt).floor() as i64,
-            coords: rec.coords,
+            coords: rec.coords(),
         })
     }
 

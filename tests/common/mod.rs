@@ -41,7 +41,7 @@ pub fn scene() -> Recording {
 pub fn frames(rec: &Recording) -> Vec<(f64, Value)> {
     let mut out: Vec<(f64, Vec<Value>)> = Vec::new();
     for r in &rec.rows {
-        let u = r.wire(0.0, rec.coords);
+        let u = r.wire(0.0, rec.coords());
         let u = serde_json::to_value(u).expect("json");
         match out.last_mut() {
             Some((t, v)) if *t == r.t => v.push(u),
