@@ -140,14 +140,21 @@ def without_folds(line: np.ndarray, max_turn_deg: float = 45.0) -> np.ndarray:
     return line
 
 
-def project(line: np.ndarray, p: np.ndarray) -> float:
-    """Arc length along `line` of the point nearest `p`."""
+def foot(line: np.ndarray, p) -> tuple[float, float]:
+    """Arc length along the polyline `line` of the point nearest `p`, and the distance to it: the
+    one projection rule of the Python side (the daemon's is `src/site/line.rs`)."""
+    p = np.asarray(p, dtype=float)
     seg = np.diff(line, axis=0)
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
     t = np.clip(((p - line[:-1]) * seg).sum(1) / (seg**2).sum(1), 0.0, 1.0)
-    foot = line[:-1] + seg * t[:, None]
-    k = int(np.argmin(np.hypot(*(foot - p).T)))
-    return float(cum[k] + t[k] * np.hypot(*seg[k]))
+    dist = np.hypot(*(line[:-1] + seg * t[:, None] - p).T)
+    k = int(np.argmin(dist))
+    return float(cum[k] + t[k] * np.hypot(*seg[k])), float(dist[k])
+
+
+def project(line: np.ndarray, p) -> float:
+    """Arc length along `line` of the point nearest `p`."""
+    return foot(line, p)[0]
 
 
 def lanes(net: Net, chain: list[str], line: np.ndarray) -> list[dict]:

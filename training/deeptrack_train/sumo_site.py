@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import net_map
 from .sumo_scenes import Scenario, netconvert, sumo_binary, vtypes
 
 RADIUS_M = 500.0
@@ -150,22 +151,15 @@ def point_on(shape: list[tuple[float, float]], length: float, pos: float) -> tup
 
 
 @functools.cache
-def left_edge(straight: bool, west: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A carriageway's left edge: vertices, segments, arc length at each vertex."""
+def left_edge(straight: bool, west: bool) -> np.ndarray:
+    """A carriageway's left edge (its vertices)."""
     _, _, length = carriageways()
-    pts = np.array(polyline(0.0, length, straight, west))
-    seg = np.diff(pts, axis=0)
-    return pts, seg, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+    return np.array(polyline(0.0, length, straight, west))
 
 
 def arc_length(p: tuple[float, float], straight: bool, west: bool = False) -> float:
     """Arc length along a carriageway's left edge of the point nearest p."""
-    pts, seg, cum = left_edge(straight, west)
-    rel = np.asarray(p) - pts[:-1]
-    t = np.clip((rel * seg).sum(1) / (seg**2).sum(1), 0.0, 1.0)
-    foot = pts[:-1] + seg * t[:, None]
-    k = int(np.argmin(np.hypot(*(foot - np.asarray(p)).T)))
-    return float(cum[k] + t[k] * np.hypot(*seg[k]))
+    return net_map.project(left_edge(straight, west), p)
 
 
 def site_map(straight: bool, shapes: dict[str, list[tuple[float, float]]]) -> dict:

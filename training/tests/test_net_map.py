@@ -13,12 +13,6 @@ from deeptrack_train.sumo_scenes import sumo_binary
 CHAINS = {"eastbound": ["e_up", "e_acc", "e_mid", "e_dec", "e_out"], "westbound": ["w_a", "w_b"]}
 
 
-def distance_to(line: np.ndarray, p: np.ndarray) -> float:
-    seg = np.diff(line, axis=0)
-    t = np.clip(((p - line[:-1]) * seg).sum(1) / (seg**2).sum(1), 0.0, 1.0)
-    return float(np.min(np.hypot(*(line[:-1] + seg * t[:, None] - p).T)))
-
-
 def assert_same_map(got: dict, want: dict, tol_m: float) -> None:
     assert [f["properties"]["carriageway"] for f in got["features"]] == ["eastbound", "westbound"]
     for g, w in zip(got["features"], want["features"], strict=True):
@@ -28,9 +22,12 @@ def assert_same_map(got: dict, want: dict, tol_m: float) -> None:
             sa, sb = a.get("stretches", []), b.get("stretches", [])
             assert [s["kind"] for s in sa] == [s["kind"] for s in sb]
             for x, y in zip(sa, sb, strict=True):
+                off = max(abs(x["from_s"] - y["from_s"]), abs(x["to_s"] - y["to_s"]))
+                print(f"{g['properties']['carriageway']}: stretch {x['kind']} off by {off:.3f} m")
                 assert abs(x["from_s"] - y["from_s"]) < 0.5 and abs(x["to_s"] - y["to_s"]) < 0.5, (x, y)
         line, pts = np.array(w["geometry"]["coordinates"]), np.array(g["geometry"]["coordinates"])
-        worst = max(distance_to(line, p) for p in pts)
+        worst = max(net_map.foot(line, p)[1] for p in pts)
+        print(f"{g['properties']['carriageway']}: reference line at most {worst:.3f} m off")
         assert worst < tol_m, f"{g['properties']['carriageway']}: {worst:.3f} m off the site's left edge"
         heading = np.degrees(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
         turns = np.abs((np.diff(heading) + 180.0) % 360.0 - 180.0)
