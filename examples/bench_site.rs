@@ -1,15 +1,18 @@
 //! The 200-vehicle tick with and without a site map, side by side in one process: map matching of
 //! the tick's updates (two 10 Hz updates a vehicle per 0.2 s tick) plus the full tick (snapshot,
-//! inference, pipeline, publication with map points and lat/lon, JSON); the best of three
-//! alternating medians each.
+//! inference, pipeline, publication with map points and lat/lon, its text as the worker writes
+//! it); the best of three alternating medians each. Then each stage on its own: snapshot,
+//! inference, what follows inference up to the published tick, and its text.
 //!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3
 
 use deeptrack::config::Config;
 use deeptrack::ingest::{Observed, Position};
 use deeptrack::model::Model;
-use deeptrack::pipeline::{run_job, Pipeline};
+use deeptrack::pipeline::{run_job, serve, Pipeline};
 use deeptrack::site::{self, Site};
 use deeptrack::synth;
+use deeptrack::view::Published;
+use std::sync::Arc;
 
 #[path = "common/args.rs"]
 mod args;
@@ -52,7 +55,7 @@ fn main() -> anyhow::Result<()> {
         }
     });
     // the two variants alternate, three rounds each, so that neither gets the warmer machine
-    let with_map = Some(std::sync::Arc::new(site.clone()));
+    let with_map = Some(Arc::new(site.clone()));
     let mut best = [f64::INFINITY; 2];
     for _round in 0..3 {
         for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
@@ -63,7 +66,7 @@ fn main() -> anyhow::Result<()> {
                 job.g += next;
                 next += 1;
                 let r = run_job(&model, &job, &pl).unwrap();
-                std::hint::black_box(serde_json::to_string(&r).unwrap());
+                std::hint::black_box(Published::new(Arc::new(r)));
             });
             best[k] = best[k].min(tick);
         }
@@ -73,9 +76,9 @@ fn main() -> anyhow::Result<()> {
     let mut placed = 0.0;
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
         let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
-        let r = run_job(&model, &sc.snapshot(g), &pl)?;
+        let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?);
         json[k] = median(budget, || {
-            std::hint::black_box(serde_json::to_string(&r).unwrap());
+            std::hint::black_box(Published::new(r.clone()));
         });
         if k == 1 {
             placed = median(budget, || {
@@ -92,14 +95,36 @@ fn main() -> anyhow::Result<()> {
             });
         }
     }
+    // the tick's stages on their own: snapshot, inference, everything after it, JSON
+    let mut stages = [[0.0; 3]; 2];
+    for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
+        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+        let job = sc.snapshot(g);
+        let preds = model.predict(&job.inputs)?;
+        stages[k] = [
+            median(budget, || {
+                std::hint::black_box(sc.snapshot(g));
+            }),
+            median(budget, || {
+                std::hint::black_box(model.predict(&job.inputs).unwrap());
+            }),
+            median(budget, || {
+                std::hint::black_box(serve(&model.iface, &job, &preds, &pl));
+            }),
+        ];
+    }
     for (k, name) in ["road frame", "site map"].into_iter().enumerate() {
         let m = if k == 1 { matching } else { 0.0 };
+        let [snapshot, inference, after] = stages[k];
         println!(
-            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}, \"json_ms\": {:.2}, \"map_points_ms\": {:.2}}}",
+            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}, \"snapshot_ms\": {:.2}, \"inference_ms\": {:.2}, \"after_inference_ms\": {:.2}, \"json_ms\": {:.2}, \"map_points_ms\": {:.2}}}",
             if k == 1 { obs.len() } else { 0 },
             m * 1e3,
             best[k] * 1e3,
             (best[k] + m) * 1e3,
+            snapshot * 1e3,
+            inference * 1e3,
+            after * 1e3,
             json[k] * 1e3,
             if k == 1 { placed * 1e3 } else { 0.0 },
         );

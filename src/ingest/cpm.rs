@@ -17,7 +17,7 @@ use c_its_parser::standards::cpm_2_1_1::cpm_perceived_object_container::{
     PerceivedObjectContainer, PerceivedObjects,
 };
 
-use super::{check_motion, check_time, offset_position, Message, Observed, Reject};
+use super::{check_motion, check_time, offset_position, sigma_of_95, Message, Observed, Reject};
 use crate::config::Limits;
 
 /// `messageId` of a CPM (ETSI TS 102 894-2).
@@ -149,11 +149,11 @@ fn object(
     Ok(ob)
 }
 
-/// The 1-sigma position error of a CPM position: its larger 95 % confidence (cm; 4095 is "out of
-/// range", 4096 "unavailable") over 1.96.
+/// The 1-sigma position error of a CPM position, from its larger 95 % confidence (cm; 4095 is "out
+/// of range", 4096 "unavailable").
 fn sigma(p: &cdd::CartesianPosition3dWithConfidence) -> Option<f64> {
     let c = p.x_coordinate.confidence.0.max(p.y_coordinate.confidence.0);
-    (c < 4095).then(|| c as f64 / 100.0 / 1.96)
+    (c < 4095).then(|| sigma_of_95(c as f64 / 100.0))
 }
 
 /// Below this speed a velocity's direction is noise, not a heading.

@@ -216,6 +216,12 @@ pub fn observe(v: Value, limits: &Limits) -> Result<Observed, Reject> {
 /// The largest position error an update may report: past it a position says nothing a map can use.
 pub const MAX_POS_SIGMA_M: f64 = 20.0;
 
+/// The 1-sigma error of a 95 % position confidence in metres, as CPM and SDSM give it; a weaker one
+/// is held at [`MAX_POS_SIGMA_M`] (matching widens by at most 10 m anyway), not refused.
+pub(crate) fn sigma_of_95(confidence_m: f64) -> f64 {
+    (confidence_m / 1.96).min(MAX_POS_SIGMA_M)
+}
+
 /// Heading, speed, length and position error, where given, are numbers a vehicle can have: the one rule for every
 /// input form.
 pub(crate) fn check_motion(o: &Observed, limits: &Limits) -> Result<(), Reject> {

@@ -2,7 +2,7 @@
 //! `sensor_data_sharing_msg`): a reference position (J2735 units: 1e-7 degree), a time stamp
 //! (DDateTime: year … second in milliseconds, offset in minutes), and per object its id, type,
 //! position offset east/north of the reference (0.1 m), measurement time offset (ms), heading
-//! (0.0125 degree) and speed (0.02 m/s).
+//! (0.0125 degree), speed (0.02 m/s) and position confidence (J2735 PositionConfidence).
 //!
 //! Each object becomes one update in WGS84 (the offsets are east/north on the tangent plane at the
 //! reference, [`map_3d`]); its sample time is the message time plus its own measurement offset, in
@@ -12,7 +12,7 @@
 use serde::Deserialize;
 use serde_json::Value;
 
-use super::{check_motion, check_time, offset_position, Message, Observed, Reject};
+use super::{check_motion, check_time, offset_position, sigma_of_95, Message, Observed, Reject};
 use crate::config::Limits;
 
 /// J3224 allows 255 objects a message.
@@ -65,6 +65,27 @@ struct Common {
     pos: Offset,
     heading: Option<u32>,
     speed: Option<u32>,
+    pos_confidence: Option<PosConfidence>,
+}
+
+/// J2735 PositionConfidenceSet; `pos` is the PositionConfidence enumeration (0 unavailable, 1 =
+/// 500 m … 15 = 1 cm).
+#[derive(Deserialize)]
+struct PosConfidence {
+    pos: u8,
+}
+
+/// PositionConfidence 1..=15 in metres.
+const POSITION_CONFIDENCE_M: [f64; 15] = [
+    500.0, 200.0, 100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.2, 0.1, 0.05, 0.02, 0.01,
+];
+
+/// The 1-sigma position error an object's confidence stands for, read as a 95 % bound like every
+/// J2735 confidence (none when unavailable or out of the enumeration).
+fn sigma(c: Option<&PosConfidence>) -> Option<f64> {
+    let k = c?.pos as usize;
+    let m = POSITION_CONFIDENCE_M.get(k.checked_sub(1)?)?;
+    Some(sigma_of_95(*m))
 }
 
 #[derive(Deserialize)]
@@ -173,7 +194,7 @@ fn object(
         speed,
         length: None,
         class: Some(class.into()),
-        pos_sigma_m: None,
+        pos_sigma_m: sigma(c.pos_confidence.as_ref()),
     };
     check_motion(&o, limits)?;
     Ok(o)
@@ -228,6 +249,34 @@ mod tests {
             panic!()
         };
         assert!((lat - 37.8367).abs() < 1e-12 && (lon + 122.2994).abs() < 1e-12);
+    }
+
+    #[test]
+    fn position_confidence_becomes_a_sigma() {
+        let with = |pos: Value| {
+            let mut o = obj(1, 0, 0, 0);
+            o["detected_object_data"]["detected_object_common_data"]["pos_confidence"] =
+                json!({"pos": pos, "elevation": 5});
+            message(sdsm(json!([o])), &Limits::default()).updates[0]
+                .as_ref()
+                .unwrap()
+                .pos_sigma_m
+        };
+        // a1m (9): 1 m at 95 %
+        assert!((with(json!(9)).unwrap() - 1.0 / 1.96).abs() < 1e-12);
+        assert!((with(json!(15)).unwrap() - 0.01 / 1.96).abs() < 1e-12);
+        // a500m (1) is held at the largest sigma matching takes, not refused
+        assert_eq!(with(json!(1)), Some(crate::ingest::MAX_POS_SIGMA_M));
+        assert_eq!(with(json!(0)), None, "unavailable");
+        assert_eq!(with(json!(16)), None, "beyond the enumeration");
+        assert_eq!(
+            message(sdsm(json!([obj(1, 0, 0, 0)])), &Limits::default()).updates[0]
+                .as_ref()
+                .unwrap()
+                .pos_sigma_m,
+            None,
+            "no pos_confidence"
+        );
     }
 
     #[test]
