@@ -56,6 +56,13 @@ struct ReplayCli {
     /// Bearer token with the ingest and read roles (for an authenticated daemon).
     #[arg(long, env = "DEEPTRACK_TOKEN")]
     token: Option<String>,
+    /// Message form: json (the ingest schema), sdsm (SAE J3224 JSON) or cpm (ETSI CPM, UPER),
+    /// the last two through the site map of --site-config.
+    #[arg(long, default_value = "json")]
+    send: String,
+    /// The daemon's config, for its [site] map (needed by --send sdsm and cpm).
+    #[arg(long)]
+    site_config: Option<PathBuf>,
     /// Inject tracker faults, e.g. drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300 (keys: drop, burst,
     /// swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed); scored against the clean recording.
     #[arg(long)]
@@ -98,6 +105,17 @@ fn load_config(a: &ServeArgs) -> Result<Config> {
     }
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// The site map of a daemon's config file, for a replay that sends through it.
+fn site_of(config: Option<PathBuf>) -> Result<Option<deeptrack::site::Site>> {
+    let Some(path) = config else {
+        return Ok(None);
+    };
+    let cfg = Config::from_file(&path)?;
+    let site = deeptrack::site::Site::load(&cfg.site)?;
+    anyhow::ensure!(site.is_some(), "{}: no [site] map", path.display());
+    Ok(site)
 }
 
 fn init_logs(json: bool) {
@@ -161,6 +179,7 @@ fn main() -> Result<()> {
                 progress: true,
                 token: a.token,
                 faults: a.faults.as_deref().map(str::parse).transpose()?,
+                send: deeptrack::replay::standards::Sender::new(&a.send, site_of(a.site_config)?)?,
             };
             let report = rt.block_on(deeptrack::replay::run(&args))?;
             print!("{}", deeptrack::replay::table(&report));

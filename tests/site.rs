@@ -1266,22 +1266,7 @@ async fn a_curved_road_predicts_as_well_as_the_same_traffic_on_a_straight_one() 
 /// by the daemon's own live rule.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_sumo_fcd_replay_on_its_map_is_scored_in_world_coordinates() {
-    let (dir, _) = sumo_site();
-    let map = dir.path().join("net-map.geojson");
-    let out = std::process::Command::new(root().join("training/.venv/bin/python"))
-        .current_dir(root().join("training"))
-        .args(["-m", "deeptrack_train.net_map"])
-        .arg(dir.path().join("site.net.xml"))
-        .args(["--carriageway", "eastbound=e_up,e_acc,e_mid,e_dec,e_out"])
-        .args(["--carriageway", "westbound=w_a,w_b", "--out"])
-        .arg(&map)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (dir, map) = sumo_site_map();
     let mut cfg = common::test_config();
     cfg.site.map_file = map.display().to_string();
     let d = common::start(cfg).await;
@@ -1302,4 +1287,73 @@ async fn a_sumo_fcd_replay_on_its_map_is_scored_in_world_coordinates() {
         );
     }
     assert!(r.rmse_m[4] < 4.5 && r.rmse_m[0] < 0.5, "{:?}", r.rmse_m);
+}
+
+/// `deeptrack replay --send sdsm|cpm --site-config`: the same SUMO FCD minute re-encoded as SAE
+/// J3224 SDSMs and as ETSI CPMs (UPER, binary messages) through the georeferenced site map scores
+/// as the same minute sent as ingest JSON: every update accepted, the same predictions scored; the
+/// CPM's RMSE within 1 cm at every horizon, the SDSM's within 0.25 m (its 0.1 m units).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_sent_as_sdsm_or_cpm_scores_as_the_same_replay_in_json() {
+    let (dir, map) = sumo_site_map();
+    let mut cfg = common::test_config();
+    cfg.site.map_file = map.display().to_string();
+    (cfg.site.origin_lat_deg, cfg.site.origin_lon_deg) = (Some(37.8367), Some(-122.2994));
+    let site = Site::load(&cfg.site).unwrap().unwrap();
+    let mut reports = Vec::new();
+    for form in ["json", "sdsm", "cpm"] {
+        let d = common::start(cfg.clone()).await;
+        let mut args = common::replay_args(&d.base, dir.path().join("fcd.xml"));
+        args.duration_s = Some(60.0);
+        args.send = deeptrack::replay::standards::Sender::new(form, Some(site.clone())).unwrap();
+        let r = deeptrack::replay::run(&args).await.unwrap();
+        eprint!("{}", deeptrack::replay::table(&r));
+        assert_eq!((r.sent_as.as_str(), r.n_rejected), (form, 0), "{r:?}");
+        reports.push(r);
+    }
+    let json = &reports[0];
+    assert!(json.n_scored > 5_000, "{} scored", json.n_scored);
+    // a CPM's centimetres change nothing that shows; an SDSM's 0.1 m steps are velocity noise of
+    // up to 1 m/s at 10 Hz, which the network feels (the I-80 SDSM test measures the same)
+    let mut apart = Vec::new();
+    for (r, tolerance) in reports[1..].iter().zip([0.25, 0.01]) {
+        for h in 0..5 {
+            let d = (r.rmse_m[h] - json.rmse_m[h]).abs();
+            eprintln!(
+                "{} s: {} RMSE {:.4} m, json {:.4} m, apart {d:.4} m",
+                h + 1,
+                r.sent_as,
+                r.rmse_m[h],
+                json.rmse_m[h]
+            );
+            apart.push((r.sent_as.clone(), r.n_scored, h + 1, d, tolerance));
+        }
+    }
+    for (form, n, h, d, tolerance) in apart {
+        assert_eq!(n, json.n_scored, "{form}");
+        assert!(d < tolerance, "{h} s: {form} {d} m from json");
+    }
+    let no_map = deeptrack::replay::standards::Sender::new("cpm", None);
+    assert!(no_map.unwrap_err().to_string().contains("--site-config"));
+}
+
+/// The SUMO site of [`sumo_site`] and its map drawn by `deeptrack_train.net_map`.
+fn sumo_site_map() -> (tempfile::TempDir, std::path::PathBuf) {
+    let (dir, _) = sumo_site();
+    let map = dir.path().join("net-map.geojson");
+    let out = std::process::Command::new(root().join("training/.venv/bin/python"))
+        .current_dir(root().join("training"))
+        .args(["-m", "deeptrack_train.net_map"])
+        .arg(dir.path().join("site.net.xml"))
+        .args(["--carriageway", "eastbound=e_up,e_acc,e_mid,e_dec,e_out"])
+        .args(["--carriageway", "westbound=w_a,w_b", "--out"])
+        .arg(&map)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (dir, map)
 }

@@ -26,7 +26,7 @@ const MESSAGE_ID: u8 = 14;
 const PROTOCOL_VERSION: u8 = 2;
 const PERCEIVED_OBJECT_CONTAINER: u8 = 5;
 /// 2004-01-01T00:00:00Z, the ITS epoch, in Unix seconds.
-const ITS_EPOCH_UNIX_S: i64 = 1_072_915_200;
+pub const ITS_EPOCH_UNIX_S: i64 = 1_072_915_200;
 /// The leap seconds inserted since the ITS epoch (IERS Bulletin C), as the Unix second at which each
 /// took effect: ITS time counts them, Unix time does not.
 const LEAP_SECONDS_UNIX: [i64; 5] = [

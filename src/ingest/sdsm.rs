@@ -200,6 +200,58 @@ fn object(
     Ok(o)
 }
 
+/// An SDSM of source `source` at `ref_pos` (degrees, written in 1e-7 degree: give a rounded one
+/// for exact offsets) and time `t0` (Unix s, written in ms), in the JSON form this module reads;
+/// each object's offsets in 0.1 m and measurement time in ms. An error where the objects do not
+/// fit an SDSM (more than 255, an offset beyond ±3276.7 m, a time beyond ±1.5 s of `t0`).
+pub fn encode(
+    source: &str,
+    t0: f64,
+    ref_pos: (f64, f64),
+    objects: &[super::cpm::Object],
+) -> anyhow::Result<Value> {
+    anyhow::ensure!(
+        objects.len() <= MAX_OBJECTS,
+        "an SDSM holds at most {MAX_OBJECTS} objects"
+    );
+    let t_ms = (t0 * 1000.0).round() as i64;
+    let at = time::OffsetDateTime::from_unix_timestamp(t_ms.div_euclid(1000))?;
+    let second_ms = at.second() as i64 * 1000 + t_ms.rem_euclid(1000);
+    let objs = objects
+        .iter()
+        .map(|o| {
+            let dt = (o.t * 1000.0).round() as i64 - t_ms;
+            let dm = |m: f64| (m * 10.0).round();
+            anyhow::ensure!(
+                (-1500..=1500).contains(&dt)
+                    && dm(o.east).abs() <= 32_767.0
+                    && dm(o.north).abs() <= 32_767.0,
+                "object {} is beyond an SDSM's ±3276.7 m and ±1.5 s of its reference",
+                o.id
+            );
+            let mut c = serde_json::json!({
+                "object_id": o.id, "obj_type": 1, "measurement_time": dt,
+                "pos": {"offset_x": dm(o.east) as i32, "offset_y": dm(o.north) as i32, "offset_z": 0},
+            });
+            if let Some((ve, vn)) = o.velocity {
+                let heading = ve.atan2(vn).to_degrees().rem_euclid(360.0);
+                c["heading"] = ((heading / 0.0125).round() as u32 % 28_800).into();
+                c["speed"] = ((ve.hypot(vn) / 0.02).round().min(8_190.0) as u32).into();
+            }
+            Ok(serde_json::json!({"detected_object_data": {"detected_object_common_data": c}}))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(serde_json::json!({
+        "msg_cnt": 1, "source_id": source, "equipment_type": 1,
+        "ref_pos": {"lat": (ref_pos.0 * 1e7).round() as i64,
+                    "long": (ref_pos.1 * 1e7).round() as i64, "elevation": 0},
+        "sdsm_time_stamp": {"year": at.year(), "month": at.month() as u8, "day": at.day(),
+                            "hour": at.hour(), "minute": at.minute(), "second": second_ms,
+                            "offset": 0},
+        "objects": objs,
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,6 +301,44 @@ mod tests {
             panic!()
         };
         assert!((lat - 37.8367).abs() < 1e-12 && (lon + 122.2994).abs() < 1e-12);
+    }
+
+    #[test]
+    fn what_encode_writes_reads_back() {
+        let obj = crate::ingest::cpm::Object {
+            id: 12,
+            t: 1_797_426_307.15,
+            east: 100.04,
+            north: -5.5,
+            velocity: Some((20.0, 0.0)),
+        };
+        let v = encode("rsu9", 1_797_426_307.25, (37.8367, -122.2994), &[obj]).unwrap();
+        let Message { sent, updates } = message(v, &Limits::default());
+        assert_eq!(sent, Some(1_797_426_307.25));
+        let a = updates[0].as_ref().unwrap();
+        assert_eq!(a.id, "rsu9:12");
+        assert!((a.t - 1_797_426_307.15).abs() < 1e-6, "{}", a.t);
+        assert_eq!((a.heading, a.speed), (Some(90.0), Some(20.0)));
+        let Position::Wgs84 { lat, lon } = a.pos else {
+            panic!()
+        };
+        let f = crate::site::Frame::new(Some((37.8367, -122.2994)), 0.0);
+        let (e, n) = f.local_of_wgs84(lat, lon).unwrap();
+        // 0.1 m units
+        assert!(
+            (e - 100.0).abs() < 1e-6 && (n + 5.5).abs() < 1e-6,
+            "{e} {n}"
+        );
+        let far = crate::ingest::cpm::Object {
+            east: 3300.0,
+            ..obj
+        };
+        assert!(encode("rsu9", 1_797_426_307.25, (37.8, -122.3), &[far]).is_err());
+        let late = crate::ingest::cpm::Object {
+            t: 1_797_426_309.0,
+            ..obj
+        };
+        assert!(encode("rsu9", 1_797_426_307.25, (37.8, -122.3), &[late]).is_err());
     }
 
     #[test]

@@ -10,6 +10,9 @@
 //! heading and speed, and scored on the map: each predicted point's `map` position and Gaussian
 //! against the recording's own world position.
 //!
+//! With `--send sdsm|cpm` ([`standards`]) the frames go out as the object lists roadside units
+//! send, through the daemon's site map, and are scored as the same frames sent as JSON.
+//!
 //! With `--faults` ([`faults`]) the recording is sent with tracker faults (drops, id swaps, delivery
 //! jitter and delay) and still scored against the clean recording. The daemon's own live scores
 //! (`GET /v1/quality`, read before and after) are reported beside the replay's.
@@ -18,6 +21,7 @@ pub mod client;
 pub mod faults;
 pub mod plan;
 pub mod score;
+pub mod standards;
 pub mod stream;
 
 use std::path::PathBuf;
@@ -49,6 +53,8 @@ pub struct ReplayArgs {
     pub token: Option<String>,
     /// Tracker faults to inject.
     pub faults: Option<faults::Faults>,
+    /// The messages' form: ingest JSON, or SDSM / CPM through the site map.
+    pub send: standards::Sender,
 }
 
 /// The figures of a replay (`--json` writes this).
@@ -56,6 +62,8 @@ pub struct ReplayArgs {
 pub struct Report {
     pub file: String,
     pub format: String,
+    /// The messages' form (json, sdsm, cpm).
+    pub sent_as: String,
     pub n_updates: usize,
     pub n_rejected: usize,
     pub n_ticks: usize,
@@ -127,7 +135,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let rec = load(args)?;
     let client = Client::new(&args.url, args.token.clone())?;
     // a replay starts on an empty scene
-    let plan = Plan::new(&client.status_on_empty_scene().await?, &rec)?;
+    let status = client.status_on_empty_scene().await?;
+    let mut plan = Plan::new(&status, &rec, args.send.earliest_s())?;
+    plan.id_prefix = args.send.id_prefix();
     let quality_before = client.quality().await;
     let injected = args.faults.as_ref().map(|f| faults::inject(&rec.rows, f));
     let frames = plan.frames(&rec.rows, injected.as_ref())?;
@@ -139,7 +149,11 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let ack_reader = tokio::spawn(stream::read_acks(acks, pace.clone()));
     let bar = progress_bar(args.progress, frames.len());
     let start = Instant::now();
-    let sent_at = stream::send(&mut tx, &frames, args.speed, &plan, &pace, &bar).await?;
+    let how = stream::How {
+        speed: args.speed,
+        sender: &args.send,
+    };
+    let sent_at = stream::send(&mut tx, &frames, &how, &plan, &pace, &bar).await?;
     bar.finish_and_clear();
     let send_s = start.elapsed().as_secs_f64();
     let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
@@ -249,6 +263,7 @@ fn report(f: Facts, s: &Scores, plan: &Plan, t: Timing) -> Report {
     Report {
         file: f.args.path.display().to_string(),
         format: format!("{:?}", f.rec.format),
+        sent_as: f.args.send.name().into(),
         n_updates: f.rec.rows.len(),
         n_rejected: f.n_rejected,
         n_ticks: f.n_ticks,
@@ -289,7 +304,10 @@ fn score_rmse(a: &crate::quality::Acc) -> f64 {
 /// The final table.
 pub fn table(r: &Report) -> String {
     let mut s = String::new();
-    s += &format!("replay of {} ({})\n", r.file, r.format);
+    s += &format!(
+        "replay of {} ({}, sent as {})\n",
+        r.file, r.format, r.sent_as
+    );
     s += &format!(
         "  updates sent {} ({} rejected), ticks {}, predictions {}, scored {} of {} eligible (coverage {:.3})\n",
         r.n_updates, r.n_rejected, r.n_ticks, r.n_predictions, r.n_scored, r.n_eligible, r.coverage

@@ -27,13 +27,16 @@ pub struct Plan {
     pub last_tick: i64,
     /// The frame the recording is sent and scored in.
     pub coords: Coords,
+    /// What the daemon puts before a recording's id (a standard's `source:`).
+    pub id_prefix: Option<String>,
 }
 
 impl Plan {
     /// From the daemon's status and the recording's rows. Sensor times are shifted to start 1-2 s
     /// after the daemon's clock, by whole seconds (which keeps the tick grid's phase): the daemon
-    /// refuses updates more than `max_lead_s` ahead of its clock.
-    pub fn new(status: &api::Status, rec: &Recording) -> Result<Plan> {
+    /// refuses updates more than `max_lead_s` ahead of its clock; and to start after `earliest_s`
+    /// (Unix s) where the messages' form cannot say earlier times (a CPM's clock starts in 2004).
+    pub fn new(status: &api::Status, rec: &Recording, earliest_s: f64) -> Result<Plan> {
         let rows = &rec.rows;
         ensure!(
             status.interface_version == INTERFACE_VERSION,
@@ -63,6 +66,7 @@ impl Plan {
             }
             None => 0.0,
         };
+        let base = base.max((earliest_s - r0).ceil());
         let (delay, eps) = (status.tick_delay_s, 1e-6);
         Ok(Plan {
             dt,
@@ -76,6 +80,7 @@ impl Plan {
             first_tick: (((r0 + base) - eps) / dt).ceil() as i64,
             last_tick: (((t_last + base) - delay + eps) / dt).floor() as i64,
             coords: rec.coords(),
+            id_prefix: None,
         })
     }
 

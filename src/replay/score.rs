@@ -133,6 +133,10 @@ impl Scores {
                     true => p.id.split_once('/').map_or(p.id.as_str(), |(_, i)| i),
                     false => p.id.as_str(),
                 };
+                let id = match &plan.id_prefix {
+                    Some(pre) => id.strip_prefix(pre.as_str()).unwrap_or(id),
+                    None => id,
+                };
                 let owner = owners.of(id, p, truth, plan);
                 s.score(tick.tick - base_tick, p, &owner, truth, plan);
             }

@@ -138,10 +138,16 @@ pub async fn read_acks(mut rx: SplitStream<Socket>, pace: Arc<Pace>) -> Acks {
 /// Sends the frames at `speed` (None: as fast as the daemon takes them), each held back (at most
 /// 2 s) while too many are unacknowledged or the stream reader is far behind what the daemon
 /// accepted. Returns the (shifted) time and the instant each frame went out.
+/// How frames go out: at what speed (None: as fast as the daemon takes them), in what form.
+pub struct How<'a> {
+    pub speed: Option<f64>,
+    pub sender: &'a super::standards::Sender,
+}
+
 pub async fn send(
     tx: &mut SplitSink<Socket, Message>,
     frames: &[Frame],
-    speed: Option<f64>,
+    how: &How<'_>,
     plan: &Plan,
     pace: &Pace,
     bar: &indicatif::ProgressBar,
@@ -150,7 +156,7 @@ pub async fn send(
     let t_first = frames.first().map_or(0.0, |f| f.at);
     let mut sent_at = Vec::with_capacity(frames.len());
     for f in frames {
-        if let Some(s) = speed {
+        if let Some(s) = how.speed {
             let due = start + Duration::from_secs_f64((f.at - t_first) / s);
             tokio::time::sleep_until(due.into()).await;
         }
@@ -159,7 +165,7 @@ pub async fn send(
             tokio::time::sleep(Duration::from_micros(200)).await;
         }
         pace.sent(plan.makes_due(f.at));
-        tx.send(Message::Text(f.text()?.into()))
+        tx.send(how.sender.message(f)?)
             .await
             .context("sending updates")?;
         sent_at.push((f.at, Instant::now()));

@@ -94,6 +94,7 @@ pub fn replay_args(url: &str, path: PathBuf) -> deeptrack::replay::ReplayArgs {
         progress: false,
         token: None,
         faults: None,
+        send: Default::default(),
     }
 }
 
