@@ -73,12 +73,17 @@ fn main() -> anyhow::Result<()> {
     }
     // the map's two costs on their own: the points placed on the map, and the JSON they add
     let mut json = [0.0; 2];
+    let mut json_serde = [0.0; 2];
     let mut placed = 0.0;
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
         let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
         let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?);
         json[k] = median(budget, || {
             std::hint::black_box(Published::new(r.clone()));
+        });
+        // beside it, serde_json's text of the same tick in one piece
+        json_serde[k] = median(budget, || {
+            std::hint::black_box(serde_json::to_vec(&*r).unwrap());
         });
         if k == 1 {
             placed = median(budget, || {
@@ -117,7 +122,7 @@ fn main() -> anyhow::Result<()> {
         let m = if k == 1 { matching } else { 0.0 };
         let [snapshot, inference, after] = stages[k];
         println!(
-            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}, \"snapshot_ms\": {:.2}, \"inference_ms\": {:.2}, \"after_inference_ms\": {:.2}, \"json_ms\": {:.2}, \"map_points_ms\": {:.2}}}",
+            "{{\"kind\": \"site_tick\", \"input\": \"{name}\", \"vehicles\": {n}, \"updates_matched\": {}, \"matching_ms\": {:.3}, \"tick_ms\": {:.2}, \"tick_with_matching_ms\": {:.2}, \"snapshot_ms\": {:.2}, \"inference_ms\": {:.2}, \"after_inference_ms\": {:.2}, \"json_ms\": {:.2}, \"serde_json_ms\": {:.2}, \"map_points_ms\": {:.2}}}",
             if k == 1 { obs.len() } else { 0 },
             m * 1e3,
             best[k] * 1e3,
@@ -126,6 +131,7 @@ fn main() -> anyhow::Result<()> {
             inference * 1e3,
             after * 1e3,
             json[k] * 1e3,
+            json_serde[k] * 1e3,
             if k == 1 { placed * 1e3 } else { 0.0 },
         );
     }
