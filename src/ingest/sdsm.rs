@@ -275,6 +275,19 @@ mod tests {
             "heading": 7200, "speed": 1250, "time_confidence": 2}}})
     }
 
+    /// The position lies 100 m east and 5.5 m south of the tests' reference position.
+    fn assert_at_100_east_5_5_south(pos: &Position) {
+        let Position::Wgs84 { lat, lon } = *pos else {
+            panic!("{pos:?} is not WGS84")
+        };
+        let f = crate::site::Frame::new(Some((37.8367, -122.2994)), 0.0);
+        let (e, n) = f.local_of_wgs84(lat, lon).unwrap();
+        assert!(
+            (e - 100.0).abs() < 1e-6 && (n + 5.5).abs() < 1e-6,
+            "{e} {n}"
+        );
+    }
+
     #[test]
     fn objects_become_updates_at_their_measurement_time() {
         let v = sdsm(json!([obj(7, -100, 1000, -55), obj(8, 0, 0, 0)]));
@@ -287,16 +300,8 @@ mod tests {
         assert_eq!(a.id, "01020304:7");
         assert_eq!((a.heading, a.speed), (Some(90.0), Some(25.0)));
         assert_eq!(a.class.as_deref(), Some("vehicle"));
-        let Position::Wgs84 { lat, lon } = a.pos else {
-            panic!()
-        };
         // 100 m east, 5.5 m south of the reference
-        let f = crate::site::Frame::new(Some((37.8367, -122.2994)), 0.0);
-        let (e, n) = f.local_of_wgs84(lat, lon).unwrap();
-        assert!(
-            (e - 100.0).abs() < 1e-6 && (n + 5.5).abs() < 1e-6,
-            "{e} {n}"
-        );
+        assert_at_100_east_5_5_south(&a.pos);
         let Position::Wgs84 { lat, lon } = out[1].as_ref().unwrap().pos else {
             panic!()
         };
@@ -319,16 +324,8 @@ mod tests {
         assert_eq!(a.id, "rsu9:12");
         assert!((a.t - 1_797_426_307.15).abs() < 1e-6, "{}", a.t);
         assert_eq!((a.heading, a.speed), (Some(90.0), Some(20.0)));
-        let Position::Wgs84 { lat, lon } = a.pos else {
-            panic!()
-        };
-        let f = crate::site::Frame::new(Some((37.8367, -122.2994)), 0.0);
-        let (e, n) = f.local_of_wgs84(lat, lon).unwrap();
-        // 0.1 m units
-        assert!(
-            (e - 100.0).abs() < 1e-6 && (n + 5.5).abs() < 1e-6,
-            "{e} {n}"
-        );
+        // 100.04 m east written in 0.1 m units
+        assert_at_100_east_5_5_south(&a.pos);
         let far = crate::ingest::cpm::Object {
             east: 3300.0,
             ..obj
