@@ -356,6 +356,11 @@ mod tests {
         assert_eq!(with(json!(1)), Some(crate::ingest::MAX_POS_SIGMA_M));
         assert_eq!(with(json!(0)), None, "unavailable");
         assert_eq!(with(json!(16)), None, "beyond the enumeration");
+        let mut huge = obj(1, 0, 0, 0);
+        huge["detected_object_data"]["detected_object_common_data"]["pos_confidence"] =
+            json!({"pos": 300});
+        let refused = message(sdsm(json!([huge])), &Limits::default()).updates;
+        assert_eq!(refused[0].as_ref().unwrap_err().label, "malformed");
         assert_eq!(
             message(sdsm(json!([obj(1, 0, 0, 0)])), &Limits::default()).updates[0]
                 .as_ref()
