@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
-# Runs every test of the project: Python (lint + pytest) and Rust (fmt, clippy, unit + integration).
-# Creates training/.venv on first use (scripts/setup-python.sh).
+# Runs every test of the project: Rust (fmt, clippy, unit + integration) and Python (lint + pytest).
+# Installs the Debian servers the tests use (scripts/setup-system.sh: Prometheus, Mosquitto) and
+# creates training/.venv (scripts/setup-python.sh) on first use. The Rust checks come before the
+# long Python install, so a format or lint failure shows in the first minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-system.sh
+echo "== rust: fmt + clippy"
+cargo fmt --all -- --check
+cargo clippy --all-targets --locked -- -D warnings
 bash scripts/setup-python.sh
 echo "== python: ruff"
 training/.venv/bin/ruff check training
 echo "== python: pytest"
 (cd training && .venv/bin/python -m pytest -q -p no:cacheprovider)
-echo "== rust: fmt + clippy"
-cargo fmt --all -- --check
-cargo clippy --all-targets --locked -- -D warnings
 echo "== rust: tests"
 cargo test --locked

@@ -46,6 +46,7 @@ pub struct Metrics {
     pub late_samples: IntCounter,
     pub sample_age: Histogram,
     pub sender_clock_offset: prometheus::Gauge,
+    pub ready: IntGauge,
 }
 
 /// A metric's name and help text.
@@ -87,6 +88,10 @@ const STREAM_BUDGET_SKIPS: Def = Def(
 const TICKS_SKIPPED: Def = Def(
     "deeptrack_ticks_skipped_total",
     "Ticks skipped because the scene clock jumped ahead",
+);
+const READY: Def = Def(
+    "deeptrack_ready",
+    "1 while the daemon is ready (model loaded, inference worker running and not stuck), as /readyz",
 );
 const TRACKED_VEHICLES: Def = Def("deeptrack_tracked_vehicles", "Vehicles currently tracked");
 const WS_CLIENTS: Def = Def(
@@ -228,6 +233,18 @@ const UPDATE_RESULTS: &[&str] = &[
 struct Reg(Registry);
 
 impl Reg {
+    /// The registry, with the process collector (`process_resident_memory_bytes`,
+    /// `process_cpu_seconds_total`, `process_open_fds`, ...) where the OS has one: what a client can
+    /// make the daemon hold shows in its own memory and descriptors.
+    fn with_process(self) -> Registry {
+        #[cfg(target_os = "linux")]
+        self.0
+            .register(Box::new(
+                prometheus::process_collector::ProcessCollector::for_self(),
+            ))
+            .expect("unique metric");
+        self.0
+    }
     fn add<M: prometheus::core::Collector + Clone + 'static>(&self, m: M) -> M {
         self.0.register(Box::new(m.clone())).expect("unique metric");
         m
@@ -315,7 +332,8 @@ impl Metrics {
                 prometheus::Gauge::new(SENDER_CLOCK_OFFSET.0, SENDER_CLOCK_OFFSET.1)
                     .expect("gauge"),
             ),
-            registry: r.0,
+            ready: r.gauge(READY),
+            registry: r.with_process(),
         }
     }
 

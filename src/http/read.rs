@@ -141,6 +141,7 @@ pub async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
 }
 
 pub async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
+    state.metrics.ready.set(i64::from(state.readiness().0));
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         state.metrics.render(),

@@ -1,0 +1,9 @@
+# The Prometheus of deploy/docker-compose.yml, under the uid the dashboard's queries name.
+apiVersion: 1
+datasources:
+  - name: Prometheus
+    uid: prometheus
+    type: prometheus
+    access: proxy
+    url: http://prometheus:9090
+    isDefault: true
