@@ -18,6 +18,7 @@ pub mod geojson_out;
 pub mod grid;
 pub mod http;
 pub mod ingest;
+pub mod inventory;
 pub mod kinematic;
 pub mod metrics;
 pub mod model;

@@ -1,4 +1,5 @@
-//! The `deeptrack` command line: `serve` (the default) and `replay`.
+//! The `deeptrack` command line: `serve` (the default), `replay`, `check-config`, `version` and
+//! `healthcheck`.
 
 use std::path::PathBuf;
 
@@ -23,6 +24,12 @@ enum Cmd {
     Serve(ServeArgs),
     /// Stream a recording through a running daemon and score its predictions.
     Replay(ReplayCli),
+    /// Check a config, its model, tokens, TLS files and site map as `serve` would, and print (JSON)
+    /// what it would run; exit 1 with the reason at the first that fails. Binds nothing.
+    CheckConfig(ServeArgs),
+    /// Print (JSON) the binary's version, target and build flags, and the config's model
+    /// (sha256, version, interface).
+    Version(ServeArgs),
     /// Exit 0 when the daemon answers its health check (for Docker's HEALTHCHECK).
     Healthcheck {
         #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
@@ -131,8 +138,16 @@ fn init_logs(json: bool) {
     }
 }
 
-fn main() -> Result<()> {
-    let cli = Cli::parse();
+/// Errors end the process with status 1 and one line (the reason and its causes), not a backtrace:
+/// an operator reads it in `docker logs` or the journal.
+fn main() {
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("deeptrack: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
     let rt = tokio::runtime::Runtime::new()?;
     match cli.cmd.unwrap_or(Cmd::Serve(ServeArgs {
         config: "config/default.toml".into(),
@@ -186,6 +201,16 @@ fn main() -> Result<()> {
             if let Some(p) = a.json {
                 std::fs::write(&p, serde_json::to_string_pretty(&report)? + "\n")?;
             }
+            Ok(())
+        }
+        Cmd::CheckConfig(a) => {
+            let plan = deeptrack::inventory::check(&load_config(&a)?)?;
+            println!("{}", serde_json::to_string_pretty(&plan)?);
+            Ok(())
+        }
+        Cmd::Version(a) => {
+            let v = deeptrack::inventory::version(&load_config(&a)?);
+            println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(())
         }
         Cmd::Healthcheck { url } => rt.block_on(async move {

@@ -53,7 +53,30 @@ pub struct Running {
     pub handle: tokio::task::JoinHandle<Result<()>>,
 }
 
-/// The address to bind: `listen`, or its loopback twin when no token is configured.
+/// Why a daemon that must have tokens (`auth.require_tokens`, set in the container image) does not
+/// start, and how to give it some.
+pub const NO_TOKENS: &str = "no auth token configured, and auth.require_tokens is set (the container \
+image sets it: a daemon without tokens would serve loopback only, unreachable from outside the \
+container). Pass tokens (roles: ingest, clock, read, metrics), inline:
+  docker run -p 8080:8080 -e DEEPTRACK_AUTH_TOKENS='tracker:ingest+clock:SECRET1;tmc:read:SECRET2' deeptrack
+or as a mounted file (deploy/tokens.example.toml):
+  docker run -p 8080:8080 -v $PWD/tokens.toml:/run/secrets/deeptrack_tokens:ro \
+    -e DEEPTRACK_AUTH_TOKENS_FILE=/run/secrets/deeptrack_tokens deeptrack
+(secrets: openssl rand -hex 24). To serve loopback only without tokens, set DEEPTRACK_AUTH_REQUIRE_TOKENS=false.";
+
+/// The address to bind: `listen`, or its loopback twin when no token is configured (one rule, used
+/// by the start and by `deeptrack check-config`).
+pub fn effective_addr(addr: SocketAddr, authenticated: bool) -> SocketAddr {
+    if authenticated || addr.ip().is_loopback() {
+        return addr;
+    }
+    if addr.is_ipv6() {
+        SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, addr.port()))
+    } else {
+        SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, addr.port()))
+    }
+}
+
 async fn bind_addr(listen: &str, authenticated: bool) -> Result<SocketAddr> {
     let addrs: Vec<SocketAddr> = tokio::net::lookup_host(listen)
         .await
@@ -62,17 +85,12 @@ async fn bind_addr(listen: &str, authenticated: bool) -> Result<SocketAddr> {
     let addr = *addrs
         .first()
         .context("listen address resolves to nothing")?;
-    if authenticated || addr.ip().is_loopback() {
-        return Ok(addr);
+    let bound = effective_addr(addr, authenticated);
+    if bound != addr {
+        tracing::warn!(listen, bound = %bound,
+            "no auth token configured: serving loopback only (set auth.tokens_file or DEEPTRACK_AUTH_TOKENS to listen on the network)");
     }
-    let lo: SocketAddr = if addr.is_ipv6() {
-        SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, addr.port()))
-    } else {
-        SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, addr.port()))
-    };
-    tracing::warn!(listen, bound = %lo,
-        "no auth token configured: serving loopback only (set auth.tokens_file or DEEPTRACK_AUTH_TOKENS to listen on the network)");
-    Ok(lo)
+    Ok(bound)
 }
 
 /// Re-reads tokens and certificates when their files change (and at once on SIGHUP).
@@ -151,6 +169,7 @@ pub async fn start(
             cfg.tls.key_file.as_ref(),
         )?)),
     };
+    ensure!(auth.required || !cfg.auth.require_tokens, "{NO_TOKENS}");
     let addr = bind_addr(&cfg.listen, auth.required).await?;
     let listener = TcpListener::bind(addr)
         .await
@@ -224,16 +243,21 @@ fn conn_config(cfg: &Config) -> (ConnConfig, Option<u64>) {
 }
 
 /// Loads the model (off the executor: seconds) and checks it against the config.
+/// Loads the model as the config says (split graphs or the dense one) and checks it fits the config.
+pub fn load_model_blocking(cfg: &Config) -> Result<Model> {
+    let model = Model::load(&cfg.model, &cfg.inference.batch_buckets)?;
+    let model = match cfg.inference.occupied_slots_only {
+        true => model,
+        false => model.dense_only(),
+    };
+    check_compatible(cfg, &model.iface)?;
+    Ok(model)
+}
+
 async fn load_model(cfg: &Config) -> Result<Model> {
     let t = std::time::Instant::now();
-    let path = cfg.model.clone();
-    let buckets = cfg.inference.batch_buckets.clone();
-    let split = cfg.inference.occupied_slots_only;
-    let model = tokio::task::spawn_blocking(move || {
-        Model::load(&path, &buckets).map(|m| if split { m } else { m.dense_only() })
-    })
-    .await??;
-    check_compatible(cfg, &model.iface)?;
+    let c = cfg.clone();
+    let model = tokio::task::spawn_blocking(move || load_model_blocking(&c)).await??;
     tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
         load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
         occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(), "model loaded");

@@ -319,6 +319,9 @@ pub struct AuthConfig {
     /// Host names the daemon is reached at besides IP literals and `localhost` (DNS rebinding).
     pub allowed_hosts: Vec<String>,
     pub reload_interval_s: f64,
+    /// Refuse to start without a token instead of serving loopback only. The container image sets
+    /// it: inside a container loopback is unreachable, so a tokenless daemon would answer no one.
+    pub require_tokens: bool,
 }
 
 /// Certificate and key (PEM); both empty: plain HTTP.

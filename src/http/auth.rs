@@ -53,6 +53,20 @@ impl Roles {
         self.0 & r.0 == r.0
     }
 
+    /// The role names, in the order of the role table.
+    pub fn names(self) -> Vec<&'static str> {
+        let all = [
+            (Roles::INGEST, "ingest"),
+            (Roles::CLOCK, "clock"),
+            (Roles::READ, "read"),
+            (Roles::METRICS, "metrics"),
+        ];
+        all.iter()
+            .filter(|(r, _)| self.has(*r))
+            .map(|(_, n)| *n)
+            .collect()
+    }
+
     fn parse(name: &str) -> Result<Roles> {
         Ok(match name {
             "ingest" => Roles::INGEST,
@@ -138,6 +152,11 @@ impl TokenSet {
 
     pub fn len(&self) -> usize {
         self.entries.len()
+    }
+
+    /// Who the tokens are (names and roles, never secrets): what `deeptrack check-config` shows.
+    pub fn principals(&self) -> impl Iterator<Item = &Principal> {
+        self.entries.iter().map(|e| &e.principal)
     }
 
     fn add(&mut self, name: &str, roles: &[&str], secret: &str) -> Result<()> {
