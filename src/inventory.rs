@@ -90,6 +90,16 @@ pub struct Serving {
     pub max_connections: usize,
 }
 
+/// Where the ticks go over MQTT.
+#[derive(Debug, Serialize)]
+pub struct MqttInfo {
+    pub broker: String,
+    pub topics: Vec<String>,
+    pub qos: u8,
+    pub retain: bool,
+    pub queue: usize,
+}
+
 /// `deeptrack check-config`: what the daemon would run with this config.
 #[derive(Debug, Serialize)]
 pub struct Plan {
@@ -98,6 +108,7 @@ pub struct Plan {
     pub model: ModelInfo,
     pub serving: Serving,
     pub site: Option<SiteInfo>,
+    pub mqtt: Option<MqttInfo>,
 }
 
 pub fn build() -> Build {
@@ -240,6 +251,24 @@ fn site(cfg: &Config) -> Result<Option<SiteInfo>> {
     }))
 }
 
+fn mqtt(cfg: &Config, site: Option<&SiteInfo>) -> Option<MqttInfo> {
+    let m = &cfg.mqtt;
+    if m.host.is_empty() {
+        return None;
+    }
+    let names: Vec<String> = site
+        .map(|s| s.carriageways.iter().map(|c| c.0.clone()).collect())
+        .unwrap_or_default();
+    let topics = crate::publish::mqtt::Topics::new(m, &names);
+    Some(MqttInfo {
+        broker: format!("{}:{}", m.host, m.port),
+        topics: topics.names().map(String::from).collect(),
+        qos: m.qos,
+        retain: m.retain,
+        queue: m.queue,
+    })
+}
+
 /// Runs the start's checks in its order (the config itself is checked by the caller's loading).
 pub fn check(cfg: &Config) -> Result<Plan> {
     cfg.validate()?;
@@ -260,11 +289,13 @@ pub fn check(cfg: &Config) -> Result<Plan> {
         max_body_bytes: cfg.limits.max_body_bytes,
         max_connections: cfg.server.max_connections,
     };
+    let mqtt = mqtt(cfg, site.as_ref());
     Ok(Plan {
         ok: true,
         listen,
         model: info,
         serving,
         site,
+        mqtt,
     })
 }

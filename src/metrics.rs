@@ -47,6 +47,10 @@ pub struct Metrics {
     pub sample_age: Histogram,
     pub sender_clock_offset: prometheus::Gauge,
     pub ready: IntGauge,
+    pub mqtt_published: IntCounter,
+    pub mqtt_dropped: IntCounterVec,
+    pub mqtt_connected: IntGauge,
+    pub mqtt_connection_errors: IntCounter,
 }
 
 /// A metric's name and help text.
@@ -92,6 +96,22 @@ const TICKS_SKIPPED: Def = Def(
 const READY: Def = Def(
     "deeptrack_ready",
     "1 while the daemon is ready (model loaded, inference worker running and not stuck), as /readyz",
+);
+const MQTT_PUBLISHED: Def = Def(
+    "deeptrack_mqtt_published_total",
+    "Prediction messages handed to the MQTT client for the broker (one a carriageway a tick)",
+);
+const MQTT_DROPPED: Def = Def(
+    "deeptrack_mqtt_dropped_total",
+    "Prediction messages not sent to the broker, by reason (queue_full: broker slow or down; lagging: the publisher fell behind the ticks; too_big: over mqtt.max_message_bytes)",
+);
+const MQTT_CONNECTED: Def = Def(
+    "deeptrack_mqtt_connected",
+    "1 while connected to the MQTT broker",
+);
+const MQTT_CONNECTION_ERRORS: Def = Def(
+    "deeptrack_mqtt_connection_errors_total",
+    "Failed or lost connections to the MQTT broker (each followed by a reconnect after the backoff)",
 );
 const TRACKED_VEHICLES: Def = Def("deeptrack_tracked_vehicles", "Vehicles currently tracked");
 const WS_CLIENTS: Def = Def(
@@ -333,6 +353,14 @@ impl Metrics {
                     .expect("gauge"),
             ),
             ready: r.gauge(READY),
+            mqtt_published: r.counter(MQTT_PUBLISHED),
+            mqtt_dropped: r.counters(
+                MQTT_DROPPED,
+                "reason",
+                &["queue_full", "lagging", "too_big"],
+            ),
+            mqtt_connected: r.gauge(MQTT_CONNECTED),
+            mqtt_connection_errors: r.counter(MQTT_CONNECTION_ERRORS),
             registry: r.with_process(),
         }
     }

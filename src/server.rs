@@ -179,12 +179,25 @@ pub async fn start(
     let model = load_model(&cfg).await?;
     let metrics = Arc::new(Metrics::new(&model.iface.model_version));
     let (stop_tx, stop_rx) = watch::channel(false);
+    let carriageways: Vec<String> = site
+        .iter()
+        .flat_map(|s| s.carriageways.iter().map(|c| c.name.clone()))
+        .collect();
     let state = spawn_core(cfg, model, site, auth, metrics.clone(), stop_rx.clone());
-    let background = [
+    let mut background = vec![
         tokio::spawn(state.feed.clone().quiet_clock()),
         tokio::spawn(reload_loop(state.clone(), tls.clone())),
         tokio::spawn(trim_loop()),
     ];
+    if !state.cfg.mqtt.host.is_empty() {
+        let ticks = state.stream.subscribe();
+        background.extend(publish::mqtt::spawn(
+            &state.cfg.mqtt,
+            &carriageways,
+            ticks,
+            metrics.clone(),
+        ));
+    }
     tokio::spawn(async move {
         shutdown.await;
         let _ = stop_tx.send(true);

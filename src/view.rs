@@ -233,6 +233,15 @@ impl Published {
             .clone()
     }
 
+    /// The message of the predictions `keep` selects, in the full format and without the
+    /// not-predicted entries (the MQTT publisher's per-carriageway messages).
+    pub fn subset(&self, keep: impl Fn(&Prediction) -> bool) -> Vec<Bytes> {
+        let t = &self.tick;
+        let preds = t.predictions.iter().enumerate();
+        let preds = preds.filter(|(_, p)| keep(p)).map(|(i, _)| i);
+        self.full.assemble(preds, std::iter::empty())
+    }
+
     /// A client's message: the parts to send, in order.
     pub fn view(&self, filter: &StreamFilter) -> Vec<Bytes> {
         if filter.is_identity() {
@@ -440,11 +449,11 @@ impl StreamFilter {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::api::{NotPredicted, Point};
 
-    fn tick(n: usize) -> TickResult {
+    pub(crate) fn tick(n: usize) -> TickResult {
         TickResult {
             tick: 42,
             t0: 8.4,

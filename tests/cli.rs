@@ -109,6 +109,22 @@ fn check_config_shows_the_site_map_and_fails_with_the_reason() {
     let cws = p["site"]["carriageways"].as_array().unwrap();
     assert_eq!(cws.len(), 2, "{p}");
     assert_eq!(p["site"]["georeferenced"], true);
+    assert!(p["mqtt"].is_null());
+    // with a broker: one topic a carriageway of the map
+    let env = [
+        ("DEEPTRACK_MQTT_HOST", "broker.local"),
+        ("DEEPTRACK_MQTT_SITE", "a9"),
+    ];
+    let p = json_out(&deeptrack(
+        &["check-config", "--config", "deploy/site/config.toml"],
+        &env,
+    ));
+    assert_eq!(p["mqtt"]["broker"], "broker.local:1883");
+    let topics: Vec<String> = cws
+        .iter()
+        .map(|c| format!("deeptrack/a9/{}/predictions", c[0].as_str().unwrap()))
+        .collect();
+    assert_eq!(p["mqtt"]["topics"], serde_json::json!(topics));
 
     let cases: [Case; 4] = [
         (

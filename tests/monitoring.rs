@@ -38,7 +38,7 @@ fn promtool_accepts_the_rules_and_their_unit_tests_pass() {
             .arg("rules")
             .arg(deploy("prometheus/rules.yml")),
     );
-    assert!(check.contains("SUCCESS: 17 rules found"), "{check}");
+    assert!(check.contains("SUCCESS: 18 rules found"), "{check}");
     let tests = run_ok(
         Command::new("promtool")
             .args(["test", "rules", "rules_test.yml"])

@@ -81,6 +81,13 @@ groups:
         annotations:
           summary: "deeptrack {{ $labels.instance }} has accepted no track update for 3 minutes"
           description: "The tracker feeding this unit is silent or every update is refused; there is nothing to predict."
+      - alert: DeeptrackMqttDropping
+        expr: sum by (instance) (rate(deeptrack_mqtt_dropped_total{job="deeptrack"}[5m])) > 0
+        for: 5m
+        labels: {severity: warning}
+        annotations:
+          summary: "deeptrack {{ $labels.instance }} drops {{ $value | humanize }} MQTT messages/s"
+          description: "The corridor broker is down, slow or unreachable (deeptrack_mqtt_connected), or ticks are over mqtt.max_message_bytes; predictions go on, the TMC misses them."
       - alert: DeeptrackMemoryHigh
         expr: process_resident_memory_bytes{job="deeptrack"} > 1.5e9
         for: 5m

@@ -25,6 +25,8 @@ tests:
         values: '0x40'
       - series: 'deeptrack_ws_dropped_messages_total{job="deeptrack", instance="ru1"}'
         values: '0x40'
+      - series: 'deeptrack_mqtt_dropped_total{job="deeptrack", instance="ru1", reason="queue_full"}'
+        values: '0x40'
       - series: 'process_resident_memory_bytes{job="deeptrack", instance="ru1"}'
         values: '100000000x40'
     promql_expr_test:
@@ -47,6 +49,7 @@ tests:
       - {eval_time: 10m, alertname: DeeptrackIngestRejectionsRising, exp_alerts: []}
       - {eval_time: 10m, alertname: DeeptrackNoUpdates, exp_alerts: []}
       - {eval_time: 10m, alertname: DeeptrackMemoryHigh, exp_alerts: []}
+      - {eval_time: 10m, alertname: DeeptrackMqttDropping, exp_alerts: []}
 
   # a unit in trouble: scrape lost at 5 min, worker stuck, ticks of 0.2-0.5 s, skipped ticks,
   # stream drops, a tenth of the updates refused, memory growing
@@ -72,6 +75,8 @@ tests:
         values: '0+900x40'
       - series: 'deeptrack_track_updates_total{job="deeptrack", instance="ru2", result="time_ahead"}'
         values: '0+100x40'
+      - series: 'deeptrack_mqtt_dropped_total{job="deeptrack", instance="ru2", reason="queue_full"}'
+        values: '0+5x40'
       - series: 'process_resident_memory_bytes{job="deeptrack", instance="ru2"}'
         values: '1000000000+50000000x40'
     alert_rule_test:
@@ -120,6 +125,14 @@ tests:
               summary: "deeptrack ru2 does not answer its scrape"
               description: "Prometheus has not scraped /metrics for 1 minute: the daemon is down, or the metrics token is wrong."
       - {eval_time: 10m, alertname: DeeptrackNoUpdates, exp_alerts: []}
+      - {eval_time: 4m, alertname: DeeptrackMqttDropping, exp_alerts: []}
+      - eval_time: 6m
+        alertname: DeeptrackMqttDropping
+        exp_alerts:
+          - exp_labels: {severity: warning, instance: ru2}
+            exp_annotations:
+              summary: "deeptrack ru2 drops 333.3m MQTT messages/s"
+              description: "The corridor broker is down, slow or unreachable (deeptrack_mqtt_connected), or ticks are over mqtt.max_message_bytes; predictions go on, the TMC misses them."
       - {eval_time: 4m, alertname: DeeptrackMemoryHigh, exp_alerts: []}
       - eval_time: 10m
         alertname: DeeptrackMemoryHigh

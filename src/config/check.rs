@@ -21,6 +21,7 @@ impl Config {
         self.plausibility.check()?;
         self.quality.check()?;
         self.fallback.check(&self.quality)?;
+        self.mqtt.check()?;
         range(
             "auth.reload_interval_s",
             self.auth.reload_interval_s,
@@ -37,6 +38,45 @@ impl Config {
         if !(self.tracker.coast_s < self.scene.stale_timeout_s) {
             bail!("tracker.coast_s must be below scene.stale_timeout_s (a coasted track must still be tracked)");
         }
+        Ok(())
+    }
+}
+
+impl MqttConfig {
+    fn check(&self) -> Result<()> {
+        let m = self;
+        if m.host.is_empty() {
+            return Ok(());
+        }
+        // a topic level may not hold MQTT's wildcards or NUL; the site is one level
+        let bad = |v: &str| v.is_empty() || v.len() > 64 || v.contains(['+', '#', '\0']);
+        if bad(&m.topic_prefix) || bad(&m.site) || m.site.contains('/') {
+            bail!("mqtt.topic_prefix and mqtt.site: 1..=64 characters without + # NUL (site without /)");
+        }
+        if m.client_id.is_empty() || m.client_id.len() > 64 {
+            bail!("mqtt.client_id: 1..=64 characters");
+        }
+        if m.qos > 2 {
+            bail!("mqtt.qos must be 0, 1 or 2");
+        }
+        if m.port == 0 {
+            bail!("mqtt.port must be 1..=65535");
+        }
+        range("mqtt.keep_alive_s", m.keep_alive_s, 5.0, 3600.0)?;
+        count("mqtt.queue", m.queue, 1, 1000)?;
+        range("mqtt.reconnect_min_s", m.reconnect_min_s, 0.01, 60.0)?;
+        range(
+            "mqtt.reconnect_max_s",
+            m.reconnect_max_s,
+            m.reconnect_min_s,
+            600.0,
+        )?;
+        count(
+            "mqtt.max_message_bytes",
+            m.max_message_bytes,
+            1024,
+            256 << 20,
+        )?;
         Ok(())
     }
 }

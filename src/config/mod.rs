@@ -40,6 +40,7 @@ pub struct Config {
     pub plausibility: PlausibilityConfig,
     pub quality: QualityConfig,
     pub fallback: FallbackConfig,
+    pub mqtt: MqttConfig,
 }
 
 /// Tracker faults: dropouts coasted, id switches and split tracks re-stitched (`scene`).
@@ -324,6 +325,50 @@ pub struct AuthConfig {
     pub require_tokens: bool,
 }
 
+/// Publishing each tick to an MQTT broker (`publish::mqtt`); `host` empty: off.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MqttConfig {
+    pub host: String,
+    pub port: u16,
+    pub client_id: String,
+    /// Topics are `<topic_prefix>/<site>/<carriageway>/predictions` (`road` without a site map).
+    pub topic_prefix: String,
+    pub site: String,
+    pub qos: u8,
+    pub retain: bool,
+    pub keep_alive_s: f64,
+    /// Messages waiting for the broker; a tick that finds the queue full is dropped and counted.
+    pub queue: usize,
+    pub reconnect_min_s: f64,
+    pub reconnect_max_s: f64,
+    /// A larger message (a huge tick) is dropped and counted rather than sent.
+    pub max_message_bytes: usize,
+    pub username: String,
+    pub password: String,
+}
+
+impl Default for MqttConfig {
+    fn default() -> Self {
+        MqttConfig {
+            host: String::new(),
+            port: 1883,
+            client_id: "deeptrack".into(),
+            topic_prefix: "deeptrack".into(),
+            site: "default".into(),
+            qos: 1,
+            retain: false,
+            keep_alive_s: 30.0,
+            queue: 8,
+            reconnect_min_s: 0.5,
+            reconnect_max_s: 30.0,
+            max_message_bytes: 16 << 20,
+            username: String::new(),
+            password: String::new(),
+        }
+    }
+}
+
 /// Certificate and key (PEM); both empty: plain HTTP.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -361,6 +406,7 @@ impl Default for Config {
             plausibility: PlausibilityConfig::default(),
             quality: QualityConfig::default(),
             fallback: FallbackConfig::default(),
+            mqtt: MqttConfig::default(),
         }
     }
 }
@@ -598,6 +644,13 @@ mod tests {
             Box::new(|c| c.fallback.horizons_s = vec![0, 9]),
             Box::new(|c| c.fallback.window_s = 1e6), // longer than quality.window_s
             Box::new(|c| c.fallback.min_samples = 0),
+            Box::new(|c| (c.mqtt.host, c.mqtt.qos) = ("b".into(), 3)),
+            Box::new(|c| (c.mqtt.host, c.mqtt.queue) = ("b".into(), 0)),
+            Box::new(|c| (c.mqtt.host, c.mqtt.site) = ("b".into(), "a/b".into())),
+            Box::new(|c| (c.mqtt.host, c.mqtt.topic_prefix) = ("b".into(), "dt/#".into())),
+            Box::new(|c| (c.mqtt.host, c.mqtt.keep_alive_s) = ("b".into(), f64::NAN)),
+            Box::new(|c| (c.mqtt.host, c.mqtt.reconnect_max_s) = ("b".into(), 0.1)),
+            Box::new(|c| (c.mqtt.host, c.mqtt.max_message_bytes) = ("b".into(), usize::MAX)),
         ];
         for (k, f) in cases.iter().enumerate() {
             let mut c = Config::default();

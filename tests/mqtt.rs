@@ -1,0 +1,235 @@
+//! MQTT publishing against a real broker: Debian's Mosquitto (installed by
+//! `scripts/setup-system.sh`), started by the test on a free loopback port. A subscriber gets every
+//! tick of a replay, in order, with the same predictions as the WebSocket stream; with the broker
+//! down the daemon predicts as before, counts what it dropped, and reconnects once the broker is
+//! back.
+
+mod common;
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+use deeptrack::api::TickResult;
+use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
+
+/// A Mosquitto broker, killed when dropped.
+struct Broker {
+    child: Child,
+    port: u16,
+}
+
+impl Drop for Broker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn mosquitto(port: u16) -> Broker {
+    let bin = ["/usr/sbin/mosquitto", "/usr/bin/mosquitto"]
+        .into_iter()
+        .find(|p| std::path::Path::new(p).exists())
+        .expect("mosquitto (scripts/setup-system.sh installs it)");
+    let child = Command::new(bin)
+        .args(["-p", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("mosquitto starts");
+    let t0 = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "mosquitto did not listen"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Broker { child, port }
+}
+
+fn mqtt_config(port: u16) -> deeptrack::config::Config {
+    let mut cfg = test_config();
+    cfg.mqtt.host = "127.0.0.1".into();
+    cfg.mqtt.port = port;
+    cfg.mqtt.site = "test-site".into();
+    cfg.mqtt.reconnect_min_s = 0.1;
+    cfg.mqtt.reconnect_max_s = 0.5;
+    cfg
+}
+
+/// Subscribes to every prediction topic of the test site; yields (topic, tick) as they arrive.
+async fn subscriber(port: u16) -> tokio::sync::mpsc::UnboundedReceiver<(String, TickResult)> {
+    let mut o = MqttOptions::new("test-subscriber", "127.0.0.1", port);
+    o.set_max_packet_size(16 << 20, 64 << 10);
+    let (client, mut events) = AsyncClient::new(o, 16);
+    client
+        .subscribe("deeptrack/test-site/+/predictions", QoS::AtLeastOnce)
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    let (subscribed_tx, subscribed) = tokio::sync::oneshot::channel();
+    let mut subscribed_tx = Some(subscribed_tx);
+    tokio::spawn(async move {
+        let _client = client;
+        while let Ok(ev) = events.poll().await {
+            match ev {
+                Event::Incoming(Packet::SubAck(_)) => {
+                    if let Some(s) = subscribed_tx.take() {
+                        let _ = s.send(());
+                    }
+                }
+                Event::Incoming(Packet::Publish(p)) => {
+                    let tick: TickResult = serde_json::from_slice(&p.payload).expect("a tick");
+                    let _ = tx.send((p.topic.clone(), tick));
+                }
+                _ => {}
+            }
+        }
+    });
+    tokio::time::timeout(Duration::from_secs(10), subscribed)
+        .await
+        .expect("subscribed")
+        .unwrap();
+    rx
+}
+
+fn parity_replay(base: &str) -> deeptrack::replay::ReplayArgs {
+    replay_args(base, root().join("tests/fixtures/parity_scene.csv"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
+    let broker = mosquitto(free_port());
+    let mut got = subscriber(broker.port).await;
+    let d = start(mqtt_config(broker.port)).await;
+    let stream = subscribe(&d).await;
+    let report = deeptrack::replay::run(&parity_replay(&d.base))
+        .await
+        .unwrap();
+    assert!(report.n_scored > 0 && report.n_rejected == 0, "{report:?}");
+    let last = settle(&d).await;
+    // (the quiet clock may publish one more tick after `last`: compare up to `last`)
+    let mut streamed = stream.until(last).await;
+    streamed.retain(|t| t.tick <= last);
+
+    let mut over_mqtt = Vec::new();
+    while over_mqtt.last().is_none_or(|t: &TickResult| t.tick < last) {
+        let (topic, tick) = tokio::time::timeout(Duration::from_secs(10), got.recv())
+            .await
+            .expect("every tick reaches the subscriber")
+            .unwrap();
+        assert_eq!(topic, "deeptrack/test-site/road/predictions");
+        over_mqtt.push(tick);
+    }
+    let ticks = |v: &[TickResult]| v.iter().map(|t| t.tick).collect::<Vec<_>>();
+    // the stream client may have joined a tick or two late; from its first tick on, the same ticks
+    let first = streamed[0].tick;
+    let from: Vec<_> = over_mqtt
+        .iter()
+        .filter(|t| t.tick >= first)
+        .cloned()
+        .collect();
+    assert_eq!(ticks(&from), ticks(&streamed), "every tick, in order");
+    assert!(
+        over_mqtt.windows(2).all(|w| w[1].tick == w[0].tick + 1),
+        "no gap"
+    );
+    let n_pred: usize = over_mqtt.iter().map(|t| t.predictions.len()).sum();
+    assert!(n_pred > 1000, "{n_pred} predictions");
+    for (m, s) in from.iter().zip(&streamed) {
+        let ids = |t: &TickResult| {
+            t.predictions
+                .iter()
+                .map(|p| p.id.clone())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(ids(m), ids(s), "tick {}", m.tick);
+        assert_eq!(
+            m.predictions.first().map(|p| &p.points),
+            s.predictions.first().map(|p| &p.points)
+        );
+    }
+    // every message the daemon handed to its client arrived (the quiet clock may still be
+    // ticking: count until the two agree)
+    let mut received = over_mqtt.len();
+    let t0 = Instant::now();
+    loop {
+        while let Ok(m) = got.try_recv() {
+            assert_eq!(
+                m.1.tick,
+                last + 1 + (received - over_mqtt.len()) as i64,
+                "in order"
+            );
+            received += 1;
+        }
+        let published = metric(
+            &metrics_text(&d.base).await,
+            "deeptrack_mqtt_published_total",
+        );
+        if published == received as f64 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{published} published, {received} received"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let text = metrics_text(&d.base).await;
+    assert_eq!(
+        metric(&text, "deeptrack_mqtt_dropped_total{reason=\"queue_full\"}"),
+        0.0
+    );
+    assert_eq!(
+        metric(&text, "deeptrack_mqtt_dropped_total{reason=\"lagging\"}"),
+        0.0
+    );
+    assert_eq!(metric(&text, "deeptrack_mqtt_connected"), 1.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_the_broker_down_predictions_go_on_and_the_drops_are_counted() {
+    let port = free_port();
+    let d = start(mqtt_config(port)).await;
+    let stream = subscribe(&d).await;
+    let report = deeptrack::replay::run(&parity_replay(&d.base))
+        .await
+        .unwrap();
+    // the same scores as the replay test without MQTT (tests/replay.rs): nothing waited for a broker
+    let off = &fixture()["offline_eval"];
+    assert_eq!(report.n_scored as u64, off["n_samples"].as_u64().unwrap());
+    let last = settle(&d).await;
+    let streamed = stream.until(last).await;
+    assert!(streamed.len() > 100, "{} ticks", streamed.len());
+
+    let text = metrics_text(&d.base).await;
+    let published = metric(&text, "deeptrack_mqtt_published_total");
+    let dropped = metric(&text, "deeptrack_mqtt_dropped_total{reason=\"queue_full\"}");
+    let lagging = metric(&text, "deeptrack_mqtt_dropped_total{reason=\"lagging\"}");
+    // the client queue (mqtt.queue = 8) holds what it can; every other tick is dropped and counted
+    assert_eq!(published, 8.0, "{text}");
+    assert!(
+        published + dropped + lagging >= streamed.len() as f64,
+        "{text}"
+    );
+    assert!(dropped > 80.0, "{dropped}");
+    assert!(metric(&text, "deeptrack_mqtt_connection_errors_total") >= 1.0);
+    assert_eq!(metric(&text, "deeptrack_mqtt_connected"), 0.0);
+
+    // the broker comes up: the daemon connects within its backoff (at most 0.5 s here)
+    let _broker = mosquitto(port);
+    let t0 = Instant::now();
+    while metric(&metrics_text(&d.base).await, "deeptrack_mqtt_connected") != 1.0 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "never reconnected");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
