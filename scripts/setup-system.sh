@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# Installs the Debian packages of the servers the tests talk to for real: Prometheus and promtool
-# (tests/monitoring.rs) and Mosquitto (tests/mqtt.rs). The tests start their own instances on free
-# loopback ports, so no system service is needed. Idempotent: installs only what is missing.
+# Installs the Debian packages of the servers and browser the tests talk to for real: Prometheus
+# and promtool (tests/monitoring.rs), Mosquitto (tests/mqtt.rs) and headless Chromium with a font
+# (tests/page.rs). The tests start their own instances on free loopback ports, so no system
+# service is needed. Idempotent: installs only what is missing.
 set -euo pipefail
 need=()
 command -v promtool >/dev/null && command -v prometheus >/dev/null || need+=(prometheus)
 command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || need+=(mosquitto)
+command -v chromium >/dev/null || need+=(chromium)
+[ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need+=(fonts-dejavu-core)
+command -v curl >/dev/null || need+=(curl)
 if [ ${#need[@]} -eq 0 ]; then
-  echo "system packages ready: prometheus, mosquitto"
+  echo "system packages ready: prometheus, mosquitto, chromium"
   exit 0
 fi
 SUDO=""

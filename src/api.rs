@@ -156,6 +156,31 @@ pub struct Status {
     pub authenticated: bool,
     pub uptime_s: f64,
     pub interface: crate::model::Interface,
+    /// How long the latest published tick took, from its snapshot to its publication.
+    #[serde(default)]
+    pub last_tick_duration_s: Option<f64>,
+    /// Stream messages lost by lagging clients since start (`deeptrack_ws_dropped_messages_total`).
+    #[serde(default)]
+    pub stream_dropped_messages: u64,
+}
+
+/// `GET /v1/map`: what the live map page draws under the vehicles. Without a site map, the road
+/// frame's lanes (`lane_edges_m`, metres from the left edge); with one, each carriageway's lane
+/// edges as lines in the site's metric frame (e, n).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MapView {
+    /// `road` or `site`.
+    pub frame: String,
+    pub lane_edges_m: Vec<f64>,
+    pub carriageways: Vec<CarriagewayView>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CarriagewayView {
+    pub name: String,
+    pub lanes: usize,
+    /// Each lane edge, left to right, as (e, n) points along the direction of travel.
+    pub edges: Vec<Vec<[f64; 2]>>,
 }
 
 /// A tracked vehicle's latest sample.

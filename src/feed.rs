@@ -52,6 +52,11 @@ impl Feed {
         }
     }
 
+    /// The site map the updates are matched on (None: the road frame).
+    pub fn site(&self) -> Option<&Arc<Site>> {
+        self.site.as_ref()
+    }
+
     /// Applies a batch of `src`, its messages checked already ([`ingest::message`]: no scene is
     /// needed for that, so it runs before the lock), then hands the due tick jobs to the inference
     /// worker (waiting for room: a replay at full speed is slowed down rather than losing ticks).

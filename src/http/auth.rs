@@ -6,12 +6,13 @@
 //! |---|---|
 //! | `ingest` | `POST /v1/tracks`, `GET /v1/ingest`; the vehicles it writes are `name/id` |
 //! | `clock` | with `ingest`: its vehicles count for the scene clock (give it to the road's tracker) |
-//! | `read` | predictions, the stream, vehicles, status, `/readyz` |
+//! | `read` | predictions, the stream, vehicles, status, quality, `/v1/map`, `/readyz` |
 //! | `metrics` | `/metrics` |
 //!
-//! `/healthz` needs none. Tokens come from `auth.tokens_file` (TOML, re-read when it changes and on
-//! SIGHUP; a file that does not parse keeps the tokens in force) and `auth.tokens` (inline,
-//! `name:role+role:secret;...`, e.g. from `DEEPTRACK_AUTH_TOKENS`). Without any token the daemon
+//! `/healthz` and the map page's static files (`/`, `/page.js`, `/page.css`) need none. Tokens
+//! come from `auth.tokens_file` (TOML, re-read when it changes and on SIGHUP; a file that does not
+//! parse keeps the tokens in force) and `auth.tokens` (inline, `name:role+role:secret;...`, e.g.
+//! from `DEEPTRACK_AUTH_TOKENS`). Without any token the daemon
 //! binds loopback only (`server::start` says so) and every local client has every role.
 //!
 //! Secrets are kept as SHA-256 digests and compared in constant time. A WebSocket client that cannot

@@ -129,6 +129,34 @@ pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
         authenticated: state.auth.required,
         uptime_s: state.started.elapsed().as_secs_f64(),
         interface: i.clone(),
+        last_tick_duration_s: lock(&state.latest).duration_s,
+        stream_dropped_messages: state.metrics.ws_dropped.get(),
+    })
+    .into_response()
+}
+
+/// The lanes the map page draws: the road frame's lane edges, or the site map's carriageways.
+pub async fn get_map(State(state): State<Arc<AppState>>) -> Response {
+    let carriageways = state.feed.site().map(|s| {
+        let cw = s.carriageways.iter();
+        cw.map(|c| api::CarriagewayView {
+            name: c.name.clone(),
+            lanes: c.lanes.len(),
+            edges: (c.edges.iter())
+                .map(|&d| c.line.offset(d).into_iter().map(|(e, n)| [e, n]).collect())
+                .collect(),
+        })
+        .collect()
+    });
+    Json(api::MapView {
+        frame: if carriageways.is_some() {
+            "site"
+        } else {
+            "road"
+        }
+        .into(),
+        lane_edges_m: state.cfg.lanes.edges_m.clone(),
+        carriageways: carriageways.unwrap_or_default(),
     })
     .into_response()
 }

@@ -9,8 +9,10 @@
 //! | `GET /v1/vehicles/{id}` | read | track state and latest prediction of one vehicle |
 //! | `GET /v1/status`, `/readyz` | read | scene clock, model interface, counters; readiness |
 //! | `GET /v1/quality` | read | live self-scores (window, totals), fallback state |
+//! | `GET /v1/map` | read | the lanes the map page draws (road frame or site map) |
 //! | `GET /metrics` | metrics | Prometheus text |
 //! | `GET /healthz` | — | liveness |
+//! | `GET /`, `/page.js`, `/page.css` | — | the live map page ([`super::page`]; no data in it) |
 //!
 //! Every refusal is JSON `{"code", "reason"}` with a stable reason code, counted in
 //! `deeptrack_http_refusals_total{code}` (per update: `deeptrack_track_updates_total{result}`, in the
@@ -115,6 +117,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/vehicles/{*id}", get(read::get_vehicle))
         .route("/v1/status", get(read::get_status))
         .route("/v1/quality", get(read::get_quality))
+        .route("/v1/map", get(read::get_map))
         .route("/readyz", get(read::readyz))
         .route_layer(guard(Roles::READ));
     let metrics = Router::new()
@@ -126,6 +129,9 @@ pub fn router(state: Arc<AppState>) -> Router {
         .merge(read)
         .merge(metrics)
         .route("/healthz", get(read::healthz))
+        .route("/", get(super::page::index))
+        .route("/page.js", get(super::page::script))
+        .route("/page.css", get(super::page::style))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(st, request_shape))

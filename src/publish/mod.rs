@@ -34,6 +34,8 @@ pub struct Latest {
     pub geojson: Arc<std::sync::OnceLock<Option<Bytes>>>,
     pub index: HashMap<String, usize>,
     pub skipped: HashMap<String, Skip>,
+    /// From the tick's snapshot to its publication (None before the first tick).
+    pub duration_s: Option<f64>,
 }
 
 impl Default for Latest {
@@ -45,6 +47,7 @@ impl Default for Latest {
             geojson: Default::default(),
             index: HashMap::new(),
             skipped: HashMap::new(),
+            duration_s: None,
         }
     }
 }
@@ -171,6 +174,7 @@ pub fn spawn_worker(
                         geojson: Default::default(),
                         index,
                         skipped,
+                        duration_s: Some(job.started.elapsed().as_secs_f64()),
                     };
                 }
                 // no receivers is fine: nobody is streaming
