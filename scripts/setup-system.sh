@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the Debian packages of the servers and browser the tests talk to for real: Prometheus
 # and promtool (tests/monitoring.rs), Mosquitto (tests/mqtt.rs) and headless Chromium with a font
-# (tests/page.rs). The tests start their own instances on free loopback ports, so no system
+# (tests/page.rs), and systemd-analyze (tests/deploy.rs checks the unit). The tests start their own instances on free loopback ports, so no system
 # service is needed. Idempotent: installs only what is missing.
 set -euo pipefail
 need=()
@@ -10,6 +10,7 @@ command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || need+=(mosquitt
 command -v chromium >/dev/null || need+=(chromium)
 [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need+=(fonts-dejavu-core)
 command -v curl >/dev/null || need+=(curl)
+command -v systemd-analyze >/dev/null || need+=(systemd)
 if [ ${#need[@]} -eq 0 ]; then
   echo "system packages ready: prometheus, mosquitto, chromium"
   exit 0
