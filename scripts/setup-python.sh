@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Creates training/.venv and installs the training side (torch, SUMO, onnx, ...).
+# Creates training/.venv and installs the training side (torch, SUMO, onnx, ...) and its dev tools
+# (pytest, ruff) from training/requirements.lock: exact versions, every file checked against its
+# sha256 (pip --require-hashes). scripts/lock-python.sh rewrites the lock.
 # Idempotent: re-running only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,5 +10,7 @@ if [ ! -x training/.venv/bin/python ]; then
   "$PY" -m venv training/.venv
 fi
 training/.venv/bin/python -m pip install -q --upgrade pip
-training/.venv/bin/python -m pip install -q -e training
+training/.venv/bin/python -m pip install -q --require-hashes -r training/requirements.lock
+# the project itself, without resolving anything more
+training/.venv/bin/python -m pip install -q --no-deps -e training
 echo "venv ready: training/.venv ($(training/.venv/bin/python -c 'import torch; print("torch", torch.__version__)'))"

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Installs the Debian packages of the servers and browser the tests talk to for real: Prometheus
-# and promtool (tests/monitoring.rs), Mosquitto (tests/mqtt.rs) and headless Chromium with a font
-# (tests/page.rs), and systemd-analyze (tests/deploy.rs checks the unit). The tests start their own instances on free loopback ports, so no system
-# service is needed. Idempotent: installs only what is missing.
+# Installs the Debian packages of the servers and tools the tests talk to for real: Prometheus and
+# promtool (tests/monitoring.rs), Mosquitto (tests/mqtt.rs), headless Chromium with a font
+# (tests/page.rs) and systemd-analyze (tests/deploy.rs). The tests start their own instances on
+# free loopback ports, so no system service is needed. Idempotent: installs only what is missing.
 set -euo pipefail
 need=()
 command -v promtool >/dev/null && command -v prometheus >/dev/null || need+=(prometheus)
