@@ -7,7 +7,7 @@ use crate::kinematic::Kind;
 
 /// One predicted point in the road frame: `x` across and `y` along its carriageway (NGSIM's frame
 /// on a straight road), the Gaussian's `sigma_x`, `sigma_y`, `rho` in those axes.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Point {
     pub t: f64,
     pub x: f64,
@@ -22,7 +22,7 @@ pub struct Point {
 
 /// A predicted point in the site's local frame, its Gaussian rotated into (e, n), and in WGS84
 /// when the site is georeferenced.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct MapPoint {
     pub e: f64,
     pub n: f64,
@@ -36,7 +36,7 @@ pub struct MapPoint {
 }
 
 /// A vehicle's prediction at one tick.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Prediction {
     pub id: String,
     pub t0: f64,
@@ -67,14 +67,14 @@ fn is_zero(x: &f64) -> bool {
 }
 
 /// A vehicle tracked at a tick but not predicted, and why.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct NotPredicted {
     pub id: String,
     pub reason: String,
 }
 
 /// Everything published for one tick.
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default, utoipa::ToSchema)]
 pub struct TickResult {
     pub tick: i64,
     pub t0: f64,
@@ -86,7 +86,7 @@ pub struct TickResult {
 
 /// The body of every whole-request refusal (401, 403, 404, 413, 415, 421, 429, 503, ...): a
 /// machine-readable `code` (also the `code` label of `deeptrack_http_refusals_total`) and a reason.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Refusal {
     pub code: String,
     pub reason: String,
@@ -94,7 +94,7 @@ pub struct Refusal {
 
 /// The answer to an ingest call (HTTP body or WebSocket ack); a whole message refused on a
 /// WebSocket carries the refusal's `code` and `reason` too.
-#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq, utoipa::ToSchema)]
 pub struct IngestResponse {
     #[serde(default)]
     pub accepted: usize,
@@ -128,19 +128,19 @@ impl IngestResponse {
 }
 
 /// `GET /readyz` (200; a 503 is a [`Refusal`]).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Ready {
     pub ready: bool,
 }
 
 /// `GET /healthz` (200; a 503 is a [`Refusal`]).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Healthy {
     pub ok: bool,
 }
 
 /// `GET /v1/status`.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Status {
     pub version: String,
     pub model_version: String,
@@ -167,7 +167,7 @@ pub struct Status {
 /// `GET /v1/map`: what the live map page draws under the vehicles. Without a site map, the road
 /// frame's lanes (`lane_edges_m`, metres from the left edge); with one, each carriageway's lane
 /// edges as lines in the site's metric frame (e, n).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct MapView {
     /// `road` or `site`.
     pub frame: String,
@@ -175,7 +175,7 @@ pub struct MapView {
     pub carriageways: Vec<CarriagewayView>,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct CarriagewayView {
     pub name: String,
     pub lanes: usize,
@@ -184,7 +184,7 @@ pub struct CarriagewayView {
 }
 
 /// A tracked vehicle's latest sample.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct SampleInfo {
     pub t: f64,
     pub x: f64,
@@ -193,7 +193,7 @@ pub struct SampleInfo {
 }
 
 /// A vehicle's track as `GET /v1/vehicles/{id}` reports it.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct TrackInfo {
     pub samples: usize,
     pub first_t: Option<f64>,
@@ -205,7 +205,7 @@ pub struct TrackInfo {
 }
 
 /// `GET /v1/vehicles/{id}` (a vehicle neither tracked nor predicted is a 404 [`Refusal`]).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Vehicle {
     pub id: String,
     pub tracked: bool,
@@ -215,7 +215,7 @@ pub struct Vehicle {
 }
 
 /// One model's live figures per horizon (1..5 s); `None` where nothing was scored yet.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default, utoipa::ToSchema)]
 pub struct Figures {
     pub n: u64,
     pub rmse_m: Vec<Option<f64>>,
@@ -230,14 +230,14 @@ pub struct Figures {
 }
 
 /// A breakdown cell: count and RMSE per horizon.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default, utoipa::ToSchema)]
 pub struct Brief {
     pub n: u64,
     pub rmse_m: Vec<Option<f64>>,
 }
 
 /// Something per predictor, and for what was served.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default, utoipa::ToSchema)]
 pub struct ByModel<T> {
     pub network: T,
     pub cv: T,
@@ -246,7 +246,7 @@ pub struct ByModel<T> {
 }
 
 /// The figures of a window or of the totals since start.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default, utoipa::ToSchema)]
 pub struct Summary {
     #[serde(flatten)]
     pub models: ByModel<Figures>,
@@ -257,7 +257,7 @@ pub struct Summary {
 }
 
 /// One fallback scope's state.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct ScopeState {
     pub scope: String,
     pub serving: String,
@@ -270,7 +270,7 @@ pub struct ScopeState {
 }
 
 /// The fallback's settings and state.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct FallbackInfo {
     pub enabled: bool,
     pub model: crate::config::FallbackModel,
@@ -285,7 +285,7 @@ pub struct FallbackInfo {
 }
 
 /// `GET /v1/quality`: the sliding window (with breakdowns), the totals since start, the fallback.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct QualityReport {
     pub scene_time_s: Option<f64>,
     pub horizons_s: Vec<u32>,

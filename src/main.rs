@@ -30,6 +30,8 @@ enum Cmd {
     /// Print (JSON) the binary's version, target and build flags, and the config's model
     /// (sha256, version, interface).
     Version(ServeArgs),
+    /// Print the OpenAPI 3 document of the routes (as GET /openapi.json serves it).
+    Openapi,
     /// Exit 0 when the daemon answers its health check (for Docker's HEALTHCHECK).
     Healthcheck {
         #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
@@ -211,6 +213,10 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Version(a) => {
             let v = deeptrack::inventory::version(&load_config(&a)?);
             println!("{}", serde_json::to_string_pretty(&v)?);
+            Ok(())
+        }
+        Cmd::Openapi => {
+            print!("{}", deeptrack::http::openapi::document());
             Ok(())
         }
         Cmd::Healthcheck { url } => rt.block_on(async move {

@@ -16,7 +16,7 @@ pub const INTERFACE_VERSION: &str = "deeptrack-interface/1";
 
 /// Sampling and grid geometry shared by the model and the daemon (`GET /v1/status` reports it; the
 /// time tolerance and the model version are the daemon's own and stay off the wire).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct Interface {
     pub dt_s: f64,
     pub hist_len: usize,

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 /// How the scene clock follows the updates (`scene.clock`; the rule is `scene::clock`'s). It
 /// lives here, not beside the clock, so that the configuration imports nothing of the daemon.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ClockMode {
     /// The lower median of the fresh vehicles' latest times (robust to a minority).
@@ -148,7 +148,7 @@ impl Default for QualityConfig {
 }
 
 /// Which kinematic model the fallback serves.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum FallbackModel {
     Cv,
@@ -158,7 +158,7 @@ pub enum FallbackModel {
 }
 
 /// Where the fallback decides: the whole scene, or each lane band on its own.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FallbackScope {
     Scene,

@@ -9,6 +9,7 @@ pub mod auth;
 pub mod bucket;
 pub mod budget;
 pub mod conn;
+pub mod openapi;
 pub mod page;
 pub mod read;
 pub mod routes;

@@ -13,6 +13,7 @@
 //! | `GET /metrics` | metrics | Prometheus text |
 //! | `GET /healthz` | — | liveness |
 //! | `GET /`, `/page.js`, `/page.css` | — | the live map page ([`super::page`]; no data in it) |
+//! | `GET /openapi.json` | — | the OpenAPI document of these routes ([`super::openapi`]) |
 //!
 //! Every refusal is JSON `{"code", "reason"}` with a stable reason code, counted in
 //! `deeptrack_http_refusals_total{code}` (per update: `deeptrack_track_updates_total{result}`, in the
@@ -132,6 +133,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/", get(super::page::index))
         .route("/page.js", get(super::page::script))
         .route("/page.css", get(super::page::style))
+        .route("/openapi.json", get(super::openapi::serve))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(st, request_shape))

@@ -78,7 +78,7 @@ impl Update {
 /// The wire form; unknown fields are rejected so that typos (`"lan": 2`) do not pass silently.
 /// The position is `x`/`y` (road frame), `e`/`n` (local metric frame) or `lat`/`lon` (WGS84):
 /// exactly one pair.
-#[derive(Debug, Deserialize, Serialize, Default)]
+#[derive(Debug, Deserialize, Serialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WireUpdate {
     pub id: WireId,
@@ -112,7 +112,7 @@ pub struct WireUpdate {
     pub class: Option<String>,
 }
 
-#[derive(Debug, Deserialize, Serialize, Clone, PartialEq)]
+#[derive(Debug, Deserialize, Serialize, Clone, PartialEq, utoipa::ToSchema)]
 #[serde(untagged)]
 pub enum WireId {
     Int(i64),
@@ -151,7 +151,7 @@ impl Reject {
 }
 
 /// A rejected element of a batch, as reported to the client.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Rejected {
     pub index: usize,
     /// Stable reason code (`malformed`, `time_ahead`, ...; the metrics label).
