@@ -214,3 +214,64 @@ async fn the_document_is_committed_and_every_live_answer_matches_it() {
         .collect();
     assert_eq!(documented, c.seen);
 }
+
+/// Schemathesis (the dev extra of training/, installed by scripts/setup-python.sh) generates
+/// requests from the document for every route, valid and invalid, against a live daemon fed a
+/// recording: no answer may be a 5xx, and every status, content type, header and body must be
+/// what the document says. Its positive-acceptance check is left out: a schema-valid update can
+/// still be refused for what a schema cannot say (a time far from the scene clock, bytes that are
+/// no CPM), and such refusals are documented answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn schemathesis_finds_no_server_error_and_no_answer_outside_the_document() {
+    let st = root().join("training/.venv/bin/schemathesis");
+    assert!(
+        st.exists(),
+        "{} (scripts/setup-python.sh installs it)",
+        st.display()
+    );
+    let all = "schemathesis-test-secret-0123456789";
+    let mut cfg = test_config();
+    cfg.auth.tokens = format!("schemathesis:ingest+clock+read+metrics:{all}");
+    let d = start(cfg).await;
+    let mut args = replay_args(&d.base, root().join("tests/fixtures/parity_scene.csv"));
+    args.token = Some(all.into());
+    deeptrack::replay::run(&args).await.unwrap();
+    let run = tokio::process::Command::new(&st)
+        .arg("run")
+        .arg(format!("{}/openapi.json", d.base))
+        .args(["-H", &format!("Authorization: Bearer {all}")])
+        .args([
+            "--checks",
+            "all",
+            "--exclude-checks",
+            "positive_data_acceptance",
+        ])
+        .args(["--max-examples", "40", "--seed", "20261217", "--no-color"])
+        .env("SCHEMATHESIS_HOOKS", "")
+        .kill_on_drop(true)
+        .output();
+    let out = tokio::time::timeout(std::time::Duration::from_secs(300), run)
+        .await
+        .expect("schemathesis finished")
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "schemathesis:\n{text}");
+    let tested = text
+        .lines()
+        .find(|l| l.contains("Tested:"))
+        .unwrap_or_default();
+    assert!(
+        tested.contains("Tested: 13"),
+        "every operation tested: {tested}\n{text}"
+    );
+    let cases = text
+        .lines()
+        .find(|l| l.contains("generated,"))
+        .unwrap_or_default();
+    eprintln!("schemathesis: {} / {}", tested.trim(), cases.trim());
+    assert!(
+        cases.contains(" passed") && !cases.contains("failures"),
+        "{text}"
+    );
+}

@@ -68,6 +68,21 @@ pub async fn serve() -> axum::response::Response {
     (h, document()).into_response()
 }
 
+/// One ETSI CPM (TS 103 324 v2.1.1) in UPER.
+#[derive(utoipa::ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+struct UperCpm(Vec<u8>);
+
+/// `GET /v1/predictions?format=`.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+#[allow(dead_code)]
+enum PredictionsFormat {
+    Json,
+    Geojson,
+}
+
 /// Updates, each checked on its own: a JSON array (or one object) of updates, an SAE J3224 SDSM
 /// (JSON, its objects counted as updates), NDJSON (`application/x-ndjson`), or one ETSI CPM in
 /// UPER (`application/octet-stream`).
@@ -75,7 +90,7 @@ pub async fn serve() -> axum::response::Response {
     request_body(content(
         (Vec<WireUpdate> = "application/json"),
         (String = "application/x-ndjson"),
-        (Vec<u8> = "application/octet-stream")
+        (UperCpm = "application/octet-stream")
     )),
     responses(
         (status = 200, description = "Every update accepted", body = IngestResponse),
@@ -109,7 +124,7 @@ fn ws_ingest() {}
 
 /// The latest tick: every predicted vehicle, and the tracked ones not predicted with the reason.
 #[utoipa::path(get, path = "/v1/predictions", tag = "read", security(("bearer" = ["read"])),
-    params(("format" = Option<String>, Query, description = "json (default) or geojson: a LineString per vehicle in lon/lat")),
+    params(("format" = Option<PredictionsFormat>, Query, description = "json (default) or geojson: a LineString per vehicle in lon/lat")),
     responses(
         (status = 200, description = "The latest tick", body = TickResult),
         (status = 400, description = "bad_format", body = Refusal),
