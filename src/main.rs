@@ -149,37 +149,40 @@ fn main() {
     }
 }
 
+/// `serve`: runs the daemon until a shutdown signal.
+fn serve(rt: &tokio::runtime::Runtime, a: &ServeArgs) -> Result<()> {
+    let cfg = load_config(a)?;
+    init_logs(cfg.log_format == "json");
+    rt.block_on(async move {
+        let running =
+            deeptrack::server::start(cfg, deeptrack::server::shutdown_signal()).await?;
+        // a dead or stuck inference worker ends the process after the grace period, so that
+        // the supervisor (Docker's restart policy, systemd) starts a fresh one
+        let state = running.state.clone();
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                if !state.healthy() {
+                    tracing::error!(
+                        after_s = state.cfg.server.unhealthy_after_s,
+                        "inference worker dead or stuck; exiting so the supervisor restarts the daemon"
+                    );
+                    std::process::exit(70);
+                }
+            }
+        });
+        running.handle.await??;
+        Ok(())
+    })
+}
+
 fn run(cli: Cli) -> Result<()> {
     let rt = tokio::runtime::Runtime::new()?;
     match cli.cmd.unwrap_or(Cmd::Serve(ServeArgs {
         config: "config/default.toml".into(),
         ..Default::default()
     })) {
-        Cmd::Serve(a) => {
-            let cfg = load_config(&a)?;
-            init_logs(cfg.log_format == "json");
-            rt.block_on(async move {
-                let running =
-                    deeptrack::server::start(cfg, deeptrack::server::shutdown_signal()).await?;
-                // a dead or stuck inference worker ends the process after the grace period, so that
-                // the supervisor (Docker's restart policy, systemd) starts a fresh one
-                let state = running.state.clone();
-                tokio::spawn(async move {
-                    loop {
-                        tokio::time::sleep(std::time::Duration::from_secs(1)).await;
-                        if !state.healthy() {
-                            tracing::error!(
-                                after_s = state.cfg.server.unhealthy_after_s,
-                                "inference worker dead or stuck; exiting so the supervisor restarts the daemon"
-                            );
-                            std::process::exit(70);
-                        }
-                    }
-                });
-                running.handle.await??;
-                Ok(())
-            })
-        }
+        Cmd::Serve(a) => serve(&rt, &a),
         Cmd::Replay(a) => {
             init_logs(false);
             let args = deeptrack::replay::ReplayArgs {

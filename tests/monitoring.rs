@@ -6,7 +6,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -49,23 +49,8 @@ fn promtool_accepts_the_rules_and_their_unit_tests_pass() {
 
 /// A Prometheus server, killed when dropped.
 struct Prometheus {
-    child: Child,
+    _child: Killed,
     base: String,
-}
-
-impl Drop for Prometheus {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// The shipped scrape config with its target, token and rule paths pointed at this test, scraping
@@ -120,7 +105,7 @@ fn start_prometheus(dir: &Path, target: &str) -> Prometheus {
         .spawn()
         .expect("prometheus (scripts/setup-system.sh installs it)");
     Prometheus {
-        child,
+        _child: Killed(child),
         base: format!("http://127.0.0.1:{port}"),
     }
 }

@@ -6,7 +6,7 @@
 
 mod common;
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -15,23 +15,8 @@ use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 
 /// A Mosquitto broker, killed when dropped.
 struct Broker {
-    child: Child,
+    _child: Killed,
     port: u16,
-}
-
-impl Drop for Broker {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 fn mosquitto(port: u16) -> Broker {
@@ -53,7 +38,10 @@ fn mosquitto(port: u16) -> Broker {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    Broker { child, port }
+    Broker {
+        _child: Killed(child),
+        port,
+    }
 }
 
 fn mqtt_config(port: u16) -> deeptrack::config::Config {

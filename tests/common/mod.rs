@@ -256,3 +256,22 @@ pub async fn settle(d: &Daemon) -> i64 {
     }
     panic!("ticks did not settle");
 }
+
+/// A server process a test started (Prometheus, Mosquitto), killed when dropped.
+pub struct Killed(pub std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// A loopback port free now, for a server process the test starts.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
