@@ -10,12 +10,13 @@
 # (target-cpu=native ran the encoders 1.6-2.2x and a 200-vehicle tick 1.1-1.3x faster on the build
 # machine, docs/benchmarks.md, but the image then needs that CPU; x86-64-v3 is a wider middle ground:
 # AVX2, Haswell and later)
-# Pinned: the toolchain of Cargo.toml's rust-version, on the Debian release of the runtime image.
+# Pinned: the toolchain of rust-toolchain.toml (and Cargo.toml's rust-version), on the Debian release
+# of the runtime image.
 FROM rust:1.95.0-slim-bookworm AS build
 ARG RUSTFLAGS=""
 ENV RUSTFLAGS=${RUSTFLAGS}
 WORKDIR /src
-COPY Cargo.toml Cargo.lock build.rs ./
+COPY Cargo.toml Cargo.lock build.rs rust-toolchain.toml ./
 COPY src ./src
 COPY benches ./benches
 RUN cargo build --release --locked --bin deeptrack

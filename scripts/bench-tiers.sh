@@ -8,6 +8,7 @@
 # tract's per-vehicle split inference at batch 64 and the 50/200/500-vehicle ticks (bench_infer).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 CORE=${CORE:-1}
 ROUNDS=${ROUNDS:-2}
 TARGET=${CARGO_TARGET_DIR:-target}

@@ -11,11 +11,13 @@
 # RUSTFLAGS="-C target-cpu=native" CARGO_TARGET_DIR=target/native scripts/bench.sh: the opt-in build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
+bash scripts/setup-python.sh
 CORE=${CORE:-1}
 PY=training/.venv/bin/python
 CKPT=${CKPT:-training/runs/dt_own/best.pt}
 TARGET=${CARGO_TARGET_DIR:-target}
-cargo build --release --example bench_infer --example time_graph
+cargo build --release --locked --example bench_infer --example time_graph
 OUT=$(mktemp -d)
 taskset -c "$CORE" "$TARGET/release/examples/bench_infer" --inputs "$OUT/inputs.bin" > "$OUT/tract.jsonl"
 GRAPHS="models/deeptrack.ego_encoder.onnx models/deeptrack.nbr_encoder.onnx models/deeptrack.head.onnx models/deeptrack.onnx"

@@ -5,6 +5,7 @@
 # docs/hardening.md.   scripts/client-costs.sh [--phase 30] [--attacks none,pingflood,none]
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 PORT=${PORT:-18081}
 cargo build --release --locked --bin deeptrack --example client_costs
 gen() { head -c 18 /dev/urandom | od -An -tx1 | tr -d ' \n'; }

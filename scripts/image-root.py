@@ -13,7 +13,8 @@ and the daemon running as the image's user:
   vehicle is accepted and GET /v1/predictions has its prediction;
 - the user cannot write anywhere in the root.
 
-Run as root (debootstrap, chroot, mount namespaces):  sudo scripts/image-root.py
+Run as root (debootstrap, which it installs when missing, chroot, mount namespaces):
+    sudo scripts/image-root.py
 Traffic goes to 127.0.0.1 only. Each check prints one line; the script exits 1 at the first failure.
 """
 
@@ -151,6 +152,11 @@ def http(method, path, body=None, token=SECRET):
 def main():
     if os.geteuid() != 0:
         fail("run as root (debootstrap, chroot, mount namespaces)")
+    if shutil.which("debootstrap") is None:
+        subprocess.run(["apt-get", "update", "-qq"], check=True)
+        subprocess.run(["apt-get", "install", "-y", "-qq", "--no-install-recommends", "debootstrap"], check=True,
+                       env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"}, stdout=subprocess.DEVNULL)
+    subprocess.run(["bash", "scripts/setup-rust.sh"], cwd=REPO, check=True)
     subprocess.run(["cargo", "build", "--release", "--locked", "--bin", "deeptrack"], cwd=REPO, check=True)
     base, steps = runtime_stage(REPO / "Dockerfile")
     if base != "FROM debian:bookworm-slim":
@@ -159,7 +165,7 @@ def main():
     try:
         check(root, steps)
     finally:
-        subprocess.run(["rm", "-rf", "--one-file-system", str(root)])
+        subprocess.run(["rm", "-rf", "--one-file-system", str(root)], check=False)
 
 
 def check(root, steps):

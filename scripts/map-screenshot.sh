@@ -6,6 +6,7 @@
 # still afterwards (no quiet-clock ticks), so the picture shows one whole tick.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 bash scripts/setup-system.sh
 cargo build --release --locked --bin deeptrack --example load
 PORT=${PORT:-18090}

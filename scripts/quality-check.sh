@@ -6,9 +6,10 @@
 # fine-tuned and calibrated on, never p2) with the sigma tables that would give 95 % coverage.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 OUT=${OUT:-/tmp/quality}
 mkdir -p "$OUT"
-cargo build --release --bin deeptrack
+cargo build --release --locked --bin deeptrack
 BIN=target/release/deeptrack
 PORT=${PORT:-18081}
 URL=http://127.0.0.1:$PORT

@@ -5,12 +5,14 @@
 # the same window offline in Python.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
+bash scripts/setup-python.sh
 OUT=${OUT:-/tmp/replay}
 mkdir -p "$OUT"
 PY=training/.venv/bin/python
 HOLDOUT=training/data/sumo/test/interchange_s201.csv
 [ -f "$HOLDOUT" ] || $PY -m deeptrack_train.sumo_scenes --plan test --out training/data/sumo/test --jobs 2
-cargo build --release --bin deeptrack
+cargo build --release --locked --bin deeptrack
 BIN=target/release/deeptrack
 $BIN serve --listen 127.0.0.1:18080 > "$OUT/daemon.log" 2>&1 &
 PID=$!

@@ -8,6 +8,7 @@
 #   scripts/soak.sh            SOAK_SECONDS=60 scripts/soak.sh --vehicles 500 --stuck 0 --flood 0
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 # not SECONDS: that is bash's own counter of seconds since the shell started (0 here)
 SECONDS_RUN=${SOAK_SECONDS:-600}
 PORT=${PORT:-18080}

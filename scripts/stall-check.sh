@@ -4,6 +4,7 @@
 # on failure.   scripts/stall-check.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
 PORT=${PORT:-18300}
 cargo build --release --locked --bin deeptrack
 DEEPTRACK_LISTEN=127.0.0.1:$PORT target/release/deeptrack serve 2>/tmp/deeptrack-stall.log &

@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Runs every test of the project: Rust (fmt, clippy, unit + integration) and Python (lint + pytest).
-# Installs the Debian servers the tests use (scripts/setup-system.sh: Prometheus, Mosquitto) and
-# creates training/.venv (scripts/setup-python.sh) on first use. The Rust checks come before the
-# long Python install, so a format or lint failure shows in the first minutes.
+# Installs the Debian servers the tests use (scripts/setup-system.sh: Prometheus, Mosquitto, Chromium),
+# makes sure of the pinned Rust toolchain (scripts/setup-rust.sh) and creates training/.venv
+# (scripts/setup-python.sh) on first use. The Rust checks come before the long Python install, so a
+# format or lint failure shows in the first minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
+bash scripts/setup-rust.sh
 echo "== rust: fmt + clippy"
 cargo fmt --all -- --check
 cargo clippy --all-targets --locked -- -D warnings

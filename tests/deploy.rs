@@ -1,5 +1,6 @@
-//! The deployment files of `deploy/`, checked by the tools that run them: the systemd unit by
-//! `systemd-analyze` (its syntax, every directive known, and the sandbox's exposure score).
+//! The deployment files, checked by the tools that run them: the systemd unit of `deploy/` by
+//! `systemd-analyze` (its syntax, every directive known, and the sandbox's exposure score); and the
+//! one Rust release that rust-toolchain.toml, Cargo.toml and the Dockerfile pin.
 
 mod common;
 
@@ -67,4 +68,48 @@ fn the_systemd_unit_verifies_and_its_sandbox_exposes_little() {
             "{sandbox}"
         );
     }
+}
+
+/// rust-toolchain.toml's channel, Cargo.toml's rust-version and the Dockerfile's build image name one
+/// release, and it is the compiler this binary was built with (`deeptrack version`, from build.rs).
+#[test]
+fn one_rust_release_is_pinned_everywhere_and_built_this_binary() {
+    let read = |p: &str| std::fs::read_to_string(root().join(p)).unwrap();
+    let toolchain: toml::Value = toml::from_str(&read("rust-toolchain.toml")).unwrap();
+    let channel = toolchain["toolchain"]["channel"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        channel.split('.').count(),
+        3,
+        "a full release, not {channel}"
+    );
+    let cargo: toml::Value = toml::from_str(&read("Cargo.toml")).unwrap();
+    let msrv = cargo["package"]["rust-version"].as_str().unwrap();
+    assert!(
+        channel.starts_with(&format!("{msrv}.")),
+        "{channel} vs rust-version {msrv}"
+    );
+    let image = format!("FROM rust:{channel}-slim-bookworm AS build");
+    assert!(
+        read("Dockerfile").contains(&image),
+        "the Dockerfile builds on {image}"
+    );
+    // cargo passes build.rs's DEEPTRACK_* build facts to test processes too; the daemon would read
+    // them as config keys
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_deeptrack"));
+    cmd.arg("version").current_dir(root());
+    for (k, _) in std::env::vars().filter(|(k, _)| k.starts_with("DEEPTRACK_")) {
+        cmd.env_remove(k);
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rustc = v["build"]["rustc"].as_str().unwrap();
+    assert!(rustc.starts_with(&format!("rustc {channel} ")), "{rustc}");
 }
