@@ -78,6 +78,7 @@ def print_floor(floor: dict) -> float:
 def main(argv=None) -> None:
     import onnxruntime as ort
 
+    from .recover import recover
     from .train import load_ckpt
 
     p = argparse.ArgumentParser(description=__doc__)
@@ -104,11 +105,15 @@ def main(argv=None) -> None:
     def ort_split(e, n, m, sr):
         return run_parts(parts, e, n, m, sr)
 
-    model = load_ckpt(a.ckpt)[0] if a.ckpt.exists() else None
+    if a.ckpt.exists():
+        model, torch_note = load_ckpt(a.ckpt)[0], f"torch: the checkpoint {a.ckpt}"
+    else:  # the checkpoint is not in the repo: the same model, recovered from the shipped graphs
+        model = recover(a.onnx)[0]
+        torch_note = f"torch: {a.ckpt} is absent, so the model recovered from {a.onnx} (recover.py)"
     batches = sorted({b for (_, b) in tract})
     print(f"machine: {platform.processor() or platform.machine()}, one thread each; "
           f"occupied slots per vehicle {meta.get('occupied_slots_per_vehicle')}; "
-          f"neighbour frame {'own (scene-level)' if own else 'ego'}\n")  # fmt: skip
+          f"neighbour frame {'own (scene-level)' if own else 'ego'}; {torch_note}\n")  # fmt: skip
     floor_us = print_floor(floor) if floor else float("nan")
     if graphs:
         print("| graph | batch | tract per row | onnxruntime per row | tract / onnxruntime |")
@@ -132,9 +137,7 @@ def main(argv=None) -> None:
         feed = {"ego_hist": e, "nbr_hist": n, "nbr_mask": m}
         o_d = median(a.seconds, lambda feed=feed: dense.run(None, feed)) * 1e6 / b
         o_s = median(a.seconds, lambda x=(e, n, m, src[:b]): ort_split(*x)) * 1e6 / b
-        t_d = float("nan")
-        if model is not None:
-            t_d = median(a.seconds, lambda x=(e, n, m): run_torch(model, *x)) * 1e6 / b
+        t_d = median(a.seconds, lambda x=(e, n, m): run_torch(model, *x)) * 1e6 / b
         td, ts = tract[("tract_dense", b)], tract[("tract_split", b)]
         print(f"| {b} | {td:.0f} µs | {ts:.0f} µs | {o_d:.0f} µs | {o_s:.0f} µs | {t_d:.0f} µs | "
               f"{ts / o_s:.2f}x | {td / o_d:.2f}x | {ts / floor_us:.1f}x | {o_s / floor_us:.1f}x |")  # fmt: skip
