@@ -43,8 +43,8 @@ use super::slots::WsSlots;
 use super::sockets;
 use crate::config::Config;
 use crate::feed::Feed;
-use crate::ingest::split::{self, BodyError};
-use crate::ingest::{self, Message};
+use crate::ingest;
+use crate::ingest::split::BodyError;
 use crate::metrics::Metrics;
 use crate::model::Interface;
 use crate::publish::{Health, Latest, Shared};
@@ -422,15 +422,18 @@ async fn post_tracks(
     };
     let l = &state.cfg.limits;
     let read = if cpm {
-        cpm_messages(&body, l)
+        ingest::cpm_messages(&body, l)
     } else {
-        json_messages(&body, ndjson, l)
+        ingest::json_messages(&body, ndjson, l)
     };
     let messages = match read {
         Ok(m) => m,
         Err(e) => return body_error(&state, e),
     };
-    if !state.take_budget(&budget_key(&who, peer.map(|p| p.0)), cost(&messages)) {
+    if !state.take_budget(
+        &budget_key(&who, peer.map(|p| p.0)),
+        ingest::cost(&messages),
+    ) {
         let mut r = refuse(
             &state.metrics,
             StatusCode::TOO_MANY_REQUESTS,
@@ -451,40 +454,6 @@ async fn post_tracks(
         StatusCode::UNPROCESSABLE_ENTITY
     };
     (status, Json(resp)).into_response()
-}
-
-/// The messages of a JSON (or NDJSON) body, each element checked on its own; the body refused as
-/// a whole when its structure is broken or it holds more than `max_batch` updates (an SDSM counts
-/// its objects).
-pub(super) fn json_messages(
-    body: &[u8],
-    ndjson: bool,
-    l: &crate::config::Limits,
-) -> Result<Vec<Message>, BodyError> {
-    let items = if ndjson {
-        split::split_ndjson(body, l.max_batch, l.max_json_depth)
-    } else {
-        split::split_json(body, l.max_batch, l.max_json_depth)
-    }?;
-    split::updates(&items, l.max_batch)?;
-    Ok(items.into_iter().map(|i| ingest::message(i, l)).collect())
-}
-
-/// The one message of a binary body (a UPER CPM), refused as a whole over `max_batch` objects.
-pub(super) fn cpm_messages(
-    body: &[u8],
-    l: &crate::config::Limits,
-) -> Result<Vec<Message>, BodyError> {
-    let m = ingest::cpm::message(body, l);
-    if m.updates.len() > l.max_batch {
-        return Err(BodyError::TooMany(l.max_batch));
-    }
-    Ok(vec![m])
-}
-
-/// What a batch costs of the sender's rate budget: every update it holds, a refused message one.
-pub(super) fn cost(messages: &[Message]) -> usize {
-    messages.iter().map(|m| m.updates.len().max(1)).sum()
 }
 
 /// What the shared state is made of (used by `server::start`).

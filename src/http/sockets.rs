@@ -22,11 +22,11 @@ use tokio::sync::broadcast;
 use super::auth::{Principal, Roles};
 use super::budget::BudgetLease;
 use super::conn::Peer;
-use super::routes::{cost, cpm_messages, json_messages, refuse, stopped, AppState, IngestResponse};
+use super::routes::{refuse, stopped, AppState, IngestResponse};
 use super::slots::Slot;
 use super::ws::{self, Dismiss, Incoming, Socket};
 use crate::ingest::split::BodyError;
-use crate::ingest::Message;
+use crate::ingest::{cost, cpm_messages, json_messages, Message};
 use crate::view::{FormatLease, StreamFilter, StreamQuery};
 
 /// Who a slot is counted against: the token's name, or without tokens the peer's IP address.

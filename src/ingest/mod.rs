@@ -14,6 +14,34 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::config::Limits;
+use split::BodyError;
+
+/// The messages of a JSON (or NDJSON) body, each element checked on its own; the body refused as
+/// a whole when its structure is broken or it holds more than `max_batch` updates (an SDSM counts
+/// its objects).
+pub fn json_messages(body: &[u8], ndjson: bool, l: &Limits) -> Result<Vec<Message>, BodyError> {
+    let items = if ndjson {
+        split::split_ndjson(body, l.max_batch, l.max_json_depth)
+    } else {
+        split::split_json(body, l.max_batch, l.max_json_depth)
+    }?;
+    split::updates(&items, l.max_batch)?;
+    Ok(items.into_iter().map(|i| message(i, l)).collect())
+}
+
+/// The one message of a binary body (a UPER CPM), refused as a whole over `max_batch` objects.
+pub fn cpm_messages(body: &[u8], l: &Limits) -> Result<Vec<Message>, BodyError> {
+    let m = cpm::message(body, l);
+    if m.updates.len() > l.max_batch {
+        return Err(BodyError::TooMany(l.max_batch));
+    }
+    Ok(vec![m])
+}
+
+/// What a batch costs of the sender's rate budget: every update it holds, a refused message one.
+pub fn cost(messages: &[Message]) -> usize {
+    messages.iter().map(|m| m.updates.len().max(1)).sum()
+}
 
 /// A validated update, in the straightened frame of its carriageway (metres, seconds): `x` from
 /// the carriageway's left edge, `y` along it (the site layer, `src/site`, puts every input frame there).
