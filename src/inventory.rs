@@ -259,7 +259,7 @@ fn mqtt(cfg: &Config, site: Option<&SiteInfo>) -> Option<MqttInfo> {
     let names: Vec<String> = site
         .map(|s| s.carriageways.iter().map(|c| c.0.clone()).collect())
         .unwrap_or_default();
-    let topics = crate::publish::mqtt::Topics::new(m, &names);
+    let topics = crate::mqtt::Topics::new(m, &names);
     Some(MqttInfo {
         broker: format!("{}:{}", m.host, m.port),
         topics: topics.names().map(String::from).collect(),

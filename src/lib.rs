@@ -22,6 +22,7 @@ pub mod inventory;
 pub mod kinematic;
 pub mod metrics;
 pub mod model;
+pub mod mqtt;
 pub mod pipeline;
 pub mod plausible;
 pub mod publish;

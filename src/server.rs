@@ -191,7 +191,7 @@ pub async fn start(
     ];
     if !state.cfg.mqtt.host.is_empty() {
         let ticks = state.stream.subscribe();
-        background.extend(publish::mqtt::spawn(
+        background.extend(crate::mqtt::spawn(
             &state.cfg.mqtt,
             &carriageways,
             ticks,

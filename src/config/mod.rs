@@ -325,7 +325,7 @@ pub struct AuthConfig {
     pub require_tokens: bool,
 }
 
-/// Publishing each tick to an MQTT broker (`publish::mqtt`); `host` empty: off.
+/// Publishing each tick to an MQTT broker (`mqtt`); `host` empty: off.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct MqttConfig {

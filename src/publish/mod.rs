@@ -6,8 +6,6 @@
 //! broadcasts it, serialized once, to every stream client. The broadcast channel is bounded: a slow
 //! client lags and loses messages (counted) instead of delaying the tick.
 
-pub mod mqtt;
-
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
