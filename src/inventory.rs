@@ -98,6 +98,8 @@ pub struct MqttInfo {
     pub qos: u8,
     pub retain: bool,
     pub queue: usize,
+    /// The topics subscribed for ingest and the source each one feeds.
+    pub ingest: Vec<crate::config::MqttIngest>,
 }
 
 /// `deeptrack check-config`: what the daemon would run with this config.
@@ -266,6 +268,7 @@ fn mqtt(cfg: &Config, site: Option<&SiteInfo>) -> Option<MqttInfo> {
         qos: m.qos,
         retain: m.retain,
         queue: m.queue,
+        ingest: m.ingest.clone(),
     })
 }
 

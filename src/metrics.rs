@@ -51,6 +51,7 @@ pub struct Metrics {
     pub mqtt_dropped: IntCounterVec,
     pub mqtt_connected: IntGauge,
     pub mqtt_connection_errors: IntCounter,
+    pub mqtt_ingest: IntCounterVec,
 }
 
 /// A metric's name and help text.
@@ -112,6 +113,10 @@ const MQTT_CONNECTED: Def = Def(
 const MQTT_CONNECTION_ERRORS: Def = Def(
     "deeptrack_mqtt_connection_errors_total",
     "Failed or lost connections to the MQTT broker (each followed by a reconnect after the backoff)",
+);
+const MQTT_INGEST: Def = Def(
+    "deeptrack_mqtt_ingest_messages_total",
+    "Messages taken from the broker's ingest topics, by result (accepted: every update applied; rejected: some updates refused, counted with their reasons in deeptrack_track_updates_total{result}; refused: the body did not parse; rate_limited: over the source's budget; queue_full: the daemon fell behind the broker)",
 );
 const TRACKED_VEHICLES: Def = Def("deeptrack_tracked_vehicles", "Vehicles currently tracked");
 const WS_CLIENTS: Def = Def(
@@ -361,6 +366,17 @@ impl Metrics {
             ),
             mqtt_connected: r.gauge(MQTT_CONNECTED),
             mqtt_connection_errors: r.counter(MQTT_CONNECTION_ERRORS),
+            mqtt_ingest: r.counters(
+                MQTT_INGEST,
+                "result",
+                &[
+                    "accepted",
+                    "rejected",
+                    "refused",
+                    "rate_limited",
+                    "queue_full",
+                ],
+            ),
             registry: r.with_process(),
         }
     }

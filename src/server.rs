@@ -190,13 +190,7 @@ pub async fn start(
         tokio::spawn(trim_loop()),
     ];
     if !state.cfg.mqtt.host.is_empty() {
-        let ticks = state.stream.subscribe();
-        background.extend(crate::mqtt::spawn(
-            &state.cfg.mqtt,
-            &carriageways,
-            ticks,
-            metrics.clone(),
-        ));
+        background.extend(crate::mqtt::spawn(&state, &carriageways));
     }
     tokio::spawn(async move {
         shutdown.await;

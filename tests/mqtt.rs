@@ -221,3 +221,114 @@ async fn with_the_broker_down_predictions_go_on_and_the_drops_are_counted() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
+
+/// A tracker's client publishing every frame of the parity scene to its topic, QoS 1, in order.
+async fn publish_frames(port: u16, topic: &str, frames: &[String]) {
+    let mut o = MqttOptions::new("test-tracker", "127.0.0.1", port);
+    o.set_max_packet_size(64 << 10, 1 << 20);
+    let (client, mut events) = AsyncClient::new(o, 64);
+    let driver = tokio::spawn(async move { while events.poll().await.is_ok() {} });
+    for f in frames {
+        client
+            .publish(topic, QoS::AtLeastOnce, false, f.clone())
+            .await
+            .unwrap();
+    }
+    client.disconnect().await.unwrap();
+    let _ = tokio::time::timeout(Duration::from_secs(10), driver).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tracker_publishing_to_the_broker_is_predicted_as_over_http() {
+    let broker = mosquitto(free_port());
+    let mut cfg = mqtt_config(broker.port);
+    cfg.mqtt.ingest = vec![deeptrack::config::MqttIngest {
+        topic: "test-site/radar/tracks".into(),
+        source: "radar".into(),
+        clock: true,
+        format: deeptrack::config::IngestFormat::Json,
+    }];
+    cfg.mqtt.ingest_queue = 10_000;
+    // no wall-clock ticks while one daemon waits for the other: both tick on their updates only
+    cfg.scene.quiet_fallback_s = 3600.0;
+    let mut http_cfg = test_config();
+    http_cfg.scene.quiet_fallback_s = 3600.0;
+    let over_mqtt = start(cfg).await;
+    let over_http = start(http_cfg).await;
+    let (s_mqtt, s_http) = (subscribe(&over_mqtt).await, subscribe(&over_http).await);
+    // the daemon subscribes once connected: a probe that does not parse (counted as refused) is
+    // sent until it arrives
+    let t0 = Instant::now();
+    while metric(
+        &metrics_text(&over_mqtt.base).await,
+        "deeptrack_mqtt_ingest_messages_total{result=\"refused\"}",
+    ) < 1.0
+    {
+        publish_frames(broker.port, "test-site/radar/tracks", &["not json".into()]).await;
+        assert!(t0.elapsed() < Duration::from_secs(10), "never subscribed");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let frames: Vec<String> = frames(&scene())
+        .iter()
+        .map(|(_, f)| f.to_string())
+        .collect();
+    let http = reqwest::Client::new();
+    for f in &frames {
+        let v: serde_json::Value = serde_json::from_str(f).unwrap();
+        let r = post_updates(&http, &over_http.base, &v).await;
+        assert!(r.rejected.is_empty(), "{r:?}");
+    }
+    publish_frames(broker.port, "test-site/radar/tracks", &frames).await;
+    let t0 = Instant::now();
+    let accepted = "deeptrack_mqtt_ingest_messages_total{result=\"accepted\"}";
+    while metric(&metrics_text(&over_mqtt.base).await, accepted) < frames.len() as f64 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "not every frame applied"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (last_m, last_h) = (settle(&over_mqtt).await, settle(&over_http).await);
+    assert_eq!(last_m, last_h, "the same ticks");
+    let (m, h) = (s_mqtt.until(last_m).await, s_http.until(last_h).await);
+    let from = m[0].tick.max(h[0].tick);
+    let (m, h): (Vec<_>, Vec<_>) = (
+        m.into_iter()
+            .filter(|t| (from..=last_m).contains(&t.tick))
+            .collect(),
+        h.into_iter()
+            .filter(|t| (from..=last_h).contains(&t.tick))
+            .collect(),
+    );
+    let ticks = |v: &[TickResult]| v.iter().map(|t| t.tick).collect::<Vec<_>>();
+    let dropped = metric(
+        &metrics_text(&over_mqtt.base).await,
+        "deeptrack_ws_dropped_messages_total",
+    );
+    assert!(
+        m.len() > 100 && m.len() == h.len(),
+        "{:?} vs {:?}, dropped {dropped}",
+        ticks(&m),
+        ticks(&h)
+    );
+    let mut n = 0;
+    for (a, b) in m.iter().zip(&h) {
+        assert_eq!(a.tick, b.tick);
+        assert_eq!(a.predictions.len(), b.predictions.len(), "tick {}", a.tick);
+        for (p, q) in a.predictions.iter().zip(&b.predictions) {
+            assert_eq!(
+                p.id,
+                format!("radar/{}", q.id),
+                "the topic's source names its vehicles"
+            );
+            assert_eq!(p.points, q.points, "tick {} {}", a.tick, q.id);
+            n += 1;
+        }
+    }
+    assert!(n > 1000, "{n} predictions compared");
+    let text = metrics_text(&over_mqtt.base).await;
+    for r in ["queue_full", "rate_limited", "rejected"] {
+        let name = format!("deeptrack_mqtt_ingest_messages_total{{result=\"{r}\"}}");
+        assert_eq!(metric(&text, &name), 0.0, "{r}");
+    }
+}

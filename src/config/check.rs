@@ -46,8 +46,12 @@ impl MqttConfig {
     fn check(&self) -> Result<()> {
         let m = self;
         if m.host.is_empty() {
+            if !m.ingest.is_empty() {
+                bail!("mqtt.ingest needs mqtt.host (the broker to subscribe at)");
+            }
             return Ok(());
         }
+        self.check_ingest()?;
         // a topic level may not hold MQTT's wildcards or NUL; the site is one level
         let bad = |v: &str| v.is_empty() || v.len() > 64 || v.contains(['+', '#', '\0']);
         if bad(&m.topic_prefix) || bad(&m.site) || m.site.contains('/') {
@@ -78,6 +82,39 @@ impl MqttConfig {
             256 << 20,
         )?;
         Ok(())
+    }
+}
+
+impl MqttConfig {
+    fn check_ingest(&self) -> Result<()> {
+        if self.ingest.len() > 16 {
+            bail!("mqtt.ingest: at most 16 topics");
+        }
+        let mut seen = std::collections::HashSet::new();
+        for i in &self.ingest {
+            let t = &i.topic;
+            if t.is_empty() || t.len() > 256 || t.contains(['+', '#', '\0']) || t.starts_with('$') {
+                bail!(
+                    "mqtt.ingest topic {t:?}: 1..=256 bytes, an exact topic (no + # NUL, not $...)"
+                );
+            }
+            if !seen.insert(t) {
+                bail!("mqtt.ingest topic {t:?} is listed twice");
+            }
+            if !crate::scene::Source::valid_name(&i.source) {
+                bail!(
+                    "mqtt.ingest source {:?}: 1..=32 of [A-Za-z0-9_.-]",
+                    i.source
+                );
+            }
+        }
+        count("mqtt.ingest_queue", self.ingest_queue, 1, 10_000)?;
+        count(
+            "mqtt.max_ingest_bytes",
+            self.max_ingest_bytes,
+            1024,
+            64 << 20,
+        )
     }
 }
 

@@ -346,6 +346,43 @@ pub struct MqttConfig {
     pub max_message_bytes: usize,
     pub username: String,
     pub password: String,
+    /// Trackers that publish their updates to the broker (`[[mqtt.ingest]]`, `mqtt::ingest`).
+    pub ingest: Vec<MqttIngest>,
+    /// Ingest messages waiting to be applied; one that finds the queue full is dropped and counted.
+    pub ingest_queue: usize,
+    /// Largest message the daemon accepts from the broker (ingest); a larger packet ends the
+    /// connection (rumqttc), which is then re-opened with backoff.
+    pub max_ingest_bytes: usize,
+}
+
+/// One tracker publishing to the broker: every message on `topic` is read as a POST /v1/tracks body
+/// (the same parsing, checks, rate budget and counters) from the source `source`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MqttIngest {
+    /// An exact topic, no wildcards: the broker's ACL decides who may publish there.
+    pub topic: String,
+    /// The source its vehicles belong to (ids published as `<source>/<id>`).
+    pub source: String,
+    /// Its vehicles drive the scene clock (the `clock` role of a token).
+    #[serde(default)]
+    pub clock: bool,
+    /// How a message is encoded.
+    #[serde(default)]
+    pub format: IngestFormat,
+}
+
+/// The bodies POST /v1/tracks takes, by media type.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum IngestFormat {
+    /// An array of updates, one update, or SDSM objects (`application/json`).
+    #[default]
+    Json,
+    /// One update a line (`application/x-ndjson`).
+    Ndjson,
+    /// An ETSI CPM in UPER (`application/octet-stream`).
+    Cpm,
 }
 
 impl Default for MqttConfig {
@@ -365,6 +402,9 @@ impl Default for MqttConfig {
             max_message_bytes: 16 << 20,
             username: String::new(),
             password: String::new(),
+            ingest: Vec::new(),
+            ingest_queue: 64,
+            max_ingest_bytes: 1 << 20,
         }
     }
 }
@@ -651,6 +691,19 @@ mod tests {
             Box::new(|c| (c.mqtt.host, c.mqtt.keep_alive_s) = ("b".into(), f64::NAN)),
             Box::new(|c| (c.mqtt.host, c.mqtt.reconnect_max_s) = ("b".into(), 0.1)),
             Box::new(|c| (c.mqtt.host, c.mqtt.max_message_bytes) = ("b".into(), usize::MAX)),
+            Box::new(|c| c.mqtt.ingest = vec![ingest("t", "radar")]), // no broker
+            Box::new(|c| (c.mqtt.host, c.mqtt.ingest) = ("b".into(), vec![ingest("t/#", "radar")])),
+            Box::new(|c| {
+                (c.mqtt.host, c.mqtt.ingest) = ("b".into(), vec![ingest("$SYS/x", "radar")])
+            }),
+            Box::new(|c| (c.mqtt.host, c.mqtt.ingest) = ("b".into(), vec![ingest("t", "a/b")])),
+            Box::new(|c| (c.mqtt.host, c.mqtt.ingest) = ("b".into(), vec![ingest("t", "")])),
+            Box::new(|c| {
+                (c.mqtt.host, c.mqtt.ingest) =
+                    ("b".into(), vec![ingest("t", "a"), ingest("t", "b")])
+            }),
+            Box::new(|c| (c.mqtt.host, c.mqtt.ingest_queue) = ("b".into(), 0)),
+            Box::new(|c| (c.mqtt.host, c.mqtt.max_ingest_bytes) = ("b".into(), 1 << 30)),
         ];
         for (k, f) in cases.iter().enumerate() {
             let mut c = Config::default();
@@ -665,6 +718,31 @@ mod tests {
         )])
         .unwrap();
         assert!(c.validate().is_err());
+    }
+
+    fn ingest(topic: &str, source: &str) -> MqttIngest {
+        MqttIngest {
+            topic: topic.into(),
+            source: source.into(),
+            clock: false,
+            format: IngestFormat::Json,
+        }
+    }
+
+    #[test]
+    fn mqtt_ingest_tables_parse_with_their_defaults() {
+        let c: Config = toml::from_str(
+            "[mqtt]\nhost = \"b\"\n[[mqtt.ingest]]\ntopic = \"s/radar/tracks\"\nsource = \"radar\"\n\
+             [[mqtt.ingest]]\ntopic = \"s/cam\"\nsource = \"cam\"\nclock = true\nformat = \"cpm\"\n",
+        )
+        .unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.mqtt.ingest[0], ingest("s/radar/tracks", "radar"));
+        assert!(c.mqtt.ingest[1].clock && c.mqtt.ingest[1].format == IngestFormat::Cpm);
+        assert!(toml::from_str::<Config>(
+            "[[mqtt.ingest]]\ntopic = \"t\"\nsource = \"a\"\nformat = \"xml\"\n"
+        )
+        .is_err());
     }
 
     #[test]

@@ -161,12 +161,7 @@ impl TokenSet {
     }
 
     fn add(&mut self, name: &str, roles: &[&str], secret: &str) -> Result<()> {
-        if name.is_empty()
-            || name.len() > 32
-            || !name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || "_.-".contains(c))
-        {
+        if !crate::scene::Source::valid_name(name) {
             bail!("token name {name:?}: 1..=32 of [A-Za-z0-9_.-]");
         }
         if secret.len() < 16 || secret.chars().any(|c| c.is_whitespace() || c.is_control()) {

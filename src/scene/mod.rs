@@ -143,6 +143,18 @@ pub struct Source<'a> {
     pub drives_clock: bool,
 }
 
+impl Source<'_> {
+    /// The rule for a source's name, whatever carries it (a token, an MQTT ingest topic): it
+    /// prefixes vehicle ids (`<name>/<id>`) and labels budgets, so 1..=32 of `[A-Za-z0-9_.-]`.
+    pub fn valid_name(name: &str) -> bool {
+        !name.is_empty()
+            && name.len() <= 32
+            && name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "_.-".contains(c))
+    }
+}
+
 impl Source<'static> {
     /// The single source of a daemon without tokens.
     pub const ANONYMOUS: Source<'static> = Source {
