@@ -3,7 +3,7 @@
 //! inference, pipeline, publication with map points and lat/lon, its text as the worker writes
 //! it); the best of three alternating medians each. Then each stage on its own: snapshot,
 //! inference, what follows inference up to the published tick, and its text.
-//!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3
+//!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3 [--model M] [--buckets 1,8,32,64]
 
 use deeptrack::config::Config;
 use deeptrack::ingest::{Observed, Position};
@@ -22,7 +22,15 @@ mod measure;
 use measure::median;
 
 fn main() -> anyhow::Result<()> {
-    let buckets = Config::default().inference.batch_buckets;
+    // --buckets 1,8,32,64: other batch plans than the default config's
+    let default = Config::default().inference.batch_buckets;
+    let buckets: Vec<usize> = match arg("--buckets", "").as_str() {
+        "" => default,
+        list => list
+            .split(',')
+            .map(|b| b.parse())
+            .collect::<Result<_, _>>()?,
+    };
     let model = Model::load(
         std::path::Path::new(&arg("--model", "models/deeptrack.onnx")),
         &buckets,
