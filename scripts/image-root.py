@@ -11,7 +11,10 @@ and the daemon running as the image's user:
 - without a token the daemon exits at once, saying how to pass one;
 - with a token it serves 0.0.0.0:8080, the HEALTHCHECK command passes, a POST of 3.2 s of one
   vehicle is accepted and GET /v1/predictions has its prediction;
-- the user cannot write anywhere in the root.
+- the user cannot write anywhere in the root;
+- the same again as deploy/docker-compose.yml runs it: its environment, the example tokens file (with
+  secrets put in) mounted read-only at /run/secrets as its Docker secret, and /metrics answering the
+  Prometheus token at Host deeptrack:8080, the name the compose file's Prometheus scrapes.
 
 Run as root (debootstrap, which it installs when missing, chroot, mount namespaces):
     sudo scripts/image-root.py
@@ -20,6 +23,7 @@ Traffic goes to 127.0.0.1 only. Each check prints one line; the script exits 1 a
 
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -128,10 +132,13 @@ def uid_of(root, user):
     fail(f"user {user} not in the root's /etc/passwd")
 
 
-def in_root(root, uid, gid, workdir, env, argv, **kw):
-    """Runs argv as the image's user in `root`, mounted read-only in a mount namespace of its own."""
+def in_root(root, uid, gid, workdir, env, argv, mounts=(), **kw):
+    """Runs argv as the image's user in `root`, mounted read-only in a mount namespace of its own;
+    `mounts`: (file outside, path inside) pairs bind-mounted read-only, as Docker mounts a secret."""
+    binds = "".join(f"mount --bind {shlex.quote(str(src))} {root}{dst} && mount -o remount,bind,ro {root}{dst} && "
+                    for src, dst in mounts)  # fmt: skip
     script = (
-        f"mount --bind {root} {root} && mount -o remount,bind,ro {root} {root} && "
+        f"mount --bind {root} {root} && mount -o remount,bind,ro {root} {root} && {binds}"
         f"mount -t proc proc {root}/proc && "
         f"exec chroot --userspec={uid}:{gid} {root} /usr/bin/env -i HOME={workdir} "
         + " ".join(shlex.quote(f"{k}={v}") for k, v in env.items())
@@ -140,13 +147,28 @@ def in_root(root, uid, gid, workdir, env, argv, **kw):
     return subprocess.Popen(["unshare", "-m", "--propagation", "private", "sh", "-c", script], **kw)
 
 
-def http(method, path, body=None, token=SECRET):
+def http(method, path, body=None, token=SECRET, host=None):
+    headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+    if host:
+        headers["Host"] = host
     req = urllib.request.Request(f"http://127.0.0.1:8080{path}", method=method,
-                                 data=json.dumps(body).encode() if body is not None else None,
-                                 headers={"Authorization": f"Bearer {token}",
-                                          "Content-Type": "application/json"})
+                                 data=json.dumps(body).encode() if body is not None else None, headers=headers)
     with urllib.request.urlopen(req, timeout=5) as r:
-        return r.status, json.loads(r.read())
+        text = r.read()
+        return r.status, (json.loads(text) if r.headers.get_content_type() == "application/json" else text.decode())
+
+
+def compose_service():
+    """deploy/docker-compose.yml's deeptrack service and the files of its secrets."""
+    try:
+        import yaml
+    except ImportError:  # Debian's python3-yaml
+        subprocess.run(["apt-get", "install", "-y", "-qq", "--no-install-recommends", "python3-yaml"], check=True,
+                       env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"}, stdout=subprocess.DEVNULL)
+        import yaml
+    doc = yaml.safe_load((REPO / "deploy/docker-compose.yml").read_text())
+    svc = doc["services"]["deeptrack"]
+    return svc, {name: doc["secrets"][name]["file"] for name in svc.get("secrets", [])}
 
 
 def main():
@@ -187,39 +209,82 @@ def check(root, steps):
         fail(f"without tokens: exit {p.returncode}, {out!r}")
     ok(f"without a token it exits {p.returncode} at once: {out.splitlines()[0][:90]}...")
 
-    env = {**env, "DEEPTRACK_AUTH_TOKENS": f"roadside:ingest+clock+read:{SECRET}"}
-    daemon = in_root(root, uid, gid, workdir, env, argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    one = {**env, "DEEPTRACK_AUTH_TOKENS": f"roadside:ingest+clock+read:{SECRET}"}
+    daemon = in_root(root, uid, gid, workdir, one, argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        serve_checks(root, uid, gid, workdir, env, health)
+        serve_checks(root, uid, gid, workdir, one, health, "the one-line docker run", "roadside", SECRET, SECRET)
     finally:
         daemon.terminate()
         daemon.wait(timeout=10)
+    compose_checks(root, uid, gid, workdir, env, health, argv)
 
 
-def serve_checks(root, uid, gid, workdir, env, health):
+def compose_checks(root, uid, gid, workdir, env, health, argv):
+    """The compose file's way: its environment, and the tokens file mounted as a Docker secret (the
+    example file with real secrets in it); Prometheus scrapes with Host deeptrack:8080."""
+    svc, secrets = compose_service()
+    if svc.get("read_only") is not True:
+        fail("the compose file does not run the daemon read-only")
+    env = {**env, **{k: str(v) for k, v in svc.get("environment", {}).items()}}
+    tokens = []
+
+    def secret(_):
+        tokens.append(f"compose-check-secret-{len(tokens)}-0123456789abcdef")
+        return tokens[-1]
+
+    text = re.sub(r"REPLACE-with-[A-Za-z0-9-]+", secret, (REPO / "deploy/tokens.example.toml").read_text())
+    outside = Path(tempfile.mkdtemp(prefix="deeptrack-secret-"))
+    outside.chmod(0o755)
+    mounts = []
+    for name in secrets:
+        (outside / name).write_text(text)
+        (outside / name).chmod(0o644)
+        (root / "run/secrets").mkdir(parents=True, exist_ok=True)
+        (root / "run/secrets" / name).touch()
+        mounts.append((outside / name, f"/run/secrets/{name}"))
+    if env.get("DEEPTRACK_AUTH_TOKENS_FILE") not in [m[1] for m in mounts]:
+        fail(f"DEEPTRACK_AUTH_TOKENS_FILE {env.get('DEEPTRACK_AUTH_TOKENS_FILE')!r} is not a mounted secret")
+    ingest, read, metrics = tokens[0], tokens[1], tokens[2]  # radar-north, tmc, prometheus in the example
+    daemon = in_root(root, uid, gid, workdir, env, argv, mounts=mounts,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        serve_checks(root, uid, gid, workdir, env, health, "the compose service", "radar-north", ingest, read,
+                     mounts)  # fmt: skip
+        status, body = http("GET", "/metrics", token=metrics, host="deeptrack:8080")
+        if status != 200 or "deeptrack_ready 1" not in body:
+            fail(f"GET /metrics as Prometheus scrapes it (Host deeptrack:8080): {status}")
+        ok("compose: /metrics answers the prometheus token at Host deeptrack:8080, deeptrack_ready 1")
+    finally:
+        daemon.terminate()
+        daemon.wait(timeout=10)
+        shutil.rmtree(outside)
+
+
+def serve_checks(root, uid, gid, workdir, env, health, how, source, ingest, read, mounts=()):
     t0 = time.time()
     while True:
-        probe = in_root(root, uid, gid, workdir, env, health, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        probe = in_root(root, uid, gid, workdir, env, health, mounts=mounts, stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL)  # fmt: skip
         if probe.wait(timeout=10) == 0:
             break
         if time.time() - t0 > 60:
-            fail("the HEALTHCHECK command never passed")
+            fail(f"{how}: the HEALTHCHECK command never passed")
         time.sleep(0.5)
-    ok(f"HEALTHCHECK passes after {time.time() - t0:.1f} s, on 0.0.0.0:8080 with a token")
+    ok(f"{how}: HEALTHCHECK passes after {time.time() - t0:.1f} s, on 0.0.0.0:8080 with its tokens")
     updates = [{"id": 7, "t": round(k * 0.1, 1), "x": 5.5, "y": 100.0 + 2.5 * k, "lane": 2} for k in range(40)]
-    status, ack = http("POST", "/v1/tracks", updates)
+    status, ack = http("POST", "/v1/tracks", updates, token=ingest)
     if status != 200 or ack["accepted"] != 40:
-        fail(f"POST /v1/tracks: {status} {ack}")
-    ok("POST /v1/tracks: 40 updates accepted")
+        fail(f"{how}: POST /v1/tracks: {status} {ack}")
+    ok(f"{how}: POST /v1/tracks: 40 updates accepted")
     for _ in range(50):
-        _, tick = http("GET", "/v1/predictions")
+        _, tick = http("GET", "/v1/predictions", token=read)
         if tick["predictions"]:
             break
         time.sleep(0.1)
     ids = [p["id"] for p in tick["predictions"]]
-    if ids != ["roadside/7"] or len(tick["predictions"][0]["points"]) != 25:
-        fail(f"GET /v1/predictions: {tick}")
-    ok(f"GET /v1/predictions: roadside/7 predicted 5 s ahead at tick {tick['tick']}")
+    if ids != [f"{source}/7"] or len(tick["predictions"][0]["points"]) != 25:
+        fail(f"{how}: GET /v1/predictions: {tick}")
+    ok(f"{how}: GET /v1/predictions: {source}/7 predicted 5 s ahead at tick {tick['tick']}")
     w = in_root(root, uid, gid, workdir, env, ["sh", "-c", "touch /app/x || touch /tmp/x || touch /x"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if w.wait(timeout=10) == 0:
