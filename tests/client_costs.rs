@@ -434,37 +434,50 @@ async fn readers_cannot_lock_the_tracker_out() {
 }
 
 /// Without tokens every local client is anonymous, but each connection has its own update budget:
-/// a flooding client is refused (429) while another client's updates are all accepted.
+/// a flooding client is refused while another client's updates are all accepted. The flooder holds
+/// one WebSocket, so its batches are on one connection by construction (an HTTP client's pool may
+/// open a second connection, a new budget, when the first has not gone back to it yet).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flooding_local_client_does_not_spend_the_trackers_budget() {
     let mut cfg = test_config();
     // a burst of 50 that refills at 1 update/s: a loaded machine cannot refill 30 updates between
-    // two posts (at 50/s it could, in 0.6 s, and did once under the parallel test load)
+    // two batches (at 50/s it could, in 0.6 s, and did once under the parallel test load)
     cfg.limits.updates_per_s_per_source = 1.0;
     cfg.limits.update_burst_per_source = 50.0;
     let d = start(cfg).await;
-    let flood = reqwest::Client::new();
-    let tracker = reqwest::Client::new();
-    // each answer is read to its end, so that the client keeps its one connection (an answer
-    // dropped unread can cost the connection, and a new connection is a new budget)
-    let post = |c: &reqwest::Client, body: Value| {
-        let req = c.post(format!("{}/v1/tracks", d.base)).json(&body).send();
-        async move {
-            let r = req.await.unwrap();
-            let s = r.status();
-            r.bytes().await.unwrap();
-            s
+    let (mut flood, _) = tokio_tungstenite::connect_async(format!("{}/v1/ingest", d.ws))
+        .await
+        .unwrap();
+    let mut send = async |body: Value| -> Value {
+        flood
+            .send(Message::Text(body.to_string().into()))
+            .await
+            .unwrap();
+        match flood.next().await.unwrap().unwrap() {
+            Message::Text(t) => serde_json::from_str(&t).unwrap(),
+            m => panic!("unexpected {m:?}"),
         }
     };
-    let s = post(&flood, frame(40, 0.0)).await;
-    assert_eq!(s, 200);
-    let s = post(&flood, frame(40, 0.1)).await;
-    assert_eq!(s, 429, "the flooder spent its own budget");
+    let ack = send(frame(40, 0.0)).await;
+    assert_eq!(ack["accepted"], 40, "{ack}");
+    let ack = send(frame(40, 0.1)).await;
+    assert_eq!(
+        ack["code"], "rate_limited",
+        "the flooder spent its own budget: {ack}"
+    );
     // the same vehicles (one namespace without tokens), from the tracker's own connection
-    let s = post(&tracker, frame(40, 0.2)).await;
-    assert_eq!(s, 200, "the tracker's connection has its own budget");
-    let s = post(&flood, frame(40, 0.3)).await;
-    assert_eq!(s, 429, "and the flooder's is still spent");
+    let tracker = reqwest::Client::new();
+    let r = post_updates(&tracker, &d.base, &frame(40, 0.2)).await;
+    assert_eq!(
+        (r.accepted, r.code),
+        (40, None),
+        "the tracker's connection has its own budget"
+    );
+    let ack = send(frame(40, 0.3)).await;
+    assert_eq!(
+        ack["code"], "rate_limited",
+        "and the flooder's is still spent: {ack}"
+    );
 }
 
 /// Before the first update of a clock source, a source without the clock role is held off: it
@@ -515,6 +528,9 @@ async fn next_tick(s: &mut Ws) -> Value {
 async fn stream_views_are_exact_and_formats_are_capped() {
     let mut cfg = test_config();
     cfg.server.max_stream_formats = 1;
+    // no wall-clock ticks while the three clients connect one after another: each must see the
+    // same first tick
+    cfg.scene.quiet_fallback_s = 3600.0;
     let d = start(cfg).await;
     let mut full = ws(&d, "/v1/predictions/stream", None).await.unwrap();
     let mut cut = ws(
