@@ -5,7 +5,7 @@
 //! broker are subscribed too (`[[mqtt.ingest]]`).
 //!
 //! Three tasks, none on the tick's path:
-//! - the *publisher* ([`publish`]) reads the same broadcast of published ticks as the stream
+//! - the *publisher* (`publish.rs`) reads the same broadcast of published ticks as the stream
 //!   clients, cuts each tick by carriageway (one message each, even an empty one, so a subscriber
 //!   sees every tick; without a site map one `road` message with the whole tick) and hands the
 //!   messages to the client's bounded queue, dropping and counting what does not fit;
