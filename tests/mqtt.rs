@@ -332,3 +332,129 @@ async fn a_tracker_publishing_to_the_broker_is_predicted_as_over_http() {
         assert_eq!(metric(&text, &name), 0.0, "{r}");
     }
 }
+
+/// Hostile messages on a tracker's topic: each is refused or rejected with its reason and counted,
+/// the valid updates beside a bad one are kept, a batch over `limits.max_batch` or a source over its
+/// budget is refused whole, and a packet over `max_ingest_bytes` costs the connection, which the
+/// daemon opens again and goes on ingesting.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_ingest_messages_are_refused_counted_and_the_rest_kept() {
+    let broker = mosquitto(free_port());
+    let mut cfg = mqtt_config(broker.port);
+    let topic = "test-site/radar/tracks";
+    cfg.mqtt.ingest = vec![deeptrack::config::MqttIngest {
+        topic: topic.into(),
+        source: "radar".into(),
+        clock: true,
+        format: deeptrack::config::IngestFormat::Json,
+    }];
+    cfg.mqtt.max_ingest_bytes = 64 << 10;
+    cfg.limits.max_batch = 100;
+    cfg.limits.updates_per_s_per_source = 1.0;
+    cfg.limits.update_burst_per_source = 300.0;
+    let d = start(cfg).await;
+    let count = |text: &str, r: &str| {
+        metric(
+            text,
+            &format!("deeptrack_mqtt_ingest_messages_total{{result=\"{r}\"}}"),
+        )
+    };
+    // the daemon subscribes after each connection: a probe that does not parse is sent until one
+    // is counted (returns the refusals counted so far)
+    let subscribed = async || {
+        let before = count(&metrics_text(&d.base).await, "refused");
+        let t0 = Instant::now();
+        loop {
+            publish_frames(broker.port, topic, &["{\"id\": ".into()]).await;
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            let now = count(&metrics_text(&d.base).await, "refused");
+            if now > before {
+                return now;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(10), "never subscribed");
+        }
+    };
+    let until = async |what: &[(&str, f64)]| {
+        let t0 = Instant::now();
+        loop {
+            let text = metrics_text(&d.base).await;
+            if what.iter().all(|(r, n)| count(&text, r) >= *n) {
+                return text;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(20), "{text}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    };
+    let refused = subscribed().await;
+    let at = |id: &str, t: f64, x: f64| {
+        format!(
+            "{{\"id\": \"{id}\", \"t\": {t}, \"x\": {x}, \"y\": {}}}",
+            50.0 + 2.5 * t
+        )
+    };
+    let update = |id: &str, x: f64| at(id, 0.0, x);
+    let batch = |n: usize, t: f64| {
+        let u: Vec<String> = (0..n).map(|k| at(&format!("b{k}"), t, 5.5)).collect();
+        format!("[{}]", u.join(","))
+    };
+    // absurd values beside valid neighbours (an x far off the road, an empty id, a number JSON cannot
+    // hold), then bodies refused whole: null, deep nesting, one update over limits.max_batch
+    let bad = [
+        format!(
+            "[{}, {}, {}, {{\"id\": \"inf\", \"t\": 0.0, \"x\": 1e999, \"y\": 1.0}}, {}]",
+            update("ok1", 5.5),
+            update("far", 1e12),
+            update("", 5.5),
+            update("ok2", 9.1)
+        ),
+        "null".into(),
+        format!("{}{}", "[".repeat(200), "]".repeat(200)),
+        batch(101, 0.0),
+    ];
+    publish_frames(broker.port, topic, &bad).await;
+    let text = until(&[("rejected", 1.0), ("refused", refused + 3.0)]).await;
+    assert_eq!(count(&text, "refused"), refused + 3.0);
+    assert_eq!(count(&text, "accepted"), 0.0);
+    for reason in ["malformed", "out_of_bounds", "bad_id"] {
+        let name = format!("deeptrack_track_updates_total{{result=\"{reason}\"}}");
+        assert!(metric(&text, &name) >= 1.0, "{reason}: {text}");
+    }
+    // a packet over max_ingest_bytes costs the connection; the daemon connects and subscribes again
+    let huge = format!("[{}]", vec![update("h", 5.5); 2000].join(","));
+    assert!(huge.len() > 64 << 10);
+    publish_frames(broker.port, topic, &[huge]).await;
+    let t0 = Instant::now();
+    while metric(
+        &metrics_text(&d.base).await,
+        "deeptrack_mqtt_connection_errors_total",
+    ) < 1.0
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the huge packet was taken"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    subscribed().await;
+    // 2 + 200 updates within the burst of 300, then one batch over the budget, refused whole
+    publish_frames(
+        broker.port,
+        topic,
+        &[batch(100, 0.1), batch(100, 0.2), batch(100, 0.3)],
+    )
+    .await;
+    let text = until(&[("accepted", 2.0), ("rate_limited", 1.0)]).await;
+    assert_eq!(
+        (count(&text, "accepted"), count(&text, "rate_limited")),
+        (2.0, 1.0)
+    );
+    assert_eq!(count(&text, "queue_full"), 0.0);
+    assert_eq!(metric(&text, "deeptrack_mqtt_connected"), 1.0);
+    // the valid neighbours of the bad updates are tracked, and so are the batches
+    for id in ["radar/ok1", "radar/ok2", "radar/b0", "radar/b99"] {
+        let r = reqwest::get(format!("{}/v1/vehicles/{id}", d.base))
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "{id}");
+    }
+}
