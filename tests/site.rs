@@ -1100,9 +1100,14 @@ fn sumo_site() -> (tempfile::TempDir, Vec<FcdRow>) {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let text = std::fs::read_to_string(dir.path().join("fcd.csv")).unwrap();
-    let rows = text
-        .lines()
+    let rows = fcd_rows(dir.path());
+    (dir, rows)
+}
+
+/// The samples of `dir/fcd.csv`.
+fn fcd_rows(dir: &std::path::Path) -> Vec<FcdRow> {
+    let text = std::fs::read_to_string(dir.join("fcd.csv")).unwrap();
+    text.lines()
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
@@ -1118,8 +1123,7 @@ fn sumo_site() -> (tempfile::TempDir, Vec<FcdRow>) {
                 s_sumo: n(8),
             }
         })
-        .collect();
-    (dir, rows)
+        .collect()
 }
 
 #[test]
@@ -1130,11 +1134,17 @@ fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
         ..SiteConfig::default()
     };
     let site = Site::load(&cfg).unwrap().unwrap();
+    lanes_and_positions_match(&site, &rows, "SUMO curved site");
+}
+
+/// The curved site's FCD matched on `site`: SUMO's carriageway always, its lane for >= 99 % of
+/// the samples outside lane changes, `s` within 0.5 m of SUMO's position.
+fn lanes_and_positions_match(site: &Site, rows: &[FcdRow], what: &str) {
     // a lane change (SUMO's lane of a vehicle changes) and 2.5 s around it are left out: SUMO moves
     // a changing vehicle across over lanechange.duration = 2 s and names its lane at some point
     let mut changes: std::collections::HashMap<&str, Vec<f64>> = Default::default();
     let mut last: std::collections::HashMap<&str, (u16, i32)> = Default::default();
-    for r in &rows {
+    for r in rows {
         if let Some(&prev) = last.get(r.id.as_str()) {
             if prev != (r.carriageway, r.lane) {
                 changes.entry(&r.id).or_default().push(r.t);
@@ -1145,7 +1155,7 @@ fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
     let (mut n, mut same_lane, mut same_cw) = (0usize, 0usize, 0usize);
     let mut ds: Vec<f64> = Vec::new();
     let mut prev: std::collections::HashMap<&str, u16> = Default::default();
-    for r in &rows {
+    for r in rows {
         let near = changes
             .get(r.id.as_str())
             .is_some_and(|c| c.iter().any(|&t| (t - r.t).abs() <= 2.5));
@@ -1166,7 +1176,7 @@ fn sumo_lanes_and_positions_match_on_a_curved_two_direction_site() {
     let q = |f: f64| ds[((ds.len() - 1) as f64 * f) as usize];
     let share = same_lane as f64 / n as f64;
     eprintln!(
-        "SUMO curved site: {n} samples outside lane changes; carriageway {:.2} %, lane {:.2} %; \
+        "{what}: {n} samples outside lane changes; carriageway {:.2} %, lane {:.2} %; \
          |s - SUMO's position| median {:.2} m, p90 {:.2} m, p99 {:.2} m, max {:.2} m",
         100.0 * same_cw as f64 / n as f64,
         100.0 * share,
@@ -1388,19 +1398,120 @@ async fn a_replay_sent_as_sdsm_or_cpm_scores_as_the_same_replay_in_json() {
 fn sumo_site_map() -> (tempfile::TempDir, std::path::PathBuf) {
     let (dir, _) = sumo_site();
     let map = dir.path().join("net-map.geojson");
-    let out = std::process::Command::new(root().join("training/.venv/bin/python"))
-        .current_dir(root().join("training"))
-        .args(["-m", "deeptrack_train.net_map"])
-        .arg(dir.path().join("site.net.xml"))
-        .args(["--carriageway", "eastbound=e_up,e_acc,e_mid,e_dec,e_out"])
-        .args(["--carriageway", "westbound=w_a,w_b", "--out"])
-        .arg(&map)
-        .output()
-        .unwrap();
+    run_ok(
+        std::process::Command::new(root().join("training/.venv/bin/python"))
+            .current_dir(root().join("training"))
+            .args(["-m", "deeptrack_train.net_map"])
+            .arg(dir.path().join("site.net.xml"))
+            .args(["--carriageway", "eastbound=e_up,e_acc,e_mid,e_dec,e_out"])
+            .args(["--carriageway", "westbound=w_a,w_b", "--out"])
+            .arg(&map),
+    );
+    (dir, map)
+}
+
+/// Runs `cmd`, which must succeed (its stderr shown if not).
+fn run_ok(cmd: &mut std::process::Command) {
+    let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    (dir, map)
+}
+
+/// The curved site's network written as OpenDRIVE by netconvert, and its two carriageways as
+/// `site.carriageways` (the road ids netconvert gave SUMO's edges, read from its `sumoId`s).
+fn sumo_site_xodr(dir: &std::path::Path) -> SiteConfig {
+    let xodr = dir.join("site.xodr");
+    run_ok(
+        std::process::Command::new(root().join("training/.venv/bin/netconvert"))
+            .arg("--sumo-net-file")
+            .arg(dir.join("site.net.xml"))
+            .arg("--opendrive-output")
+            .arg(&xodr)
+            .args(["--output.original-names", "true"]),
+    );
+    let text = std::fs::read_to_string(&xodr).unwrap();
+    // each <road id=".."> ... <userData code="sumoId" value=".."/> ... </road>
+    let mut road_of: std::collections::HashMap<String, String> = Default::default();
+    for road in text.split("<road ").skip(1) {
+        let attr = |s: &str, key: &str| {
+            let at = s.find(&format!("{key}=\"")).map(|k| k + key.len() + 2)?;
+            Some(s[at..at + s[at..].find('"')?].to_string())
+        };
+        let body = &road[..road.find("</road>").unwrap()];
+        if let (Some(id), Some(k)) = (attr(road, " id"), body.find("code=\"sumoId\"")) {
+            road_of.insert(attr(&body[k..], "value").unwrap(), id);
+        }
+    }
+    let chain = |name: &str, edges: &[&str]| deeptrack::config::RoadChain {
+        name: name.into(),
+        roads: edges.iter().map(|e| format!("-{}", road_of[*e])).collect(),
+    };
+    SiteConfig {
+        map_file: xodr.display().to_string(),
+        carriageways: vec![
+            chain("eastbound", &["e_up", "e_acc", "e_mid", "e_dec", "e_out"]),
+            chain("westbound", &["w_a", "w_b"]),
+        ],
+        ..SiteConfig::default()
+    }
+}
+
+/// The same network read two ways: as OpenDRIVE by the daemon (the `xodr` crate), and as SUMO's
+/// own network by `deeptrack_train.net_map`. Both draw the same carriageways: reference lines
+/// within 1 cm but at a few junction vertices (within 5 cm), the same lanes and widths, ramps on the same stretches within 0.5 m; and the
+/// OpenDRIVE map matches SUMO's lanes and positions as the drawn map does.
+#[test]
+fn an_opendrive_map_reads_as_the_same_site_as_its_sumo_network() {
+    let (dir, map) = sumo_site_map();
+    let from_net = Site::load(&SiteConfig {
+        map_file: map.display().to_string(),
+        ..SiteConfig::default()
+    })
+    .unwrap()
+    .unwrap();
+    let cfg = sumo_site_xodr(dir.path());
+    let from_xodr = Site::load(&cfg).unwrap().unwrap();
+    assert_eq!(from_xodr.carriageways.len(), 2);
+    for (a, b) in from_xodr.carriageways.iter().zip(&from_net.carriageways) {
+        assert_eq!(a.name, b.name);
+        let off = a
+            .line
+            .points()
+            .iter()
+            .map(|&p| b.line.project(p).d.abs())
+            .fold(0.0, f64::max);
+        let len = (a.line.length() - b.line.length()).abs();
+        let over_1cm = a
+            .line
+            .points()
+            .iter()
+            .filter(|&&p| b.line.project(p).d.abs() > 0.01)
+            .count();
+        eprintln!(
+            "{}: {} vertices ({over_1cm} over 1 cm from the net's line), {:.2} m; farthest {off:.4} m, lengths {len:.3} m apart; lanes {:?}",
+            a.name,
+            a.line.points().len(),
+            a.line.length(),
+            a.lanes
+        );
+        // the two differ only at junctions, where netconvert fits the internal lanes' shapes
+        assert!(off < 0.05 && over_1cm <= 10 && len < 0.5, "{off} {len}");
+        assert_eq!(a.lanes.len(), b.lanes.len(), "{}", a.name);
+        for (la, lb) in a.lanes.iter().zip(&b.lanes) {
+            assert!((la.width_m - lb.width_m).abs() < 1e-3);
+            assert_eq!(la.stretches.len(), lb.stretches.len(), "{la:?} {lb:?}");
+            for (ra, rb) in la.stretches.iter().zip(&lb.stretches) {
+                assert_eq!(ra.kind, rb.kind);
+                assert!(
+                    (ra.from_s - rb.from_s).abs() < 0.5 && (ra.to_s - rb.to_s).abs() < 0.5,
+                    "{ra:?} {rb:?}"
+                );
+            }
+        }
+    }
+    let rows = fcd_rows(dir.path());
+    lanes_and_positions_match(&from_xodr, &rows, "SUMO curved site, OpenDRIVE map");
 }

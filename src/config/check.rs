@@ -430,6 +430,27 @@ impl SiteConfig {
         if let Some(lon) = self.origin_lon_deg {
             range("site.origin_lon_deg", lon, -180.0, 180.0)?;
         }
+        let xodr = self.map_file.ends_with(".xodr");
+        if xodr && self.carriageways.is_empty() {
+            bail!("an OpenDRIVE site map needs site.carriageways: each a name and its roads in the direction of travel");
+        }
+        if !xodr && !self.carriageways.is_empty() {
+            bail!("site.carriageways is for an OpenDRIVE (.xodr) map; a GeoJSON map names its carriageways in its features");
+        }
+        if xodr && self.map_frame != "local" {
+            bail!("an OpenDRIVE map is in metres: site.map_frame must be \"local\" (georeference it with site.origin_lat_deg and site.origin_lon_deg)");
+        }
+        if self.carriageways.len() > crate::site::map::MAX_CARRIAGEWAYS
+            || self
+                .carriageways
+                .iter()
+                .any(|c| c.roads.is_empty() || c.roads.len() > 256)
+        {
+            bail!(
+                "site.carriageways: at most {} carriageways of 1..=256 roads",
+                crate::site::map::MAX_CARRIAGEWAYS
+            );
+        }
         range("site.rotation_deg", self.rotation_deg, -360.0, 360.0)?;
         range("site.max_offset_m", self.max_offset_m, 0.0, 20.0)?;
         range(

@@ -235,6 +235,20 @@ pub struct SiteConfig {
     pub max_offset_m: f64,
     /// A heading further than this from the carriageway's direction is implausible.
     pub max_heading_deviation_deg: f64,
+    /// An OpenDRIVE map's carriageways (a GeoJSON map names its own in its features).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub carriageways: Vec<RoadChain>,
+}
+
+/// One carriageway of an OpenDRIVE map: its roads in the direction of travel, each `-<road id>`
+/// for the road's lanes that run along its reference line or `<road id>` for those against it
+/// (SUMO's names for an imported road's two edges). The junction roads between two listed roads
+/// are found from the lane links.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RoadChain {
+    pub name: String,
+    pub roads: Vec<String>,
 }
 
 impl Default for SiteConfig {
@@ -247,6 +261,7 @@ impl Default for SiteConfig {
             rotation_deg: 0.0,
             max_offset_m: 2.0,
             max_heading_deviation_deg: 60.0,
+            carriageways: Vec::new(),
         }
     }
 }
@@ -743,6 +758,39 @@ mod tests {
             "[[mqtt.ingest]]\ntopic = \"t\"\nsource = \"a\"\nformat = \"xml\"\n"
         )
         .is_err());
+    }
+
+    #[test]
+    fn an_opendrive_map_takes_its_carriageways_from_the_config() {
+        let site = |toml_text: &str| {
+            let c: Config = toml::from_str(toml_text).unwrap();
+            c.validate()
+                .map(|_| c.site.carriageways)
+                .map_err(|e| e.to_string())
+        };
+        let chains = site(
+            "[site]\nmap_file = \"m.xodr\"\n[[site.carriageways]]\nname = \"east\"\nroads = [\"-1\", \"-2\"]\n",
+        )
+        .unwrap();
+        assert_eq!(chains[0].roads, vec!["-1", "-2"]);
+        for (text, why) in [
+            ("[site]\nmap_file = \"m.xodr\"\n", "needs site.carriageways"),
+            (
+                "[site]\nmap_file = \"m.geojson\"\n[[site.carriageways]]\nname = \"e\"\nroads = [\"1\"]\n",
+                "names its carriageways in its features",
+            ),
+            (
+                "[site]\nmap_file = \"m.xodr\"\nmap_frame = \"wgs84\"\n[[site.carriageways]]\nname = \"e\"\nroads = [\"1\"]\n",
+                "must be \"local\"",
+            ),
+            (
+                "[site]\nmap_file = \"m.xodr\"\n[[site.carriageways]]\nname = \"e\"\nroads = []\n",
+                "1..=256 roads",
+            ),
+        ] {
+            let e = site(text).unwrap_err();
+            assert!(e.contains(why), "{text}: {e}");
+        }
     }
 
     #[test]

@@ -111,25 +111,34 @@ pub fn read(
         fc.features.len()
     );
     let mut out: Vec<Carriageway> = Vec::new();
-    let mut vertices = 0;
     for (i, f) in fc.features.iter().enumerate() {
         let cw =
             carriageway(f, map_frame, frame).with_context(|| format!("{what}: feature {i}"))?;
-        vertices += cw.line.points().len();
+        out.push(cw);
+        // bounded as the features come: a huge map stops before all of it is checked
+        let vertices: usize = out.iter().map(|c| c.line.points().len()).sum();
         ensure!(
             vertices <= MAX_VERTICES,
             "{what}: more than {MAX_VERTICES} vertices in all"
         );
-        if out.iter().any(|c| c.name == cw.name) {
-            bail!(
-                "{what}: feature {i}: carriageway {:?} is named twice",
-                cw.name
-            );
-        }
-        out.push(cw);
     }
-    check_overlaps(&out).with_context(|| format!("{what}: lanes overlap"))?;
+    check_all(&out).with_context(|| what.to_string())?;
     Ok(out)
+}
+
+/// The checks across a map's carriageways: the vertex bound, unique names, no overlaps.
+pub fn check_all(cws: &[Carriageway]) -> Result<()> {
+    let vertices: usize = cws.iter().map(|c| c.line.points().len()).sum();
+    ensure!(
+        vertices <= MAX_VERTICES,
+        "more than {MAX_VERTICES} vertices in all"
+    );
+    for (i, cw) in cws.iter().enumerate() {
+        if cws[..i].iter().any(|c| c.name == cw.name) {
+            bail!("carriageway {:?} is named twice", cw.name);
+        }
+    }
+    check_overlaps(cws).context("lanes overlap")
 }
 
 fn carriageway(f: &geojson::Feature, map_frame: MapFrame, frame: &Frame) -> Result<Carriageway> {
@@ -159,23 +168,31 @@ fn carriageway(f: &geojson::Feature, map_frame: MapFrame, frame: &Frame) -> Resu
         );
     }
     let line = Polyline::new(pts).with_context(|| format!("carriageway {name:?}"))?;
-    let edges = lane_edges(&p.lanes).with_context(|| format!("carriageway {name:?}"))?;
-    let cw = Carriageway {
-        name,
-        line,
-        lanes: p.lanes,
-        edges,
-    };
-    simple(&cw.line.points(), "its reference line")
+    Carriageway::checked(name, line, p.lanes)
+}
+
+impl Carriageway {
+    /// A carriageway of reference line `line` and `lanes`, refused where matching on it would be
+    /// ambiguous: a line that crosses itself, or an outline that folds (every map format's rule).
+    pub fn checked(name: String, line: Polyline, lanes: Vec<Lane>) -> Result<Carriageway> {
+        let edges = lane_edges(&lanes).with_context(|| format!("carriageway {name:?}"))?;
+        let cw = Carriageway {
+            name,
+            line,
+            lanes,
+            edges,
+        };
+        simple(&cw.line.points(), "its reference line")
+            .with_context(|| format!("carriageway {:?}", cw.name))?;
+        let mut ring = outline(&cw);
+        ring.push(ring[0]);
+        simple(
+            &ring,
+            "its outline (a curve tighter than the carriageway is wide folds it)",
+        )
         .with_context(|| format!("carriageway {:?}", cw.name))?;
-    let mut ring = outline(&cw);
-    ring.push(ring[0]);
-    simple(
-        &ring,
-        "its outline (a curve tighter than the carriageway is wide folds it)",
-    )
-    .with_context(|| format!("carriageway {:?}", cw.name))?;
-    Ok(cw)
+        Ok(cw)
+    }
 }
 
 fn to_local(a: f64, b: f64, map_frame: MapFrame, frame: &Frame) -> Result<(f64, f64)> {
@@ -292,9 +309,17 @@ fn outline(cw: &Carriageway) -> Vec<(f64, f64)> {
     ring
 }
 
+/// The carriageway's area, 1 cm inside its edges: two directions that share a centre line (an
+/// OpenDRIVE road's two sides) touch without overlapping, to within a float's rounding.
 fn area(cw: &Carriageway) -> Polygon<f64> {
-    Polygon::new(LineString::from(outline(cw)), vec![])
+    let inset = OVERLAP_TOLERANCE_M.min(cw.width() / 4.0);
+    let mut ring: Vec<(f64, f64)> = cw.line.offset(inset);
+    ring.extend(cw.line.offset(cw.width() - inset).into_iter().rev());
+    Polygon::new(LineString::from(ring), vec![])
 }
+
+/// Carriageways may overlap by this much (their edges' rounding).
+pub const OVERLAP_TOLERANCE_M: f64 = 0.01;
 
 fn check_overlaps(cws: &[Carriageway]) -> Result<()> {
     let areas: Vec<Polygon<f64>> = cws.iter().map(area).collect();

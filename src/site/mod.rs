@@ -9,6 +9,9 @@
 //! way out, [`Site::world`] takes a predicted point back to the local frame and WGS84, with its
 //! covariance rotated into that frame.
 //!
+//! A map is a GeoJSON file ([`map`]) or an OpenDRIVE file with the carriageways named in the
+//! config ([`opendrive`]); both give the same [`Carriageway`]s under the same checks.
+//!
 //! Without a map (`site.map_file` empty) there is one carriageway, the road of `lanes.edges_m`, and
 //! only road-frame updates are accepted. With a map, road-frame updates are on its first
 //! carriageway, and must lie on it as a matched position must (else off the map, tracked but not
@@ -18,6 +21,7 @@ pub mod frames;
 pub mod line;
 pub mod map;
 pub mod matching;
+pub mod opendrive;
 
 use std::path::Path;
 
@@ -56,6 +60,10 @@ impl Site {
             return Ok(None);
         }
         let path = Path::new(&cfg.map_file);
+        if cfg.map_file.ends_with(".xodr") {
+            let carriageways = opendrive::read(path, &cfg.carriageways)?;
+            return Ok(Some(Site::of(carriageways, cfg)));
+        }
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading site map {}", path.display()))?;
         Site::from_geojson(&text, &path.display().to_string(), cfg).map(Some)
@@ -67,14 +75,17 @@ impl Site {
             "local" => MapFrame::Local,
             f => bail!("site.map_frame {f:?}: \"wgs84\" (lon/lat, RFC 7946) or \"local\" (metres)"),
         };
-        let frame = Frame::of(cfg);
-        let carriageways = map::read(text, what, map_frame, &frame)?;
-        Ok(Site {
-            frame,
+        let carriageways = map::read(text, what, map_frame, &Frame::of(cfg))?;
+        Ok(Site::of(carriageways, cfg))
+    }
+
+    fn of(carriageways: Vec<Carriageway>, cfg: &SiteConfig) -> Site {
+        Site {
+            frame: Frame::of(cfg),
             carriageways,
             max_offset_m: cfg.max_offset_m,
             max_heading_deviation_deg: cfg.max_heading_deviation_deg,
-        })
+        }
     }
 
     /// The local position of an update's position (None: it is in the road frame).
