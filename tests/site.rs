@@ -746,8 +746,9 @@ fn describe(what: &str, d: &[f64]) -> String {
 
 /// The I-80 minute in the road frame, and in state-plane metres two ways: through the map (the
 /// site layer's own error: none), and NGSIM's own Global_X/Global_Y columns (the data's error:
-/// they jitter against Local_X/Local_Y by about 4.5 cm a 0.5 s step, which the velocity estimate
-/// and 5 s of horizon multiply; `scripts/i80_site_map.py` measures the map's fit).
+/// the file's author smoothed Local_X/Local_Y but not them, so they differ by 0.145 m rms of white
+/// noise, which the velocity estimate and 5 s of horizon multiply; `scripts/i80_site_map.py`
+/// prints it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_i80_minute_fed_in_state_plane_coordinates_predicts_as_in_the_road_frame() {
     assert!(
