@@ -4,6 +4,8 @@
 //! * raw NGSIM, 18 columns (feet), whitespace or comma separated, optional header (our SUMO scenes
 //!   are written in this format);
 //! * the per-vehicle metric CSV directory (metres, no Lane_ID: the lane of [`crate::config::ngsim_lane_edges`], 1..=8);
+//!   files whose metres were made with 0.3084 m a foot (the shared US-101 files) are found by their
+//!   values and rescaled;
 //! * time `t = (Global_Time - first Global_Time of the recording) / 1000` seconds;
 //! * SUMO floating car data ([`fcd`]), in the site frame of a map drawn from the same network.
 
@@ -249,14 +251,12 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
             let g = |k: usize, what: &str| {
                 num(f.get(k).copied(), what, i + 1).with_context(|| format!("{}", file.display()))
             };
-            let x = g(4, "local_x")?;
             out.push((
                 Row {
                     id: g(0, "Vehicle_ID")? as i64,
                     t: 0.0,
-                    x,
+                    x: g(4, "local_x")?,
                     y: g(5, "local_y")?,
-                    lane: crate::ingest::lane_from_x(x, &edges),
                     ..Row::default()
                 },
                 g(3, "Global_Time")? as i64,
@@ -280,12 +280,76 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
             r.0.id = r.0.id * 1000 + seg[k];
         }
     }
+    if on_feet_grid(&out, WRONG_M_PER_FT) && !on_feet_grid(&out, M_PER_FT) {
+        tracing::warn!(
+            dir = %path.display(),
+            "lengths are feet x {WRONG_M_PER_FT} (not x {M_PER_FT}): rescaled to metres"
+        );
+        for (r, _) in out.iter_mut() {
+            r.x *= M_PER_FT / WRONG_M_PER_FT;
+            r.y *= M_PER_FT / WRONG_M_PER_FT;
+        }
+    }
+    for (r, _) in out.iter_mut() {
+        r.lane = crate::ingest::lane_from_x(r.x, &edges);
+    }
     Ok(out)
+}
+
+/// The factor some published NGSIM metric files used for feet (the shared US-101 files: every
+/// length 1.18 % too large; `../shared/data/ngsim-real/README.md`).
+pub const WRONG_M_PER_FT: f64 = 0.3084;
+
+/// Every position divided by `m_per_ft` lands on NGSIM's raw 0.001 ft grid: the factor the file's
+/// metres were made with.
+fn on_feet_grid(rows: &[(Row, i64)], m_per_ft: f64) -> bool {
+    let on = |v: f64| {
+        let mft = v / m_per_ft * 1000.0;
+        (mft - mft.round()).abs() < 1e-3
+    };
+    !rows.is_empty() && rows.iter().all(|(r, _)| on(r.x) && on(r.y))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn metric_files_made_with_0_3084_m_a_foot_are_rescaled() {
+        let tmp = tempfile::tempdir().unwrap();
+        let write = |name: &str, m_per_ft: f64| {
+            let rows: String = (0..3)
+                .map(|k| {
+                    let (x, y) = (12.345 + k as f64, 100.0 + 14.0 * k as f64);
+                    format!(
+                        "7,{k},3,{},{},{},0,0,0,0,0,0\n",
+                        1000 + 100 * k,
+                        x * m_per_ft,
+                        y * m_per_ft
+                    )
+                })
+                .collect();
+            let dir = tmp.path().join(name);
+            std::fs::create_dir(&dir).unwrap();
+            std::fs::write(
+                dir.join("7.csv"),
+                format!("Vehicle_ID,a,b,Global_Time,x,y\n{rows}"),
+            )
+            .unwrap();
+            read_metric_dir(&dir).unwrap()
+        };
+        for m_per_ft in [WRONG_M_PER_FT, M_PER_FT] {
+            let rows = write(&format!("{m_per_ft}"), m_per_ft);
+            for (k, (r, _)) in rows.iter().enumerate() {
+                let want = (12.345 + k as f64) * M_PER_FT;
+                assert!((r.x - want).abs() < 1e-9, "{m_per_ft}: {} vs {want}", r.x);
+                assert_eq!(
+                    r.lane,
+                    crate::ingest::lane_from_x(r.x, &crate::config::ngsim_lane_edges())
+                );
+            }
+        }
+    }
 
     #[test]
     fn reads_raw_ngsim_whitespace_and_comma() {

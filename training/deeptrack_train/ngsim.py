@@ -128,8 +128,23 @@ def read_metric_dir(path: str | Path) -> Scene:
     uniq[order] = seg
     # keep the original ids unless one of them had to be split
     ids = vid if len(np.unique(uniq)) == len(np.unique(vid)) else vid * 1000 + uniq
-    return Scene(vid=ids, t=(gt - t0) / 1000.0, x=x, y=a[:, 5], lane=lane_from_x(x), name=path.name,
+    y = a[:, 5]
+    if on_feet_grid(x, y, WRONG_M_PER_FT) and not on_feet_grid(x, y, M_PER_FT):
+        # metres made with 0.3084 m a foot (the shared US-101 files): every length 1.18 % too large
+        x, y = x * (M_PER_FT / WRONG_M_PER_FT), y * (M_PER_FT / WRONG_M_PER_FT)
+    return Scene(vid=ids, t=(gt - t0) / 1000.0, x=x, y=y, lane=lane_from_x(x), name=path.name,
                  t0_ms=t0)  # fmt: skip
+
+
+# The factor some published NGSIM metric files used for feet (the daemon's reader finds it the same
+# way: src/recording/mod.rs).
+WRONG_M_PER_FT = 0.3084
+
+
+def on_feet_grid(x: np.ndarray, y: np.ndarray, m_per_ft: float) -> bool:
+    """Every position divided by `m_per_ft` lands on NGSIM's raw 0.001 ft grid."""
+    v = np.concatenate([x, y]) / m_per_ft * 1000.0
+    return len(v) > 0 and bool(np.all(np.abs(v - np.round(v)) < 1e-3))
 
 
 def read_any(path: str | Path) -> Scene:

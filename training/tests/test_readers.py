@@ -15,6 +15,16 @@ def test_us101_metric_dir(shared):
         np.testing.assert_allclose(np.diff(sc.t[sl]), 0.1, atol=1e-6)
     s = build_samples(sc, anchor_stride=5)
     assert len(s) > 1000
+    # the files' metres are feet x 0.3084: read back onto NGSIM's 0.001 ft grid in true metres
+    ft = np.concatenate([sc.x, sc.y]) / 0.3048 * 1000
+    np.testing.assert_allclose(ft, np.round(ft), atol=1e-3)
+
+
+def test_metric_files_in_true_metres_are_kept(tmp_path):
+    rows = "\n".join(f"7,{k},3,{1000 + 100 * k},{5.0 + 0.01 * k:.4f},{10.0 + k:.4f},0,0,0,0,0,0" for k in range(3))
+    (tmp_path / "7.csv").write_text("Vehicle_ID,a,b,Global_Time,x,y,v,acc,h,ha,s,t\n" + rows + "\n")
+    sc = read_metric_dir(tmp_path)
+    np.testing.assert_allclose(sc.y, [10.0, 11.0, 12.0])
 
 
 def test_i80_2hz_minute(shared):
