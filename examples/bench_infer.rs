@@ -117,7 +117,7 @@ fn main() -> anyhow::Result<()> {
                 std::hint::black_box(m.predict(&job.inputs).unwrap());
             });
             let r = run_job(m, &job, &pl).unwrap();
-            // what follows inference (kinematic baselines, clamps, live scoring, fallback), alone
+            // what follows inference (kinematic baselines, clamps, live scoring, the mixture), alone
             let preds = m.predict(&job.inputs).unwrap();
             let mut job2 = sc.snapshot(g);
             let t_pipeline = median(budget / 2.0, || {
@@ -127,13 +127,23 @@ fn main() -> anyhow::Result<()> {
             let t_json = median(budget / 2.0, || {
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
+            // the same with the mixture off (the network served, the fallback deciding): side by
+            // side in the same run
+            let mut off = deeptrack::config::Config::default();
+            off.mixture.enabled = false;
+            let pl_off = Pipeline::new(&off, &m.iface, None);
+            let t_pipeline_off = median(budget / 2.0, || {
+                job2.g += 1;
+                std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off));
+            });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
                 t * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,
                 t_json * 1e3,
                 t_pipeline * 1e3,
+                t_pipeline_off * 1e3,
                 t * 1e6 / n_pred as f64 / floor_us,
                 t_infer * 1e6 / job.inputs.len() as f64 / floor_us,
             );

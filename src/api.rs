@@ -50,9 +50,13 @@ pub struct Prediction {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map0: Option<MapPoint>,
     pub points: Vec<Point>,
-    /// Which model produced it: `network`, or the kinematic fallback (`cv`, `decay`).
+    /// Which model produced it: `mixture` (the served mixture of the experts), or one predictor
+    /// (`network`, or the kinematic fallback: `cv`, `decay`).
     #[serde(default = "network")]
     pub model: String,
+    /// For the mixture: the expert with the most weight at 5 s in the vehicle's regime.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expert: Option<String>,
     /// Seconds the vehicle has been coasted through a tracker dropout (absent: observed at t0).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub coasted_s: f64,
@@ -284,13 +288,47 @@ pub struct FallbackInfo {
     pub states: Vec<ScopeState>,
 }
 
-/// `GET /v1/quality`: the sliding window (with breakdowns), the totals since start, the fallback.
+/// One regime's mixture weights at 1..5 s, per expert.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
+pub struct RegimeWeights {
+    pub lane_band: String,
+    pub speed_band: String,
+    pub network: Vec<f64>,
+    pub cv: Vec<f64>,
+    pub decay: Vec<f64>,
+}
+
+/// The served mixture's settings and learned state (`quality::mixture`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
+pub struct MixtureInfo {
+    pub enabled: bool,
+    pub eta: f64,
+    pub share: f64,
+    pub calibrate: bool,
+    /// Per horizon: the scale on the served sigmas that holds the live 95 % coverage at 0.95.
+    pub sigma_scale: Vec<f64>,
+    /// Regime-horizon steps taken since start (or restore).
+    pub steps: u64,
+    pub regimes: Vec<RegimeWeights>,
+}
+
+/// `POST /v1/mixture/reset`: what was forgotten.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
+pub struct MixtureReset {
+    pub reset: bool,
+    pub steps_forgotten: u64,
+}
+
+/// `GET /v1/quality`: the sliding window (with breakdowns), the totals since start, the fallback
+/// and the mixture.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct QualityReport {
     pub scene_time_s: Option<f64>,
     pub horizons_s: Vec<u32>,
     pub window_s: f64,
     pub miss_radius_m: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mixture: Option<MixtureInfo>,
     pub window: Summary,
     pub total: Summary,
     pub fallback: FallbackInfo,

@@ -12,7 +12,6 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 
 use crate::config::Config;
 
@@ -170,14 +169,6 @@ fn cpu_features() -> Vec<&'static str> {
     Vec::new()
 }
 
-fn sha256_file(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
-}
-
 /// The model file's identity and interface, from its metadata only (fast).
 pub fn model_info(path: &Path) -> Result<ModelInfo> {
     let md =
@@ -186,7 +177,7 @@ pub fn model_info(path: &Path) -> Result<ModelInfo> {
         .with_context(|| format!("model {} does not fit this daemon", path.display()))?;
     Ok(ModelInfo {
         path: path.display().to_string(),
-        sha256: sha256_file(path)?,
+        sha256: crate::model::sha256_file(path)?,
         version: interface.model_version.clone(),
         interface,
     })

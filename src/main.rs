@@ -76,6 +76,9 @@ struct ReplayCli {
     /// swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed); scored against the clean recording.
     #[arg(long)]
     faults: Option<String>,
+    /// Reset the daemon's mixture first (weights and calibration start over; needs the clock role).
+    #[arg(long)]
+    fresh: bool,
 }
 
 #[derive(clap::Args, Default)]
@@ -200,6 +203,7 @@ fn run(cli: Cli) -> Result<()> {
                 token: a.token,
                 faults: a.faults.as_deref().map(str::parse).transpose()?,
                 send: deeptrack::replay::standards::Sender::new(&a.send, site_of(a.site_config)?)?,
+                fresh: a.fresh,
             };
             let report = rt.block_on(deeptrack::replay::run(&args))?;
             print!("{}", deeptrack::replay::table(&report));

@@ -311,7 +311,7 @@ impl Metrics {
         build_info
             .with_label_values(&[env!("CARGO_PKG_VERSION"), model_version])
             .set(1);
-        let models = crate::kinematic::Kind::ALL.map(crate::kinematic::Kind::as_str);
+        let models = ["network", "cv", "decay", "mixture"];
         let reloads = [
             ["tokens", "ok"],
             ["tokens", "error"],

@@ -1,7 +1,8 @@
 //! What a tick computes after its snapshot, as stages in the order data flows:
 //! inference ([`run_job`]) → [`candidates`] (each vehicle's kinematic state once, the network's and
 //! both kinematic trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
-//! of what this tick observes, the fallback decision, the serving choice) → [`Pipeline::count`]
+//! of what this tick observes, the mixture's learning or the fallback decision, the served
+//! trajectories) → [`Pipeline::count`]
 //! (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
 
 use std::collections::HashMap;
@@ -38,6 +39,8 @@ pub struct Candidates {
     /// The network's trajectory was finite (else it holds the constant-velocity one).
     pub net_ok: Vec<bool>,
     pub speeds: Vec<f64>,
+    /// The vehicle was reversing (its trajectories may run backwards).
+    pub reversing: Vec<bool>,
     /// Clamps made, per kind of violation.
     pub clamps: [u64; Violations::LABELS.len()],
 }
@@ -56,9 +59,20 @@ pub fn serve(
     pl: &Pipeline,
 ) -> TickResult {
     let c = candidates(iface, job, preds, pl);
-    let served = pl.choose(job, &c);
+    let served = pl.choose(job, &c, iface.dt_s);
     pl.count(job, &c, &served);
-    publication(iface, job, &c.trajs, &served, pl.site.as_deref())
+    publication(iface, job, &served, pl.site.as_deref())
+}
+
+/// What one vehicle is served: a trajectory relative to its position at t0, and where it came
+/// from.
+#[derive(Debug, Clone)]
+pub struct Served {
+    pub traj: Vec<Pt>,
+    /// `mixture`, or the one predictor served (`network`, `cv`, `decay`).
+    pub model: &'static str,
+    /// The mixture's expert with the most weight at 5 s.
+    pub expert: Option<Kind>,
 }
 
 impl Pipeline {
@@ -66,11 +80,24 @@ impl Pipeline {
         let registry = metrics
             .as_ref()
             .map_or_else(prometheus::Registry::new, |m| m.registry.clone());
+        let mut q = Quality::new(cfg, iface.dt_s, &registry);
+        if !cfg.mixture.state_file.is_empty() {
+            // the learned state belongs to this model file
+            q.mixture.model_sha256 = crate::model::sha256_file(&cfg.model)
+                .unwrap_or_else(|_| iface.model_version.clone());
+            match q.mixture.restore() {
+                Ok(true) => {
+                    tracing::info!(file = %cfg.mixture.state_file, "mixture state restored")
+                }
+                Ok(false) => {}
+                Err(e) => tracing::warn!("mixture state not restored, starting fresh: {e:#}"),
+            }
+        }
         Pipeline {
             kinematic: cfg.kinematic.clone(),
             plausibility: cfg.plausibility.clone(),
             coast_sigma_mps: cfg.tracker.coast_sigma_mps,
-            quality: Arc::new(Mutex::new(Quality::new(cfg, iface.dt_s, &registry))),
+            quality: Arc::new(Mutex::new(q)),
             metrics,
             site: None,
         }
@@ -81,10 +108,11 @@ impl Pipeline {
         self
     }
 
-    /// Scores the predictions whose horizons this tick observes, lets the fallback decide, and
-    /// chooses what each vehicle is served (the network falls back to cv where it was not finite);
-    /// records this tick's predictions for scoring.
-    pub fn choose(&self, job: &TickJob, c: &Candidates) -> Vec<Kind> {
+    /// Scores the predictions whose horizons this tick observes (the mixture learns from them),
+    /// lets the fallback decide, and builds what each vehicle is served: the mixture of its three
+    /// trajectories (`mixture.enabled`), else the fallback's choice (the network falls back to cv
+    /// where it was not finite); records this tick's predictions for scoring.
+    pub fn choose(&self, job: &TickJob, c: &Candidates, dt: f64) -> Vec<Served> {
         let n = job.ids.len();
         let mut q = lock(&self.quality);
         let truth: HashMap<u64, (f64, f64)> = (0..n)
@@ -98,10 +126,31 @@ impl Pipeline {
         if n > 0 {
             q.fallback.count_tick();
         }
-        let served: Vec<Kind> = (0..n)
-            .map(|i| match q.fallback.serving(q.lane_band(job.lanes[i])) {
-                Kind::Network if !c.net_ok[i] => Kind::Cv,
-                k => k,
+        let served: Vec<Served> = (0..n)
+            .map(|i| {
+                let t = &c.trajs[i];
+                if q.mixture.cfg.enabled {
+                    let regime = q.regime(job.lanes[i], c.speeds[i]);
+                    let mut traj = q.mixture.combine(regime, [&t[0], &t[1], &t[2]], dt);
+                    // the blend of plausible trajectories with weights that change along them
+                    // is held to the same bounds
+                    plausible::clamp(&mut traj, dt, c.reversing[i], &self.plausibility);
+                    let expert = Some(q.mixture.dominant(regime));
+                    return Served {
+                        traj,
+                        model: "mixture",
+                        expert,
+                    };
+                }
+                let kind = match q.fallback.serving(q.lane_band(job.lanes[i])) {
+                    Kind::Network if !c.net_ok[i] => Kind::Cv,
+                    k => k,
+                };
+                Served {
+                    traj: t[kind as usize].clone(),
+                    model: kind.as_str(),
+                    expert: None,
+                }
             })
             .collect();
         let entries: Vec<quality::Entry> = (0..n)
@@ -109,12 +158,21 @@ impl Pipeline {
                 serial: job.serials[i],
                 lane: job.lanes[i],
                 speed_mps: c.speeds[i],
-                served: served[i],
+                trains: job.trains.get(i).copied().unwrap_or(false),
                 origin: job.origins[i],
-                trajs: [&c.trajs[i][0], &c.trajs[i][1], &c.trajs[i][2]],
+                trajs: [
+                    &c.trajs[i][0],
+                    &c.trajs[i][1],
+                    &c.trajs[i][2],
+                    &served[i].traj,
+                ],
             })
             .collect();
         q.record(job.g, &entries);
+        let now = q.now_s;
+        if let Err(e) = q.mixture.maybe_save(now) {
+            tracing::warn!("mixture state not saved: {e:#}");
+        }
         if let Some(m) = &self.metrics {
             for st in &q.fallback.states {
                 m.fallback_active
@@ -148,7 +206,7 @@ impl Pipeline {
     }
 
     /// The tick's counters: clamps, served models, coasted vehicles, sample ages.
-    pub fn count(&self, job: &TickJob, c: &Candidates, served: &[Kind]) {
+    pub fn count(&self, job: &TickJob, c: &Candidates, served: &[Served]) {
         let Some(m) = &self.metrics else { return };
         for (b, n) in c.clamps.iter().enumerate() {
             if *n > 0 {
@@ -157,12 +215,10 @@ impl Pipeline {
                     .inc_by(*n);
             }
         }
-        for k in Kind::ALL {
-            let n = served.iter().filter(|&&s| s == k).count() as u64;
+        for k in ["network", "cv", "decay", "mixture"] {
+            let n = served.iter().filter(|s| s.model == k).count() as u64;
             if n > 0 {
-                m.served_predictions
-                    .with_label_values(&[k.as_str()])
-                    .inc_by(n);
+                m.served_predictions.with_label_values(&[k]).inc_by(n);
             }
         }
         let coasted = job.coasted_s.iter().filter(|&&c| c > 0.0).count() as u64;
@@ -188,6 +244,7 @@ pub fn candidates(
         trajs: Vec::with_capacity(n),
         net_ok: Vec::with_capacity(n),
         speeds: Vec::with_capacity(n),
+        reversing: Vec::with_capacity(n),
         clamps: [0; Violations::LABELS.len()],
     };
     for (i, steps) in preds.iter().enumerate() {
@@ -212,6 +269,7 @@ pub fn candidates(
         }
         widen_coasted(&mut t, job.coasted_s.get(i).copied().unwrap_or(0.0), pl);
         c.speeds.push(state.speed());
+        c.reversing.push(rev);
         c.net_ok.push(ok);
         c.trajs.push(t);
     }
@@ -236,14 +294,13 @@ fn widen_coasted(trajs: &mut [Vec<Pt>; 3], coast: f64, pl: &Pipeline) {
 pub fn publication(
     iface: &Interface,
     job: &TickJob,
-    trajs: &[[Vec<Pt>; 3]],
-    served: &[Kind],
+    served: &[Served],
     site: Option<&Site>,
 ) -> TickResult {
     let predictions = served
         .iter()
         .enumerate()
-        .map(|(i, &kind)| {
+        .map(|(i, sv)| {
             let (ox, oy) = job.origins[i];
             let cw = job.carriageways.get(i).copied().unwrap_or(0);
             let on_map = |x: f64, y: f64, g: &Pt| site.map(|s| map_point(s, cw, x, y, g));
@@ -254,7 +311,8 @@ pub fn publication(
                 y0: oy,
                 carriageway: site.map(|s| s.carriageways[cw as usize].name.clone()),
                 map0: on_map(ox, oy, &Pt::default()),
-                points: trajs[i][kind as usize]
+                points: sv
+                    .traj
                     .iter()
                     .enumerate()
                     .map(|(k, g)| Point {
@@ -267,7 +325,8 @@ pub fn publication(
                         map: on_map(ox + g.x, oy + g.y, g),
                     })
                     .collect(),
-                model: kind.as_str().into(),
+                model: sv.model.into(),
+                expert: sv.expert.map(|k| k.as_str().into()),
                 coasted_s: job.coasted_s.get(i).copied().unwrap_or(0.0),
             }
         })
@@ -350,11 +409,21 @@ mod tests {
         // the kinematic state is the history's: 12 + 3 lane + k % 7 / 2 m/s (synth)
         let want = 12.0 + 3.0 * 3.0 + 2.0 * 0.5;
         assert!((c.speeds[2] - want).abs() < 0.2, "{}", c.speeds[2]);
+        // the fallback path serves cv for it; the mixture's network row is cv's too
+        let mut fallback = Config::default();
+        fallback.mixture.enabled = false;
+        let fb = Pipeline::new(&fallback, &iface(), None);
         assert_eq!(
-            pl.choose(&job, &c)[2],
-            Kind::Cv,
+            fb.choose(&job, &c, 0.2)[2].model,
+            "cv",
             "served cv, not the network"
         );
+        let mixed = &pl.choose(&job, &c, 0.2)[2];
+        assert_eq!(mixed.model, "mixture");
+        assert!(mixed
+            .traj
+            .iter()
+            .all(|p| p.x.is_finite() && p.y.is_finite()));
     }
 
     #[test]
@@ -366,11 +435,15 @@ mod tests {
         let (a, b) = (&c.trajs[0][0][0], &c.trajs[1][0][0]);
         let extra = pl.coast_sigma_mps;
         assert!((b.sx - a.sx.hypot(extra)).abs() < 1e-9 && (b.sy - a.sy.hypot(extra)).abs() < 1e-9);
+        let served = |i: usize, k: Kind| Served {
+            traj: c.trajs[i][k as usize].clone(),
+            model: k.as_str(),
+            expert: None,
+        };
         let t = publication(
             &iface(),
             &job,
-            &c.trajs,
-            &[Kind::Network, Kind::Decay],
+            &[served(0, Kind::Network), served(1, Kind::Decay)],
             None,
         );
         let p = &t.predictions[0];

@@ -84,6 +84,7 @@ impl Format {
                 })
                 .collect(),
             model: p.model.clone(),
+            expert: p.expert.clone(),
             coasted_s: p.coasted_s,
         }
     }
@@ -483,6 +484,7 @@ pub(crate) mod tests {
                     } else {
                         "network".into()
                     },
+                    expert: None,
                     coasted_s: if i % 4 == 1 { 0.4 } else { 0.0 },
                 })
                 .collect(),

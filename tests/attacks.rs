@@ -763,3 +763,77 @@ async fn a_silent_peer_is_disconnected() {
     let ack: serde_json::Value = serde_json::from_str(&ack).unwrap();
     assert_eq!(ack["accepted"], 1, "{ack}");
 }
+
+/// The served mixture learns from the road's own tracker only (the `clock` role): a source without
+/// it that streams vehicles of its own for 12 s beside the tracker, jerking along at 20 +- 3 m/s
+/// 3 km down the road (nobody's neighbour), leaves every weight and scale exactly as the tracker
+/// alone leaves them; and the tracker alone does move them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_source_without_the_clock_role_cannot_move_the_mixture() {
+    async fn learned(with_evil: bool) -> Value {
+        let mut cfg = with_tokens(test_config());
+        cfg.mixture.enabled = true;
+        let d = start(cfg).await;
+        let base = 1000.0;
+        for k in 0..=120 {
+            let t = k as f64 * 0.1;
+            let (s, r) = req(
+                &d,
+                "POST",
+                "/v1/tracks",
+                Some(TRACKER),
+                Some(json!(frame(8, t, base)).to_string()),
+            )
+            .await;
+            assert_eq!(s, 200, "{r}");
+            if with_evil {
+                let jerky: Vec<Value> = (0..8)
+                    .map(|j| {
+                        let y =
+                            3000.0 + 40.0 * j as f64 + 20.0 * t + 2.0 * (1.5 * t + j as f64).sin();
+                        json!({"id": format!("e{j}"), "t": base + t, "x": 5.5, "y": y, "lane": 2})
+                    })
+                    .collect();
+                let (s, r) = req(
+                    &d,
+                    "POST",
+                    "/v1/tracks",
+                    Some(EVIL),
+                    Some(json!(jerky).to_string()),
+                )
+                .await;
+                assert_eq!(s, 200, "{r}");
+            }
+        }
+        let tick = settle(&d, Some(READER)).await;
+        let evil_predicted = tick["predictions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|p| p["id"].as_str().unwrap().starts_with("evil/"))
+            .count();
+        assert_eq!(
+            evil_predicted,
+            if with_evil { 8 } else { 0 },
+            "the other source is predicted, as any"
+        );
+        let (s, q) = req(&d, "GET", "/v1/quality", Some(READER), None).await;
+        assert_eq!(s, 200);
+        q["mixture"].clone()
+    }
+    let clean = learned(false).await;
+    let attacked = learned(true).await;
+    assert!(clean["steps"].as_u64().unwrap() > 100, "{clean}");
+    let third = 1.0 / 3.0;
+    let moved = clean["regimes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r["decay"].as_array().unwrap().clone())
+        .any(|w| (w.as_f64().unwrap() - third).abs() > 0.01);
+    assert!(moved, "the tracker trained the mixture: {clean}");
+    assert_eq!(
+        attacked, clean,
+        "the source without the clock role moved the mixture"
+    );
+}

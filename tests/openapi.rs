@@ -197,6 +197,18 @@ async fn the_document_is_committed_and_every_live_answer_matches_it() {
         )
         .await;
     assert_eq!(s, 401);
+    for (token, want) in [(f, 200), (p, 403), (None, 401)] {
+        let (s, v) = c
+            .check(
+                Method::POST,
+                "/v1/mixture/reset",
+                "/v1/mixture/reset",
+                token,
+                None,
+            )
+            .await;
+        assert_eq!(s, want, "POST /v1/mixture/reset: {v}");
+    }
 
     // every documented route was exercised
     let documented: BTreeSet<(String, String)> = c.doc["paths"]

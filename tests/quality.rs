@@ -320,3 +320,82 @@ fn the_default_config_documents_every_new_section() {
         assert!(text.contains(s), "{s}");
     }
 }
+
+/// The served mixture on the real US-101 tracks: every prediction is the mixture's and names its
+/// dominant expert, none runs backwards; after 600 s of learning from a fresh start, the next
+/// 300 s are served within 3 % of the best expert at every horizon and below constant velocity,
+/// with the live 95 % ellipse holding 0.92-0.98 of the points. The state is written to its file
+/// and a restarted daemon takes it back; `POST /v1/mixture/reset` forgets it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_served_mixture_learns_the_road_and_keeps_what_it_learned() {
+    assert!(us101().is_dir(), "{} is missing", us101().display());
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.mixture.enabled = true;
+    cfg.mixture.state_file = dir.path().join("mixture.json").display().to_string();
+    let d = start(cfg.clone()).await;
+    let mut a = args(&d.base, us101());
+    (a.fresh, a.duration_s) = (true, Some(600.0));
+    let warmup = replay::run(&a).await.unwrap();
+    (a.fresh, a.from_s, a.duration_s) = (false, 600.0, Some(300.0));
+    let r = replay::run(&a).await.unwrap();
+    for rep in [&warmup, &r] {
+        assert_eq!(
+            rep.served_by.keys().collect::<Vec<_>>(),
+            ["mixture"],
+            "{:?}",
+            rep.served_by
+        );
+        assert_eq!(rep.n_backwards_points, 0);
+    }
+    let live = r.live.clone().unwrap();
+    eprintln!("US-101 600-900 s after 600 s of learning: {live:?}");
+    for h in 0..5 {
+        let best = live.network_rmse_m[h]
+            .min(live.cv_rmse_m[h])
+            .min(live.decay_rmse_m[h]);
+        assert!(
+            live.rmse_m[h] <= 1.03 * best,
+            "{} s: served {} best {best}",
+            h + 1,
+            live.rmse_m[h]
+        );
+        assert!(live.rmse_m[h] < live.cv_rmse_m[h], "{} s: {live:?}", h + 1);
+        assert!(
+            (0.92..=0.98).contains(&live.inside_95[h]),
+            "{} s: {live:?}",
+            h + 1
+        );
+    }
+    let q = quality(&d.base).await;
+    let m = q.mixture.clone().unwrap();
+    assert!(
+        m.steps > 1000 && m.sigma_scale.iter().all(|&s| s != 1.0),
+        "{m:?}"
+    );
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg.mixture.state_file).unwrap()).unwrap();
+    assert_eq!(saved["version"], 1);
+    // a restart on the same model and config takes the saved state back
+    let again = start(cfg.clone()).await;
+    let restored = quality(&again.base).await.mixture.unwrap();
+    let saved_steps = saved["learned"]["steps"].as_u64().unwrap();
+    assert_eq!(restored.steps, saved_steps);
+    assert!(saved_steps > 0);
+    let client = reqwest::Client::new();
+    let reset: deeptrack::api::MixtureReset = client
+        .post(format!("{}/v1/mixture/reset", again.base))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(reset.steps_forgotten, saved_steps);
+    let fresh = quality(&again.base).await.mixture.unwrap();
+    assert_eq!(fresh.steps, 0);
+    assert!(fresh
+        .regimes
+        .iter()
+        .all(|r| r.network.iter().all(|&w| (w - 0.3333).abs() < 1e-4)));
+}

@@ -21,6 +21,7 @@ impl Config {
         self.plausibility.check()?;
         self.quality.check()?;
         self.fallback.check(&self.quality)?;
+        self.mixture.check()?;
         self.mqtt.check()?;
         range(
             "auth.reload_interval_s",
@@ -39,6 +40,23 @@ impl Config {
             bail!("tracker.coast_s must be below scene.stale_timeout_s (a coasted track must still be tracked)");
         }
         Ok(())
+    }
+}
+
+impl MixtureConfig {
+    fn check(&self) -> Result<()> {
+        range("mixture.eta", self.eta, 0.0, 1.0)?;
+        range("mixture.share", self.share, 0.0, 0.5)?;
+        range("mixture.max_gradient", self.max_gradient, 0.01, 100.0)?;
+        range("mixture.calibration_rate", self.calibration_rate, 0.0, 1.0)?;
+        range("mixture.min_scale", self.min_scale, 0.01, 1.0)?;
+        range("mixture.max_scale", self.max_scale, 1.0, 100.0)?;
+        range(
+            "mixture.save_interval_s",
+            self.save_interval_s,
+            1.0,
+            86400.0,
+        )
     }
 }
 

@@ -40,6 +40,7 @@ pub struct Config {
     pub plausibility: PlausibilityConfig,
     pub quality: QualityConfig,
     pub fallback: FallbackConfig,
+    pub mixture: MixtureConfig,
     pub mqtt: MqttConfig,
 }
 
@@ -192,6 +193,46 @@ impl Default for FallbackConfig {
             enter_margin: 0.10,
             exit_margin: 0.0,
             min_hold_s: 10.0,
+        }
+    }
+}
+
+/// The served mixture of the experts and its live calibration (`quality::mixture`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MixtureConfig {
+    /// Serve the mixture (else the network, or the fallback's kinematic model).
+    pub enabled: bool,
+    /// Learning rate of the exponentiated-gradient step, per tick.
+    pub eta: f64,
+    /// Fixed share: each tick this share of the weight is spread evenly (no weight dies).
+    pub share: f64,
+    /// The largest normalized gradient one scored point contributes (the poisoning bound).
+    pub max_gradient: f64,
+    /// Scale the served covariance per horizon so that 95 % of the live points fall inside.
+    pub calibrate: bool,
+    /// Largest change of log(scale) per tick (that of 10 points outside the ellipse).
+    pub calibration_rate: f64,
+    pub min_scale: f64,
+    pub max_scale: f64,
+    /// Where the learned state is kept across restarts (empty: not kept).
+    pub state_file: String,
+    pub save_interval_s: f64,
+}
+
+impl Default for MixtureConfig {
+    fn default() -> Self {
+        MixtureConfig {
+            enabled: true,
+            eta: 0.05,
+            share: 0.002,
+            max_gradient: 4.0,
+            calibrate: true,
+            calibration_rate: 0.05,
+            min_scale: 0.25,
+            max_scale: 4.0,
+            state_file: String::new(),
+            save_interval_s: 30.0,
         }
     }
 }
@@ -461,6 +502,7 @@ impl Default for Config {
             plausibility: PlausibilityConfig::default(),
             quality: QualityConfig::default(),
             fallback: FallbackConfig::default(),
+            mixture: MixtureConfig::default(),
             mqtt: MqttConfig::default(),
         }
     }

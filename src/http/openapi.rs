@@ -44,7 +44,7 @@ impl Modify for Bearer {
     ),
     paths(
         post_tracks, ws_ingest, get_predictions, ws_stream, get_vehicle, get_status,
-        get_quality, get_map, readyz, healthz, metrics, page, openapi_json
+        get_quality, reset_mixture, get_map, readyz, healthz, metrics, page, openapi_json
     ),
     components(schemas(WireUpdate, WireId, Rejected)),
     modifiers(&Bearer),
@@ -188,6 +188,16 @@ fn get_status() {}
     ))]
 #[allow(dead_code)]
 fn get_quality() {}
+
+/// Forget what the mixture learned (its weights and calibration start over): for experiments.
+#[utoipa::path(post, path = "/v1/mixture/reset", tag = "read", security(("bearer" = ["clock"])),
+    responses(
+        (status = 200, description = "The mixture starts over", body = MixtureReset),
+        (status = 401, description = "unauthenticated", body = Refusal),
+        (status = 403, description = "forbidden", body = Refusal)
+    ))]
+#[allow(dead_code)]
+fn reset_mixture() {}
 
 /// The lanes the map page draws.
 #[utoipa::path(get, path = "/v1/map", tag = "read", security(("bearer" = ["read"])),

@@ -168,6 +168,20 @@ pub async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
     Json(report).into_response()
 }
 
+/// `POST /v1/mixture/reset` (the `clock` role): the mixture forgets what it learned (weights and
+/// calibration back to their start), for experiments (`deeptrack replay --fresh`).
+pub async fn reset_mixture(State(state): State<Arc<AppState>>) -> Response {
+    let mut q = lock(&state.quality);
+    let steps = q.mixture.learned.steps;
+    q.mixture.reset();
+    tracing::info!(steps, "mixture reset");
+    Json(api::MixtureReset {
+        reset: true,
+        steps_forgotten: steps,
+    })
+    .into_response()
+}
+
 pub async fn get_metrics(State(state): State<Arc<AppState>>) -> Response {
     state.metrics.ready.set(i64::from(state.readiness().0));
     (

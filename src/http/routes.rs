@@ -121,6 +121,9 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/map", get(read::get_map))
         .route("/readyz", get(read::readyz))
         .route_layer(guard(Roles::READ));
+    let clock = Router::new()
+        .route("/v1/mixture/reset", post(read::reset_mixture))
+        .route_layer(guard(Roles::CLOCK));
     let metrics = Router::new()
         .route("/metrics", get(read::get_metrics))
         .route_layer(guard(Roles::METRICS));
@@ -128,6 +131,7 @@ pub fn router(state: Arc<AppState>) -> Router {
     Router::new()
         .merge(ingest)
         .merge(read)
+        .merge(clock)
         .merge(metrics)
         .route("/healthz", get(read::healthz))
         .route("/", get(super::page::index))

@@ -22,6 +22,7 @@
 //! `GET /v1/quality`).
 
 pub mod fallback;
+pub mod mixture;
 mod report;
 pub mod score;
 
@@ -30,7 +31,7 @@ use std::collections::{HashMap, VecDeque};
 use prometheus::{Histogram, HistogramOpts, IntCounter, Opts, Registry};
 
 use crate::config::Config;
-use crate::kinematic::{Kind, Pt};
+use crate::kinematic::Pt;
 
 /// Horizons scored: 1..=5 s.
 pub const HORIZONS: usize = 5;
@@ -103,11 +104,12 @@ struct Pending {
     serial: u64,
     lane: u8,
     speed: u8,
-    served: u8,
-    /// Absolute points at the five horizons, per predictor.
-    pts: [[Pt; HORIZONS]; 3],
-    /// Per predictor and horizon: the error, once observed.
-    obs: [[PointError; HORIZONS]; 3],
+    /// Its vehicle's source has the `clock` role: it trains the mixture.
+    trains: bool,
+    /// Absolute points at the five horizons, per model row (the experts, then what was served).
+    pts: [[Pt; HORIZONS]; MODELS],
+    /// Per model row and horizon: the error, once observed.
+    obs: [[PointError; HORIZONS]; MODELS],
     seen: u8,
 }
 
@@ -122,10 +124,12 @@ pub struct Entry<'a> {
     pub serial: u64,
     pub lane: i32,
     pub speed_mps: f64,
-    pub served: Kind,
+    /// Its source has the `clock` role (only those train the mixture).
+    pub trains: bool,
     pub origin: (f64, f64),
-    /// Relative trajectories (full length) per predictor, in [`Kind`] order.
-    pub trajs: [&'a [Pt]; 3],
+    /// Relative trajectories (full length) per model row: the experts in [`Kind`] order, then the
+    /// served one.
+    pub trajs: [&'a [Pt]; MODELS],
 }
 
 /// Prometheus handles, resolved once (a label lookup per observation would cost a hash each).
@@ -154,6 +158,7 @@ pub struct Quality {
     handles: Handles,
     spare: Vec<Vec<Pending>>,
     pub fallback: fallback::Fallback,
+    pub mixture: mixture::Mixture,
     /// Scene time of the latest tick seen.
     pub now_s: f64,
     pub last_g: Option<i64>,
@@ -246,6 +251,7 @@ impl Quality {
             },
             spare: Vec::new(),
             fallback: fallback::Fallback::new(&cfg.fallback),
+            mixture: mixture::Mixture::new(&cfg.mixture, LANE_BANDS.len() * n_speed, ""),
             now_s: f64::NAN,
             last_g: None,
             started_g: None,
@@ -269,6 +275,11 @@ impl Quality {
 
     pub fn speed_band(&self, v: f64) -> usize {
         self.speed_bands.iter().take_while(|&&b| v >= b).count()
+    }
+
+    /// The mixture's regime of a vehicle: its lane band x speed band.
+    pub fn regime(&self, lane: i32, speed_mps: f64) -> usize {
+        self.lane_band(lane) * self.total.n_speed + self.speed_band(speed_mps)
     }
 
     fn handle(&self, lane: usize, speed: usize, model: usize, h: usize) -> usize {
@@ -298,21 +309,27 @@ impl Quality {
                 continue;
             };
             let rec = &mut self.pending[pos];
+            let n_speed = self.total.n_speed;
             for p in rec.recs.iter_mut() {
                 let Some(&(tx, ty)) = truth.get(&p.serial) else {
                     continue;
                 };
-                for m in 0..3 {
+                for m in 0..MODELS {
                     let q = &p.pts[m][h];
                     p.obs[m][h] = PointError::of((q.x, q.y), (q.sx, q.sy), q.rho, (tx, ty));
                 }
                 p.seen |= 1 << h;
+                let experts = [p.pts[0][h], p.pts[1][h], p.pts[2][h]];
+                let regime = p.lane as usize * n_speed + p.speed as usize;
+                self.mixture
+                    .observe(regime, h, &experts, &p.pts[SERVED][h], (tx, ty), p.trains);
             }
             if h == HORIZONS - 1 {
                 let rec = self.pending.remove(pos).expect("present");
                 self.commit(g, rec.recs);
             }
         }
+        self.mixture.step();
     }
 
     fn commit(&mut self, g: i64, recs: Vec<Pending>) {
@@ -346,9 +363,8 @@ impl Quality {
             }
             let (lane, speed) = (p.lane as usize, p.speed as usize);
             for m in 0..MODELS {
-                let src = if m == SERVED { p.served as usize } else { m };
                 for h in 0..HORIZONS {
-                    let e = &p.obs[src][h];
+                    let e = &p.obs[m][h];
                     let d2 = e.d2();
                     let miss = h == HORIZONS - 1 && d2.sqrt() > self.miss_radius;
                     let a = Acc::point(e, miss);
@@ -387,7 +403,7 @@ impl Quality {
         let mut recs = self.spare.pop().unwrap_or_default();
         let sps = self.steps_per_s;
         for e in entries {
-            let mut pts = [[Pt::default(); HORIZONS]; 3];
+            let mut pts = [[Pt::default(); HORIZONS]; MODELS];
             let mut ok = true;
             for (m, traj) in e.trajs.iter().enumerate() {
                 for (h, slot) in pts[m].iter_mut().enumerate() {
@@ -409,9 +425,9 @@ impl Quality {
                 serial: e.serial,
                 lane: self.lane_band(e.lane) as u8,
                 speed: self.speed_band(e.speed_mps) as u8,
-                served: e.served as u8,
+                trains: e.trains,
                 pts,
-                obs: [[PointError::default(); HORIZONS]; 3],
+                obs: [[PointError::default(); HORIZONS]; MODELS],
                 seen: 0,
             });
         }
@@ -491,9 +507,9 @@ mod tests {
                     serial: 7,
                     lane: 2,
                     speed_mps: 20.0,
-                    served: Kind::Network,
+                    trains: true,
                     origin: (1.0, y),
-                    trajs: [&trajs[0], &trajs[1], &trajs[2]],
+                    trajs: [&trajs[0], &trajs[1], &trajs[2], &trajs[0]],
                 }],
             );
         }
@@ -544,9 +560,9 @@ mod tests {
                 serial: 1,
                 lane: 1,
                 speed_mps: 5.0,
-                served: Kind::Cv,
+                trains: true,
                 origin: (0.0, 0.0),
-                trajs: [&traj, &traj, &traj],
+                trajs: [&traj, &traj, &traj, &traj],
             }],
         );
         for g in 1..=40 {

@@ -48,6 +48,7 @@ impl Quality {
             horizons_s: (1..=HORIZONS as u32).collect(),
             window_s: c.quality.window_s,
             miss_radius_m: c.quality.miss_radius_m,
+            mixture: Some(self.mixture_info()),
             window: self.summary(&w, true),
             total: self.summary(&self.total, false),
             fallback: api::FallbackInfo {
@@ -67,6 +68,48 @@ impl Quality {
                     .map(fallback::State::info)
                     .collect(),
             },
+        }
+    }
+}
+
+impl Quality {
+    fn mixture_info(&self) -> api::MixtureInfo {
+        let m = &self.mixture;
+        let speeds = self.speed_labels();
+        let regimes = LANE_BANDS
+            .iter()
+            .enumerate()
+            .flat_map(|(l, lane)| {
+                speeds
+                    .iter()
+                    .enumerate()
+                    .map(move |(s, speed)| (l, s, lane, speed))
+            })
+            .map(|(l, s, lane, speed)| {
+                let w = &m.learned.weights[l * speeds.len() + s];
+                let of = |e: usize| w.iter().map(|h| (h[e] * 1e4).round() / 1e4).collect();
+                api::RegimeWeights {
+                    lane_band: lane.to_string(),
+                    speed_band: speed.clone(),
+                    network: of(Kind::Network as usize),
+                    cv: of(Kind::Cv as usize),
+                    decay: of(Kind::Decay as usize),
+                }
+            })
+            .collect();
+        api::MixtureInfo {
+            enabled: m.cfg.enabled,
+            eta: m.cfg.eta,
+            share: m.cfg.share,
+            calibrate: m.cfg.calibrate,
+            sigma_scale: m
+                .learned
+                .sigma_scale
+                .iter()
+                .map(|s| (s * 1e4).round() / 1e4)
+                .collect(),
+            steps: m.learned.steps,
+            regimes,
         }
     }
 }

@@ -2,7 +2,7 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::{ensure, Context, Result};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 use crate::api;
@@ -65,6 +65,22 @@ impl Client {
             );
         }
         Ok(status)
+    }
+
+    /// `POST /v1/mixture/reset`: the mixture starts over (the token needs the `clock` role).
+    pub async fn reset_mixture(&self) -> Result<api::MixtureReset> {
+        let req = self.http.post(format!("{}/v1/mixture/reset", self.url));
+        let req = match &self.token {
+            Some(t) => req.bearer_auth(t),
+            None => req,
+        };
+        let r = req.send().await.context("POST /v1/mixture/reset")?;
+        ensure!(
+            r.status().is_success(),
+            "POST /v1/mixture/reset: {}",
+            r.status()
+        );
+        Ok(r.json().await?)
     }
 
     /// `GET /v1/quality`, None when it cannot be read.

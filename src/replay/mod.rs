@@ -55,6 +55,8 @@ pub struct ReplayArgs {
     pub faults: Option<faults::Faults>,
     /// The messages' form: ingest JSON, or SDSM / CPM through the site map.
     pub send: standards::Sender,
+    /// Reset the daemon's mixture first (`--fresh`): the replay starts from nothing learned.
+    pub fresh: bool,
 }
 
 /// The figures of a replay (`--json` writes this).
@@ -136,6 +138,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let client = Client::new(&args.url, args.token.clone())?;
     // a replay starts on an empty scene
     let status = client.status_on_empty_scene().await?;
+    if args.fresh {
+        client.reset_mixture().await?;
+    }
     let mut plan = Plan::new(&status, &rec, args.send.earliest_s())?;
     plan.id_prefix = args.send.id_prefix();
     let quality_before = client.quality().await;

@@ -80,6 +80,8 @@ pub struct TickJob {
     pub carriageways: Vec<u16>,
     /// Per vehicle: seconds coasted through a dropout (0: observed at the tick).
     pub coasted_s: Vec<f64>,
+    /// Per vehicle: its source has the `clock` role (its scores train the mixture).
+    pub trains: Vec<bool>,
     /// Per vehicle: scene clock minus the time of its latest sample, when the tick was built.
     pub sample_age_s: Vec<f64>,
     pub origins: Vec<(f64, f64)>,
@@ -390,6 +392,7 @@ impl Scene {
             lanes: parts.iter().map(|p| p.lane).collect(),
             carriageways: parts.iter().map(|p| p.carriageway).collect(),
             coasted_s: parts.iter().map(|p| p.coasted_s).collect(),
+            trains: parts.iter().map(|p| vehicle(p).drives_clock).collect(),
             sample_age_s: parts
                 .iter()
                 .map(|p| vehicle(p).track.last().map_or(0.0, |s| now - s.t))

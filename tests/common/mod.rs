@@ -95,15 +95,21 @@ pub fn replay_args(url: &str, path: PathBuf) -> deeptrack::replay::ReplayArgs {
         token: None,
         faults: None,
         send: Default::default(),
+        fresh: false,
     }
 }
 
+/// The shipped defaults on a loopback port, serving the network itself: most tests compare the
+/// served predictions with the network's (the parity fixture); the served mixture has tests of
+/// its own that turn it on.
 pub fn test_config() -> Config {
-    Config {
+    let mut c = Config {
         listen: "127.0.0.1:0".into(),
         model: model_path(),
         ..Default::default()
-    }
+    };
+    c.mixture.enabled = false;
+    c
 }
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

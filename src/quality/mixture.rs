@@ -1,0 +1,532 @@
+//! What the daemon serves: a per-horizon mixture of the three experts (the network, cv, decay),
+//! its weights learned live per regime from the scored predictions, and a per-horizon scale on its
+//! covariance that holds the live 95 % ellipse coverage at 0.95.
+//!
+//! **Weights.** One weight vector per regime (lane band x speed band, the bands of the live
+//! figures) and horizon (1..5 s; a point between two horizons takes the linear blend of their
+//! weights, so a trajectory has no step). As each horizon of a prediction is observed, the
+//! gradient of the mixture mean's squared error with respect to each weight,
+//! `2 (mean - truth) . (expert - mean)`, normalized by the running mean squared error at that
+//! horizon and clipped to `±mixture.max_gradient`, is summed per regime and horizon; once a tick,
+//! each regime-horizon with scores takes one exponentiated-gradient step with the mean of its
+//! gradients, `w_e <- w_e exp(-eta g_e)`, renormalized, then a fixed share `mixture.share` of
+//! the weight is spread evenly (Herbster & Warmuth's fixed share: the weights follow a change of
+//! regime within the horizon's delay plus a few seconds, and no expert's weight dies for good).
+//! Exponentiated gradient has a regret bound against the best fixed convex combination (Kivinen
+//! & Warmuth 1997), which is at least as good as the best single expert.
+//!
+//! **The served Gaussian.** Mean = the weighted mean of the experts' means; covariance = the
+//! mixture's moment-matched covariance (each expert's covariance plus the spread of its mean
+//! around the mixture's, weighted), its sigmas times the horizon's calibration scale.
+//!
+//! **Calibration.** Per horizon, once a tick, over the served points observed that tick:
+//! `log scale += rate / 10 * (outside - 0.05 * observed)`, at most `±rate` a tick, within
+//! `[min_scale, max_scale]` (a stochastic-approximation quantile tracker: the scale settles where
+//! 95 % of the live points fall inside, at a pace set per point, so that a few vehicles calibrate
+//! as surely as many, only slower).
+//!
+//! **What can move it.** Only vehicles of `clock`-role sources train the weights and the scale
+//! (the caller's `trains`). One tick moves a log-weight by at most `eta * max_gradient` and a
+//! log-scale by at most `rate`, whatever the traffic; a source with `m` of the `n`
+//! scored vehicles of a regime contributes `m / n` of that regime's step.
+//!
+//! **State.** [`Learned`] is written to `mixture.state_file` (atomically: a temporary file, then
+//! a rename) every `save_interval_s` with the model's sha-256 and a fingerprint of this config;
+//! at start it is restored only when both match (another model starts fresh).
+
+use std::path::Path;
+
+use anyhow::{ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::{PointError, CHI2_95, HORIZONS};
+use crate::config::MixtureConfig;
+use crate::kinematic::{Kind, Pt};
+
+/// The experts, in [`Kind`] order.
+pub const EXPERTS: usize = 3;
+
+/// The number of points a tick that move the calibration by its whole rate.
+const CALIBRATION_POINTS: f64 = 10.0;
+
+/// One regime's weights: per horizon, per expert.
+pub type Weights = [[f64; EXPERTS]; HORIZONS];
+
+/// The learned state, as kept across restarts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Learned {
+    pub weights: Vec<Weights>,
+    pub sigma_scale: [f64; HORIZONS],
+    /// Per horizon: the running mean squared error of the mixture's mean (the gradients' unit).
+    pub error_scale_m2: [f64; HORIZONS],
+    /// Steps taken (regime-horizon updates).
+    pub steps: u64,
+}
+
+impl Learned {
+    fn fresh(regimes: usize) -> Learned {
+        Learned {
+            weights: vec![[[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS]; regimes],
+            sigma_scale: [1.0; HORIZONS],
+            error_scale_m2: [0.0; HORIZONS],
+            steps: 0,
+        }
+    }
+}
+
+/// The file form of [`Learned`]: what it was learned for.
+#[derive(Serialize, Deserialize)]
+struct Saved {
+    version: u32,
+    model_sha256: String,
+    config: String,
+    learned: Learned,
+}
+
+/// This tick's sums, per regime and horizon.
+#[derive(Clone, Copy, Default)]
+struct Pending {
+    grad: [f64; EXPERTS],
+    n: u32,
+}
+
+pub struct Mixture {
+    pub cfg: MixtureConfig,
+    pub learned: Learned,
+    pending: Vec<[Pending; HORIZONS]>,
+    /// Per horizon this tick: the mixture's summed squared error and its count.
+    err2: [(f64, u32); HORIZONS],
+    /// Per horizon this tick: served points outside the 95 % ellipse, and observed.
+    outside: [(u32, u32); HORIZONS],
+    /// What the saved state must match: the model's sha-256 and this config.
+    pub model_sha256: String,
+    last_save_s: f64,
+}
+
+/// Where a point `t` seconds ahead lies between the scored horizons: (lower, upper, fraction).
+fn blend(t: f64) -> (usize, usize, f64) {
+    let u = (t - 1.0).clamp(0.0, (HORIZONS - 1) as f64);
+    let a = (u.floor() as usize).min(HORIZONS - 1);
+    ((a), (a + 1).min(HORIZONS - 1), u - a as f64)
+}
+
+impl Mixture {
+    pub fn new(cfg: &MixtureConfig, regimes: usize, model_sha256: &str) -> Mixture {
+        Mixture {
+            cfg: cfg.clone(),
+            learned: Learned::fresh(regimes),
+            pending: vec![[Pending::default(); HORIZONS]; regimes],
+            err2: [(0.0, 0); HORIZONS],
+            outside: [(0, 0); HORIZONS],
+            model_sha256: model_sha256.into(),
+            last_save_s: f64::NAN,
+        }
+    }
+
+    /// The weights of `regime` for a point `t` seconds ahead.
+    pub fn weights_at(&self, regime: usize, t: f64) -> [f64; EXPERTS] {
+        let (a, b, f) = blend(t);
+        let w = &self.learned.weights[regime];
+        std::array::from_fn(|e| w[a][e] * (1.0 - f) + w[b][e] * f)
+    }
+
+    fn scale_at(&self, t: f64) -> f64 {
+        if !self.cfg.calibrate {
+            return 1.0;
+        }
+        let (a, b, f) = blend(t);
+        let s = &self.learned.sigma_scale;
+        s[a] * (1.0 - f) + s[b] * f
+    }
+
+    /// The expert with the most weight at 5 s in `regime`.
+    pub fn dominant(&self, regime: usize) -> Kind {
+        let w = self.learned.weights[regime][HORIZONS - 1];
+        let k = (0..EXPERTS)
+            .max_by(|&a, &b| w[a].total_cmp(&w[b]))
+            .unwrap_or(0);
+        Kind::ALL[k]
+    }
+
+    /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
+    pub fn combine(&self, regime: usize, trajs: [&[Pt]; EXPERTS], dt: f64) -> Vec<Pt> {
+        (0..trajs[0].len())
+            .map(|k| {
+                let t = (k + 1) as f64 * dt;
+                let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
+                mix(&pts, &self.weights_at(regime, t), self.scale_at(t))
+            })
+            .collect()
+    }
+
+    /// One observed horizon `h` of a prediction of `regime`: its experts' points and the served
+    /// one (absolute), and where the vehicle was. Only a vehicle that `trains` counts.
+    pub fn observe(
+        &mut self,
+        regime: usize,
+        h: usize,
+        pts: &[Pt; EXPERTS],
+        served: &Pt,
+        truth: (f64, f64),
+        trains: bool,
+    ) {
+        if !trains {
+            return;
+        }
+        let w = self.learned.weights[regime][h];
+        let mean = (
+            (0..EXPERTS).map(|e| w[e] * pts[e].x).sum::<f64>(),
+            (0..EXPERTS).map(|e| w[e] * pts[e].y).sum::<f64>(),
+        );
+        let r = (mean.0 - truth.0, mean.1 - truth.1);
+        let r2 = r.0 * r.0 + r.1 * r.1;
+        if !r2.is_finite() {
+            return;
+        }
+        let unit = self.learned.error_scale_m2[h].max(1e-2);
+        let p = &mut self.pending[regime][h];
+        let g = self.cfg.max_gradient;
+        for (acc, q) in p.grad.iter_mut().zip(pts) {
+            let d = 2.0 * (r.0 * (q.x - mean.0) + r.1 * (q.y - mean.1)) / unit;
+            *acc += d.clamp(-g, g);
+        }
+        p.n += 1;
+        self.err2[h].0 += r2.min(1e4);
+        self.err2[h].1 += 1;
+        let m2 = PointError::of(
+            (served.x, served.y),
+            (served.sx, served.sy),
+            served.rho,
+            truth,
+        )
+        .m2;
+        self.outside[h].0 += u32::from(!(m2 <= CHI2_95));
+        self.outside[h].1 += 1;
+    }
+
+    /// Takes this tick's steps (see the module doc) and clears its sums.
+    pub fn step(&mut self) {
+        let (eta, share) = (self.cfg.eta, self.cfg.share);
+        for (w, p) in self.learned.weights.iter_mut().zip(self.pending.iter_mut()) {
+            for h in 0..HORIZONS {
+                if p[h].n == 0 {
+                    continue;
+                }
+                let n = p[h].n as f64;
+                let mut v: [f64; EXPERTS] =
+                    std::array::from_fn(|e| w[h][e] * (-eta * p[h].grad[e] / n).exp());
+                let sum: f64 = v.iter().sum();
+                for x in v.iter_mut() {
+                    *x = (1.0 - share) * *x / sum + share / EXPERTS as f64;
+                }
+                w[h] = v;
+                p[h] = Pending::default();
+                self.learned.steps += 1;
+            }
+        }
+        for h in 0..HORIZONS {
+            let (se, n) = std::mem::take(&mut self.err2[h]);
+            if n > 0 {
+                let mse = se / n as f64;
+                let s = &mut self.learned.error_scale_m2[h];
+                *s = if *s > 0.0 {
+                    0.98 * *s + 0.02 * mse
+                } else {
+                    mse
+                };
+            }
+            let (out, n) = std::mem::take(&mut self.outside[h]);
+            if n > 0 && self.cfg.calibrate {
+                // each point moves log(scale) by rate / 10 (up if outside, a twentieth of that
+                // down if inside), a tick by at most the rate
+                let rate = self.cfg.calibration_rate;
+                let push = (out as f64 - 0.05 * n as f64) * rate / CALIBRATION_POINTS;
+                let s = &mut self.learned.sigma_scale[h];
+                *s = (*s * push.clamp(-rate, rate).exp())
+                    .clamp(self.cfg.min_scale, self.cfg.max_scale);
+            }
+        }
+    }
+
+    /// What the saved state must have been learned with: the config's learning keys.
+    fn fingerprint(&self) -> String {
+        let c = &self.cfg;
+        format!(
+            "regimes={} eta={} share={} max_gradient={} calibrate={} rate={} scale={}..{}",
+            self.learned.weights.len(),
+            c.eta,
+            c.share,
+            c.max_gradient,
+            c.calibrate,
+            c.calibration_rate,
+            c.min_scale,
+            c.max_scale
+        )
+    }
+
+    /// Restores the state of `mixture.state_file` when it was learned for this model and config;
+    /// Ok(false): nothing restored (no file, or another model or config: a fresh start).
+    pub fn restore(&mut self) -> Result<bool> {
+        let path = Path::new(&self.cfg.state_file);
+        if self.cfg.state_file.is_empty() || !path.exists() {
+            return Ok(false);
+        }
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let saved: Saved = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a mixture state", path.display()))?;
+        if saved.version != 1
+            || saved.model_sha256 != self.model_sha256
+            || saved.config != self.fingerprint()
+        {
+            tracing::info!(file = %path.display(), "mixture state is of another model or config: starting fresh");
+            return Ok(false);
+        }
+        let l = saved.learned;
+        ensure!(
+            l.weights.len() == self.learned.weights.len() && valid(&l, &self.cfg),
+            "{}: weights or scales out of range",
+            path.display()
+        );
+        self.learned = l;
+        Ok(true)
+    }
+
+    /// Saves the state when `save_interval_s` has passed since the last save (scene time `now`).
+    pub fn maybe_save(&mut self, now: f64) -> Result<()> {
+        if self.cfg.state_file.is_empty() || !now.is_finite() {
+            return Ok(());
+        }
+        if self.last_save_s.is_finite() && (now - self.last_save_s).abs() < self.cfg.save_interval_s
+        {
+            return Ok(());
+        }
+        self.last_save_s = now;
+        self.save()
+    }
+
+    pub fn save(&self) -> Result<()> {
+        let path = Path::new(&self.cfg.state_file);
+        let saved = Saved {
+            version: 1,
+            model_sha256: self.model_sha256.clone(),
+            config: self.fingerprint(),
+            learned: self.learned.clone(),
+        };
+        let tmp = path.with_extension("tmp");
+        std::fs::write(&tmp, serde_json::to_vec(&saved)?)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    }
+
+    /// Forgets what was learned (`deeptrack replay --fresh`, experiments).
+    pub fn reset(&mut self) {
+        self.learned = Learned::fresh(self.learned.weights.len());
+        self.pending
+            .iter_mut()
+            .for_each(|p| *p = [Pending::default(); HORIZONS]);
+        self.err2 = [(0.0, 0); HORIZONS];
+        self.outside = [(0, 0); HORIZONS];
+    }
+}
+
+/// Every weight a distribution, every scale within its bounds.
+fn valid(l: &Learned, cfg: &MixtureConfig) -> bool {
+    let dist = |w: &[f64; EXPERTS]| {
+        w.iter().all(|x| x.is_finite() && *x >= 0.0) && (w.iter().sum::<f64>() - 1.0).abs() < 1e-6
+    };
+    l.weights.iter().flatten().all(dist)
+        && l.sigma_scale
+            .iter()
+            .all(|s| (cfg.min_scale..=cfg.max_scale).contains(s))
+        && l.error_scale_m2.iter().all(|s| s.is_finite() && *s >= 0.0)
+}
+
+/// The weighted mixture of Gaussians `pts`, moment-matched, its sigmas scaled by `scale`.
+pub fn mix(pts: &[Pt; EXPERTS], w: &[f64; EXPERTS], scale: f64) -> Pt {
+    let x: f64 = (0..EXPERTS).map(|e| w[e] * pts[e].x).sum();
+    let y: f64 = (0..EXPERTS).map(|e| w[e] * pts[e].y).sum();
+    let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
+    for e in 0..EXPERTS {
+        let p = &pts[e];
+        let (dx, dy) = (p.x - x, p.y - y);
+        cxx += w[e] * (p.sx * p.sx + dx * dx);
+        cyy += w[e] * (p.sy * p.sy + dy * dy);
+        cxy += w[e] * (p.rho * p.sx * p.sy + dx * dy);
+    }
+    let (sx, sy) = (cxx.max(1e-12).sqrt(), cyy.max(1e-12).sqrt());
+    Pt {
+        x,
+        y,
+        sx: sx * scale,
+        sy: sy * scale,
+        rho: (cxy / (sx * sy)).clamp(-0.999, 0.999),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pt(x: f64, y: f64, s: f64) -> Pt {
+        Pt {
+            x,
+            y,
+            sx: s,
+            sy: s,
+            rho: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_mixture_is_moment_matched() {
+        let p = [pt(0.0, 0.0, 1.0), pt(0.0, 4.0, 1.0), pt(2.0, 0.0, 1.0)];
+        let m = mix(&p, &[0.5, 0.5, 0.0], 1.0);
+        assert!((m.x, m.y) == (0.0, 2.0));
+        // each 1 m^2 plus the means' spread, 4 m^2 along
+        assert!((m.sx - 1.0).abs() < 1e-12 && (m.sy - 5f64.sqrt()).abs() < 1e-12);
+        let m = mix(&p, &[0.5, 0.0, 0.5], 2.0);
+        assert!((m.x - 1.0).abs() < 1e-12 && (m.sx - 2.0 * 2f64.sqrt()).abs() < 1e-12);
+        assert!((m.rho).abs() < 1e-12);
+        let one = mix(&p, &[0.0, 1.0, 0.0], 1.0);
+        assert_eq!((one.x, one.y, one.sx), (0.0, 4.0, 1.0));
+    }
+
+    fn mixture() -> Mixture {
+        Mixture::new(&MixtureConfig::default(), 2, "sha")
+    }
+
+    /// `ticks` ticks of 50 vehicles in regime 0 whose truth is expert `best`'s point plus noise
+    /// of 1 m a side; the others are 3 m off. Returns the served points' share inside the 95 %
+    /// ellipse per horizon.
+    fn train(m: &mut Mixture, ticks: usize, best: usize, trains: bool) -> [f64; HORIZONS] {
+        let mut seed = 7u64;
+        let mut noise = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * 3f64.sqrt()
+        };
+        let mut inside = [0usize; HORIZONS];
+        for _ in 0..ticks {
+            for _ in 0..50 {
+                let truth = (noise(), 100.0 + noise());
+                let pts: [Pt; 3] = std::array::from_fn(|e| {
+                    if e == best {
+                        pt(0.0, 100.0, 1.0)
+                    } else {
+                        pt(3.0 * (e as f64 - 1.0), 103.0, 1.0)
+                    }
+                });
+                for (h, count) in inside.iter_mut().enumerate() {
+                    let served = mix(&pts, &m.learned.weights[0][h], m.scale_at(h as f64 + 1.0));
+                    let m2 =
+                        PointError::of((served.x, served.y), (served.sx, served.sy), 0.0, truth).m2;
+                    *count += usize::from(m2 <= CHI2_95);
+                    m.observe(0, h, &pts, &served, truth, trains);
+                }
+            }
+            m.step();
+        }
+        inside.map(|k| k as f64 / (50 * ticks.max(1)) as f64)
+    }
+
+    #[test]
+    fn the_weights_go_to_the_best_expert_and_follow_a_change() {
+        let mut m = mixture();
+        train(&mut m, 100, 2, true);
+        for h in 0..HORIZONS {
+            assert!(
+                m.learned.weights[0][h][2] > 0.9,
+                "{h}: {:?}",
+                m.learned.weights[0][h]
+            );
+        }
+        assert_eq!(m.dominant(0), Kind::Decay);
+        // the other regime learned nothing
+        assert_eq!(m.learned.weights[1], [[1.0 / 3.0; 3]; HORIZONS]);
+        // then the network is right: within 20 s (100 ticks at 5 Hz) it holds most of the weight
+        train(&mut m, 100, 0, true);
+        assert!(
+            m.learned.weights[0][4][0] > 0.9,
+            "{:?}",
+            m.learned.weights[0][4]
+        );
+        // no weight below the fixed share's floor
+        let floor = m.cfg.share / 3.0;
+        assert!(m.learned.weights[0]
+            .iter()
+            .flatten()
+            .all(|&w| w >= floor * 0.999));
+    }
+
+    #[test]
+    fn vehicles_that_do_not_train_move_nothing_and_one_tick_moves_a_bounded_step() {
+        let mut m = mixture();
+        train(&mut m, 50, 1, false);
+        assert_eq!(m.learned, Learned::fresh(2));
+        let before = m.learned.weights[0];
+        train(&mut m, 1, 1, true);
+        let bound = m.cfg.eta * m.cfg.max_gradient;
+        for (after, before) in m.learned.weights[0].iter().zip(&before) {
+            for (a, b) in after.iter().zip(before) {
+                let moved = (a / b).ln().abs();
+                assert!(moved <= 2.0 * bound + 1e-9, "{moved}");
+            }
+        }
+    }
+
+    #[test]
+    fn calibration_brings_the_95_ellipse_to_95_percent() {
+        // every expert says sigma 1 m and the truth scatters uniformly by 1 m a side around the
+        // best one: the uniform's tails are short, so the unscaled ellipse holds too much
+        let mut off = Mixture::new(
+            &MixtureConfig {
+                calibrate: false,
+                ..MixtureConfig::default()
+            },
+            2,
+            "",
+        );
+        let unscaled = train(&mut off, 200, 2, true);
+        assert_eq!(off.learned.sigma_scale, [1.0; HORIZONS]);
+        let mut m = mixture();
+        train(&mut m, 600, 2, true);
+        let then = train(&mut m, 200, 2, true);
+        for h in 0..HORIZONS {
+            assert!(unscaled[h] > 0.98, "{h}: {unscaled:?}");
+            assert!(
+                (0.93..=0.97).contains(&then[h]),
+                "{h}: {then:?}, scale {:?}",
+                m.learned.sigma_scale
+            );
+        }
+        assert!(m.learned.sigma_scale.iter().all(|&s| s < 1.0));
+    }
+
+    #[test]
+    fn the_state_round_trips_only_for_its_model_and_config() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("mixture.json").display().to_string();
+        let cfg = MixtureConfig {
+            state_file: file.clone(),
+            ..MixtureConfig::default()
+        };
+        let mut m = Mixture::new(&cfg, 2, "sha-a");
+        train(&mut m, 30, 2, true);
+        m.save().unwrap();
+        let mut same = Mixture::new(&cfg, 2, "sha-a");
+        assert!(same.restore().unwrap());
+        assert_eq!(same.learned, m.learned);
+        let mut other_model = Mixture::new(&cfg, 2, "sha-b");
+        assert!(!other_model.restore().unwrap());
+        assert_eq!(other_model.learned, Learned::fresh(2));
+        let faster = MixtureConfig {
+            eta: 0.5,
+            ..cfg.clone()
+        };
+        assert!(!Mixture::new(&faster, 2, "sha-a").restore().unwrap());
+        std::fs::write(&file, b"{\"version\": 1").unwrap();
+        assert!(Mixture::new(&cfg, 2, "sha-a").restore().is_err());
+    }
+}
