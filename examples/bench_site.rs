@@ -4,6 +4,7 @@
 //! it); the best of three alternating medians each. Then each stage on its own: snapshot,
 //! inference, what follows inference up to the published tick, and its text.
 //!   taskset -c 1 cargo run --release --example bench_site -- --seconds 3 [--model M] [--buckets 1,8,32,64]
+//!     [--mixture off]   (serve the network, as before the mixture: the default config otherwise)
 
 use deeptrack::config::Config;
 use deeptrack::ingest::{Observed, Position};
@@ -37,6 +38,8 @@ fn main() -> anyhow::Result<()> {
     )?;
     let budget: f64 = arg("--seconds", "3").parse()?;
     let n: usize = arg("--vehicles", "200").parse()?;
+    let mut serving = Config::default();
+    serving.mixture.enabled = arg("--mixture", "on") != "off";
     let cfg: Config = Config::from_file("deploy/site/config.toml".as_ref())?;
     let site = Site::load(&cfg.site)?.expect("the example site has a map");
     let (mut sc, g) = synth::loaded_scene(n, &model.iface);
@@ -67,7 +70,7 @@ fn main() -> anyhow::Result<()> {
     let mut best = [f64::INFINITY; 2];
     for _round in 0..3 {
         for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-            let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+            let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
             let mut next = 0;
             let tick = median(budget, || {
                 let mut job = sc.snapshot(g);
@@ -84,7 +87,7 @@ fn main() -> anyhow::Result<()> {
     let mut json_serde = [0.0; 2];
     let mut placed = 0.0;
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+        let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
         let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?);
         json[k] = median(budget, || {
             std::hint::black_box(Published::new(r.clone()));
@@ -111,7 +114,7 @@ fn main() -> anyhow::Result<()> {
     // the tick's stages on their own: snapshot, inference, everything after it, JSON
     let mut stages = [[0.0; 3]; 2];
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-        let pl = Pipeline::new(&Config::default(), &model.iface, None).with_site(with);
+        let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
         let job = sc.snapshot(g);
         let preds = model.predict(&job.inputs)?;
         stages[k] = [
