@@ -31,7 +31,7 @@ fn benches(c: &mut Criterion) {
     for n in [50, 200, 500] {
         let (mut sc, g) = synth::loaded_scene(n, &model.iface);
         // live scoring on: each run is the next tick
-        let pl = Pipeline::new(&cfg, &model.iface, None);
+        let pl = Pipeline::new(&cfg, &model.iface, None, None);
         let mut next = 0;
         grp.bench_function(BenchmarkId::from_parameter(n), |b| {
             b.iter(|| {

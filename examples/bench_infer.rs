@@ -93,7 +93,7 @@ fn main() -> anyhow::Result<()> {
             let (mut sc, g) = synth::loaded_scene(n, &m.iface);
             let mut n_pred = 0;
             // live scoring on: each run is the next tick, so every horizon finds its records
-            let pl = Pipeline::new(&deeptrack::config::Config::default(), &m.iface, None);
+            let pl = Pipeline::new(&deeptrack::config::Config::default(), &m.iface, None, None);
             let mut next = 0;
             let t = median(budget, || {
                 let mut job = sc.snapshot(g);
@@ -131,7 +131,7 @@ fn main() -> anyhow::Result<()> {
             // side in the same run
             let mut off = deeptrack::config::Config::default();
             off.mixture.enabled = false;
-            let pl_off = Pipeline::new(&off, &m.iface, None);
+            let pl_off = Pipeline::new(&off, &m.iface, None, None);
             let t_pipeline_off = median(budget / 2.0, || {
                 job2.g += 1;
                 std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off));

@@ -8,6 +8,7 @@
 
 use deeptrack::config::Config;
 use deeptrack::ingest::{Observed, Position};
+use deeptrack::kinematic::{self, idm, Kind};
 use deeptrack::model::Model;
 use deeptrack::pipeline::{run_job, serve, Pipeline};
 use deeptrack::site::{self, Site};
@@ -70,7 +71,7 @@ fn main() -> anyhow::Result<()> {
     let mut best = [f64::INFINITY; 2];
     for _round in 0..3 {
         for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-            let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
+            let pl = Pipeline::new(&serving, &model.iface, None, with);
             let mut next = 0;
             let tick = median(budget, || {
                 let mut job = sc.snapshot(g);
@@ -87,7 +88,7 @@ fn main() -> anyhow::Result<()> {
     let mut json_serde = [0.0; 2];
     let mut placed = 0.0;
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-        let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
+        let pl = Pipeline::new(&serving, &model.iface, None, with);
         let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?);
         json[k] = median(budget, || {
             std::hint::black_box(Published::new(r.clone()));
@@ -114,7 +115,7 @@ fn main() -> anyhow::Result<()> {
     // the tick's stages on their own: snapshot, inference, everything after it, JSON
     let mut stages = [[0.0; 3]; 2];
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
-        let pl = Pipeline::new(&serving, &model.iface, None).with_site(with);
+        let pl = Pipeline::new(&serving, &model.iface, None, with);
         let job = sc.snapshot(g);
         let preds = model.predict(&job.inputs)?;
         stages[k] = [
@@ -129,6 +130,29 @@ fn main() -> anyhow::Result<()> {
             }),
         ];
     }
+    // the idm expert of every vehicle (part of "after inference"): its leader, fit and rollout
+    let job = sc.snapshot(g);
+    let (dt, kin) = (model.iface.dt_s, &serving.kinematic);
+    let cvs: Vec<_> = (job.inputs.iter())
+        .map(|inp| {
+            let st = kinematic::State::of(&inp.ego, dt, kin);
+            kinematic::predict(Kind::Cv, &st, dt, model.iface.fut_len, kin)
+        })
+        .collect();
+    let led = (job.inputs.iter())
+        .filter(|inp| idm::leader(inp, &model.iface).is_some())
+        .count();
+    let idm_s = median(budget, || {
+        for (inp, cv) in job.inputs.iter().zip(&cvs) {
+            let lead = idm::leader(inp, &model.iface);
+            std::hint::black_box(idm::predict(cv.clone(), &inp.ego, lead, dt));
+        }
+    });
+    println!(
+        "{{\"kind\": \"idm_expert\", \"vehicles\": {}, \"with_leader\": {led}, \"idm_ms\": {:.3}}}",
+        job.inputs.len(),
+        idm_s * 1e3
+    );
     for (k, name) in ["road frame", "site map"].into_iter().enumerate() {
         let m = if k == 1 { matching } else { 0.0 };
         let [snapshot, inference, after] = stages[k];

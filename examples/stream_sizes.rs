@@ -7,7 +7,7 @@ fn main() -> anyhow::Result<()> {
     let n: usize = std::env::args().nth(1).map_or(Ok(500), |a| a.parse())?;
     let (mut scene, last) = deeptrack::synth::loaded_scene(n, &model.iface);
     let job = scene.snapshot(last);
-    let pl = deeptrack::pipeline::Pipeline::new(&Default::default(), &model.iface, None);
+    let pl = deeptrack::pipeline::Pipeline::new(&Default::default(), &model.iface, None, None);
     let tick = deeptrack::pipeline::run_job(&model, &job, &pl)?;
     let full = serde_json::to_string(&tick)?.len();
     println!(

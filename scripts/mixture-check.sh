@@ -62,12 +62,12 @@ f = lambda v: " / ".join(f"{x:.3f}" for x in v)
 def line(name):
     r = json.load(open(f"{o}/{name}.json")); l = r["live"]
     served = l["rmse_m"]; cv = l["cv_rmse_m"]
-    best = [min(a, b, c) for a, b, c in zip(l["network_rmse_m"], cv, l["decay_rmse_m"])]
-    print(f"| {name} | {l['n_scored']} | {f(served)} | {f(l['network_rmse_m'])} | {f(cv)} | {f(l['decay_rmse_m'])} "
+    best = [min(x) for x in zip(l["network_rmse_m"], cv, l["decay_rmse_m"], l["idm_rmse_m"])]
+    print(f"| {name} | {l['n_scored']} | {f(served)} | {f(l['network_rmse_m'])} | {f(cv)} | {f(l['decay_rmse_m'])} | {f(l['idm_rmse_m'])} "
           f"| {f([100 * (s / b - 1) for s, b in zip(served, best)])} | {f([100 * (s / c - 1) for s, c in zip(served, cv)])} "
           f"| {f(l['inside_95'])} |")
-print("| run | n | served RMSE 1-5 s (m) | network | cv | decay | served vs best expert (%) | served vs cv (%) | served inside 95 % |")
-print("|---|---|---|---|---|---|---|---|---|")
+print("| run | n | served RMSE 1-5 s (m) | network | cv | decay | idm | served vs best expert (%) | served vs cv (%) | served inside 95 % |")
+print("|---|---|---|---|---|---|---|---|---|---|")
 for mode in ("mixture", "fallback"):
     for run in ("us101_p1", "us101_p2", "sumo_a", "sumo_b"):
         line(f"{run}_{mode}")
@@ -75,12 +75,12 @@ line("seq_sumo"); line("seq_us101_p2")
 print("\nwarm-up on the SUMO scene, 30 s windows from a fresh mixture: served vs the best expert (%)")
 for k in range(10):
     l = json.load(open(f"{o}/warmup_{k}.json"))["live"]
-    best = [min(x) for x in zip(l["network_rmse_m"], l["cv_rmse_m"], l["decay_rmse_m"])]
+    best = [min(x) for x in zip(l["network_rmse_m"], l["cv_rmse_m"], l["decay_rmse_m"], l["idm_rmse_m"])]
     print(f"  {30 * k:>3}-{30 * k + 30} s: {f([100 * (s / b - 1) for s, b in zip(l['rmse_m'], best)])}, inside 95 % {f(l['inside_95'])}")
 a, b = (json.load(open(f"{o}/{n}.json"))["live"]["rmse_m"] for n in ("us101_p2_mixture", "seq_us101_p2"))
 print("US-101 second half after the SUMO window vs after its own first half (%):", f([100 * (y / x - 1) for x, y in zip(a, b)]))
 m = json.load(open(f"{o}/us101_quality_mixture.json"))["mixture"]
 print("US-101 after both halves: sigma scale", m["sigma_scale"], "steps", m["steps"])
 for r in m["regimes"]:
-    print(f"  {r['lane_band']:>6} {r['speed_band']:>6}: network {r['network']} cv {r['cv']} decay {r['decay']}")
+    print(f"  {r['lane_band']:>6} {r['speed_band']:>6}: network {r['network']} cv {r['cv']} decay {r['decay']} idm {r['idm']}")
 PYEOF

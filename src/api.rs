@@ -246,6 +246,9 @@ pub struct ByModel<T> {
     pub network: T,
     pub cv: T,
     pub decay: T,
+    /// The car-following expert (cv where a vehicle has no leader).
+    #[serde(default)]
+    pub idm: T,
     pub served: T,
 }
 
@@ -291,11 +294,16 @@ pub struct FallbackInfo {
 /// One regime's mixture weights at 1..5 s, per expert.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct RegimeWeights {
+    /// The carriageway on the site map (absent without a map).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub carriageway: Option<String>,
     pub lane_band: String,
     pub speed_band: String,
     pub network: Vec<f64>,
     pub cv: Vec<f64>,
     pub decay: Vec<f64>,
+    #[serde(default)]
+    pub idm: Vec<f64>,
 }
 
 /// The served mixture's settings and learned state (`quality::mixture`).

@@ -1,6 +1,6 @@
 //! What a tick computes after its snapshot, as stages in the order data flows:
 //! inference ([`run_job`]) → [`candidates`] (each vehicle's kinematic state once, the network's and
-//! both kinematic trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
+//! the three kinematic experts' trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
 //! of what this tick observes, the mixture's learning or the fallback decision, the served
 //! trajectories) → [`Pipeline::count`]
 //! (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
@@ -10,11 +10,11 @@ use std::sync::{Arc, Mutex};
 
 use crate::api::{MapPoint, NotPredicted, Point, Prediction, TickResult};
 use crate::config::{Config, KinematicConfig, PlausibilityConfig};
-use crate::kinematic::{self, Kind, Pt};
+use crate::kinematic::{self, idm, Kind, Pt};
 use crate::metrics::Metrics;
 use crate::model::{Gaussian, Interface, Model};
 use crate::plausible::{self, Violations};
-use crate::quality::{self, Quality};
+use crate::quality::{self, mixture::EXPERTS, Quality};
 use crate::scene::TickJob;
 use crate::site::Site;
 use crate::sync::lock;
@@ -32,10 +32,10 @@ pub struct Pipeline {
     pub site: Option<Arc<Site>>,
 }
 
-/// Every vehicle's three trajectories of one tick, relative to its position at t0.
+/// Every vehicle's expert trajectories of one tick, relative to its position at t0.
 pub struct Candidates {
     /// Per vehicle, in [`Kind`] order.
-    pub trajs: Vec<[Vec<Pt>; 3]>,
+    pub trajs: Vec<[Vec<Pt>; EXPERTS]>,
     /// The network's trajectory was finite (else it holds the constant-velocity one).
     pub net_ok: Vec<bool>,
     pub speeds: Vec<f64>,
@@ -69,18 +69,33 @@ pub fn serve(
 #[derive(Debug, Clone)]
 pub struct Served {
     pub traj: Vec<Pt>,
-    /// `mixture`, or the one predictor served (`network`, `cv`, `decay`).
+    /// `mixture`, or the one predictor the fallback serves (`network`, `cv`, `decay`).
     pub model: &'static str,
     /// The mixture's expert with the most weight at 5 s.
     pub expert: Option<Kind>,
 }
 
 impl Pipeline {
-    pub fn new(cfg: &Config, iface: &Interface, metrics: Option<Arc<Metrics>>) -> Pipeline {
+    /// `site`: the site map, if any (predictions are published on it too, and the mixture learns
+    /// per carriageway).
+    pub fn new(
+        cfg: &Config,
+        iface: &Interface,
+        metrics: Option<Arc<Metrics>>,
+        site: Option<Arc<Site>>,
+    ) -> Pipeline {
         let registry = metrics
             .as_ref()
             .map_or_else(prometheus::Registry::new, |m| m.registry.clone());
-        let mut q = Quality::new(cfg, iface.dt_s, &registry);
+        let roads: Vec<quality::Road> = site
+            .iter()
+            .flat_map(|s| &s.carriageways)
+            .map(|c| quality::Road {
+                name: Some(c.name.clone()),
+                lanes: c.lanes.len() as i32,
+            })
+            .collect();
+        let mut q = Quality::new(cfg, iface.dt_s, &registry, &roads);
         if !cfg.mixture.state_file.is_empty() {
             // the learned state belongs to this model file
             q.mixture.model_sha256 = crate::model::sha256_file(&cfg.model)
@@ -99,17 +114,12 @@ impl Pipeline {
             coast_sigma_mps: cfg.tracker.coast_sigma_mps,
             quality: Arc::new(Mutex::new(q)),
             metrics,
-            site: None,
+            site,
         }
     }
 
-    pub fn with_site(mut self, site: Option<Arc<Site>>) -> Pipeline {
-        self.site = site;
-        self
-    }
-
     /// Scores the predictions whose horizons this tick observes (the mixture learns from them),
-    /// lets the fallback decide, and builds what each vehicle is served: the mixture of its three
+    /// lets the fallback decide, and builds what each vehicle is served: the mixture of its experts'
     /// trajectories (`mixture.enabled`), else the fallback's choice (the network falls back to cv
     /// where it was not finite); records this tick's predictions for scoring.
     pub fn choose(&self, job: &TickJob, c: &Candidates, dt: f64) -> Vec<Served> {
@@ -130,8 +140,9 @@ impl Pipeline {
             .map(|i| {
                 let t = &c.trajs[i];
                 if q.mixture.cfg.enabled {
-                    let regime = q.regime(job.lanes[i], c.speeds[i]);
-                    let mut traj = q.mixture.combine(regime, [&t[0], &t[1], &t[2]], dt);
+                    let cw = job.carriageways.get(i).copied().unwrap_or(0);
+                    let regime = q.regime(cw, job.lanes[i], c.speeds[i]);
+                    let mut traj = q.mixture.combine(regime, t, dt);
                     // the blend of plausible trajectories with weights that change along them
                     // is held to the same bounds
                     plausible::clamp(&mut traj, dt, c.reversing[i], &self.plausibility);
@@ -142,7 +153,8 @@ impl Pipeline {
                         expert,
                     };
                 }
-                let kind = match q.fallback.serving(q.lane_band(job.lanes[i])) {
+                let cw = job.carriageways.get(i).copied().unwrap_or(0);
+                let kind = match q.fallback.serving(q.lane_band(cw, job.lanes[i])) {
                     Kind::Network if !c.net_ok[i] => Kind::Cv,
                     k => k,
                 };
@@ -156,16 +168,15 @@ impl Pipeline {
         let entries: Vec<quality::Entry> = (0..n)
             .map(|i| quality::Entry {
                 serial: job.serials[i],
+                carriageway: job.carriageways.get(i).copied().unwrap_or(0),
                 lane: job.lanes[i],
                 speed_mps: c.speeds[i],
                 trains: job.trains.get(i).copied().unwrap_or(false),
                 origin: job.origins[i],
-                trajs: [
-                    &c.trajs[i][0],
-                    &c.trajs[i][1],
-                    &c.trajs[i][2],
-                    &served[i].traj,
-                ],
+                trajs: std::array::from_fn(|m| match c.trajs[i].get(m) {
+                    Some(t) => t.as_slice(),
+                    None => served[i].traj.as_slice(),
+                }),
             })
             .collect();
         q.record(job.g, &entries);
@@ -229,7 +240,8 @@ impl Pipeline {
     }
 }
 
-/// Per vehicle: its kinematic state (once), the network's trajectory and both kinematic ones, each
+/// Per vehicle: its kinematic state (once), the network's trajectory and the kinematic experts' (idm
+/// behind the leader of its neighbour grid), each
 /// clamped to what is physically plausible, widened by the coasting uncertainty of a vehicle
 /// coasted through a dropout. A network trajectory that is not finite is replaced by cv's.
 pub fn candidates(
@@ -251,10 +263,13 @@ pub fn candidates(
         let hist = &job.inputs[i].ego;
         let state = kinematic::State::of(hist, dt, &pl.kinematic);
         let rev = plausible::reversing(hist, dt, pl.plausibility.reverse_threshold_m);
+        let cv = kinematic::predict(Kind::Cv, &state, dt, fut, &pl.kinematic);
+        let leader = idm::leader(&job.inputs[i], iface);
         let mut t = [
             steps.iter().map(Pt::from).collect::<Vec<_>>(),
-            kinematic::predict(Kind::Cv, &state, dt, fut, &pl.kinematic),
+            cv.clone(),
             kinematic::predict(Kind::Decay, &state, dt, fut, &pl.kinematic),
+            idm::predict(cv, hist, leader, dt),
         ];
         let mut ok = true;
         for (k, traj) in t.iter_mut().enumerate() {
@@ -278,7 +293,7 @@ pub fn candidates(
 
 /// A vehicle coasted for `coast` s: its position at t0 is extrapolated, so every point is less
 /// certain by `tracker.coast_sigma_mps` per second coasted.
-fn widen_coasted(trajs: &mut [Vec<Pt>; 3], coast: f64, pl: &Pipeline) {
+fn widen_coasted(trajs: &mut [Vec<Pt>; EXPERTS], coast: f64, pl: &Pipeline) {
     if coast <= 0.0 {
         return;
     }
@@ -393,7 +408,7 @@ mod tests {
     }
 
     fn pipeline() -> Pipeline {
-        Pipeline::new(&Config::default(), &iface(), None)
+        Pipeline::new(&Config::default(), &iface(), None, None)
     }
 
     #[test]
@@ -412,7 +427,7 @@ mod tests {
         // the fallback path serves cv for it; the mixture's network row is cv's too
         let mut fallback = Config::default();
         fallback.mixture.enabled = false;
-        let fb = Pipeline::new(&fallback, &iface(), None);
+        let fb = Pipeline::new(&fallback, &iface(), None, None);
         assert_eq!(
             fb.choose(&job, &c, 0.2)[2].model,
             "cv",

@@ -284,8 +284,8 @@ fn spawn_core(
     let (stream_tx, _) = broadcast::channel(cfg.limits.ws_client_queue);
     let latest = Arc::new(Mutex::new(Latest::default()));
     let health = Arc::new(Health::default());
-    let pipeline = crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()))
-        .with_site(site.clone());
+    let pipeline =
+        crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()), site.clone());
     let state = api::new_state(Parts {
         quality: pipeline.quality.clone(),
         cfg,

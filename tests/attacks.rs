@@ -824,13 +824,13 @@ async fn a_source_without_the_clock_role_cannot_move_the_mixture() {
     let clean = learned(false).await;
     let attacked = learned(true).await;
     assert!(clean["steps"].as_u64().unwrap() > 100, "{clean}");
-    let third = 1.0 / 3.0;
+    let even = 0.25; // four experts, evenly weighted at the start
     let moved = clean["regimes"]
         .as_array()
         .unwrap()
         .iter()
         .flat_map(|r| r["decay"].as_array().unwrap().clone())
-        .any(|w| (w.as_f64().unwrap() - third).abs() > 0.01);
+        .any(|w| (w.as_f64().unwrap() - even).abs() > 0.01);
     assert!(moved, "the tracker trained the mixture: {clean}");
     assert_eq!(
         attacked, clean,

@@ -218,3 +218,55 @@ fn sha256_hex(data: &[u8]) -> String {
         .map(|b| format!("{b:02x}"))
         .collect()
 }
+
+/// The idm expert (`src/kinematic/idm.rs`) on the daemon's own inputs gives the trajectories of
+/// the evaluation's `idm` baseline (`baselines.py`, `tests/fixtures/idm.json`): the same leader
+/// (or none), the same fit, the same rollout.
+#[test]
+fn the_idm_expert_equals_the_python_baseline() {
+    use deeptrack::kinematic::{self, idm, Kind};
+    let text =
+        std::fs::read_to_string(root().join("tests/fixtures/idm.json")).expect("idm fixture");
+    let fx: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let model = Model::load(&model_path(), &[1]).unwrap();
+    let (dt, fut) = (model.iface.dt_s, model.iface.fut_len);
+    let jobs = run_scene(&model);
+    let cfg = test_config().kinematic;
+    let (mut n, mut led, mut worst, mut braked) = (0, 0, 0.0f64, 0);
+    for p in fx["pairs"].as_array().unwrap() {
+        let (g, id) = (p["tick"].as_i64().unwrap(), p["id"].as_str().unwrap());
+        let job = jobs.get(&g).unwrap_or_else(|| panic!("tick {g} never ran"));
+        let k = job.ids.iter().position(|x| x == id).expect("predicted");
+        let inp = &job.inputs[k];
+        let cv = kinematic::predict(
+            Kind::Cv,
+            &kinematic::State::of(&inp.ego, dt, &cfg),
+            dt,
+            fut,
+            &cfg,
+        );
+        let lead = idm::leader(inp, &model.iface);
+        assert_eq!(
+            lead.is_some(),
+            p["leader"].as_bool().unwrap(),
+            "{id} at {g}"
+        );
+        led += usize::from(lead.is_some());
+        let cv_end = cv[fut - 1].y;
+        let got = idm::predict(cv, &inp.ego, lead, dt);
+        let want = p["idm"].as_array().unwrap();
+        assert_eq!(want.len(), fut);
+        for (q, w) in got.iter().zip(want) {
+            let w = as_f32s(w);
+            worst = worst.max((q.x - w[0] as f64).abs().max((q.y - w[1] as f64).abs()));
+        }
+        braked += usize::from(got[fut - 1].y < cv_end - 1.0);
+        n += 1;
+    }
+    assert_eq!(n, 60);
+    assert!(
+        led >= 50 && braked >= 5,
+        "{led} with a leader, {braked} held back by it"
+    );
+    assert!(worst < 1e-3, "max difference {worst} m");
+}

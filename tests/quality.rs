@@ -353,7 +353,8 @@ async fn the_served_mixture_learns_the_road_and_keeps_what_it_learned() {
     for h in 0..5 {
         let best = live.network_rmse_m[h]
             .min(live.cv_rmse_m[h])
-            .min(live.decay_rmse_m[h]);
+            .min(live.decay_rmse_m[h])
+            .min(live.idm_rmse_m[h]);
         assert!(
             live.rmse_m[h] <= 1.03 * best,
             "{} s: served {} best {best}",
@@ -375,7 +376,7 @@ async fn the_served_mixture_learns_the_road_and_keeps_what_it_learned() {
     );
     let saved: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cfg.mixture.state_file).unwrap()).unwrap();
-    assert_eq!(saved["version"], 1);
+    assert_eq!(saved["version"], 2, "the format of four experts");
     // a restart on the same model and config takes the saved state back
     let again = start(cfg.clone()).await;
     let restored = quality(&again.base).await.mixture.unwrap();
@@ -397,5 +398,5 @@ async fn the_served_mixture_learns_the_road_and_keeps_what_it_learned() {
     assert!(fresh
         .regimes
         .iter()
-        .all(|r| r.network.iter().all(|&w| (w - 0.3333).abs() < 1e-4)));
+        .all(|r| r.network.iter().all(|&w| w == 0.25)));
 }

@@ -453,6 +453,67 @@ async fn both_directions_in_one_daemon_never_neighbour_each_other() {
     assert_eq!(pick(&both, "w1").carriageway.as_deref(), Some("westbound"));
 }
 
+/// The served mixture learns per carriageway: westbound traffic alone moves westbound's weights
+/// only, and `/v1/quality` names each regime's carriageway.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_mixture_learns_each_carriageway_on_its_own() {
+    let site = example();
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    cfg.mixture.enabled = true;
+    let d = common::start(cfg).await;
+    let client = reqwest::Client::new();
+    for k in 0..=150 {
+        let t = k as f64 * 0.1;
+        let batch: Vec<_> = (0..3)
+            .map(|v| {
+                on_site(
+                    &site,
+                    &format!("w{v}"),
+                    1,
+                    v + 1,
+                    300.0 + 40.0 * v as f64,
+                    t,
+                )
+            })
+            .collect();
+        let r = common::post_updates(&client, &d.base, &batch).await;
+        assert_eq!(r.accepted, batch.len(), "{:?}", r.first_reason());
+    }
+    predictions_at(&d.base, 14.8).await;
+    let q: deeptrack::api::QualityReport = reqwest::get(format!("{}/v1/quality", d.base))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let m = q.mixture.expect("mixture");
+    assert!(m.steps > 0, "nothing learned");
+    let of = |name: &str| -> Vec<&deeptrack::api::RegimeWeights> {
+        let r: Vec<_> = m
+            .regimes
+            .iter()
+            .filter(|r| r.carriageway.as_deref() == Some(name))
+            .collect();
+        assert_eq!(r.len(), 12, "{name}: 3 lane bands x 4 speed bands");
+        r
+    };
+    let moved = |r: &&deeptrack::api::RegimeWeights| {
+        [&r.network, &r.cv, &r.decay, &r.idm]
+            .iter()
+            .any(|w| w.iter().any(|x| (x - 0.25).abs() > 1e-3))
+    };
+    assert_eq!(m.regimes.len(), 24);
+    assert!(
+        of("westbound").iter().any(moved),
+        "westbound learned nothing"
+    );
+    assert!(
+        !of("eastbound").iter().any(moved),
+        "eastbound moved without traffic"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn predictions_come_back_on_the_map_and_in_lat_lon() {
     let site = example();

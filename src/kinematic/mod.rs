@@ -1,7 +1,7 @@
-//! Kinematic predictors: the baselines the network is scored against live, and the fallback it is
-//! replaced by when it does worse (see [`crate::quality`]).
+//! Kinematic predictors: the experts the served mixture blends with the network and scores live
+//! beside it (see [`crate::quality`]).
 //!
-//! Both read the same resampled history the network reads (positions relative to the ego at `t0`,
+//! cv and decay read the same resampled history the network reads (positions relative to the ego at `t0`,
 //! road frame: `x` lateral, `y` along the direction of travel):
 //! - **cv**: constant velocity from the last two history points (the "CV" of every table in
 //!   `models/metrics.md`).
@@ -15,6 +15,8 @@
 //! measured errors and the scale that gives 95 % coverage (docs/quality.md).
 
 use crate::config::KinematicConfig;
+
+pub mod idm;
 
 /// One predicted point relative to the ego's position at `t0`, in f64.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -44,16 +46,18 @@ pub enum Kind {
     Network = 0,
     Cv = 1,
     Decay = 2,
+    Idm = 3,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 3] = [Kind::Network, Kind::Cv, Kind::Decay];
+    pub const ALL: [Kind; 4] = [Kind::Network, Kind::Cv, Kind::Decay, Kind::Idm];
 
     pub fn as_str(self) -> &'static str {
         match self {
             Kind::Network => "network",
             Kind::Cv => "cv",
             Kind::Decay => "decay",
+            Kind::Idm => "idm",
         }
     }
 }

@@ -1,4 +1,4 @@
-//! What the daemon serves: a per-horizon mixture of the three experts (the network, cv, decay),
+//! What the daemon serves: a per-horizon mixture of the four experts (the network, cv, decay, idm),
 //! its weights learned live per regime from the scored predictions, and a per-horizon scale on its
 //! covariance that holds the live 95 % ellipse coverage at 0.95.
 //!
@@ -44,7 +44,10 @@ use crate::config::MixtureConfig;
 use crate::kinematic::{Kind, Pt};
 
 /// The experts, in [`Kind`] order.
-pub const EXPERTS: usize = 3;
+pub const EXPERTS: usize = Kind::ALL.len();
+
+/// The state file's format: 2 since idm joined the experts (a file of three experts starts fresh).
+const STATE_VERSION: u32 = 2;
 
 /// The number of points a tick that move the calibration by its whole rate.
 const CALIBRATION_POINTS: f64 = 10.0;
@@ -81,6 +84,14 @@ struct Saved {
     model_sha256: String,
     config: String,
     learned: Learned,
+}
+
+/// What a state file was learned for, read before its weights (whose shape depends on it).
+#[derive(Deserialize)]
+struct Header {
+    version: u32,
+    model_sha256: String,
+    config: String,
 }
 
 /// This tick's sums, per regime and horizon.
@@ -149,7 +160,7 @@ impl Mixture {
     }
 
     /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
-    pub fn combine(&self, regime: usize, trajs: [&[Pt]; EXPERTS], dt: f64) -> Vec<Pt> {
+    pub fn combine(&self, regime: usize, trajs: &[Vec<Pt>; EXPERTS], dt: f64) -> Vec<Pt> {
         (0..trajs[0].len())
             .map(|k| {
                 let t = (k + 1) as f64 * dt;
@@ -273,15 +284,17 @@ impl Mixture {
         }
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let saved: Saved = serde_json::from_str(&text)
+        let head: Header = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a mixture state", path.display()))?;
-        if saved.version != 1
-            || saved.model_sha256 != self.model_sha256
-            || saved.config != self.fingerprint()
+        if head.version != STATE_VERSION
+            || head.model_sha256 != self.model_sha256
+            || head.config != self.fingerprint()
         {
-            tracing::info!(file = %path.display(), "mixture state is of another model or config: starting fresh");
+            tracing::info!(file = %path.display(), "mixture state is of another version, model or config: starting fresh");
             return Ok(false);
         }
+        let saved: Saved = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a mixture state", path.display()))?;
         let l = saved.learned;
         ensure!(
             l.weights.len() == self.learned.weights.len() && valid(&l, &self.cfg),
@@ -308,7 +321,7 @@ impl Mixture {
     pub fn save(&self) -> Result<()> {
         let path = Path::new(&self.cfg.state_file);
         let saved = Saved {
-            version: 1,
+            version: STATE_VERSION,
             model_sha256: self.model_sha256.clone(),
             config: self.fingerprint(),
             learned: self.learned.clone(),
@@ -380,15 +393,20 @@ mod tests {
 
     #[test]
     fn the_mixture_is_moment_matched() {
-        let p = [pt(0.0, 0.0, 1.0), pt(0.0, 4.0, 1.0), pt(2.0, 0.0, 1.0)];
-        let m = mix(&p, &[0.5, 0.5, 0.0], 1.0);
+        let p = [
+            pt(0.0, 0.0, 1.0),
+            pt(0.0, 4.0, 1.0),
+            pt(2.0, 0.0, 1.0),
+            pt(9.0, 9.0, 1.0),
+        ];
+        let m = mix(&p, &[0.5, 0.5, 0.0, 0.0], 1.0);
         assert!((m.x, m.y) == (0.0, 2.0));
         // each 1 m^2 plus the means' spread, 4 m^2 along
         assert!((m.sx - 1.0).abs() < 1e-12 && (m.sy - 5f64.sqrt()).abs() < 1e-12);
-        let m = mix(&p, &[0.5, 0.0, 0.5], 2.0);
+        let m = mix(&p, &[0.5, 0.0, 0.5, 0.0], 2.0);
         assert!((m.x - 1.0).abs() < 1e-12 && (m.sx - 2.0 * 2f64.sqrt()).abs() < 1e-12);
         assert!((m.rho).abs() < 1e-12);
-        let one = mix(&p, &[0.0, 1.0, 0.0], 1.0);
+        let one = mix(&p, &[0.0, 1.0, 0.0, 0.0], 1.0);
         assert_eq!((one.x, one.y, one.sx), (0.0, 4.0, 1.0));
     }
 
@@ -411,7 +429,7 @@ mod tests {
         for _ in 0..ticks {
             for _ in 0..50 {
                 let truth = (noise(), 100.0 + noise());
-                let pts: [Pt; 3] = std::array::from_fn(|e| {
+                let pts: [Pt; EXPERTS] = std::array::from_fn(|e| {
                     if e == best {
                         pt(0.0, 100.0, 1.0)
                     } else {
@@ -434,7 +452,8 @@ mod tests {
     #[test]
     fn the_weights_go_to_the_best_expert_and_follow_a_change() {
         let mut m = mixture();
-        train(&mut m, 100, 2, true);
+        // from an even start (a quarter each), 24 s at 5 Hz
+        train(&mut m, 120, 2, true);
         for h in 0..HORIZONS {
             assert!(
                 m.learned.weights[0][h][2] > 0.9,
@@ -444,7 +463,10 @@ mod tests {
         }
         assert_eq!(m.dominant(0), Kind::Decay);
         // the other regime learned nothing
-        assert_eq!(m.learned.weights[1], [[1.0 / 3.0; 3]; HORIZONS]);
+        assert_eq!(
+            m.learned.weights[1],
+            [[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS]
+        );
         // then the network is right: within 20 s (100 ticks at 5 Hz) it holds most of the weight
         train(&mut m, 100, 0, true);
         assert!(
@@ -453,7 +475,7 @@ mod tests {
             m.learned.weights[0][4]
         );
         // no weight below the fixed share's floor
-        let floor = m.cfg.share / 3.0;
+        let floor = m.cfg.share / EXPERTS as f64;
         assert!(m.learned.weights[0]
             .iter()
             .flatten()
@@ -526,6 +548,16 @@ mod tests {
             ..cfg.clone()
         };
         assert!(!Mixture::new(&faster, 2, "sha-a").restore().unwrap());
+        // a file of the three-expert format (version 1) starts fresh, without an error
+        let mut old: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        old["version"] = 1.into();
+        old["learned"]["weights"] =
+            serde_json::to_value([[[0.5, 0.25, 0.25]; HORIZONS]; 2]).unwrap();
+        std::fs::write(&file, old.to_string()).unwrap();
+        let mut v1 = Mixture::new(&cfg, 2, "sha-a");
+        assert!(!v1.restore().unwrap());
+        assert_eq!(v1.learned, Learned::fresh(2));
         std::fs::write(&file, b"{\"version\": 1").unwrap();
         assert!(Mixture::new(&cfg, 2, "sha-a").restore().is_err());
     }

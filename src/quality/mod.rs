@@ -35,10 +35,10 @@ use crate::kinematic::Pt;
 
 /// Horizons scored: 1..=5 s.
 pub const HORIZONS: usize = 5;
-/// Rows of the figures: the three predictors, and what was served.
-pub const MODELS: usize = 4;
-pub const SERVED: usize = 3;
-pub const MODEL_LABELS: [&str; MODELS] = ["network", "cv", "decay", "served"];
+/// Rows of the figures: the experts (in [`crate::kinematic::Kind`] order), and what was served.
+pub const MODELS: usize = mixture::EXPERTS + 1;
+pub const SERVED: usize = mixture::EXPERTS;
+pub const MODEL_LABELS: [&str; MODELS] = ["network", "cv", "decay", "idm", "served"];
 pub const LANE_BANDS: [&str; 3] = ["left", "middle", "right"];
 
 pub use score::{Acc, PointError, CHI2_95};
@@ -102,6 +102,8 @@ impl Table {
 #[derive(Debug, Clone)]
 struct Pending {
     serial: u64,
+    /// The mixture's regime (carriageway x lane band x speed band).
+    regime: u32,
     lane: u8,
     speed: u8,
     /// Its vehicle's source has the `clock` role: it trains the mixture.
@@ -122,6 +124,8 @@ struct TickRecord {
 /// What the worker hands over per predicted vehicle.
 pub struct Entry<'a> {
     pub serial: u64,
+    /// Its carriageway on the site map (0 without one).
+    pub carriageway: u16,
     pub lane: i32,
     pub speed_mps: f64,
     /// Its source has the `clock` role (only those train the mixture).
@@ -140,47 +144,9 @@ struct Handles {
     unscored: IntCounter,
 }
 
-/// Live self-scoring state.
-pub struct Quality {
-    steps_per_s: usize,
-    dt: f64,
-    n_lanes: i32,
-    speed_bands: Vec<f64>,
-    miss_radius: f64,
-    bucket_ticks: i64,
-    max_buckets: usize,
-    pending: VecDeque<TickRecord>,
-    /// Committed figures: since start, and per bucket (oldest first) for the windows.
-    pub total: Table,
-    buckets: VecDeque<(i64, Table)>,
-    /// The first bucket anything was committed to (the fallback waits for one full window).
-    first_bucket: Option<i64>,
-    handles: Handles,
-    spare: Vec<Vec<Pending>>,
-    pub fallback: fallback::Fallback,
-    pub mixture: mixture::Mixture,
-    /// Scene time of the latest tick seen.
-    pub now_s: f64,
-    pub last_g: Option<i64>,
-    pub started_g: Option<i64>,
-}
-
-fn speed_labels(bands: &[f64]) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut lo = 0.0;
-    for &b in bands {
-        out.push(format!("{lo}-{b}"));
-        lo = b;
-    }
-    out.push(format!("{lo}+"));
-    out
-}
-
-impl Quality {
-    pub fn new(cfg: &Config, dt: f64, registry: &Registry) -> Quality {
-        let steps_per_s = (1.0 / dt).round().max(1.0) as usize;
-        let speed = speed_labels(&cfg.quality.speed_bands_mps);
-        let n_speed = speed.len();
+impl Handles {
+    /// Registers the live-score series with `registry` and resolves every label combination.
+    fn new(registry: &Registry, speed: &[String]) -> Handles {
         let hist = prometheus::HistogramVec::new(
             HistogramOpts::new(
                 "deeptrack_prediction_error_meters",
@@ -218,7 +184,7 @@ impl Quality {
         let _ = registry.register(Box::new(unscored.clone()));
         let (mut error, mut inside95, mut misses) = (Vec::new(), Vec::new(), Vec::new());
         for lane in LANE_BANDS {
-            for sp in &speed {
+            for sp in speed {
                 for m in MODEL_LABELS {
                     misses.push(miss.with_label_values(&[m, lane, sp]));
                     for h in 1..=HORIZONS {
@@ -229,12 +195,86 @@ impl Quality {
                 }
             }
         }
+        Handles {
+            error,
+            inside95,
+            misses,
+            unscored,
+        }
+    }
+}
+
+/// Live self-scoring state.
+pub struct Quality {
+    steps_per_s: usize,
+    dt: f64,
+    /// Per carriageway (one without a map): its name on the map and its number of lanes.
+    pub roads: Vec<Road>,
+    speed_bands: Vec<f64>,
+    miss_radius: f64,
+    bucket_ticks: i64,
+    max_buckets: usize,
+    pending: VecDeque<TickRecord>,
+    /// Committed figures: since start, and per bucket (oldest first) for the windows.
+    pub total: Table,
+    buckets: VecDeque<(i64, Table)>,
+    /// The first bucket anything was committed to (the fallback waits for one full window).
+    first_bucket: Option<i64>,
+    handles: Handles,
+    spare: Vec<Vec<Pending>>,
+    pub fallback: fallback::Fallback,
+    pub mixture: mixture::Mixture,
+    /// Scene time of the latest tick seen.
+    pub now_s: f64,
+    pub last_g: Option<i64>,
+    pub started_g: Option<i64>,
+}
+
+/// What the figures and the mixture's regimes know of a carriageway.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Road {
+    /// Its name on the site map (None without a map).
+    pub name: Option<String>,
+    pub lanes: i32,
+}
+
+fn speed_labels(bands: &[f64]) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut lo = 0.0;
+    for &b in bands {
+        out.push(format!("{lo}-{b}"));
+        lo = b;
+    }
+    out.push(format!("{lo}+"));
+    out
+}
+
+impl Quality {
+    /// `roads`: the site map's carriageways (empty without a map: one road, `lanes.edges_m`).
+    pub fn new(cfg: &Config, dt: f64, registry: &Registry, roads: &[Road]) -> Quality {
+        let roads = if roads.is_empty() {
+            vec![Road {
+                name: None,
+                lanes: (cfg.lanes.edges_m.len() as i32 - 1).max(1),
+            }]
+        } else {
+            roads.to_vec()
+        };
+        let steps_per_s = (1.0 / dt).round().max(1.0) as usize;
+        let speed = speed_labels(&cfg.quality.speed_bands_mps);
+        let n_speed = speed.len();
+        let handles = Handles::new(registry, &speed);
         let bucket_ticks = ((cfg.quality.bucket_s / dt).round() as i64).max(1);
         let max_buckets = ((cfg.quality.window_s / cfg.quality.bucket_s).ceil() as usize).max(1);
         Quality {
             steps_per_s,
             dt,
-            n_lanes: (cfg.lanes.edges_m.len() as i32 - 1).max(1),
+            mixture: mixture::Mixture::new(
+                &cfg.mixture,
+                roads.len() * LANE_BANDS.len() * n_speed,
+                "",
+            ),
+            roads,
             speed_bands: cfg.quality.speed_bands_mps.clone(),
             miss_radius: cfg.quality.miss_radius_m,
             bucket_ticks,
@@ -243,15 +283,9 @@ impl Quality {
             total: Table::new(n_speed),
             buckets: VecDeque::new(),
             first_bucket: None,
-            handles: Handles {
-                error,
-                inside95,
-                misses,
-                unscored,
-            },
+            handles,
             spare: Vec::new(),
             fallback: fallback::Fallback::new(&cfg.fallback),
-            mixture: mixture::Mixture::new(&cfg.mixture, LANE_BANDS.len() * n_speed, ""),
             now_s: f64::NAN,
             last_g: None,
             started_g: None,
@@ -262,11 +296,11 @@ impl Quality {
         speed_labels(&self.speed_bands)
     }
 
-    /// Lane band of a lane number (1 = leftmost lane of `lanes.edges_m`).
-    pub fn lane_band(&self, lane: i32) -> usize {
+    /// Lane band of a lane number on carriageway `cw` (1 = its leftmost lane).
+    pub fn lane_band(&self, cw: u16, lane: i32) -> usize {
         if lane <= 1 {
             0
-        } else if lane >= self.n_lanes {
+        } else if lane >= self.road(cw).lanes {
             2
         } else {
             1
@@ -277,9 +311,16 @@ impl Quality {
         self.speed_bands.iter().take_while(|&&b| v >= b).count()
     }
 
-    /// The mixture's regime of a vehicle: its lane band x speed band.
-    pub fn regime(&self, lane: i32, speed_mps: f64) -> usize {
-        self.lane_band(lane) * self.total.n_speed + self.speed_band(speed_mps)
+    fn road(&self, cw: u16) -> &Road {
+        let last = self.roads.len() - 1;
+        &self.roads[(cw as usize).min(last)]
+    }
+
+    /// The mixture's regime of a vehicle: its carriageway x lane band x speed band.
+    pub fn regime(&self, cw: u16, lane: i32, speed_mps: f64) -> usize {
+        let cw = (cw as usize).min(self.roads.len() - 1);
+        (cw * LANE_BANDS.len() + self.lane_band(cw as u16, lane)) * self.total.n_speed
+            + self.speed_band(speed_mps)
     }
 
     fn handle(&self, lane: usize, speed: usize, model: usize, h: usize) -> usize {
@@ -309,7 +350,6 @@ impl Quality {
                 continue;
             };
             let rec = &mut self.pending[pos];
-            let n_speed = self.total.n_speed;
             for p in rec.recs.iter_mut() {
                 let Some(&(tx, ty)) = truth.get(&p.serial) else {
                     continue;
@@ -319,10 +359,10 @@ impl Quality {
                     p.obs[m][h] = PointError::of((q.x, q.y), (q.sx, q.sy), q.rho, (tx, ty));
                 }
                 p.seen |= 1 << h;
-                let experts = [p.pts[0][h], p.pts[1][h], p.pts[2][h]];
-                let regime = p.lane as usize * n_speed + p.speed as usize;
-                self.mixture
-                    .observe(regime, h, &experts, &p.pts[SERVED][h], (tx, ty), p.trains);
+                let experts = std::array::from_fn(|e| p.pts[e][h]);
+                let served = &p.pts[SERVED][h];
+                let regime = p.regime as usize;
+                (self.mixture).observe(regime, h, &experts, served, (tx, ty), p.trains);
             }
             if h == HORIZONS - 1 {
                 let rec = self.pending.remove(pos).expect("present");
@@ -423,7 +463,8 @@ impl Quality {
             }
             recs.push(Pending {
                 serial: e.serial,
-                lane: self.lane_band(e.lane) as u8,
+                regime: self.regime(e.carriageway, e.lane, e.speed_mps) as u32,
+                lane: self.lane_band(e.carriageway, e.lane) as u8,
                 speed: self.speed_band(e.speed_mps) as u8,
                 trains: e.trains,
                 pts,
@@ -477,12 +518,12 @@ mod tests {
     use super::*;
 
     fn quality() -> Quality {
-        Quality::new(&Config::default(), 0.2, &Registry::new())
+        Quality::new(&Config::default(), 0.2, &Registry::new(), &[])
     }
 
     /// A vehicle at 20 m/s; the "network" predicts 18 m/s, cv the truth, decay 21 m/s.
     fn run(q: &mut Quality, ticks: i64) {
-        let speeds = [18.0, 20.0, 21.0];
+        let speeds = [18.0, 20.0, 21.0, 20.0];
         let trajs: Vec<Vec<Pt>> = speeds
             .iter()
             .map(|v| {
@@ -505,11 +546,12 @@ mod tests {
                 g,
                 &[Entry {
                     serial: 7,
+                    carriageway: 0,
                     lane: 2,
                     speed_mps: 20.0,
                     trains: true,
                     origin: (1.0, y),
-                    trajs: [&trajs[0], &trajs[1], &trajs[2], &trajs[0]],
+                    trajs: [&trajs[0], &trajs[1], &trajs[2], &trajs[3], &trajs[0]],
                 }],
             );
         }
@@ -558,11 +600,12 @@ mod tests {
             0,
             &[Entry {
                 serial: 1,
+                carriageway: 0,
                 lane: 1,
                 speed_mps: 5.0,
                 trains: true,
                 origin: (0.0, 0.0),
-                trajs: [&traj, &traj, &traj, &traj],
+                trajs: [&traj, &traj, &traj, &traj, &traj],
             }],
         );
         for g in 1..=40 {
@@ -581,13 +624,36 @@ mod tests {
         let q = quality();
         assert_eq!(
             (
-                q.lane_band(1),
-                q.lane_band(3),
-                q.lane_band(7),
-                q.lane_band(8),
-                q.lane_band(9)
+                q.lane_band(0, 1),
+                q.lane_band(0, 3),
+                q.lane_band(0, 7),
+                q.lane_band(0, 8),
+                q.lane_band(0, 9)
             ),
             (0, 1, 1, 2, 2)
+        );
+        // on a map, each carriageway's own lanes; regimes per carriageway
+        let road = |name: &str, lanes| Road {
+            name: Some(name.into()),
+            lanes,
+        };
+        let reg = Registry::new();
+        let m = Quality::new(
+            &Config::default(),
+            0.2,
+            &reg,
+            &[road("nb", 3), road("sb", 5)],
+        );
+        assert_eq!((m.lane_band(0, 3), m.lane_band(1, 3)), (2, 1));
+        assert_eq!(m.mixture.learned.weights.len(), 2 * 3 * 4);
+        assert_eq!(
+            (
+                m.regime(0, 3, 30.0),
+                m.regime(1, 1, 0.0),
+                m.regime(9, 1, 0.0)
+            ),
+            (11, 12, 12),
+            "an unknown carriageway counts as the last"
         );
         assert_eq!(
             (q.speed_band(0.0), q.speed_band(5.0), q.speed_band(30.0)),

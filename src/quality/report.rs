@@ -76,24 +76,26 @@ impl Quality {
     fn mixture_info(&self) -> api::MixtureInfo {
         let m = &self.mixture;
         let speeds = self.speed_labels();
-        let regimes = LANE_BANDS
-            .iter()
-            .enumerate()
-            .flat_map(|(l, lane)| {
-                speeds
-                    .iter()
-                    .enumerate()
-                    .map(move |(s, speed)| (l, s, lane, speed))
-            })
-            .map(|(l, s, lane, speed)| {
-                let w = &m.learned.weights[l * speeds.len() + s];
+        // regimes are numbered carriageway, then lane band, then speed band: the order of `cells`
+        let mut cells = Vec::new();
+        for road in &self.roads {
+            for lane in LANE_BANDS {
+                cells.extend(speeds.iter().map(|speed| (road, lane, speed)));
+            }
+        }
+        let regimes = cells
+            .into_iter()
+            .zip(&m.learned.weights)
+            .map(|((road, lane, speed), w)| {
                 let of = |e: usize| w.iter().map(|h| (h[e] * 1e4).round() / 1e4).collect();
                 api::RegimeWeights {
+                    carriageway: road.name.clone(),
                     lane_band: lane.to_string(),
                     speed_band: speed.clone(),
                     network: of(Kind::Network as usize),
                     cv: of(Kind::Cv as usize),
                     decay: of(Kind::Decay as usize),
+                    idm: of(Kind::Idm as usize),
                 }
             })
             .collect();
@@ -152,6 +154,7 @@ impl<T, F: Fn(usize) -> T> ByModelOf<F> {
             network: (self.0)(Kind::Network as usize),
             cv: (self.0)(Kind::Cv as usize),
             decay: (self.0)(Kind::Decay as usize),
+            idm: (self.0)(Kind::Idm as usize),
             served: (self.0)(SERVED),
         }
     }

@@ -249,10 +249,11 @@ pub struct Live {
     pub n_scored: u64,
     pub rmse_m: Vec<f64>,
     pub inside_95: Vec<f64>,
-    /// The same for the network and constant velocity, on the same vehicles and ticks.
+    /// The same for each expert, on the same vehicles and ticks.
     pub network_rmse_m: Vec<f64>,
     pub cv_rmse_m: Vec<f64>,
     pub decay_rmse_m: Vec<f64>,
+    pub idm_rmse_m: Vec<f64>,
 }
 
 /// One model's totals between two reads: (n, sums of squared errors, counts inside 95 %).
@@ -295,6 +296,9 @@ pub fn live_delta(before: Option<&api::QualityReport>, after: &api::QualityRepor
             .map(rmse)
             .unwrap_or_default(),
         decay_rmse_m: delta(b.as_ref().map(|m| &m.decay), &a.decay)
+            .map(rmse)
+            .unwrap_or_default(),
+        idm_rmse_m: delta(b.as_ref().map(|m| &m.idm), &a.idm)
             .map(rmse)
             .unwrap_or_default(),
     })

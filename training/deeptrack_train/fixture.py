@@ -5,6 +5,8 @@ makes for a set of (vehicle, anchor) pairs, and the shipped model's outputs for 
 
 The Rust daemon (`tests/parity.rs`, `tests/server.rs`) must reproduce the inputs from the same rows and
 the outputs with tract; `training/tests/test_fixture.py` checks that the Python side still does.
+`idm.json` holds the `idm` baseline's trajectories for samples of the same scene: the daemon's idm
+expert (`src/kinematic/idm.rs`) must reproduce them from its own inputs.
 """
 
 from __future__ import annotations
@@ -101,6 +103,30 @@ def build_fixture(scene_csv: Path, onnx_path: Path, out_json: Path, n_pairs: int
     return fx
 
 
+def build_idm_fixture(scene_csv: Path, out_json: Path, n_pairs: int = 60, seed: int = 0) -> dict:
+    """The `idm` baseline on samples of the scene: most with a leader, a few without."""
+    from .baselines import idm, leader_histories
+
+    s = build_samples(read_ngsim_raw(scene_csv), anchor_stride=1)
+    owner = np.repeat(np.arange(len(s)), np.diff(s.ptr))
+    lead = leader_histories(len(s), owner, s.slot, s.nbr)
+    has = ~np.isnan(lead[:, 0, 0])
+    rng = np.random.default_rng(seed)
+    idx = np.sort(np.concatenate([rng.permutation(np.flatnonzero(has))[: n_pairs - 5], np.flatnonzero(~has)[:5]]))
+    out = idm(s.ego[idx], lead[idx])
+    fx = {
+        "description": "the idm baseline on the parity scene: see training/deeptrack_train/fixture.py",
+        "scene_csv": scene_csv.name,
+        "pairs": [
+            {"id": str(int(s.vid[k])), "tick": int(round(s.t0[k] / IFACE.dt_s)), "leader": bool(has[k]),
+             "idm": out[j].round(6).tolist()}
+            for j, k in enumerate(idx)
+        ],
+    }  # fmt: skip
+    out_json.write_text(json.dumps(fx))
+    return fx
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--scene", type=Path, default=None,
@@ -119,9 +145,10 @@ def main(argv=None) -> None:
     else:
         n = len(csv.read_text().splitlines()) - 1
     fx = build_fixture(csv, a.onnx, a.out / "parity.json")
+    ifx = build_idm_fixture(csv, a.out / "idm.json")
     n_veh = len(np.unique(read_ngsim_raw(csv).vid))
     print(f"[fixture] {csv}: {n} rows, {n_veh} vehicles; {len(fx['pairs'])} pairs of "
-          f"{fx['n_samples_in_scene']} samples")  # fmt: skip
+          f"{fx['n_samples_in_scene']} samples; idm: {len(ifx['pairs'])} pairs")  # fmt: skip
 
 
 if __name__ == "__main__":

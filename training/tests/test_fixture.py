@@ -6,7 +6,7 @@ import numpy as np
 
 from deeptrack_train.data import build_samples, to_dense
 from deeptrack_train.export import run_ort
-from deeptrack_train.fixture import participants
+from deeptrack_train.fixture import build_idm_fixture, participants
 from deeptrack_train.ngsim import read_ngsim_raw
 
 
@@ -27,3 +27,14 @@ def test_fixture_reproduces(root):
             np.testing.assert_allclose(nbr[k, int(sl)], h, atol=1e-4)
     pred = run_ort(root / "models/deeptrack.onnx", ego, nbr, mask)
     np.testing.assert_allclose(pred, [p["pred"] for p in fx["pairs"]], atol=1e-4)
+
+
+def test_idm_fixture_reproduces(root, tmp_path):
+    fx = json.loads((root / "tests/fixtures/idm.json").read_text())
+    again = build_idm_fixture(root / "tests/fixtures" / fx["scene_csv"], tmp_path / "idm.json")
+    assert [(p["id"], p["tick"], p["leader"]) for p in again["pairs"]] == [
+        (p["id"], p["tick"], p["leader"]) for p in fx["pairs"]
+    ]
+    np.testing.assert_allclose([p["idm"] for p in again["pairs"]], [p["idm"] for p in fx["pairs"]], atol=1e-5)
+    # most pairs follow a leader, and IDM then departs from constant velocity
+    assert sum(p["leader"] for p in fx["pairs"]) >= 50
