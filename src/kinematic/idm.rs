@@ -109,8 +109,9 @@ pub fn predict(cv: Vec<Pt>, hist: &[[f32; 2]], leader: Option<&[[f32; 2]]>, dt: 
     if !e.iter().chain(&l).all(|y| y.is_finite()) {
         return cv;
     }
-    let v_now = (e[n - 1] - e[n - 2]) / dt;
-    let vl = (l[n - 1] - l[n - 2]) / dt;
+    // the one velocity rule (the last two points), as cv reads it
+    let v_now = super::velocity(hist, dt).1;
+    let vl = super::velocity(lead, dt).1;
     let p = fit(&e, &l, dt, v_now);
     let (mut y, mut v, mut yl) = (0.0, v_now.max(0.0), l[n - 1]);
     let h = dt / SUBSTEPS as f64;
