@@ -504,16 +504,13 @@ async fn slow_bodies_deep_nesting_media_types_and_rate_limits() {
             .map(|k| json!({"id": format!("r{k}"), "t": t0, "x": 5.0, "y": k as f64}))
             .collect::<Vec<_>>())
     };
-    let one = reqwest::Client::new();
-    let post = |b: Value| one.post(format!("{}/v1/tracks", d.base)).json(&b).send();
+    // one connection for all three, so all three spend one budget (a pooled client may open another)
+    let mut one = TcpStream::connect(d.addr).await.unwrap();
     for t in [1.1, 1.2] {
-        let r = post(batch(t)).await.unwrap();
-        assert_eq!(r.status(), 200);
-        r.bytes().await.unwrap(); // read to the end: the connection goes back to the pool
+        let (s, r) = post_on(&mut one, "/v1/tracks", &batch(t)).await;
+        assert_eq!(s, 200, "{r}");
     }
-    let r = post(batch(1.3)).await.unwrap();
-    let s = r.status().as_u16();
-    let r: Value = r.json().await.unwrap();
+    let (s, r) = post_on(&mut one, "/v1/tracks", &batch(1.3)).await;
     assert_eq!((s, r["code"].as_str()), (429, Some("rate_limited")), "{r}");
     let m = metrics_text(&d, None).await;
     assert_eq!(
@@ -524,6 +521,42 @@ async fn slow_bodies_deep_nesting_media_types_and_rate_limits() {
         metric(&m, "deeptrack_http_refusals_total{code=\"body_timeout\"}"),
         1.0
     );
+}
+
+/// One HTTP/1.1 POST on a kept-alive connection, and the reply's status and JSON body.
+async fn post_on(s: &mut TcpStream, path: &str, body: &Value) -> (u16, Value) {
+    let body = body.to_string();
+    let head = format!(
+        "POST {path} HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        body.len()
+    );
+    s.write_all((head + &body).as_bytes()).await.unwrap();
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    loop {
+        let n = tokio::time::timeout(Duration::from_secs(10), s.read(&mut chunk))
+            .await
+            .expect("a reply within 10 s")
+            .unwrap();
+        assert!(n > 0, "the daemon closed the connection");
+        buf.extend_from_slice(&chunk[..n]);
+        let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") else {
+            continue;
+        };
+        let head = String::from_utf8_lossy(&buf[..end]).to_ascii_lowercase();
+        let len: usize = head
+            .lines()
+            .find_map(|l| l.strip_prefix("content-length:"))
+            .map(|v| v.trim().parse().unwrap())
+            .expect("a content-length");
+        if buf.len() >= end + 4 + len {
+            let status = head[9..12].parse().unwrap();
+            return (
+                status,
+                serde_json::from_slice(&buf[end + 4..end + 4 + len]).unwrap(),
+            );
+        }
+    }
 }
 
 /// A stream client that reads nothing, on a socket with a tiny receive buffer.
