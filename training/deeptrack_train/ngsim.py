@@ -12,7 +12,8 @@ Formats:
   * the per-vehicle metric CSV directory (`shared/data/ngsim-real/us101-0805-0835`): metres, no Lane_ID
     (derived from x with 3.66 m lanes), Frame_ID restarts per period (ordered by Global_Time);
   * the 2 Hz smoothed I-80 minute: raw 18 columns without header; each vehicle has its own phase, the
-    dataset builder interpolates onto the 0.2 s grid like the daemon does.
+    dataset builder interpolates onto the 0.2 s grid like the daemon does;
+  * the I-80 car-following pairs (`read_i80_pairs`): follower and leader per row, metres, 10 Hz.
 """
 
 from __future__ import annotations
@@ -153,3 +154,43 @@ def read_any(path: str | Path) -> Scene:
     if path.is_dir():
         return read_metric_dir(path)
     return read_ngsim_raw(path)
+
+
+@dataclass
+class PairsScene:
+    """The I-80 car-following pairs as one scene, and which of its tracks may be egos."""
+
+    scene: Scene
+    followers: set[int]  # track ids of follower rows (measured x); leader-only tracks are neighbours
+
+
+def read_i80_pairs(path: str | Path, gap_s: float = 0.3) -> PairsScene:
+    """`shared/data/ngsim-real/i80-0400-0415-car-following/pairs.csv.gz`: metres, 10 Hz, lanes 1-3.
+
+    Every row is a follower (local_x, local_y, lane_id) and its leader (preceding, preceding_local_y;
+    the leader's local_x is not given: it is in the follower's lane, so it takes the follower's x).
+    frame_id is common to all pairs, so the pairs are one scene and each other's neighbours. A vehicle
+    is kept once per frame: as a follower where it is one somewhere (its own x), else as a leader.
+    Its rows are split into tracks where the source changes or frames are more than `gap_s` apart,
+    so no track joins a measured x to a borrowed one; only follower tracks are egos.
+    """
+    import csv
+    import gzip
+
+    rows: dict[tuple[int, int], tuple[float, float, int, bool]] = {}
+    with gzip.open(path, "rt") as f:
+        for r in csv.DictReader(f):
+            frame, lane, x = int(float(r["frame_id"])), int(r["lane_id"]), float(r["local_x"])
+            rows[(int(r["vehicle_id"]), frame)] = (x, float(r["local_y"]), lane, True)
+            key = (int(r["preceding"]), frame)
+            if key not in rows or not rows[key][3]:
+                rows[key] = (x, float(r["preceding_local_y"]), lane, False)
+    keys = sorted(rows)
+    vid = np.array([k[0] for k in keys], np.int64)
+    frame = np.array([k[1] for k in keys], np.int64)
+    x, y, lane, own = (np.array([rows[k][i] for k in keys]) for i in range(4))
+    new = np.ones(len(keys), bool)
+    new[1:] = (vid[1:] != vid[:-1]) | (own[1:] != own[:-1]) | (frame[1:] - frame[:-1] > round(gap_s * 10))
+    track = np.cumsum(new) - 1
+    sc = Scene(vid=track, t=frame / 10.0, x=x, y=y, lane=lane.astype(np.int64), name=Path(path).name)
+    return PairsScene(sc, set(np.unique(track[own.astype(bool)]).tolist()))
