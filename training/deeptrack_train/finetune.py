@@ -1,8 +1,11 @@
-"""Fine-tuning on the real US-101 fragments of the first recording period, mixed with SUMO.
+"""Fine-tuning on real NGSIM traffic, mixed with SUMO.
 
 Documented split (the real data is never trained on outside it):
   * `us101_p1` (vehicles entering 08:05-08:20): by vehicle id 80/20 (seed 0) into fine-tuning and
     validation (model selection here, and the sigma calibration of `calibrate.py`);
+  * with `--i80-pairs true`, the I-80 car-following pairs (04:00-04:15, lanes 1-3; the shared README
+    says which pairs were dropped so that they share no vehicle with the I-80 minute): by follower
+    track 85/15 (seed 0) into fine-tuning and validation;
   * `us101_p2` (08:20-08:35) and the I-80 minute: test only, never read here.
 
 SUMO-trained drivers accelerate into an empty grid; the fragments hold ~13 % of the scene's vehicles,
@@ -29,7 +32,7 @@ import torch
 from .data import NoiseModel, Samples, build_samples, split_vids, to_batch
 from .evaluate import SHARED, us101_p1_vehicles
 from .model import mse_loss, nll_loss
-from .ngsim import read_metric_dir
+from .ngsim import read_i80_pairs, read_metric_dir
 from .train import evaluate_loss, load_ckpt, save_ckpt
 
 
@@ -47,6 +50,8 @@ class FinetuneConfig:
     max_sumo_val: int = 20_000
     seed: int = 0
     threads: int = 1
+    i80_pairs: bool = False
+    pairs_noise: bool = False
     # "mse": the means (all weights); "nll_head": only the output layer, through sigma and rho (the
     # means detached), so the uncertainty learns real data's spread without moving the predictions
     loss: str = "mse"
@@ -59,20 +64,67 @@ def us101_p1_split(shared: Path = SHARED, seed: int = 0) -> dict[str, Samples]:
     return {k: build_samples(sc, anchor_stride=1, vids=sp[k]) for k in ("train", "val")}
 
 
+PAIRS = "i80-0400-0415-car-following/pairs.csv.gz"
+
+
+def i80_pairs_split(shared: Path = SHARED, seed: int = 0) -> dict[str, Samples]:
+    """The I-80 pairs by follower track: {"train": 85 %, "val": 15 %} at every 0.2 s anchor."""
+    ps = read_i80_pairs(shared / PAIRS)
+    sp = split_vids(np.array(sorted(ps.followers)), seed, (0.85, 0.15, 0.0))
+    return {k: build_samples(ps.scene, anchor_stride=1, vids=sp[k]) for k in ("train", "val")}
+
+
+@dataclass
+class Source:
+    """Training samples of one kind, the noise model put on their histories, and the share of batches."""
+
+    samples: Samples
+    noise: NoiseModel | None
+    share: float
+
+
+def real_split(cfg: FinetuneConfig) -> tuple[list[Source], dict[str, Samples]]:
+    """The real training sources (batches in proportion to their sizes, `1 - sumo_share` of all) and
+    one validation set per source ("val_<name>")."""
+    parts = {"us101": us101_p1_split(Path(cfg.shared))}
+    if cfg.i80_pairs:
+        parts["i80pairs"] = i80_pairs_split(Path(cfg.shared))
+    n = sum(len(p["train"]) for p in parts.values())
+    # the pairs are EMD-smoothed: with `pairs_noise` they get the tracker noise model the daemon expects
+    noise = {"i80pairs": NoiseModel() if cfg.pairs_noise else None}
+    sources = [Source(p["train"], noise.get(k), (1 - cfg.sumo_share) * len(p["train"]) / n) for k, p in parts.items()]
+    return sources, {f"val_{k}": p["val"] for k, p in parts.items()}
+
+
+def draw_batch(sources: list[Source], batch: int, rng: np.random.Generator) -> dict:
+    """One batch from one source, the source drawn by its share."""
+    src = sources[rng.choice(len(sources), p=np.array([x.share for x in sources]) / sum(x.share for x in sources))]
+    idx = np.sort(rng.choice(len(src.samples), batch, replace=False))
+    return to_batch(src.samples.take(idx), src.noise, rng)
+
+
+def sumo_split(cfg: FinetuneConfig) -> tuple[Samples, Samples]:
+    """The SUMO training cache and `max_sumo_val` samples of its validation cache (fixed draw)."""
+    tr, va = Samples.load(Path(cfg.sumo) / "train.npz"), Samples.load(Path(cfg.sumo) / "val.npz")
+    return tr, va.take(np.sort(np.random.default_rng(7).choice(len(va), cfg.max_sumo_val, replace=False)))
+
+
 def finetune(cfg: FinetuneConfig) -> dict:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    real = us101_p1_split(Path(cfg.shared))
-    sumo_tr = Samples.load(Path(cfg.sumo) / "train.npz")
-    sumo_va = Samples.load(Path(cfg.sumo) / "val.npz")
-    sumo_va = sumo_va.take(np.sort(np.random.default_rng(7).choice(len(sumo_va), cfg.max_sumo_val, replace=False)))
+    sources, val = real_split(cfg)
+    if cfg.sumo_share > 0:
+        sumo_tr, sumo_va = sumo_split(cfg)
+        sources.append(Source(sumo_tr, NoiseModel(), cfg.sumo_share))
     model, ck = load_ckpt(cfg.base)
-    noise = NoiseModel()
     head = cfg.loss == "nll_head"
     if head:
+        # the head learns the raw sigma; calibrate.py scales it afterwards (as on a fresh head)
+        model.sigma_scale.fill_(1.0)
+        model.sigma_floor.fill_(0.0)
         for p_ in model.parameters():
             p_.requires_grad_(False)
         model.dec.op.requires_grad_(True)
@@ -80,22 +132,21 @@ def finetune(cfg: FinetuneConfig) -> dict:
     key = "nll" if head else "rmse"
 
     def score() -> dict:
-        r, s = evaluate_loss(model, real["val"], None), evaluate_loss(model, sumo_va, noise)
+        rec = {f"{k}_{key}": evaluate_loss(model, v, None)[key] for k, v in val.items()}
+        if cfg.sumo_share > 0:
+            rec[f"sumo_val_{key}"] = evaluate_loss(model, sumo_va, NoiseModel())[key]
         model.eval()
-        return {f"real_val_{key}": r[key], f"sumo_val_{key}": s[key], "score": r[key] + s[key]}
+        return {**rec, "score": sum(rec.values())}
 
     hist = [{"step": 0, **score()}]
     best = hist[0]["score"]
     save_ckpt(out / "best.pt", model, _as_train_cfg(ck), {"finetune": asdict(cfg), "history": hist})
-    print(f"[finetune] {len(real['train'])} real / {len(sumo_tr)} SUMO training samples; start {hist[0]}", flush=True)
+    sizes = {round(x.share, 3): len(x.samples) for x in sources}
+    print(f"[finetune] training samples by batch share {sizes}; start {hist[0]}", flush=True)
     t0 = time.time()
     model.eval()  # BatchNorm statistics stay as trained on SUMO
     for step in range(1, cfg.steps + 1):
-        if rng.random() < cfg.sumo_share:
-            b = to_batch(sumo_tr.take(np.sort(rng.choice(len(sumo_tr), cfg.batch, replace=False))), noise, rng)
-        else:
-            b = to_batch(real["train"].take(np.sort(rng.choice(len(real["train"]), cfg.batch, replace=False))),
-                         None, rng)  # fmt: skip
+        b = draw_batch(sources, cfg.batch, rng)
         pred = model.forward_sparse(b["ego"], b["nbr"], b["nbr_index"])
         if head:
             loss = nll_loss(torch.cat([pred[..., :2].detach(), pred[..., 2:]], -1), b["fut"])
@@ -119,7 +170,7 @@ def finetune(cfg: FinetuneConfig) -> dict:
 def _as_train_cfg(ck: dict):
     from .train import TrainConfig
 
-    return TrainConfig(**{k: v for k, v in ck["train_config"].items() if k in TrainConfig.__dataclass_fields__})
+    return TrainConfig(**{k: v for k, v in ck.get("train_config", {}).items() if k in TrainConfig.__dataclass_fields__})
 
 
 def main(argv=None) -> None:
@@ -127,7 +178,9 @@ def main(argv=None) -> None:
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in fields(FinetuneConfig):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+        kind = type(f.default)
+        conv = (lambda v: v.lower() in ("1", "true", "yes")) if kind is bool else kind
+        p.add_argument("--" + f.name.replace("_", "-"), type=conv, default=f.default)
     r = finetune(FinetuneConfig(**vars(p.parse_args(argv))))
     best = min(r["history"], key=lambda h: h["score"])
     print(f"[finetune] best at step {best['step']}: {best} -> {r['checkpoint']}")
