@@ -167,6 +167,8 @@ def datasets(cache: Path, shared: Path | None = SHARED,
         if max_sumo and len(s) > max_sumo:
             s = s.take(np.sort(np.random.default_rng(0).choice(len(s), max_sumo, replace=False)))
         out[name] = (s, NoiseModel())
+    # the unseen layout as simulated: what a clean (lidar-grade) tracker would give the model
+    out["sumo_test_unseen_layout_clean"] = (out["sumo_test_unseen_layout"][0], None)
     if shared is not None and shared.exists():
         for k, s in us101_periods(shared).items():
             out[k] = (s, None)

@@ -95,7 +95,10 @@ def test_tiny_training_run_learns(tmp_path):
     assert set(m2.state_dict()) - set(shared) == {"nbr_offset.lin.weight", "nbr_offset.lin.bias"}
     res = compare({"faithful": str(tmp_path / "run" / "best.pt"), "own": str(tmp_path / "own" / "best.pt")},
                   tmp_path, None)  # fmt: skip
-    assert set(res["datasets"]) == {"sumo_val_seen_layouts", "sumo_test_unseen_layout"}
+    assert set(res["datasets"]) == {"sumo_val_seen_layouts", "sumo_test_unseen_layout", "sumo_test_unseen_layout_clean"}
+    # the clean set is the same samples without the noise draw: CV (no noise, deterministic) is lower there
+    cv = {k: res["datasets"][k]["models"]["cv"]["rmse_m"][0] for k in res["datasets"]}
+    assert cv["sumo_test_unseen_layout_clean"] < cv["sumo_test_unseen_layout"]
     d = res["datasets"]["sumo_test_unseen_layout"]["models"]
     assert d["own"]["rmse_m"] != d["faithful"]["rmse_m"]
     # the change column is the relative RMSE difference to the first model, horizon by horizon
