@@ -177,6 +177,7 @@ def read_i80_pairs(path: str | Path, gap_s: float = 0.3) -> PairsScene:
     import csv
     import gzip
 
+    frames_per_s = 10  # frame_id counts the recording's 0.1 s frames
     rows: dict[tuple[int, int], tuple[float, float, int, bool]] = {}
     with gzip.open(path, "rt") as f:
         for r in csv.DictReader(f):
@@ -190,7 +191,7 @@ def read_i80_pairs(path: str | Path, gap_s: float = 0.3) -> PairsScene:
     frame = np.array([k[1] for k in keys], np.int64)
     x, y, lane, own = (np.array([rows[k][i] for k in keys]) for i in range(4))
     new = np.ones(len(keys), bool)
-    new[1:] = (vid[1:] != vid[:-1]) | (own[1:] != own[:-1]) | (frame[1:] - frame[:-1] > round(gap_s * 10))
+    new[1:] = (vid[1:] != vid[:-1]) | (own[1:] != own[:-1]) | (frame[1:] - frame[:-1] > round(gap_s * frames_per_s))
     track = np.cumsum(new) - 1
-    sc = Scene(vid=track, t=frame / 10.0, x=x, y=y, lane=lane.astype(np.int64), name=Path(path).name)
+    sc = Scene(vid=track, t=frame / frames_per_s, x=x, y=y, lane=lane.astype(np.int64), name=Path(path).name)
     return PairsScene(sc, set(np.unique(track[own.astype(bool)]).tolist()))
