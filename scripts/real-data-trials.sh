@@ -8,8 +8,8 @@
 #   real_only_noisy_pairs  the same, the pairs (EMD-smoothed) with the tracker noise model
 #   with_sumo              the same as real_only_noisy_pairs, half of the batches SUMO training scenes
 # Model selection inside each run: the validation splits only (finetune.py). Needs the SUMO sample
-# cache (scripts/rebuild-model.sh makes it, about 50 min; built here when missing). About 45 min on
-# 2 cores beside it. Writes models/trials-real-data.{json,md}.
+# cache (scripts/rebuild-model.sh makes it; built here when missing: 52 min here). The trials: about
+# 40 min on 2 cores shared with builds. Writes models/trials-real-data.{json,md}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
