@@ -136,14 +136,25 @@ fn main() -> anyhow::Result<()> {
                 job2.g += 1;
                 std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off));
             });
+            // and with the alerts off (the mixture on): what the alerts cost a tick
+            let mut quiet = deeptrack::config::Config::default();
+            quiet.alerts.enabled = false;
+            let pl_quiet = Pipeline::new(&quiet, &m.iface, None, None);
+            let t_pipeline_quiet = median(budget / 2.0, || {
+                job2.g += 1;
+                std::hint::black_box(deeptrack::pipeline::serve(
+                    &m.iface, &job2, &preds, &pl_quiet,
+                ));
+            });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
                 t * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,
                 t_json * 1e3,
                 t_pipeline * 1e3,
                 t_pipeline_off * 1e3,
+                t_pipeline_quiet * 1e3,
                 t * 1e6 / n_pred as f64 / floor_us,
                 t_infer * 1e6 / job.inputs.len() as f64 / floor_us,
             );

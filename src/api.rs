@@ -86,6 +86,46 @@ pub struct TickResult {
     pub tracked: usize,
     pub predictions: Vec<Prediction>,
     pub not_predicted: Vec<NotPredicted>,
+    /// The alerts active at this tick and those cleared by it (`alerts`).
+    #[serde(default)]
+    pub alerts: Vec<Alert>,
+}
+
+/// One alert (`src/alerts/`): raised once, updated while it lasts, cleared once, under one id.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
+pub struct Alert {
+    /// Stable for the alert's life: `"<kind>-<n>"`.
+    pub id: String,
+    /// `conflict`, `hard_braking`, `braking_wave`, `zone_intrusion` or `wrong_way`.
+    pub kind: String,
+    /// `raised` (its first tick), `active`, `cleared` (its last).
+    pub state: String,
+    /// `critical`, `warning` or `info` (from the probability and the time to the event).
+    pub severity: String,
+    /// Probability of the event within the alert's horizon, from the predicted Gaussians.
+    pub probability: f64,
+    /// Predicted seconds from this tick to the event (0: it is happening).
+    pub time_to_event_s: f64,
+    /// The vehicles concerned (ids with their source), downstream first for a wave.
+    pub vehicles: Vec<String>,
+    /// The zone's name, for `zone_intrusion`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zone: Option<String>,
+    /// Where: the predicted event point in the road frame (metres).
+    pub x: f64,
+    pub y: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub carriageway: Option<String>,
+    /// The tick time it was raised at.
+    pub raised_t: f64,
+}
+
+/// `GET /v1/alerts`: the alerts of the latest tick.
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq, utoipa::ToSchema)]
+pub struct AlertsReply {
+    pub tick: i64,
+    pub t0: f64,
+    pub alerts: Vec<Alert>,
 }
 
 /// The body of every whole-request refusal (401, 403, 404, 413, 415, 421, 429, 503, ...): a

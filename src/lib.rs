@@ -11,6 +11,7 @@
 //! [`scene`] holds the tracks and the sensor-time clock; [`http`], [`metrics`] and [`config`] sit beside;
 //! [`server`] wires them up; [`replay`] streams a [`recording`] through a running daemon and scores it.
 
+pub mod alerts;
 pub mod api;
 pub mod config;
 pub mod feed;

@@ -16,6 +16,7 @@ const MS_BUCKETS: &[f64] = &[
 
 pub struct Metrics {
     pub registry: Registry,
+    pub alerts: AlertMetrics,
     pub tick_duration: Histogram,
     pub inference_duration: Histogram,
     pub inference_batch_size: Histogram,
@@ -168,6 +169,27 @@ const FALLBACK_ACTIVE: Def = Def(
     "deeptrack_fallback_active",
     "1 while a scope is served by the kinematic fallback",
 );
+const ALERTS_RAISED: Def = Def(
+    "deeptrack_alerts_raised_total",
+    "Alerts raised, by kind (conflict, hard_braking, braking_wave, zone_intrusion, wrong_way)",
+);
+const ALERTS_ACTIVE: Def = Def("deeptrack_alerts_active", "Alerts active now, by kind");
+const ALERT_EVENTS: Def = Def(
+    "deeptrack_alert_events_total",
+    "Events observed (footprints overlapping, a zone entered, a hard deceleration measured), by kind and whether an alert was raised before",
+);
+const ALERT_LEAD_TIME: Def = Def(
+    "deeptrack_alert_lead_time_seconds",
+    "From an alert's raise to its event observed, by kind",
+);
+const ALERTS_DROPPED: Def = Def(
+    "deeptrack_alerts_dropped_total",
+    "Alerts not raised because alerts.max_active were held",
+);
+const ALERT_PAIRS_SKIPPED: Def = Def(
+    "deeptrack_alert_pairs_skipped_total",
+    "Vehicle pairs beyond alerts.max_pairs in a tick, not checked for conflicts",
+);
 const FALLBACK_SWITCHES: Def = Def(
     "deeptrack_fallback_switches_total",
     "Switches between the network and the kinematic fallback, by scope and target",
@@ -304,6 +326,42 @@ impl Reg {
     }
 }
 
+/// The alerts' series ([`crate::alerts`]), every kind created at zero.
+pub struct AlertMetrics {
+    pub raised: IntCounterVec,
+    pub active: IntGaugeVec,
+    pub events: IntCounterVec,
+    pub lead_time: prometheus::HistogramVec,
+    pub dropped: IntCounter,
+    pub pairs_skipped: IntCounter,
+}
+
+impl AlertMetrics {
+    fn new(r: &Reg) -> AlertMetrics {
+        let kinds = crate::alerts::Kind::ALL.map(|k| k.as_str());
+        let events: Vec<[&str; 2]> = kinds
+            .iter()
+            .flat_map(|k| [[*k, "yes"], [*k, "no"]])
+            .collect();
+        let lead = HistogramOpts::new(ALERT_LEAD_TIME.0, ALERT_LEAD_TIME.1)
+            .buckets(vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.5, 10.0]);
+        let lead = r.add(prometheus::HistogramVec::new(lead, &["kind"]).expect("histograms"));
+        let active = r.gauges(ALERTS_ACTIVE, &["kind"]);
+        for k in kinds {
+            drop(lead.with_label_values(&[k]));
+            active.with_label_values(&[k]).set(0);
+        }
+        AlertMetrics {
+            raised: r.counters(ALERTS_RAISED, "kind", &kinds),
+            active,
+            events: r.counters2(ALERT_EVENTS, ["kind", "alerted"], &events),
+            lead_time: lead,
+            dropped: r.counter(ALERTS_DROPPED),
+            pairs_skipped: r.counter(ALERT_PAIRS_SKIPPED),
+        }
+    }
+}
+
 impl Metrics {
     pub fn new(model_version: &str) -> Metrics {
         let r = Reg(Registry::new());
@@ -321,6 +379,7 @@ impl Metrics {
         let clamps = &crate::plausible::Violations::LABELS;
         let batch = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
         Metrics {
+            alerts: AlertMetrics::new(&r),
             tick_duration: r.hist(TICK_DURATION, MS_BUCKETS),
             inference_duration: r.hist(INFERENCE_DURATION, MS_BUCKETS),
             inference_batch_size: r.hist(INFERENCE_BATCH_SIZE, &batch),

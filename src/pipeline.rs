@@ -2,14 +2,15 @@
 //! inference ([`run_job`]) → [`candidates`] (each vehicle's kinematic state once, the network's and
 //! the three kinematic experts' trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
 //! of what this tick observes, the mixture's learning or the fallback decision, the served
-//! trajectories) → [`Pipeline::count`]
-//! (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
+//! trajectories) → [`Pipeline::raise`] (the alerts of the served trajectories, [`crate::alerts`])
+//! → [`Pipeline::count`] (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use crate::api::{MapPoint, NotPredicted, Point, Prediction, TickResult};
-use crate::config::{Config, KinematicConfig, PlausibilityConfig};
+use crate::alerts::{detect::Subject, Alerts, Tally};
+use crate::api::{Alert, MapPoint, NotPredicted, Point, Prediction, TickResult};
+use crate::config::{AlertPredictor, Config, KinematicConfig, PlausibilityConfig};
 use crate::kinematic::{self, idm, Kind, Pt};
 use crate::metrics::Metrics;
 use crate::model::{Gaussian, Interface, Model};
@@ -30,6 +31,8 @@ pub struct Pipeline {
     pub metrics: Option<Arc<Metrics>>,
     /// The site map: predictions are published on it too.
     pub site: Option<Arc<Site>>,
+    /// The alert lifecycle (None: `alerts.enabled = false`); only the worker locks it.
+    pub alerts: Option<Mutex<Alerts>>,
 }
 
 /// Every vehicle's expert trajectories of one tick, relative to its position at t0.
@@ -39,6 +42,8 @@ pub struct Candidates {
     /// The network's trajectory was finite (else it holds the constant-velocity one).
     pub net_ok: Vec<bool>,
     pub speeds: Vec<f64>,
+    /// Per vehicle: its kinematic state at t0.
+    pub states: Vec<kinematic::State>,
     /// The vehicle was reversing (its trajectories may run backwards).
     pub reversing: Vec<bool>,
     /// Clamps made, per kind of violation.
@@ -60,8 +65,9 @@ pub fn serve(
 ) -> TickResult {
     let c = candidates(iface, job, preds, pl);
     let served = pl.choose(job, &c, iface.dt_s);
+    let alerts = pl.raise(job, &c, &served, iface.dt_s);
     pl.count(job, &c, &served);
-    publication(iface, job, &served, pl.site.as_deref())
+    publication(iface, job, &served, pl.site.as_deref(), alerts)
 }
 
 /// What one vehicle is served: a trajectory relative to its position at t0, and where it came
@@ -84,6 +90,19 @@ impl Pipeline {
         metrics: Option<Arc<Metrics>>,
         site: Option<Arc<Site>>,
     ) -> Pipeline {
+        let names: Vec<String> = site
+            .iter()
+            .flat_map(|s| &s.carriageways)
+            .map(|c| c.name.clone())
+            .collect();
+        // zones were checked against the map at start (server::check_alerts)
+        let alerts = match Alerts::new(&cfg.alerts, &names) {
+            Ok(a) => cfg.alerts.enabled.then(|| Mutex::new(a)),
+            Err(e) => {
+                tracing::error!("alerts off: {e:#}");
+                None
+            }
+        };
         let registry = metrics
             .as_ref()
             .map_or_else(prometheus::Registry::new, |m| m.registry.clone());
@@ -115,6 +134,7 @@ impl Pipeline {
             quality: Arc::new(Mutex::new(q)),
             metrics,
             site,
+            alerts,
         }
     }
 
@@ -194,6 +214,69 @@ impl Pipeline {
         served
     }
 
+    /// The alerts of this tick's served trajectories: found, then raised, kept or cleared
+    /// ([`crate::alerts`]); their counters.
+    pub fn raise(&self, job: &TickJob, c: &Candidates, served: &[Served], dt: f64) -> Vec<Alert> {
+        let Some(alerts) = &self.alerts else {
+            return Vec::new();
+        };
+        let mut a = lock(alerts);
+        let subjects: Vec<Subject> = (0..served.len())
+            .map(|i| Subject {
+                id: &job.ids[i],
+                carriageway: job.carriageways.get(i).copied().unwrap_or(0),
+                lane: job.lanes[i],
+                origin: job.origins[i],
+                length: job
+                    .lengths
+                    .get(i)
+                    .copied()
+                    .flatten()
+                    .unwrap_or(a.cfg.default_length_m),
+                traj: match a.cfg.predictor {
+                    AlertPredictor::Served => &served[i].traj,
+                    AlertPredictor::Cv => &c.trajs[i][Kind::Cv as usize],
+                },
+                vy: c.states[i].vy,
+                ay: c.states[i].ay,
+                reversing: c.reversing[i],
+            })
+            .collect();
+        let (found, skipped) = a.find(&subjects, dt);
+        let site = self.site.as_deref();
+        let name = |cw: u16| {
+            site.and_then(|s| s.carriageways.get(cw as usize))
+                .map(|c| c.name.clone())
+        };
+        let (out, mut tally) = a.update(job.t0, found, name);
+        tally.pairs_skipped = skipped;
+        self.count_alerts(&tally);
+        out
+    }
+
+    fn count_alerts(&self, t: &Tally) {
+        let Some(m) = self.metrics.as_ref().map(|m| &m.alerts) else {
+            return;
+        };
+        for k in &t.raised {
+            m.raised.with_label_values(&[k.as_str()]).inc();
+        }
+        for (k, lead) in &t.events {
+            let alerted = if lead.is_some() { "yes" } else { "no" };
+            m.events.with_label_values(&[k.as_str(), alerted]).inc();
+            if let Some(l) = lead {
+                m.lead_time.with_label_values(&[k.as_str()]).observe(*l);
+            }
+        }
+        for k in crate::alerts::Kind::ALL {
+            m.active
+                .with_label_values(&[k.as_str()])
+                .set(t.active[k as usize]);
+        }
+        m.dropped.inc_by(t.dropped);
+        m.pairs_skipped.inc_by(t.pairs_skipped);
+    }
+
     fn note_switch(&self, s: &quality::fallback::Switch) {
         tracing::warn!(
             scope = s.scope,
@@ -256,6 +339,7 @@ pub fn candidates(
         trajs: Vec::with_capacity(n),
         net_ok: Vec::with_capacity(n),
         speeds: Vec::with_capacity(n),
+        states: Vec::with_capacity(n),
         reversing: Vec::with_capacity(n),
         clamps: [0; Violations::LABELS.len()],
     };
@@ -284,6 +368,7 @@ pub fn candidates(
         }
         widen_coasted(&mut t, job.coasted_s.get(i).copied().unwrap_or(0.0), pl);
         c.speeds.push(state.speed());
+        c.states.push(state);
         c.reversing.push(rev);
         c.net_ok.push(ok);
         c.trajs.push(t);
@@ -311,6 +396,7 @@ pub fn publication(
     job: &TickJob,
     served: &[Served],
     site: Option<&Site>,
+    alerts: Vec<Alert>,
 ) -> TickResult {
     let predictions = served
         .iter()
@@ -360,6 +446,7 @@ pub fn publication(
                 reason: s.as_str().into(),
             })
             .collect(),
+        alerts,
     }
 }
 
@@ -460,6 +547,7 @@ mod tests {
             &job,
             &[served(0, Kind::Network), served(1, Kind::Decay)],
             None,
+            Vec::new(),
         );
         let p = &t.predictions[0];
         assert_eq!(

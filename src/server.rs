@@ -161,6 +161,7 @@ pub async fn start(
     cfg.validate()?;
     // a bad map stops the start with the file, the feature and the reason
     let site = crate::site::Site::load(&cfg.site)?.map(Arc::new);
+    check_alerts(&cfg, site.as_deref())?;
     let auth = Arc::new(Auth::new(&cfg.auth)?);
     let tls = match cfg.tls.cert_file.is_empty() {
         true => None,
@@ -247,6 +248,16 @@ fn conn_config(cfg: &Config) -> (ConnConfig, Option<u64>) {
         send_buffer: s.socket_send_buffer_bytes,
     };
     (c, fd_limit)
+}
+
+/// The alert zones name carriageways the site map has (or none without a map).
+pub fn check_alerts(cfg: &Config, site: Option<&crate::site::Site>) -> Result<()> {
+    let names: Vec<String> = site
+        .iter()
+        .flat_map(|s| &s.carriageways)
+        .map(|c| c.name.clone())
+        .collect();
+    crate::alerts::Alerts::new(&cfg.alerts, &names).map(drop)
 }
 
 /// Loads the model (off the executor: seconds) and checks it against the config.

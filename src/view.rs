@@ -111,6 +111,8 @@ pub struct Fragments {
     not_predicted: Vec<Range<usize>>,
     /// `{"tick":..,"t0":..,"model":..,"tracked":..,"predictions":[`
     head: Bytes,
+    /// The tick's alerts as one JSON array (the same in every format and selection).
+    alerts: Bytes,
 }
 
 #[derive(Serialize)]
@@ -154,20 +156,28 @@ impl Fragments {
             predictions,
             not_predicted,
             head: head.into(),
+            alerts: serde_json::to_vec(&t.alerts).expect("serializable").into(),
         }
     }
 
-    /// The message of the chosen entries, as slices (no copy of the shared buffer).
+    /// The message of the chosen entries, as slices (no copy of the shared buffer), with the
+    /// tick's alerts or an empty list.
     fn assemble(
         &self,
         preds: impl Iterator<Item = usize>,
         nots: impl Iterator<Item = usize>,
+        alerts: bool,
     ) -> Vec<Bytes> {
         let mut out = vec![self.head.clone()];
         self.list(&mut out, &self.predictions, preds);
         out.push(Bytes::from_static(b"],\"not_predicted\":["));
         self.list(&mut out, &self.not_predicted, nots);
-        out.push(Bytes::from_static(b"]}"));
+        out.push(Bytes::from_static(b"],\"alerts\":"));
+        out.push(match alerts {
+            true => self.alerts.clone(),
+            false => Bytes::from_static(b"[]"),
+        });
+        out.push(Bytes::from_static(b"}"));
         out
     }
 
@@ -204,7 +214,7 @@ impl Published {
     pub fn new(tick: Arc<TickResult>) -> Published {
         let full = Fragments::build(&tick, &Format::default());
         let text: Vec<u8> = full
-            .assemble(0..tick.predictions.len(), 0..tick.not_predicted.len())
+            .assemble(0..tick.predictions.len(), 0..tick.not_predicted.len(), true)
             .concat();
         Published {
             tick,
@@ -235,12 +245,13 @@ impl Published {
     }
 
     /// The message of the predictions `keep` selects, in the full format and without the
-    /// not-predicted entries (the MQTT publisher's per-carriageway messages).
+    /// not-predicted entries and alerts (the MQTT publisher's per-carriageway messages: alerts
+    /// have their own topic).
     pub fn subset(&self, keep: impl Fn(&Prediction) -> bool) -> Vec<Bytes> {
         let t = &self.tick;
         let preds = t.predictions.iter().enumerate();
         let preds = preds.filter(|(_, p)| keep(p)).map(|(i, _)| i);
-        self.full.assemble(preds, std::iter::empty())
+        self.full.assemble(preds, std::iter::empty(), false)
     }
 
     /// A client's message: the parts to send, in order.
@@ -262,7 +273,7 @@ impl Published {
             .enumerate()
             .filter(|(_, n)| !filter.predictions_only && filter.keeps(&n.id))
             .map(|(i, _)| i);
-        fr.assemble(preds, nots)
+        fr.assemble(preds, nots, true)
     }
 }
 
@@ -445,6 +456,7 @@ impl StreamFilter {
                     .cloned()
                     .collect()
             },
+            alerts: t.alerts.clone(),
         }
     }
 }
@@ -498,6 +510,20 @@ pub(crate) mod tests {
                     reason: "stale".into(),
                 },
             ],
+            alerts: vec![crate::api::Alert {
+                id: "conflict-7".into(),
+                kind: "conflict".into(),
+                state: "raised".into(),
+                severity: "warning".into(),
+                probability: 0.625,
+                time_to_event_s: 2.4,
+                vehicles: vec!["src/0".into(), "src/1".into()],
+                zone: None,
+                x: 1.5,
+                y: 60.25,
+                carriageway: None,
+                raised_t: 8.4,
+            }],
         }
     }
 

@@ -110,7 +110,7 @@ fn check_config_shows_the_site_map_and_fails_with_the_reason() {
     assert_eq!(cws.len(), 2, "{p}");
     assert_eq!(p["site"]["georeferenced"], true);
     assert!(p["mqtt"].is_null());
-    // with a broker: one topic a carriageway of the map
+    // with a broker: one topic a carriageway of the map, and the alerts
     let env = [
         ("DEEPTRACK_MQTT_HOST", "broker.local"),
         ("DEEPTRACK_MQTT_SITE", "a9"),
@@ -123,6 +123,7 @@ fn check_config_shows_the_site_map_and_fails_with_the_reason() {
     let topics: Vec<String> = cws
         .iter()
         .map(|c| format!("deeptrack/a9/{}/predictions", c[0].as_str().unwrap()))
+        .chain(["deeptrack/a9/alerts".to_string()])
         .collect();
     assert_eq!(p["mqtt"]["topics"], serde_json::json!(topics));
 

@@ -10,7 +10,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
-use deeptrack::api::TickResult;
+use deeptrack::api::{AlertsReply, TickResult};
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 
 /// A Mosquitto broker, killed when dropped.
@@ -54,8 +54,14 @@ fn mqtt_config(port: u16) -> deeptrack::config::Config {
     cfg
 }
 
-/// Subscribes to every prediction topic of the test site; yields (topic, tick) as they arrive.
-async fn subscriber(port: u16) -> tokio::sync::mpsc::UnboundedReceiver<(String, TickResult)> {
+/// What the test subscriber receives, as it arrives: (topic, tick) of every prediction topic of
+/// the test site, and the site's alerts messages.
+struct Received {
+    ticks: tokio::sync::mpsc::UnboundedReceiver<(String, TickResult)>,
+    alerts: tokio::sync::mpsc::UnboundedReceiver<AlertsReply>,
+}
+
+async fn subscriber(port: u16) -> Received {
     let mut o = MqttOptions::new("test-subscriber", "127.0.0.1", port);
     o.set_max_packet_size(16 << 20, 64 << 10);
     let (client, mut events) = AsyncClient::new(o, 16);
@@ -63,17 +69,30 @@ async fn subscriber(port: u16) -> tokio::sync::mpsc::UnboundedReceiver<(String, 
         .subscribe("deeptrack/test-site/+/predictions", QoS::AtLeastOnce)
         .await
         .unwrap();
+    client
+        .subscribe("deeptrack/test-site/alerts", QoS::AtLeastOnce)
+        .await
+        .unwrap();
+    let (alerts_tx, alerts) = tokio::sync::mpsc::unbounded_channel();
     let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
     let (subscribed_tx, subscribed) = tokio::sync::oneshot::channel();
     let mut subscribed_tx = Some(subscribed_tx);
+    let mut acks = 0;
     tokio::spawn(async move {
         let _client = client;
         while let Ok(ev) = events.poll().await {
             match ev {
                 Event::Incoming(Packet::SubAck(_)) => {
-                    if let Some(s) = subscribed_tx.take() {
-                        let _ = s.send(());
+                    acks += 1;
+                    if acks == 2 {
+                        if let Some(s) = subscribed_tx.take() {
+                            let _ = s.send(());
+                        }
                     }
+                }
+                Event::Incoming(Packet::Publish(p)) if p.topic.ends_with("/alerts") => {
+                    let a: AlertsReply = serde_json::from_slice(&p.payload).expect("alerts");
+                    let _ = alerts_tx.send(a);
                 }
                 Event::Incoming(Packet::Publish(p)) => {
                     let tick: TickResult = serde_json::from_slice(&p.payload).expect("a tick");
@@ -87,7 +106,7 @@ async fn subscriber(port: u16) -> tokio::sync::mpsc::UnboundedReceiver<(String, 
         .await
         .expect("subscribed")
         .unwrap();
-    rx
+    Received { ticks: rx, alerts }
 }
 
 fn parity_replay(base: &str) -> deeptrack::replay::ReplayArgs {
@@ -111,7 +130,7 @@ async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
 
     let mut over_mqtt = Vec::new();
     while over_mqtt.last().is_none_or(|t: &TickResult| t.tick < last) {
-        let (topic, tick) = tokio::time::timeout(Duration::from_secs(10), got.recv())
+        let (topic, tick) = tokio::time::timeout(Duration::from_secs(10), got.ticks.recv())
             .await
             .expect("every tick reaches the subscriber")
             .unwrap();
@@ -149,14 +168,19 @@ async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
     // every message the daemon handed to its client arrived (the quiet clock may still be
     // ticking: count until the two agree)
     let mut received = over_mqtt.len();
+    let mut alerts: Vec<AlertsReply> = Vec::new();
     let t0 = Instant::now();
     loop {
-        while let Ok(m) = got.try_recv() {
+        while let Ok(m) = got.ticks.try_recv() {
             assert_eq!(
                 m.1.tick,
                 last + 1 + (received - over_mqtt.len()) as i64,
                 "in order"
             );
+            received += 1;
+        }
+        while let Ok(a) = got.alerts.try_recv() {
+            alerts.push(a);
             received += 1;
         }
         let published = metric(
@@ -172,6 +196,17 @@ async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    // the alerts topic: a message for each tick with alerts, the same alerts as the stream's
+    let with_alerts: Vec<&TickResult> = streamed.iter().filter(|t| !t.alerts.is_empty()).collect();
+    assert!(!with_alerts.is_empty(), "the parity scene raises alerts");
+    for t in &with_alerts {
+        let a = alerts
+            .iter()
+            .find(|a| a.tick == t.tick)
+            .expect("on the alerts topic");
+        assert_eq!(a.alerts, t.alerts, "tick {}", t.tick);
+    }
+    assert!(alerts.iter().all(|a| !a.alerts.is_empty()));
     let text = metrics_text(&d.base).await;
     assert_eq!(
         metric(&text, "deeptrack_mqtt_dropped_total{reason=\"queue_full\"}"),

@@ -137,6 +137,8 @@ async fn the_document_is_committed_and_every_live_answer_matches_it() {
         ("/v1/predictions", "/v1/predictions".into(), p, 403),
         ("/v1/status", "/v1/status".into(), f, 200),
         ("/v1/quality", "/v1/quality".into(), f, 200),
+        ("/v1/alerts", "/v1/alerts".into(), f, 200),
+        ("/v1/alerts", "/v1/alerts".into(), None, 401),
         ("/v1/map", "/v1/map".into(), f, 200),
         ("/v1/vehicles/{id}", format!("/v1/vehicles/{id}"), f, 200),
         ("/v1/vehicles/{id}", "/v1/vehicles/nobody".into(), f, 404),

@@ -23,6 +23,7 @@ impl Config {
         self.fallback.check(&self.quality)?;
         self.mixture.check()?;
         self.mqtt.check()?;
+        self.alerts.check()?;
         range(
             "auth.reload_interval_s",
             self.auth.reload_interval_s,
@@ -57,6 +58,82 @@ impl MixtureConfig {
             1.0,
             86400.0,
         )
+    }
+}
+
+impl AlertsConfig {
+    fn check(&self) -> Result<()> {
+        range(
+            "alerts.raise_probability",
+            self.raise_probability,
+            0.01,
+            1.0,
+        )?;
+        range(
+            "alerts.clear_probability",
+            self.clear_probability,
+            0.0,
+            self.raise_probability,
+        )?;
+        count("alerts.clear_ticks", self.clear_ticks as usize, 1, 1000)?;
+        count("alerts.max_active", self.max_active, 1, 100_000)?;
+        range(
+            "alerts.conflict_horizon_s",
+            self.conflict_horizon_s,
+            0.2,
+            5.0,
+        )?;
+        range(
+            "alerts.conflict_range_m",
+            self.conflict_range_m,
+            1.0,
+            1000.0,
+        )?;
+        count("alerts.max_pairs", self.max_pairs, 1, 1_000_000)?;
+        range("alerts.default_length_m", self.default_length_m, 0.5, 40.0)?;
+        range("alerts.width_m", self.width_m, 0.5, 5.0)?;
+        range(
+            "alerts.hard_braking_mps2",
+            self.hard_braking_mps2,
+            0.5,
+            15.0,
+        )?;
+        range("alerts.braking_horizon_s", self.braking_horizon_s, 1.0, 5.0)?;
+        range(
+            "alerts.braking_min_speed_mps",
+            self.braking_min_speed_mps,
+            0.0,
+            90.0,
+        )?;
+        count("alerts.wave_min_vehicles", self.wave_min_vehicles, 2, 1000)?;
+        range(
+            "alerts.wave_braking_mps2",
+            self.wave_braking_mps2,
+            0.5,
+            15.0,
+        )?;
+        range("alerts.wrong_way_mps", self.wrong_way_mps, 0.5, 90.0)?;
+        range("alerts.zone_horizon_s", self.zone_horizon_s, 0.2, 5.0)?;
+        count("alerts.zones", self.zones.len(), 0, 256)?;
+        for z in &self.zones {
+            if z.name.is_empty() || z.name.len() > 64 || z.kind.is_empty() || z.kind.len() > 32 {
+                bail!("alerts.zones: name 1..=64 and kind 1..=32 characters");
+            }
+            let ok = (3..=256).contains(&z.polygon.len())
+                && z.polygon
+                    .iter()
+                    .flatten()
+                    .all(|v| v.is_finite() && v.abs() <= 1e7);
+            if !ok {
+                bail!("alerts.zones {:?}: 3..=256 finite corners [x, y]", z.name);
+            }
+        }
+        let mut names: Vec<&str> = self.zones.iter().map(|z| z.name.as_str()).collect();
+        names.sort_unstable();
+        if names.windows(2).any(|w| w[0] == w[1]) {
+            bail!("alerts.zones: names must be unique");
+        }
+        Ok(())
     }
 }
 

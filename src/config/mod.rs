@@ -42,6 +42,7 @@ pub struct Config {
     pub fallback: FallbackConfig,
     pub mixture: MixtureConfig,
     pub mqtt: MqttConfig,
+    pub alerts: AlertsConfig,
 }
 
 /// Tracker faults: dropouts coasted, id switches and split tracks re-stitched (`scene`).
@@ -480,6 +481,103 @@ pub struct InferenceConfig {
     pub occupied_slots_only: bool,
 }
 
+/// Alerts from the served predictions (`alerts`): conflicts, hard braking and braking waves, zone
+/// intrusions, wrong-way motion, each raised and cleared with hysteresis.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlertsConfig {
+    pub enabled: bool,
+    /// The trajectories alerts read: the served ones, or constant velocity's (the baseline the
+    /// served alerts are scored against, `scripts/alerts-check.sh`).
+    pub predictor: AlertPredictor,
+    /// An alert is raised at this probability of its event within its horizon ...
+    pub raise_probability: f64,
+    /// ... and cleared after `clear_ticks` ticks in a row below this one.
+    pub clear_probability: f64,
+    pub clear_ticks: u32,
+    /// At most this many alerts are active; beyond, new ones are dropped and counted.
+    pub max_active: usize,
+    /// Conflicts: a time to collision of at most `conflict_ttc_s` within `conflict_horizon_s`.
+    pub conflict_ttc_s: f64,
+    pub conflict_horizon_s: f64,
+    /// Pairs evaluated: same or adjacent lane, at most this far apart along the road at t0.
+    pub conflict_range_m: f64,
+    /// At most this many pairs a tick (the nearest first in the road's order); beyond, counted.
+    pub max_pairs: usize,
+    /// Footprint of a vehicle whose tracker gives no length, and every vehicle's width.
+    pub default_length_m: f64,
+    pub width_m: f64,
+    /// Hard braking: a predicted (or measured) deceleration of at least this much over one second,
+    /// within `braking_horizon_s`, at a speed of at least `braking_min_speed_mps`.
+    pub hard_braking_mps2: f64,
+    pub braking_horizon_s: f64,
+    pub braking_min_speed_mps: f64,
+    /// A braking wave: at least this many consecutive vehicles of one lane braking at
+    /// `wave_braking_mps2` or more.
+    pub wave_min_vehicles: usize,
+    pub wave_braking_mps2: f64,
+    /// Wrong way: moving against the direction of travel faster than this.
+    pub wrong_way_mps: f64,
+    /// Zones: the probability that a vehicle's front enters one within this horizon.
+    pub zone_horizon_s: f64,
+    pub zones: Vec<ZoneConfig>,
+}
+
+/// Which trajectories the alerts read.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum AlertPredictor {
+    Served,
+    Cv,
+}
+
+/// A zone vehicles must not enter (a closed lane, a work zone, a shoulder with responders): a
+/// polygon in the road frame (x lateral, y along the road, metres) of one carriageway.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ZoneConfig {
+    pub name: String,
+    /// `closed_lane`, `work_zone`, `shoulder` or any word the operator chooses (published as is).
+    #[serde(default = "zone_kind")]
+    pub kind: String,
+    /// The carriageway's name on the site map; empty: the road frame without a map.
+    #[serde(default)]
+    pub carriageway: String,
+    /// Corners `[x, y]`, at least 3, in order.
+    pub polygon: Vec<[f64; 2]>,
+}
+
+fn zone_kind() -> String {
+    "work_zone".into()
+}
+
+impl Default for AlertsConfig {
+    fn default() -> Self {
+        AlertsConfig {
+            enabled: true,
+            predictor: AlertPredictor::Served,
+            raise_probability: 0.6,
+            clear_probability: 0.3,
+            clear_ticks: 5,
+            max_active: 2000,
+            conflict_ttc_s: 1.5,
+            conflict_horizon_s: 4.0,
+            conflict_range_m: 120.0,
+            max_pairs: 20_000,
+            default_length_m: 4.5,
+            width_m: 1.8,
+            hard_braking_mps2: 4.0,
+            braking_horizon_s: 3.0,
+            braking_min_speed_mps: 5.0,
+            wave_min_vehicles: 3,
+            wave_braking_mps2: 2.0,
+            wrong_way_mps: 3.0,
+            zone_horizon_s: 5.0,
+            zones: Vec::new(),
+        }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Config {
@@ -504,6 +602,7 @@ impl Default for Config {
             fallback: FallbackConfig::default(),
             mixture: MixtureConfig::default(),
             mqtt: MqttConfig::default(),
+            alerts: AlertsConfig::default(),
         }
     }
 }

@@ -44,7 +44,7 @@ impl Modify for Bearer {
     ),
     paths(
         post_tracks, ws_ingest, get_predictions, ws_stream, get_vehicle, get_status,
-        get_quality, reset_mixture, get_map, readyz, healthz, metrics, page, openapi_json
+        get_quality, get_alerts, reset_mixture, get_map, readyz, healthz, metrics, page, openapi_json
     ),
     components(schemas(WireUpdate, WireId, Rejected)),
     modifiers(&Bearer),
@@ -188,6 +188,19 @@ fn get_status() {}
     ))]
 #[allow(dead_code)]
 fn get_quality() {}
+
+/// The alerts of the latest tick: conflicts, hard braking, braking waves, zone intrusions and
+/// wrong-way vehicles, each with its probability, time to the event and vehicles; active ones
+/// (`raised` on their first tick) and those the tick cleared. The same list is in every published
+/// tick (`alerts`) and, with MQTT, on `<prefix>/<site>/alerts`.
+#[utoipa::path(get, path = "/v1/alerts", tag = "read", security(("bearer" = ["read"])),
+    responses(
+        (status = 200, description = "The latest tick's alerts", body = AlertsReply),
+        (status = 401, description = "unauthenticated", body = Refusal),
+        (status = 403, description = "forbidden", body = Refusal)
+    ))]
+#[allow(dead_code)]
+fn get_alerts() {}
 
 /// Forget what the mixture learned (its weights and calibration start over): for experiments.
 #[utoipa::path(post, path = "/v1/mixture/reset", tag = "read", security(("bearer" = ["clock"])),

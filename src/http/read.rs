@@ -168,6 +168,17 @@ pub async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
     Json(report).into_response()
 }
 
+/// The alerts of the latest tick (`crate::alerts`): active ones and those it cleared.
+pub async fn get_alerts(State(state): State<Arc<AppState>>) -> Response {
+    let tick = lock(&state.latest).tick.clone();
+    Json(api::AlertsReply {
+        tick: tick.tick,
+        t0: tick.t0,
+        alerts: tick.alerts.clone(),
+    })
+    .into_response()
+}
+
 /// `POST /v1/mixture/reset` (the `clock` role): the mixture forgets what it learned (weights and
 /// calibration back to their start), for experiments (`deeptrack replay --fresh`).
 pub async fn reset_mixture(State(state): State<Arc<AppState>>) -> Response {

@@ -118,6 +118,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/vehicles/{*id}", get(read::get_vehicle))
         .route("/v1/status", get(read::get_status))
         .route("/v1/quality", get(read::get_quality))
+        .route("/v1/alerts", get(read::get_alerts))
         .route("/v1/map", get(read::get_map))
         .route("/readyz", get(read::readyz))
         .route_layer(guard(Roles::READ));

@@ -24,6 +24,8 @@ fn level(name: &str) -> String {
 /// Where each tick goes: the topics, and the carriageway each one carries (None: the whole tick).
 pub struct Topics {
     routes: Vec<(String, Option<String>)>,
+    /// The alerts of every carriageway: `<prefix>/<site>/alerts`.
+    alerts: String,
 }
 
 impl Topics {
@@ -44,15 +46,28 @@ impl Topics {
                 .map(|c| (topic(c), Some(c.clone())))
                 .collect(),
         };
-        Topics { routes }
+        let alerts = format!("{}/{}/alerts", cfg.topic_prefix, cfg.site);
+        Topics { routes, alerts }
     }
 
     pub fn names(&self) -> impl Iterator<Item = &str> {
-        self.routes.iter().map(|(t, _)| t.as_str())
+        let alerts = std::iter::once(self.alerts.as_str());
+        self.routes.iter().map(|(t, _)| t.as_str()).chain(alerts)
     }
 
-    /// The tick's messages, one a topic.
+    /// The tick's messages, one a topic; on the alerts topic, the tick's alerts when it has any
+    /// (an alert's end is in the list of the tick that clears it).
     pub fn messages(&self, p: &Published) -> Vec<(&str, Vec<u8>)> {
+        let t = &p.tick;
+        let alerts = (!t.alerts.is_empty()).then(|| {
+            let reply = crate::api::AlertsReply {
+                tick: t.tick,
+                t0: t.t0,
+                alerts: t.alerts.clone(),
+            };
+            let body = serde_json::to_vec(&reply).expect("serializable");
+            (self.alerts.as_str(), body)
+        });
         self.routes
             .iter()
             .map(|(topic, cw)| {
@@ -64,6 +79,7 @@ impl Topics {
                 };
                 (topic.as_str(), body)
             })
+            .chain(alerts)
             .collect()
     }
 }
@@ -135,9 +151,13 @@ mod tests {
         let msgs = topics.messages(&p);
         assert_eq!(
             msgs.len(),
-            3,
-            "one message a carriageway, the empty one too"
+            4,
+            "one message a carriageway, the empty one too, and the alerts"
         );
+        let (topic, body) = &msgs[3];
+        assert_eq!(*topic, "deeptrack/default/alerts");
+        let alerts: crate::api::AlertsReply = serde_json::from_slice(body).unwrap();
+        assert_eq!((alerts.tick, &alerts.alerts), (t.tick, &t.alerts));
         for ((topic, body), cw) in msgs.iter().zip(&cws) {
             assert_eq!(*topic, format!("deeptrack/default/{cw}/predictions"));
             let got: crate::api::TickResult = serde_json::from_slice(body).unwrap();
@@ -148,12 +168,16 @@ mod tests {
             let ids: Vec<_> = got.predictions.iter().map(|x| x.id.clone()).collect();
             assert_eq!(ids, want, "{cw}");
             assert_eq!((got.tick, got.tracked), (t.tick, t.tracked));
-            assert!(got.not_predicted.is_empty());
+            assert!(got.not_predicted.is_empty() && got.alerts.is_empty());
         }
         // without a map: the whole tick, not-predicted entries included, as the stream sends it
         let road = Topics::new(&cfg, &[]);
         let road = road.messages(&p);
         assert_eq!(road[0].1, p.text.to_vec());
+        // a tick without alerts publishes none
+        t.alerts.clear();
+        let quiet = Published::new(Arc::new(t));
+        assert_eq!(Topics::new(&cfg, &[]).messages(&quiet).len(), 1);
     }
 
     #[test]
@@ -164,14 +188,21 @@ mod tests {
             ..Default::default()
         };
         let road: Vec<_> = Topics::new(&cfg, &[]).names().map(String::from).collect();
-        assert_eq!(road, ["deeptrack/a9-km12/road/predictions"]);
+        assert_eq!(
+            road,
+            [
+                "deeptrack/a9-km12/road/predictions",
+                "deeptrack/a9-km12/alerts"
+            ]
+        );
         let cws = ["north".to_string(), "south/#+".to_string()];
         let t: Vec<_> = Topics::new(&cfg, &cws).names().map(String::from).collect();
         assert_eq!(
             t,
             [
                 "deeptrack/a9-km12/north/predictions",
-                "deeptrack/a9-km12/south___/predictions"
+                "deeptrack/a9-km12/south___/predictions",
+                "deeptrack/a9-km12/alerts"
             ]
         );
     }

@@ -85,6 +85,8 @@ pub struct TickJob {
     /// Per vehicle: scene clock minus the time of its latest sample, when the tick was built.
     pub sample_age_s: Vec<f64>,
     pub origins: Vec<(f64, f64)>,
+    /// Per vehicle: its length as its tracker gave it (alerts' footprints).
+    pub lengths: Vec<Option<f64>>,
     pub inputs: Vec<ModelInput>,
     pub skipped: Vec<(String, Skip)>,
     pub tracked: usize,
@@ -399,6 +401,7 @@ impl Scene {
                 .collect(),
             ids: parts.iter().map(|p| p.id.to_string()).collect(),
             origins: parts.iter().map(|p| p.origin()).collect(),
+            lengths: parts.iter().map(|p| vehicle(p).length).collect(),
             inputs,
             skipped,
             tracked: self.vehicles.len() + self.unplaced.len(),

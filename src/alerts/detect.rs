@@ -1,0 +1,352 @@
+//! The events one tick's served predictions announce, each with its probability and time: the
+//! candidates the alert lifecycle ([`super::Alerts`]) raises, keeps or clears.
+
+use geo::{BoundingRect, Contains, Coord, LineString, Point, Polygon};
+
+use super::gauss::{Gauss, REACH_SIGMAS};
+use super::{Found, Key, Kind};
+use crate::config::{AlertsConfig, ZoneConfig};
+use crate::kinematic::Pt;
+
+/// What the alerts read of one served vehicle (road frame, metres).
+#[derive(Debug, Clone, Copy)]
+pub struct Subject<'a> {
+    pub id: &'a str,
+    pub carriageway: u16,
+    pub lane: i32,
+    /// Its front bumper at t0.
+    pub origin: (f64, f64),
+    pub length: f64,
+    /// The served trajectory, relative to `origin`, one point a step.
+    pub traj: &'a [Pt],
+    /// Velocity along the road at t0 and the measured along-road acceleration (m/s, m/s²).
+    pub vy: f64,
+    pub ay: f64,
+    /// Its last second ran backwards.
+    pub reversing: bool,
+}
+
+/// Steps of `dt` within `horizon_s` (at most the trajectory's).
+pub fn steps(horizon_s: f64, dt: f64, len: usize) -> usize {
+    ((horizon_s / dt).round() as usize).min(len)
+}
+
+/// The pairs worth a conflict check: same carriageway, same or adjacent lane, at most
+/// `conflict_range_m` apart along the road at t0; at most `max_pairs` (the rest are counted).
+pub fn pairs(s: &[Subject], cfg: &AlertsConfig) -> (Vec<(usize, usize)>, u64) {
+    let mut order: Vec<usize> = (0..s.len()).collect();
+    order.sort_unstable_by(|&a, &b| {
+        let key = |i: usize| (s[i].carriageway, s[i].origin.1);
+        key(a).0.cmp(&key(b).0).then(key(a).1.total_cmp(&key(b).1))
+    });
+    let (mut out, mut skipped) = (Vec::new(), 0u64);
+    for (n, &a) in order.iter().enumerate() {
+        for &b in &order[n + 1..] {
+            let (sa, sb) = (&s[a], &s[b]);
+            if sb.carriageway != sa.carriageway || sb.origin.1 - sa.origin.1 > cfg.conflict_range_m
+            {
+                break;
+            }
+            if (i64::from(sa.lane) - i64::from(sb.lane)).abs() > 1 {
+                continue;
+            }
+            if out.len() < cfg.max_pairs {
+                out.push((a, b));
+            } else {
+                skipped += 1;
+            }
+        }
+    }
+    (out, skipped)
+}
+
+/// Where `b`'s front may be, relative to `a`'s, for the time to collision to be at most `ttc_s`
+/// when they close at `closing` m/s (b's front minus a's front shrinking by that much a second):
+/// across within a width; along within `(-len_a, len_b)` where the footprints overlap (front
+/// bumpers are tracked), widened on the side the follower comes from by what it closes in `ttc_s`.
+/// Returned as (centre, half width) across and along.
+fn conflict_box(
+    a: &Subject,
+    b: &Subject,
+    d: f64,
+    closing: f64,
+    cfg: &AlertsConfig,
+) -> ((f64, f64), (f64, f64)) {
+    let reach = closing.max(0.0) * cfg.conflict_ttc_s;
+    let (mut lo, mut hi) = (-a.length, b.length);
+    if d >= 0.0 {
+        hi += reach; // b ahead: a closes on b's rear
+    } else {
+        lo -= reach;
+    }
+    ((0.0, cfg.width_m), ((lo + hi) / 2.0, (hi - lo) / 2.0))
+}
+
+/// The mean position of a trajectory's step `k` (`k = 0`: the origin, t0), absolute.
+fn mean_at(s: &Subject, k: usize) -> (f64, f64) {
+    match k.checked_sub(1).and_then(|j| s.traj.get(j)) {
+        Some(p) => (s.origin.0 + p.x, s.origin.1 + p.y),
+        None => s.origin,
+    }
+}
+
+/// The conflict of a pair, as SUMO's SSM device and traffic engineers define one: a time to
+/// collision of at most `conflict_ttc_s` (overlapping footprints included). Now, from the
+/// measured positions and velocities: happening. Ahead, per step, the probability that the
+/// predicted positions are that close given the predicted closing speed; the highest over the
+/// steps, and its time (the first step past `raise_probability`, else the most likely one).
+pub fn conflict(a: &Subject, b: &Subject, cfg: &AlertsConfig, dt: f64) -> Option<Found> {
+    let (dx, dy) = (b.origin.0 - a.origin.0, b.origin.1 - a.origin.1);
+    let closing_now = if dy >= 0.0 { a.vy - b.vy } else { b.vy - a.vy };
+    let (bx, by) = conflict_box(a, b, dy, closing_now, cfg);
+    let mid = |p: (f64, f64), q: (f64, f64)| ((p.0 + q.0) / 2.0, (p.1 + q.1) / 2.0);
+    let found = |p: f64, tte: f64, at: (f64, f64), happening: bool| Found {
+        key: Key::pair(Kind::Conflict, a.id, b.id),
+        probability: p,
+        time_to_event_s: tte,
+        vehicles: vec![a.id.to_string(), b.id.to_string()],
+        zone: None,
+        at,
+        carriageway: a.carriageway,
+        happening,
+    };
+    if (dx - bx.0).abs() < bx.1 && (dy - by.0).abs() < by.1 {
+        return Some(found(1.0, 0.0, mid(a.origin, b.origin), true));
+    }
+    let n = steps(cfg.conflict_horizon_s, dt, a.traj.len().min(b.traj.len()));
+    let (mut best, mut first) = ((0.0, 0usize), None);
+    let gap = |k: usize| mean_at(b, k).1 - mean_at(a, k).1;
+    for k in 0..n {
+        let (pa, pb) = (&a.traj[k], &b.traj[k]);
+        let d = gap(k + 1);
+        let closing = (gap(k) - d) / dt * d.signum();
+        let (bx, by) = conflict_box(a, b, d, closing, cfg);
+        // most pairs are out of reach at most steps: ruled out before any Gaussian is built
+        let across = (b.origin.0 + pb.x) - (a.origin.0 + pa.x);
+        let reach = |m: f64, (c, h): (f64, f64), s1: f64, s2: f64| {
+            (m - c).abs() - h <= REACH_SIGMAS * s1.hypot(s2)
+        };
+        if !(reach(across, bx, pa.sx, pb.sx) && reach(d, by, pa.sy, pb.sy)) {
+            continue;
+        }
+        let (ga, gb) = (Gauss::at(a.origin, pa), Gauss::at(b.origin, pb));
+        let p = Gauss::difference(&ga, &gb).in_box(bx, by);
+        if p > best.0 {
+            best = (p, k);
+        }
+        if first.is_none() && p >= cfg.raise_probability {
+            first = Some(k);
+        }
+        if p > 0.999 {
+            break; // nothing later can be more likely, and its time is known
+        }
+    }
+    if best.0 < cfg.clear_probability || best.0 == 0.0 {
+        return None;
+    }
+    let k = first.unwrap_or(best.1);
+    let at = |s: &Subject| (s.origin.0 + s.traj[k].x, s.origin.1 + s.traj[k].y);
+    Some(found(best.0, (k + 1) as f64 * dt, mid(at(a), at(b)), false))
+}
+
+/// The strongest deceleration over one second of the served mean within `braking_horizon_s`
+/// (starting from the measured velocity) and when it starts (s from t0: the first second that
+/// reaches `hard_braking_mps2`, else the strongest).
+pub fn predicted_braking(s: &Subject, cfg: &AlertsConfig, dt: f64) -> (f64, f64) {
+    let n = steps(cfg.braking_horizon_s, dt, s.traj.len());
+    let mut v = Vec::with_capacity(n + 1);
+    v.push(s.vy);
+    let mut prev = 0.0;
+    for p in &s.traj[..n] {
+        v.push((p.y - prev) / dt);
+        prev = p.y;
+    }
+    let w = ((1.0 / dt).round() as usize).max(1);
+    let (mut best, mut first) = ((0.0f64, 0.0), None);
+    for k in 0..v.len().saturating_sub(w) {
+        let d = (v[k] - v[k + w]) / (w as f64 * dt);
+        if d > best.0 {
+            best = (d, k as f64 * dt);
+        }
+        if first.is_none() && d >= cfg.hard_braking_mps2 {
+            first = Some(k as f64 * dt);
+        }
+    }
+    (best.0, first.unwrap_or(best.1))
+}
+
+/// Hard braking of one vehicle: predicted (probability 1 on the served mean) or measured now
+/// (happening). The deceleration is returned for the braking waves.
+pub fn hard_braking(s: &Subject, cfg: &AlertsConfig, dt: f64) -> (f64, Option<Found>) {
+    if s.vy < cfg.braking_min_speed_mps {
+        return (0.0, None);
+    }
+    let (pred, when) = predicted_braking(s, cfg, dt);
+    let measured = -s.ay;
+    let decel = pred.max(measured);
+    let happening = measured >= cfg.hard_braking_mps2;
+    if !(happening || pred >= cfg.hard_braking_mps2) {
+        return (decel, None);
+    }
+    let tte = if happening { 0.0 } else { when };
+    let k = ((tte / dt).round() as usize).min(s.traj.len().saturating_sub(1));
+    let at = match (tte > 0.0, s.traj.get(k)) {
+        (true, Some(p)) => (s.origin.0 + p.x, s.origin.1 + p.y),
+        _ => s.origin,
+    };
+    let found = Found {
+        key: Key::one(Kind::HardBraking, s.id),
+        probability: 1.0,
+        time_to_event_s: tte,
+        vehicles: vec![s.id.to_string()],
+        zone: None,
+        at,
+        carriageway: s.carriageway,
+        happening,
+    };
+    (decel, Some(found))
+}
+
+/// Braking waves: per carriageway and lane, runs of at least `wave_min_vehicles` consecutive
+/// vehicles (in the lane's order, downstream first) each braking at `wave_braking_mps2` or more.
+/// Each run is returned with its vehicles' indices, downstream first.
+pub fn waves(s: &[Subject], decel: &[f64], cfg: &AlertsConfig) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..s.len()).collect();
+    order.sort_unstable_by(|&a, &b| {
+        (s[a].carriageway, s[a].lane)
+            .cmp(&(s[b].carriageway, s[b].lane))
+            .then(s[b].origin.1.total_cmp(&s[a].origin.1))
+    });
+    let mut out = Vec::new();
+    let mut run: Vec<usize> = Vec::new();
+    let mut flush = |run: &mut Vec<usize>| {
+        if run.len() >= cfg.wave_min_vehicles {
+            out.push(std::mem::take(run));
+        }
+        run.clear();
+    };
+    for (n, &i) in order.iter().enumerate() {
+        let same_lane = n > 0 && {
+            let p = &s[order[n - 1]];
+            (p.carriageway, p.lane) == (s[i].carriageway, s[i].lane)
+        };
+        if !same_lane {
+            flush(&mut run);
+        }
+        if decel[i] >= cfg.wave_braking_mps2 {
+            run.push(i);
+        } else {
+            flush(&mut run);
+        }
+    }
+    flush(&mut run);
+    out
+}
+
+/// A vehicle moving against the direction of travel faster than `wrong_way_mps` over its last
+/// second (happening).
+pub fn wrong_way(s: &Subject, cfg: &AlertsConfig) -> Option<Found> {
+    (s.reversing && s.vy < -cfg.wrong_way_mps).then(|| Found {
+        key: Key::one(Kind::WrongWay, s.id),
+        probability: 1.0,
+        time_to_event_s: 0.0,
+        vehicles: vec![s.id.to_string()],
+        zone: None,
+        at: s.origin,
+        carriageway: s.carriageway,
+        happening: true,
+    })
+}
+
+/// A configured zone, its polygon resolved once.
+#[derive(Debug, Clone)]
+pub struct Zone {
+    pub name: String,
+    /// The carriageway's index on the site map (0 without one).
+    pub carriageway: u16,
+    poly: Polygon<f64>,
+    /// Its bounding box: x range, y range.
+    bbox: ((f64, f64), (f64, f64)),
+}
+
+impl Zone {
+    /// `carriageways`: the site map's names (empty without a map, where a zone must name none).
+    pub fn new(z: &ZoneConfig, carriageways: &[String]) -> anyhow::Result<Zone> {
+        let carriageway = match (z.carriageway.as_str(), carriageways.is_empty()) {
+            ("", true) => 0,
+            (name, false) => carriageways.iter().position(|c| c == name).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "alerts.zones {:?}: no carriageway {name:?} on the site map",
+                    z.name
+                )
+            })? as u16,
+            (name, true) => anyhow::bail!(
+                "alerts.zones {:?}: carriageway {name:?} given, but there is no site map",
+                z.name
+            ),
+        };
+        let ring: Vec<Coord<f64>> = z
+            .polygon
+            .iter()
+            .map(|p| Coord { x: p[0], y: p[1] })
+            .collect();
+        let poly = Polygon::new(LineString::new(ring), vec![]);
+        let r = poly
+            .bounding_rect()
+            .ok_or_else(|| anyhow::anyhow!("alerts.zones {:?}: an empty polygon", z.name))?;
+        Ok(Zone {
+            name: z.name.clone(),
+            carriageway,
+            bbox: ((r.min().x, r.max().x), (r.min().y, r.max().y)),
+            poly,
+        })
+    }
+
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        let ((x0, x1), (y0, y1)) = self.bbox;
+        x >= x0 && x <= x1 && y >= y0 && y <= y1 && self.poly.contains(&Point::new(x, y))
+    }
+}
+
+/// A vehicle's front entering a zone: inside now (happening), or the highest probability over the
+/// steps of `zone_horizon_s` and its time (the first step past `raise_probability`, else the
+/// most likely one).
+pub fn intrusion(s: &Subject, z: &Zone, cfg: &AlertsConfig, dt: f64) -> Option<Found> {
+    if s.carriageway != z.carriageway {
+        return None;
+    }
+    let found = |p: f64, tte: f64, at: (f64, f64), happening: bool| Found {
+        key: Key::pair(Kind::ZoneIntrusion, s.id, &z.name),
+        probability: p,
+        time_to_event_s: tte,
+        vehicles: vec![s.id.to_string()],
+        zone: Some(z.name.clone()),
+        at,
+        carriageway: s.carriageway,
+        happening,
+    };
+    if z.contains(s.origin.0, s.origin.1) {
+        return Some(found(1.0, 0.0, s.origin, true));
+    }
+    let n = steps(cfg.zone_horizon_s, dt, s.traj.len());
+    let (mut best, mut first) = ((0.0, 0usize), None);
+    for k in 0..n {
+        let g = Gauss::at(s.origin, &s.traj[k]);
+        if !g.reaches(z.bbox.0, z.bbox.1) {
+            continue;
+        }
+        let p = g.share(|x, y| z.contains(x, y));
+        if p > best.0 {
+            best = (p, k);
+        }
+        if first.is_none() && p >= cfg.raise_probability {
+            first = Some(k);
+        }
+    }
+    if best.0 < cfg.clear_probability || best.0 == 0.0 {
+        return None;
+    }
+    let k = first.unwrap_or(best.1);
+    let at = (s.origin.0 + s.traj[k].x, s.origin.1 + s.traj[k].y);
+    Some(found(best.0, (k + 1) as f64 * dt, at, false))
+}
