@@ -23,7 +23,7 @@ enum Cmd {
     /// Serve predictions over HTTP/WebSocket (the default).
     Serve(ServeArgs),
     /// Stream a recording through a running daemon and score its predictions.
-    Replay(ReplayCli),
+    Replay(Box<ReplayCli>),
     /// Check a config, its model, tokens, TLS files and site map as `serve` would, and print (JSON)
     /// what it would run; exit 1 with the reason at the first that fails. Binds nothing.
     CheckConfig(ServeArgs),
@@ -79,6 +79,16 @@ struct ReplayCli {
     /// Reset the daemon's mixture first (weights and calibration start over; needs the clock role).
     #[arg(long)]
     fresh: bool,
+    /// Score the alerts against these conflicts (CSV t,ego,foe,min_ttc_s in the recording's times
+    /// and ids: `deeptrack_train.sumo_incidents` writes it from SUMO's SSM device).
+    #[arg(long)]
+    conflicts: Option<PathBuf>,
+    /// Score zone alerts against the vehicles that entered the zones of this daemon config.
+    #[arg(long)]
+    zones_config: Option<PathBuf>,
+    /// A conflict of --conflicts counts for recall at this time to collision or less.
+    #[arg(long, default_value_t = 1.5)]
+    max_ttc_s: f64,
 }
 
 #[derive(clap::Args, Default)]
@@ -117,6 +127,29 @@ fn load_config(a: &ServeArgs) -> Result<Config> {
     }
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// What `--conflicts` and `--zones-config` give the alerts to be scored against.
+fn alert_truth(a: &ReplayCli) -> Result<Option<deeptrack::replay::alerts::AlertTruth>> {
+    use deeptrack::replay::alerts;
+    if a.conflicts.is_none() && a.zones_config.is_none() {
+        return Ok(None);
+    }
+    Ok(Some(alerts::AlertTruth {
+        conflicts: a
+            .conflicts
+            .as_deref()
+            .map(alerts::read_conflicts)
+            .transpose()?
+            .unwrap_or_default(),
+        zones: a
+            .zones_config
+            .as_deref()
+            .map(alerts::read_zones)
+            .transpose()?
+            .unwrap_or_default(),
+        max_ttc_s: a.max_ttc_s,
+    }))
 }
 
 /// The site map of a daemon's config file, for a replay that sends through it.
@@ -188,6 +221,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Serve(a) => serve(&rt, &a),
         Cmd::Replay(a) => {
             init_logs(false);
+            let alert_truth = alert_truth(&a)?;
             let args = deeptrack::replay::ReplayArgs {
                 path: a.path,
                 format: if a.format == "auto" {
@@ -204,6 +238,7 @@ fn run(cli: Cli) -> Result<()> {
                 faults: a.faults.as_deref().map(str::parse).transpose()?,
                 send: deeptrack::replay::standards::Sender::new(&a.send, site_of(a.site_config)?)?,
                 fresh: a.fresh,
+                alert_truth,
             };
             let report = rt.block_on(deeptrack::replay::run(&args))?;
             print!("{}", deeptrack::replay::table(&report));

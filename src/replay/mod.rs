@@ -17,6 +17,7 @@
 //! jitter and delay) and still scored against the clean recording. The daemon's own live scores
 //! (`GET /v1/quality`, read before and after) are reported beside the replay's.
 
+pub mod alerts;
 pub mod client;
 pub mod faults;
 pub mod plan;
@@ -57,6 +58,8 @@ pub struct ReplayArgs {
     pub send: standards::Sender,
     /// Reset the daemon's mixture first (`--fresh`): the replay starts from nothing learned.
     pub fresh: bool,
+    /// Score the alerts against these conflicts and zone entries (`--conflicts`, `--zones-config`).
+    pub alert_truth: Option<alerts::AlertTruth>,
 }
 
 /// The figures of a replay (`--json` writes this).
@@ -96,6 +99,8 @@ pub struct Report {
     pub observed_inside_95: Vec<f64>,
     pub faults: Option<faults::Faults>,
     pub fault_stats: Option<faults::FaultStats>,
+    /// The alerts against what happened (with `--conflicts` or `--zones-config`).
+    pub alerts: Option<alerts::AlertScore>,
     /// Timing fields (differ between runs).
     pub updates_per_s: f64,
     pub latency_ms: Latency,
@@ -191,6 +196,10 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     };
     let scores = Scores::of(ticks.iter().map(|(_, t)| t), &truth, &plan, &owners);
     let observed = score::observed(ticks.iter().map(|(_, t)| t), &plan);
+    let alert_score = args
+        .alert_truth
+        .as_ref()
+        .map(|a| alerts::score(ticks.iter().map(|(_, t)| t), &rec.rows, a, &plan));
     let timing = Timing {
         latency_ms: latency(&ticks, &sent_at, &plan),
         updates_per_s: rec.rows.len() as f64 / send_s.max(1e-9),
@@ -205,6 +214,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         live,
         observed,
         fault_stats: injected.map(|i| i.stats),
+        alerts: alert_score,
     };
     Ok(report(facts, &scores, &plan, timing))
 }
@@ -259,6 +269,7 @@ struct Facts<'a> {
     live: Option<Live>,
     observed: [crate::quality::Acc; 5],
     fault_stats: Option<faults::FaultStats>,
+    alerts: Option<alerts::AlertScore>,
 }
 
 fn report(f: Facts, s: &Scores, plan: &Plan, t: Timing) -> Report {
@@ -295,6 +306,7 @@ fn report(f: Facts, s: &Scores, plan: &Plan, t: Timing) -> Report {
             .collect(),
         faults: f.args.faults.clone(),
         fault_stats: f.fault_stats,
+        alerts: f.alerts,
         updates_per_s: t.updates_per_s,
         latency_ms: t.latency_ms,
         wall_s: t.wall_s,
@@ -369,6 +381,15 @@ pub fn table(r: &Report) -> String {
         s += &format!(
             "  faults: drop {} (burst {}), swap {}, jitter {} ms, delay {} ms for {}: {} of {} samples dropped, {} swaps, {} delayed\n",
             f.drop, f.burst, f.swap, f.jitter_ms, f.delay_ms, f.delay_share, st.dropped, st.samples, st.swaps, st.delayed
+        );
+    }
+    if let Some(a) = &r.alerts {
+        s += &format!(
+            "  alerts raised: {}\n  conflicts (TTC <= truth limit): {} of {} recalled ({:.3}), median lead {:.2} s; conflict alerts {}: precision {:.3}, F1 {:.3}, false alarms {} ({:.3} per 100 vehicle-minutes of {:.1})\n  zone entries: {} of {} alerted >= 2 s before ({:.3}), median lead {:.2} s\n",
+            a.raised.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "),
+            a.n_recalled, a.n_conflicts, a.recall, a.lead_s_median, a.n_conflict_alerts, a.precision, a.f1,
+            a.false_alarms, a.false_alarms_per_100_vehicle_minutes, a.vehicle_minutes,
+            a.n_zone_entries_alerted_2s, a.n_zone_entries, a.zone_alerted_2s_share, a.zone_lead_s_median
         );
     }
     s += &format!(

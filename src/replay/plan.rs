@@ -32,6 +32,19 @@ pub struct Plan {
 }
 
 impl Plan {
+    /// The recording's id of a published vehicle id (without the source namespace of an
+    /// authenticated daemon and a standard's prefix).
+    pub fn recording_id<'a>(&self, id: &'a str) -> &'a str {
+        let id = match self.namespaced {
+            true => id.split_once('/').map_or(id, |(_, i)| i),
+            false => id,
+        };
+        match &self.id_prefix {
+            Some(pre) => id.strip_prefix(pre.as_str()).unwrap_or(id),
+            None => id,
+        }
+    }
+
     /// From the daemon's status and the recording's rows. Sensor times are shifted to start 1-2 s
     /// after the daemon's clock, by whole seconds (which keeps the tick grid's phase): the daemon
     /// refuses updates more than `max_lead_s` ahead of its clock; and to start after `earliest_s`

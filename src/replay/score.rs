@@ -129,14 +129,7 @@ impl Scores {
         for tick in ticks {
             for p in &tick.predictions {
                 s.count(p);
-                let id = match plan.namespaced {
-                    true => p.id.split_once('/').map_or(p.id.as_str(), |(_, i)| i),
-                    false => p.id.as_str(),
-                };
-                let id = match &plan.id_prefix {
-                    Some(pre) => id.strip_prefix(pre.as_str()).unwrap_or(id),
-                    None => id,
-                };
+                let id = plan.recording_id(&p.id);
                 let owner = owners.of(id, p, truth, plan);
                 s.score(tick.tick - base_tick, p, &owner, truth, plan);
             }

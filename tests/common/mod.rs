@@ -96,6 +96,7 @@ pub fn replay_args(url: &str, path: PathBuf) -> deeptrack::replay::ReplayArgs {
         faults: None,
         send: Default::default(),
         fresh: false,
+        alert_truth: None,
     }
 }
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from .ngsim import FT_PER_M, NGSIM_COLUMNS
 
+GTIME_ORIGIN_S = 1118846980.0  # Global_Time (s) of simulation time 0 (a US-101 morning)
 UPSTREAM_LEN = 1200.0  # m of main line before the study area (traffic settles, jams can spill back)
 FAMILIES = ("basic", "merge", "diverge", "weave", "lanedrop", "workzone", "interchange")
 TRAIN_FAMILIES = FAMILIES[:6]
@@ -307,22 +308,30 @@ def study_extent(net: Path, edges: list[Edge]) -> tuple[float, float]:
     return min(xs[study[0]]), max(xs[study[-1]])
 
 
-def run_sumo(sc: Scenario, work: Path) -> tuple[Path, Path, dict[str, int], float]:
+def run_sumo(sc: Scenario, work: Path, extra_routes: str | None = None,
+             extra_args: tuple[str, ...] = ()) -> tuple[Path, Path, dict[str, int], float]:  # fmt: skip
+    """Runs a scenario; `extra_routes` (a routes file's text, e.g. incident vehicles) is loaded beside
+    the demand, `extra_args` are added to SUMO's command line."""
     rng = np.random.default_rng(sc.seed)
     net, edges, _ = build_network(sc, work)
     ramps = json.loads((work / "ramps.json").read_text())
     rou = work / "run.rou.xml"
     rou.write_text(demand(sc, edges, ramps, rng))
+    routes = str(rou)
+    if extra_routes is not None:
+        (work / "extra.rou.xml").write_text(extra_routes)
+        routes += "," + str(work / "extra.rou.xml")
     lanes = study_edges(net, edges)
     (work / "study.edges").write_text("".join(f"edge:{e}\n" for e in lanes))
     fcd = work / "run.fcd.xml"
     cmd = [
-        sumo_binary("sumo"), "-n", str(net), "-r", str(rou), "--step-length", f"{sc.step_s}",
+        sumo_binary("sumo"), "-n", str(net), "-r", routes, "--step-length", f"{sc.step_s}",
         "--begin", "0", "--end", f"{sc.duration_s}", "--seed", str(sc.seed),
         "--lanechange.duration", f"{sc.lc_duration_s}", "--fcd-output", str(fcd),
         "--fcd-output.filter-edges.input-file", str(work / "study.edges"),
         "--fcd-output.attributes", "x,y,speed,lane", "--no-step-log", "true", "--no-warnings", "true",
         "--time-to-teleport", "300", "--collision.action", "warn", "--default.action-step-length", "0.1",
+        *extra_args,
     ]  # fmt: skip
     subprocess.run(cmd, check=True, capture_output=True)
     return fcd, rou, lanes, study_extent(net, edges)[0]
@@ -336,15 +345,17 @@ def _vehicle_lengths(rou: Path) -> dict[str, tuple[float, int]]:
     return out
 
 
-def fcd_to_ngsim(fcd: Path, rou: Path, out_csv: Path, lanes: dict[str, int], x0: float, lane_w: float) -> int:
-    """SUMO FCD of the study edges -> NGSIM's 18 columns in feet; returns the row count.
+def fcd_to_ngsim(fcd: Path, rou: Path, out_csv: Path, lanes: dict[str, int], x0: float, lane_w: float,
+                 ids: dict[str, int] | None = None) -> int:  # fmt: skip
+    """SUMO FCD of the study edges -> NGSIM's 18 columns in feet; returns the row count. `ids`, when
+    given, receives the SUMO id -> Vehicle_ID map.
 
     Local_Y = x - x0 (the study area's start, along travel), Local_X = -y (lateral from the left edge).
     Lane_ID = lanes of the edge - SUMO lane index (1 = leftmost); on a junction's internal lane, the
     lane under the vehicle's lateral position.
     """
     types = _vehicle_lengths(rou)
-    ids: dict[str, int] = {}
+    ids = {} if ids is None else ids
     rows = []
     for _ev, el in ET.iterparse(fcd, events=("end",)):
         if el.tag != "timestep":
@@ -398,7 +409,7 @@ def write_ngsim(a: np.ndarray, out_csv: Path) -> int:
             sp_head[a_i] = ly[b_i] - ly[a_i]
             if spd[a_i] > 0.1:
                 t_head[a_i] = sp_head[a_i] / spd[a_i]
-    gtime = (1118846980000 + np.round(t * 1000)).astype(np.int64)
+    gtime = (round(GTIME_ORIGIN_S * 1000) + np.round(t * 1000)).astype(np.int64)
     cols = [
         vid,
         frame,
