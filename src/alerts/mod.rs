@@ -2,10 +2,11 @@
 //!
 //! Each tick, after the served trajectories are chosen ([`crate::pipeline`]), [`Alerts::tick`]
 //! looks for events in them ([`detect`]):
-//! - **conflict**: two vehicles' footprints (tracked length or `alerts.default_length_m`, times
-//!   `alerts.width_m`) overlapping within `conflict_horizon_s`; the probability is that of the
-//!   difference of the two predicted Gaussians (taken as independent) falling in the overlap box,
-//!   the highest over the steps ([`gauss`]); the time is the predicted time to collision;
+//! - **conflict**: two vehicles whose time to collision falls to `conflict_ttc_s` or less
+//!   (footprints, tracked length or `alerts.default_length_m` times `alerts.width_m`, overlapping
+//!   included) within `conflict_horizon_s`; the probability is that of the difference of the two
+//!   predicted Gaussians (taken as independent) falling in that box, the highest over the steps
+//!   ([`gauss`], [`detect::conflict`]); the time is when the time to collision reaches the limit;
 //! - **hard_braking**: a deceleration of `hard_braking_mps2` over one second in the served mean
 //!   (probability 1) or measured now;
 //! - **braking_wave**: `wave_min_vehicles` or more consecutive vehicles of one lane braking;
