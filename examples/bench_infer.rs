@@ -20,7 +20,7 @@ use args::arg;
 mod floor;
 #[path = "common/measure.rs"]
 mod measure;
-use measure::median;
+use measure::{median, median_pair};
 
 fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
@@ -94,13 +94,18 @@ fn main() -> anyhow::Result<()> {
             let mut n_pred = 0;
             // live scoring on: each run is the next tick, so every horizon finds its records
             let pl = Pipeline::new(&deeptrack::config::Config::default(), &m.iface, None, None);
+            // and with the alerts off (the mixture on): what the alerts cost a tick, the two
+            // ticks alternating
+            let mut quiet = deeptrack::config::Config::default();
+            quiet.alerts.enabled = false;
+            let pl_quiet = Pipeline::new(&quiet, &m.iface, None, None);
             let mut next = 0;
-            let t = median(budget, || {
+            let (t, t_quiet) = median_pair(budget, |which| {
                 let mut job = sc.snapshot(g);
-                job.g += next;
+                job.g += next / 2;
                 next += 1;
                 n_pred = job.inputs.len();
-                let r = run_job(m, &job, &pl).unwrap();
+                let r = run_job(m, &job, [&pl, &pl_quiet][which]).unwrap();
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
             let t_grid = median(budget / 2.0, || {
@@ -136,10 +141,6 @@ fn main() -> anyhow::Result<()> {
                 job2.g += 1;
                 std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off));
             });
-            // and with the alerts off (the mixture on): what the alerts cost a tick
-            let mut quiet = deeptrack::config::Config::default();
-            quiet.alerts.enabled = false;
-            let pl_quiet = Pipeline::new(&quiet, &m.iface, None, None);
             let t_pipeline_quiet = median(budget / 2.0, || {
                 job2.g += 1;
                 std::hint::black_box(deeptrack::pipeline::serve(
@@ -147,8 +148,9 @@ fn main() -> anyhow::Result<()> {
                 ));
             });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
                 t * 1e3,
+                t_quiet * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,
                 t_json * 1e3,

@@ -115,7 +115,10 @@ impl Feed {
                 let Some(why) = site::unplaced(&rej) else {
                     return Err(rej);
                 };
-                sc.note_unplaced(call, src, &o.id, o.t, why);
+                let against = (why == crate::grid::Skip::ImplausibleHeading)
+                    .then(|| site::against(&o, self.site.as_deref()))
+                    .flatten();
+                sc.note_unplaced(call, src, &o.id, o.t, why, against);
                 self.note_refused(&mut resp.unplaced, index, rej);
                 return Ok(Applied::default());
             }

@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use crate::alerts::{detect::Subject, Alerts, Tally};
+use crate::alerts::{detect, detect::Subject, Alerts, Tally};
 use crate::api::{Alert, MapPoint, NotPredicted, Point, Prediction, TickResult};
 use crate::config::{AlertPredictor, Config, KinematicConfig, PlausibilityConfig};
 use crate::kinematic::{self, idm, Kind, Pt};
@@ -242,7 +242,8 @@ impl Pipeline {
                 reversing: c.reversing[i],
             })
             .collect();
-        let (found, skipped) = a.find(&subjects, dt);
+        let (mut found, skipped) = a.find(&subjects, dt);
+        found.extend(job.wrong_way.iter().map(|(id, m)| detect::against(id, m)));
         let site = self.site.as_deref();
         let name = |cw: u16| {
             site.and_then(|s| s.carriageways.get(cw as usize))

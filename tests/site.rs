@@ -651,6 +651,59 @@ async fn off_map_and_wrong_way_vehicles_are_tracked_not_predicted_with_the_reaso
     assert_eq!(ok, 22.0, "ok and road only");
 }
 
+/// A driver heard for a second with a heading against the eastbound carriageway is a wrong-way
+/// alert there (not predicted, the map has no frame for it), at its place on that carriageway; a
+/// heading across the road is refused the same way, and raises nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_way_driver_on_a_site_map_is_alerted_where_it_is() {
+    let mut cfg = common::test_config();
+    cfg.site = example_cfg();
+    let d = common::start(cfg).await;
+    let client = reqwest::Client::new();
+    for k in 0..=20 {
+        let t = 1.0 + k as f64 * 0.1;
+        let batch = serde_json::json!([
+            {"id": "ok", "t": t, "e": 100.0 + 25.0 * t, "n": -5.0, "heading": 90.0},
+            {"id": "wrong", "t": t, "e": 175.0 - 25.0 * t, "n": -5.0, "heading": 270.0},
+            {"id": "across", "t": t, "e": 120.0, "n": -5.0, "heading": 0.0},
+        ]);
+        common::post_updates(&client, &d.base, &batch).await;
+    }
+    let mut alerts = Vec::new();
+    for _ in 0..100 {
+        let r: deeptrack::api::AlertsReply = reqwest::get(format!("{}/v1/alerts", d.base))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        alerts = r.alerts;
+        if !alerts.is_empty() {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(30)).await;
+    }
+    assert_eq!(alerts.len(), 1, "{alerts:?}");
+    let a = &alerts[0];
+    assert_eq!(
+        (a.kind.as_str(), a.vehicles.as_slice()),
+        ("wrong_way", &["wrong".to_string()][..])
+    );
+    let site = example();
+    assert_eq!(
+        a.carriageway.as_deref(),
+        Some(site.carriageways[0].name.as_str())
+    );
+    // where it was last heard by the latest tick (t = 3 s: e = 100 m; 2.5 m a sample), on the
+    // carriageway's straightened frame
+    let (e, n) = lane_centre(&site, 0, a.y, 1);
+    assert!(
+        (e - 100.0).abs() < 3.0 && (n + 5.0).abs() < 6.0,
+        "{a:?}: ({e}, {n})"
+    );
+    assert_eq!((a.probability, a.time_to_event_s), (1.0, 0.0));
+}
+
 fn i80_minute() -> std::path::PathBuf {
     root().join(
         "../shared/data/ngsim-real/i80-1600-first-minute/smoothed_trajectories-0400-0415_deli_downsampled_by_4_0-1mins_no_overlap.csv",

@@ -17,6 +17,27 @@ pub fn median(budget: f64, mut f: impl FnMut()) -> f64 {
     times[times.len() / 2]
 }
 
+/// Median seconds of `f(0)` and of `f(1)`, run alternately (so that both see the same machine:
+/// a drift or a neighbour's burst falls on both), about `budget` seconds in all.
+pub fn median_pair(budget: f64, mut f: impl FnMut(usize)) -> (f64, f64) {
+    f(0);
+    f(1);
+    let mut times = [Vec::new(), Vec::new()];
+    let start = std::time::Instant::now();
+    while times[1].len() < 5 || (start.elapsed().as_secs_f64() < budget && times[1].len() < 500) {
+        for (which, v) in times.iter_mut().enumerate() {
+            let t = std::time::Instant::now();
+            f(which);
+            v.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let [a, b] = times.map(|mut v| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    });
+    (a, b)
+}
+
 /// Resident set size of `pid`, KiB (0 when it cannot be read).
 pub fn rss_kib(pid: u32) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))

@@ -3,7 +3,7 @@
 
 use geo::{BoundingRect, Contains, Coord, LineString, Point, Polygon};
 
-use super::gauss::{Gauss, REACH_SIGMAS};
+use super::gauss::Gauss;
 use super::{Found, Key, Kind};
 use crate::config::{AlertsConfig, ZoneConfig};
 use crate::kinematic::Pt;
@@ -60,6 +60,44 @@ pub fn pairs(s: &[Subject], cfg: &AlertsConfig) -> (Vec<(usize, usize)>, u64) {
     (out, skipped)
 }
 
+/// Where a subject's front can be across the road within the conflict horizon: the range of its
+/// mean (now included) and its largest variance.
+#[derive(Debug, Clone, Copy)]
+pub struct Across {
+    lo: f64,
+    hi: f64,
+    var: f64,
+}
+
+impl Across {
+    pub fn of(s: &Subject, cfg: &AlertsConfig, dt: f64) -> Across {
+        let n = steps(cfg.conflict_horizon_s, dt, s.traj.len());
+        s.traj[..n].iter().fold(
+            Across {
+                lo: s.origin.0,
+                hi: s.origin.0,
+                var: 0.0,
+            },
+            |a, p| {
+                let x = s.origin.0 + p.x;
+                Across {
+                    lo: a.lo.min(x),
+                    hi: a.hi.max(x),
+                    var: a.var.max(p.sx * p.sx),
+                }
+            },
+        )
+    }
+
+    /// Whether no step of the pair can pass [`conflict`]'s test across: at every step the
+    /// footprints' centres are at least the ranges' distance apart, and the variance at most the
+    /// largest ones'. Most pairs of adjacent lanes are ruled out so, without a step.
+    pub fn apart(&self, b: &Across, cfg: &AlertsConfig, clear_sigmas: f64) -> bool {
+        let out = (b.lo - self.hi).max(self.lo - b.hi) - cfg.width_m;
+        out > 0.0 && out * out > clear_sigmas * clear_sigmas * (self.var + b.var)
+    }
+}
+
 /// Where `b`'s front may be, relative to `a`'s, for the time to collision to be at most `ttc_s`
 /// when they close at `closing` m/s (b's front minus a's front shrinking by that much a second):
 /// across within a width; along within `(-len_a, len_b)` where the footprints overlap (front
@@ -82,20 +120,18 @@ fn conflict_box(
     ((0.0, cfg.width_m), ((lo + hi) / 2.0, (hi - lo) / 2.0))
 }
 
-/// The mean position of a trajectory's step `k` (`k = 0`: the origin, t0), absolute.
-fn mean_at(s: &Subject, k: usize) -> (f64, f64) {
-    match k.checked_sub(1).and_then(|j| s.traj.get(j)) {
-        Some(p) => (s.origin.0 + p.x, s.origin.1 + p.y),
-        None => s.origin,
-    }
-}
-
 /// The conflict of a pair, as SUMO's SSM device and traffic engineers define one: a time to
 /// collision of at most `conflict_ttc_s` (overlapping footprints included). Now, from the
 /// measured positions and velocities: happening. Ahead, per step, the probability that the
 /// predicted positions are that close given the predicted closing speed; the highest over the
 /// steps, and its time (the first step past `raise_probability`, else the most likely one).
-pub fn conflict(a: &Subject, b: &Subject, cfg: &AlertsConfig, dt: f64) -> Option<Found> {
+pub fn conflict(
+    a: &Subject,
+    b: &Subject,
+    cfg: &AlertsConfig,
+    dt: f64,
+    clear_sigmas: f64,
+) -> Option<Found> {
     let (dx, dy) = (b.origin.0 - a.origin.0, b.origin.1 - a.origin.1);
     let closing_now = if dy >= 0.0 { a.vy - b.vy } else { b.vy - a.vy };
     let (bx, by) = conflict_box(a, b, dy, closing_now, cfg);
@@ -114,23 +150,35 @@ pub fn conflict(a: &Subject, b: &Subject, cfg: &AlertsConfig, dt: f64) -> Option
         return Some(found(1.0, 0.0, mid(a.origin, b.origin), true));
     }
     let n = steps(cfg.conflict_horizon_s, dt, a.traj.len().min(b.traj.len()));
+    // a step matters only if its box can hold `clear_probability` of the difference: the box lies
+    // in its strip across and its strip along, and a strip whose edge is z sigmas from the mean
+    // holds less than the normal tail beyond z. Most pairs are that far at every step, so they
+    // are ruled out by a few products, before any Gaussian is built.
+    let z2 = clear_sigmas * clear_sigmas;
+    let near = |m: f64, (c, h): (f64, f64), s1: f64, s2: f64| {
+        let out = (m - c).abs() - h;
+        out <= 0.0 || out * out <= z2 * (s1 * s1 + s2 * s2)
+    };
     let (mut best, mut first) = ((0.0, 0usize), None);
-    let gap = |k: usize| mean_at(b, k).1 - mean_at(a, k).1;
+    let mut gap = dy;
     for k in 0..n {
         let (pa, pb) = (&a.traj[k], &b.traj[k]);
-        let d = gap(k + 1);
-        let closing = (gap(k) - d) / dt * d.signum();
+        let d = (b.origin.1 + pb.y) - (a.origin.1 + pa.y);
+        let closing = (gap - d) / dt * d.signum();
+        gap = d;
         let (bx, by) = conflict_box(a, b, d, closing, cfg);
-        // most pairs are out of reach at most steps: ruled out before any Gaussian is built
         let across = (b.origin.0 + pb.x) - (a.origin.0 + pa.x);
-        let reach = |m: f64, (c, h): (f64, f64), s1: f64, s2: f64| {
-            (m - c).abs() - h <= REACH_SIGMAS * s1.hypot(s2)
-        };
-        if !(reach(across, bx, pa.sx, pb.sx) && reach(d, by, pa.sy, pb.sy)) {
+        if !(near(d, by, pa.sy, pb.sy) && near(across, bx, pa.sx, pb.sx)) {
             continue;
         }
-        let (ga, gb) = (Gauss::at(a.origin, pa), Gauss::at(b.origin, pb));
-        let p = Gauss::difference(&ga, &gb).in_box(bx, by);
+        let g = Gauss::difference(&Gauss::at(a.origin, pa), &Gauss::at(b.origin, pb));
+        // nor can a step whose exact strips hold less, or no more than the best so far (a best
+        // past the raise probability has its first step already)
+        let bound = g.box_bound(bx, by);
+        if bound < cfg.clear_probability || bound <= best.0 {
+            continue;
+        }
+        let p = g.in_box(bx, by);
         if p > best.0 {
             best = (p, k);
         }
@@ -256,6 +304,21 @@ pub fn wrong_way(s: &Subject, cfg: &AlertsConfig) -> Option<Found> {
         carriageway: s.carriageway,
         happening: true,
     })
+}
+
+/// A vehicle heard against its carriageway on a site map (not predicted: the model has no
+/// frame for it; [`crate::scene::unplaced`]), where it was last: happening.
+pub fn against(id: &str, m: &crate::site::Matched) -> Found {
+    Found {
+        key: Key::one(Kind::WrongWay, id),
+        probability: 1.0,
+        time_to_event_s: 0.0,
+        vehicles: vec![id.to_string()],
+        zone: None,
+        at: (m.d, m.s),
+        carriageway: m.carriageway,
+        happening: true,
+    }
 }
 
 /// A configured zone, its polygon resolved once.

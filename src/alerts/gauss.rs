@@ -108,6 +108,15 @@ impl Gauss {
         n as f64 / N as f64
     }
 
+    /// An upper bound of [`Gauss::in_box`] for the price of four error functions: the smaller of
+    /// the box's two marginal probabilities (the box lies within each of its strips).
+    pub fn box_bound(&self, (cx, hx): (f64, f64), (cy, hy): (f64, f64)) -> f64 {
+        let strip = |c: f64, h: f64, m: f64, s: f64| {
+            normal_cdf((c + h - m) / s) - normal_cdf((c - h - m) / s)
+        };
+        strip(cx, hx, self.mx, self.sx).min(strip(cy, hy, self.my, self.sy))
+    }
+
     /// The probability that the point lies within `hx` of `cx` across and `hy` of `cy` along,
     /// computed, not sampled (the conflict check runs it for every pair and step): along, given
     /// the across value, the Gaussian is 1-d, so the box is one integral across of a difference
@@ -163,6 +172,25 @@ impl Gauss {
     }
 }
 
+/// The z beyond which the standard normal holds `p` (its upper tail; 0 for `p` of one half or
+/// more): a strip whose edge is further than z sigmas from the mean holds less than `p`.
+pub fn upper_tail_z(p: f64) -> f64 {
+    if p.is_nan() || p >= 0.5 {
+        return 0.0;
+    }
+    let p = p.max(1e-12);
+    let (mut lo, mut hi) = (0.0, 8.0);
+    for _ in 0..60 {
+        let mid = (lo + hi) / 2.0;
+        if normal_cdf(-mid) > p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    hi
+}
+
 fn normal_pdf(z: f64) -> f64 {
     (-0.5 * z * z).exp() / (2.0 * std::f64::consts::PI).sqrt()
 }
@@ -215,7 +243,26 @@ mod tests {
             let sampled = g.share(|x, y| (x - bx.0).abs() < bx.1 && (y - by.0).abs() < by.1);
             let got = g.in_box(bx, by);
             assert!((got - sampled).abs() < 0.03, "{got} vs {sampled}");
+            let bound = g.box_bound(bx, by);
+            assert!(
+                got <= bound + 1e-9 && bound < 1.0,
+                "{got} above its bound {bound}"
+            );
         }
+    }
+
+    #[test]
+    fn tails_are_the_normal_quantiles() {
+        for (p, z) in [(0.3, 0.524_400_5), (0.025, 1.959_964), (0.001, 3.090_232)] {
+            assert!(
+                (upper_tail_z(p) - z).abs() < 1e-6,
+                "{p}: {}",
+                upper_tail_z(p)
+            );
+            assert!((phi(-upper_tail_z(p)) - p).abs() < 1e-6);
+        }
+        assert_eq!(upper_tail_z(0.5), 0.0);
+        assert_eq!(upper_tail_z(f64::NAN), 0.0);
     }
 
     #[test]

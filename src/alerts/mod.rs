@@ -11,7 +11,9 @@
 //!   (probability 1) or measured now;
 //! - **braking_wave**: `wave_min_vehicles` or more consecutive vehicles of one lane braking;
 //! - **zone_intrusion**: a vehicle's front inside a configured zone within `zone_horizon_s`;
-//! - **wrong_way**: moving against the direction of travel.
+//! - **wrong_way**: moving against the direction of travel: a second of backwards motion in the
+//!   road frame; on a site map, a second of headings against the carriageway the vehicle is on
+//!   (such a vehicle is not predicted, [`crate::scene::unplaced`], and raised from its place).
 //!
 //! The lifecycle makes one event one alert: an alert is raised when its probability reaches
 //! `raise_probability`, keeps its id while it stays above `clear_probability`, and is cleared after
@@ -34,7 +36,7 @@ use std::collections::{HashMap, HashSet};
 
 use crate::api::Alert;
 use crate::config::AlertsConfig;
-use detect::{Subject, Zone};
+use detect::{Across, Subject, Zone};
 
 /// The kinds of alert.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -135,6 +137,9 @@ const MAX_UNALERTED: usize = 10_000;
 pub struct Alerts {
     pub cfg: AlertsConfig,
     zones: Vec<Zone>,
+    /// Sigmas from a box's edge to the mean beyond which its probability is below
+    /// `clear_probability` (the conflict check's cheap test).
+    clear_sigmas: f64,
     active: HashMap<Key, Active>,
     unalerted: HashSet<Key>,
     next_id: u64,
@@ -152,6 +157,7 @@ impl Alerts {
         Ok(Alerts {
             cfg: cfg.clone(),
             zones,
+            clear_sigmas: gauss::upper_tail_z(cfg.clear_probability),
             active: HashMap::new(),
             unalerted: HashSet::new(),
             next_id: 1,
@@ -162,9 +168,12 @@ impl Alerts {
     pub fn find(&self, s: &[Subject], dt: f64) -> (Vec<Found>, u64) {
         let cfg = &self.cfg;
         let (pairs, skipped) = detect::pairs(s, cfg);
+        let across: Vec<Across> = s.iter().map(|v| Across::of(v, cfg, dt)).collect();
+        let z = self.clear_sigmas;
         let mut found: Vec<Found> = pairs
             .iter()
-            .filter_map(|&(a, b)| detect::conflict(&s[a], &s[b], cfg, dt))
+            .filter(|&&(a, b)| !across[a].apart(&across[b], cfg, z))
+            .filter_map(|&(a, b)| detect::conflict(&s[a], &s[b], cfg, dt, z))
             .collect();
         let mut decel = Vec::with_capacity(s.len());
         for v in s {

@@ -335,3 +335,57 @@ fn pairs_are_bounded_and_counted() {
     let all: u64 = (0..40u64).map(|i| (39 - i).min(12)).sum();
     assert_eq!(pairs.len() as u64 + skipped, all);
 }
+
+/// The conflict check's shortcuts (ranges apart across, the normal tail, the strips' bound)
+/// only skip what cannot change its finding: the same findings as the check that integrates
+/// every step within 40 sigmas, over pairs of many offsets, speeds and spreads.
+#[test]
+fn the_conflict_shortcuts_change_no_finding() {
+    let cfg = AlertsConfig::default();
+    let z = gauss::upper_tail_z(cfg.clear_probability);
+    let (mut compared, mut found, mut apart) = (0, 0, 0);
+    for spread in [0.3, 1.0, 3.0] {
+        let wide = |vx: f64, v: f64| -> Vec<Pt> {
+            straight(vx, v)
+                .into_iter()
+                .map(|p| Pt {
+                    sx: p.sx * spread,
+                    sy: p.sy * spread,
+                    rho: 0.3,
+                    ..p
+                })
+                .collect()
+        };
+        for dx in [0.0, 1.0, 2.5, 3.66, 5.0] {
+            for dy in [-40.0, -12.0, -3.0, 6.0, 15.0, 30.0] {
+                for (va, vb, vxb) in [(25.0, 20.0, 0.0), (20.0, 28.0, -0.8), (30.0, 0.0, 0.3)] {
+                    let (ta, tb) = (wide(0.0, va), wide(vxb, vb));
+                    let a = subject("a/1", 2, (5.0, 100.0), &ta, va);
+                    let b = subject("a/2", 3, (5.0 + dx, 100.0 + dy), &tb, vb);
+                    let exact = detect::conflict(&a, &b, &cfg, DT, 40.0);
+                    let quick = detect::conflict(&a, &b, &cfg, DT, z);
+                    let pick =
+                        |f: &Option<Found>| f.as_ref().map(|f| (f.probability, f.time_to_event_s));
+                    assert_eq!(
+                        pick(&quick),
+                        pick(&exact),
+                        "dx {dx} dy {dy} v {va}/{vb} x{spread}"
+                    );
+                    let (aa, ab) = (
+                        detect::Across::of(&a, &cfg, DT),
+                        detect::Across::of(&b, &cfg, DT),
+                    );
+                    if aa.apart(&ab, &cfg, z) {
+                        apart += 1;
+                        assert!(exact.is_none(), "ruled out, but {exact:?}");
+                    }
+                    compared += 1;
+                    found += usize::from(exact.is_some());
+                }
+            }
+        }
+    }
+    // the grid holds findings and pairs ruled out across, not only one kind
+    assert_eq!(compared, 270);
+    assert!(found > 20 && apart > 20, "{found} found, {apart} apart");
+}

@@ -89,6 +89,8 @@ pub struct TickJob {
     pub lengths: Vec<Option<f64>>,
     pub inputs: Vec<ModelInput>,
     pub skipped: Vec<(String, Skip)>,
+    /// Vehicles not predicted that drive against their carriageway, and where (the alerts').
+    pub wrong_way: Vec<(String, crate::site::Matched)>,
     pub tracked: usize,
     pub arrivals: Vec<Instant>,
     pub started: Instant,
@@ -386,6 +388,7 @@ impl Scene {
         let inputs = grid::build_inputs(&parts, &self.iface);
         let now = self.clock.now().unwrap_or(g as f64 * self.iface.dt_s);
         skipped.extend(self.unplaced.current(now - self.stale_timeout));
+        let wrong_way = self.unplaced.wrong_way(now - unplaced::WRONG_WAY_S);
         let vehicle = |p: &grid::Resampled| &self.vehicles[p.id];
         TickJob {
             g,
@@ -404,6 +407,7 @@ impl Scene {
             lengths: parts.iter().map(|p| vehicle(p).length).collect(),
             inputs,
             skipped,
+            wrong_way,
             tracked: self.vehicles.len() + self.unplaced.len(),
             arrivals: std::mem::take(&mut self.arrivals),
             started,

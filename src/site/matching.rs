@@ -125,6 +125,27 @@ impl Site {
 }
 
 impl Site {
+    /// The place of `p` on its carriageway, by position alone, if `heading` runs against that
+    /// carriageway's direction there (see [`against`](super::against)).
+    pub fn against(
+        &self,
+        p: (f64, f64),
+        heading: f64,
+        pos_sigma_m: Option<f64>,
+    ) -> Option<Matched> {
+        let m = self.locate_within(p, None, None, pos_sigma_m).ok()?;
+        let dir = self.carriageways[m.carriageway as usize]
+            .line
+            .project(p)
+            .dir;
+        let (hx, hy) = self.frame.heading_dir(heading);
+        let deviation = (hx * dir.0 + hy * dir.1)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        (deviation >= 180.0 - self.max_heading_deviation_deg).then_some(m)
+    }
+
     /// Places a road-frame position (`x` from the left edge, `y` along) on the first carriageway,
     /// the frame road-frame updates are in on a mapped site; it must lie on that carriageway by the
     /// same rule as a matched position. `lane` as sent, or the lane at (y, x).

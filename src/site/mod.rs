@@ -188,6 +188,15 @@ pub fn matched(
     }
 }
 
+/// Where an observation refused for its heading lies on the carriageway that heading runs against
+/// (within `site.max_heading_deviation_deg` of its opposite direction): a wrong-way driver's
+/// place, for its alert. None for a heading across the road, or without a heading or a map.
+pub fn against(obs: &Observed, site: Option<&Site>) -> Option<Matched> {
+    let (site, heading) = (site?, obs.heading?);
+    let p = site.local(&obs.pos).ok()??;
+    site.against(p, heading, obs.pos_sigma_m)
+}
+
 impl Observed {
     /// The update of this observation at its matched place.
     pub fn placed(self, m: Matched) -> Update {
