@@ -268,3 +268,96 @@ async fn the_page_is_served_without_a_token_with_a_strict_content_policy() {
         );
     }
 }
+
+/// A vehicle closing on a stopped one whose id is markup: the page lists the conflict alert with
+/// both ids as text, and rings both vehicles where they are drawn, joined by a line.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_map_page_draws_and_lists_the_alerts() {
+    let mut cfg = test_config();
+    cfg.auth.tokens = format!("tracker:ingest+clock+read:{FEED};tmc:read:{READER}");
+    cfg.scene.quiet_fallback_s = 3600.0;
+    cfg.scene.clock = deeptrack::config::ClockMode::Replay;
+    let d = start(cfg).await;
+    let client = reqwest::Client::new();
+    let lane_x = (2.0 - 0.5) * 3.66;
+    // 25 m/s toward the stopped one 75 m ahead at the end: a time to collision of 3 s
+    for k in 0..=40 {
+        let t = k as f64 * 0.1;
+        let body = serde_json::json!([
+            {"id": HOSTILE_ID, "t": t, "x": lane_x, "y": 300.0, "lane": 2},
+            {"id": "fast", "t": t, "x": lane_x, "y": 125.0 + 25.0 * t, "lane": 2},
+        ]);
+        let r = client
+            .post(format!("{}/v1/tracks", d.base))
+            .bearer_auth(FEED)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert!(r.status().is_success(), "{:?}", r.text().await);
+    }
+    let mut tick = latest(&d.base).await;
+    for _ in 0..100 {
+        if tick.alerts.iter().any(|a| a.kind == "conflict") && tick.t0 >= 3.99 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        tick = latest(&d.base).await;
+    }
+    let alert = tick
+        .alerts
+        .iter()
+        .find(|a| a.kind == "conflict")
+        .unwrap_or_else(|| panic!("no conflict in {:?}", tick.alerts))
+        .clone();
+    let hostile = format!("tracker/{HOSTILE_ID}");
+    assert_eq!(
+        alert.vehicles,
+        ["tracker/fast".to_string(), hostile.clone()]
+    );
+
+    let dom = chromium(&format!("{}/#token={READER}", d.base), &["--dump-dom"]).await;
+    assert!(dom.contains(&format!("data-tick=\"{}\"", tick.tick)));
+    // the list: the alert with its kind and both ids, as text
+    let li = dom
+        .split(&format!(
+            "<li class=\"{}\" data-alert=\"{}\">",
+            alert.severity, alert.id
+        ))
+        .nth(1)
+        .unwrap_or_else(|| panic!("{} not listed: {dom}", alert.id));
+    let li = &li[..li.find("</li>").unwrap()];
+    assert!(
+        li.contains("conflict") && li.contains("tracker/fast"),
+        "{li}"
+    );
+    assert!(
+        li.contains("tracker/&lt;img src=x onerror=alert(1)&gt;"),
+        "{li}"
+    );
+    assert!(!dom.contains("<img"), "an id became markup");
+    // on the map: one ring a vehicle, where the vehicle is drawn now (u = y in the road frame)
+    let g = dom
+        .split(&format!(
+            "<g class=\"alert {}\" data-alert=\"{}\" data-kind=\"conflict\">",
+            alert.severity, alert.id
+        ))
+        .nth(1)
+        .unwrap_or_else(|| panic!("{} not drawn", alert.id));
+    let g = &g[..g.find("</g>").unwrap()];
+    assert!(g.contains("class=\"link\""), "{g}");
+    let rings: Vec<f64> = g
+        .split("<circle class=\"ring\"")
+        .skip(1)
+        .map(|c| attr(c, "cx").unwrap().parse().unwrap())
+        .collect();
+    let ys: Vec<f64> = alert
+        .vehicles
+        .iter()
+        .map(|v| tick.predictions.iter().find(|p| &p.id == v).unwrap().y0)
+        .collect();
+    assert_eq!(rings.len(), 2, "{g}");
+    for (u, y) in rings.iter().zip(&ys) {
+        assert!((u - y).abs() < 0.006, "ring at {u}, vehicle at {y}");
+    }
+}

@@ -244,6 +244,40 @@ function drawNotPredicted(tick) {
   $('np-count').textContent = '(' + tick.not_predicted.length + ')';
 }
 
+const SEVERITIES = new Set(['critical', 'warning', 'info']);
+
+/** The tick's alerts (those not cleared): a ring around each of its vehicles drawn now, a line
+ * joining them, and a list entry (click: the alert's first vehicle). */
+function drawAlerts(tick, dot) {
+  const g = $('alerts');
+  clear(g);
+  const ul = $('alerts-list');
+  clear(ul);
+  const alerts = (tick.alerts || []).filter((a) => a.state !== 'cleared');
+  const at = new Map(tick.predictions.map((p) => [p.id, startPos(p)]));
+  for (const a of alerts) {
+    const sev = SEVERITIES.has(a.severity) ? a.severity : 'info';
+    const ag = el('g', { class: 'alert ' + sev, 'data-alert': a.id, 'data-kind': a.kind }, g);
+    const pts = a.vehicles.map((id) => at.get(id)).filter(Boolean);
+    if (pts.length > 1) {
+      el('polyline', { class: 'link', points: pts.map((q) => q[0].toFixed(2) + ',' + q[1].toFixed(2)).join(' ') }, ag);
+    }
+    for (const q of pts) el('circle', { class: 'ring', cx: q[0].toFixed(2), cy: q[1].toFixed(2), r: 4 * dot }, ag);
+    const li = document.createElement('li');
+    li.className = sev;
+    li.dataset.alert = a.id;
+    const kind = document.createElement('span');
+    kind.className = 'kind';
+    kind.textContent = a.kind.replaceAll('_', ' ');
+    const when = a.time_to_event_s > 0 ? 'in ' + fmt(a.time_to_event_s, 1) + ' s' : 'now';
+    const what = fmt(100 * a.probability, 0) + ' % ' + when + ': ' + a.vehicles.join(', ') + (a.zone ? ' → ' + a.zone : '');
+    li.append(kind, document.createTextNode(what));
+    if (a.vehicles.length) li.addEventListener('click', () => select(a.vehicles[0]));
+    ul.appendChild(li);
+  }
+  $('al-count').textContent = '(' + alerts.length + ')';
+}
+
 function draw() {
   if (!st.map || !st.view || !st.tick) return;
   drawLanes();
@@ -252,6 +286,7 @@ function draw() {
   const dot = (st.view[2] / 250).toFixed(2);
   for (const p of st.tick.predictions) drawVehicle(g, p, dot);
   drawTrail();
+  drawAlerts(st.tick, Number(dot));
   drawNotPredicted(st.tick);
   document.body.dataset.tick = st.tick.tick;
   st.drawn = true;
