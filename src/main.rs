@@ -83,7 +83,8 @@ struct ReplayCli {
     /// and ids: `deeptrack_train.sumo_incidents` writes it from SUMO's SSM device).
     #[arg(long)]
     conflicts: Option<PathBuf>,
-    /// Score zone alerts against the vehicles that entered the zones of this daemon config.
+    /// Score zone alerts against the vehicles that entered the zones of this daemon config (and
+    /// hard-braking alerts with its thresholds).
     #[arg(long)]
     zones_config: Option<PathBuf>,
     /// A conflict of --conflicts counts for recall at this time to collision or less.
@@ -129,27 +130,25 @@ fn load_config(a: &ServeArgs) -> Result<Config> {
     Ok(cfg)
 }
 
-/// What `--conflicts` and `--zones-config` give the alerts to be scored against.
+/// What `--conflicts` and `--zones-config` give the alerts to be scored against (the braking
+/// thresholds of that config, too).
 fn alert_truth(a: &ReplayCli) -> Result<Option<deeptrack::replay::alerts::AlertTruth>> {
     use deeptrack::replay::alerts;
     if a.conflicts.is_none() && a.zones_config.is_none() {
         return Ok(None);
     }
-    Ok(Some(alerts::AlertTruth {
-        conflicts: a
-            .conflicts
-            .as_deref()
-            .map(alerts::read_conflicts)
-            .transpose()?
-            .unwrap_or_default(),
-        zones: a
-            .zones_config
-            .as_deref()
-            .map(alerts::read_zones)
-            .transpose()?
-            .unwrap_or_default(),
-        max_ttc_s: a.max_ttc_s,
-    }))
+    let conflicts = a
+        .conflicts
+        .as_deref()
+        .map(alerts::read_conflicts)
+        .transpose()?
+        .unwrap_or_default();
+    let cfg = a
+        .zones_config
+        .as_deref()
+        .map(Config::from_file)
+        .transpose()?;
+    alerts::AlertTruth::new(conflicts, cfg.as_ref(), a.max_ttc_s).map(Some)
 }
 
 /// The site map of a daemon's config file, for a replay that sends through it.

@@ -12,6 +12,14 @@
 //! - A **zone entry** is the first recording row of a vehicle inside a zone; it is alerted in
 //!   time when a `zone_intrusion` alert of that vehicle and zone was raised at least
 //!   [`ZONE_LEAD_S`] before.
+//! - A **hard braking** is read from the recording itself ([`braking_events`]): the speed along
+//!   the road falling by the daemon's `hard_braking_mps2` or more over one second, from at least
+//!   its `braking_min_speed_mps` (the config of `--zones-config`, else the defaults); its time is
+//!   the end of that second, when a measurement can first show it. It is alerted when a
+//!   `hard_braking` alert of its vehicle was raised by then (within [`TICK_S`]: the tick that
+//!   measures it) and still active within [`WINDOW_S`] before; a `hard_braking` alert is true
+//!   when such a braking of its vehicle falls between one second before its raise and
+//!   [`WINDOW_S`] after its last tick.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -29,6 +37,8 @@ use crate::recording::Row;
 pub const WINDOW_S: f64 = 5.0;
 /// A zone entry is alerted in time with at least this lead.
 pub const ZONE_LEAD_S: f64 = 2.0;
+/// A braking is alerted if the alert came at the latest with the tick that measured it.
+pub const TICK_S: f64 = 0.2;
 
 /// One conflict the simulator recorded (recording ids and time).
 #[derive(Debug, Clone, PartialEq)]
@@ -45,6 +55,32 @@ pub struct AlertTruth {
     pub conflicts: Vec<Conflict>,
     pub zones: Vec<Zone>,
     pub max_ttc_s: f64,
+    /// Hard braking: at least this deceleration over one second (m/s²) from at least this speed.
+    pub braking_mps2: f64,
+    pub braking_min_speed_mps: f64,
+}
+
+impl AlertTruth {
+    /// Braking read with the daemon's own thresholds (the defaults without a config).
+    pub fn new(
+        conflicts: Vec<Conflict>,
+        config: Option<&crate::config::Config>,
+        max_ttc_s: f64,
+    ) -> Result<AlertTruth> {
+        let default = crate::config::AlertsConfig::default();
+        let a = config.map_or(&default, |c| &c.alerts);
+        Ok(AlertTruth {
+            conflicts,
+            zones: a
+                .zones
+                .iter()
+                .map(|z| Zone::new(z, &[]))
+                .collect::<Result<_>>()?,
+            max_ttc_s,
+            braking_mps2: a.hard_braking_mps2,
+            braking_min_speed_mps: a.braking_min_speed_mps,
+        })
+    }
 }
 
 /// Reads `t,ego,foe,min_ttc_s` (a header line, then one conflict a line).
@@ -69,12 +105,6 @@ pub fn read_conflicts(path: &Path) -> Result<Vec<Conflict>> {
     Ok(out)
 }
 
-/// The zones of a daemon config's `[alerts]` (road frame, no site map).
-pub fn read_zones(config: &Path) -> Result<Vec<Zone>> {
-    let cfg = crate::config::Config::from_file(config)?;
-    cfg.alerts.zones.iter().map(|z| Zone::new(z, &[])).collect()
-}
-
 /// The figures of a replay's alerts, beside the counts they come from.
 #[derive(Debug, Clone, Serialize, PartialEq, Default)]
 pub struct AlertScore {
@@ -97,6 +127,15 @@ pub struct AlertScore {
     pub n_zone_entries_alerted_2s: usize,
     pub zone_alerted_2s_share: f64,
     pub zone_lead_s_median: f64,
+    pub n_braking_events: usize,
+    /// Alerted by the tick that measured it, and at least one second before.
+    pub n_braking_alerted: usize,
+    pub n_braking_alerted_1s: usize,
+    pub braking_leads_s: Vec<f64>,
+    pub braking_lead_s_median: f64,
+    pub n_braking_alerts: usize,
+    pub n_braking_true_alerts: usize,
+    pub braking_precision: f64,
 }
 
 /// One alert as the stream showed it: its subjects and when it was raised and last seen
@@ -234,7 +273,86 @@ pub fn score<'t>(
         _ => 0.0,
     };
     score_zones(&mut s, &seen, rows, truth);
+    score_braking(&mut s, &seen, rows, truth);
     s
+}
+
+/// The hard brakings of a recording: (vehicle, time), each braking once until its deceleration
+/// over one second falls below `mps2` again. Speeds are those between consecutive rows (along
+/// the road); a gap of more than half a second starts the vehicle over.
+pub fn braking_events(rows: &[Row], mps2: f64, min_speed: f64) -> Vec<(String, f64)> {
+    let mut by_id: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
+    for r in rows {
+        by_id.entry(r.id).or_default().push((r.t, r.y));
+    }
+    let mut out = Vec::new();
+    for (id, mut v) in by_id {
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // (time, speed) between consecutive rows
+        let speeds: Vec<(f64, f64)> = v
+            .windows(2)
+            .filter(|w| w[1].0 - w[0].0 > 1e-6 && w[1].0 - w[0].0 <= 0.5)
+            .map(|w| {
+                (
+                    (w[0].0 + w[1].0) / 2.0,
+                    (w[1].1 - w[0].1) / (w[1].0 - w[0].0),
+                )
+            })
+            .collect();
+        let (mut back, mut braking) = (0, false);
+        for (j, &(t, vj)) in speeds.iter().enumerate() {
+            while back < j && t - speeds[back + 1].0 >= 1.0 - 1e-6 {
+                back += 1;
+            }
+            let (t0, v0) = speeds[back];
+            let span = t - t0;
+            if !(0.9..=1.5).contains(&span) {
+                braking = false;
+                continue;
+            }
+            let hard = v0 >= min_speed && (v0 - vj) / span >= mps2;
+            if hard && !braking {
+                out.push((id.to_string(), t));
+            }
+            braking = hard;
+        }
+    }
+    out
+}
+
+fn score_braking(s: &mut AlertScore, seen: &[Seen], rows: &[Row], truth: &AlertTruth) {
+    let events = braking_events(rows, truth.braking_mps2, truth.braking_min_speed_mps);
+    let alerts: Vec<&Seen> = seen.iter().filter(|a| a.kind == "hard_braking").collect();
+    let of = |a: &Seen, v: &str| a.vehicles.len() == 1 && a.vehicles[0] == v;
+    let mut leads = Vec::new();
+    for (v, t) in &events {
+        s.n_braking_events += 1;
+        let lead = alerts
+            .iter()
+            .filter(|a| of(a, v) && a.raised <= t + TICK_S && a.last >= t - WINDOW_S)
+            .map(|a| t - a.raised)
+            .fold(None, |m: Option<f64>, l| Some(m.map_or(l, |m| m.max(l))));
+        if let Some(l) = lead {
+            s.n_braking_alerted += 1;
+            s.n_braking_alerted_1s += usize::from(l >= 1.0);
+            leads.push(l);
+        }
+    }
+    s.braking_lead_s_median = median(leads.clone());
+    s.braking_leads_s = leads;
+    s.n_braking_alerts = alerts.len();
+    s.n_braking_true_alerts = alerts
+        .iter()
+        .filter(|a| {
+            events
+                .iter()
+                .any(|(v, t)| of(a, v) && *t >= a.raised - 1.0 && *t <= a.last + WINDOW_S)
+        })
+        .count();
+    s.braking_precision = match s.n_braking_alerts {
+        0 => 0.0,
+        n => s.n_braking_true_alerts as f64 / n as f64,
+    };
 }
 
 fn score_zones(s: &mut AlertScore, seen: &[Seen], rows: &[Row], truth: &AlertTruth) {
@@ -259,4 +377,86 @@ fn score_zones(s: &mut AlertScore, seen: &[Seen], rows: &[Row], truth: &AlertTru
         n => s.n_zone_entries_alerted_2s as f64 / n as f64,
     };
     s.zone_lead_s_median = median(leads);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 10 Hz rows of a vehicle at 20 m/s that brakes at `decel` from t = 5 s to 7 s.
+    fn braking(id: i64, decel: f64) -> Vec<Row> {
+        (0..=100)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                let b = (t - 5.0).clamp(0.0, 2.0);
+                let y = 20.0 * t - 0.5 * decel * b * b - decel * 2.0 * (t - 7.0).max(0.0);
+                Row {
+                    id,
+                    t,
+                    x: 5.5,
+                    y,
+                    lane: 2,
+                    heading: None,
+                    speed: None,
+                    length: None,
+                    class: None,
+                    world: None,
+                }
+            })
+            .collect()
+    }
+
+    fn truth() -> AlertTruth {
+        AlertTruth::new(Vec::new(), None, 1.5).unwrap()
+    }
+
+    #[test]
+    fn a_hard_braking_is_one_event_when_a_second_has_shed_4_m_per_s() {
+        let mut rows = braking(1, 6.0);
+        rows.extend(braking(2, 3.0)); // firm, not hard
+        let e = braking_events(&rows, 4.0, 5.0);
+        assert_eq!(e.len(), 1, "{e:?}");
+        assert_eq!(e[0].0, "1");
+        // 6 m/s² from t = 5 s: 4 m/s shed over the second ending at 5.67 s (speeds between rows
+        // are those of the half steps)
+        assert!((e[0].1 - 5.7).abs() < 0.11, "{e:?}");
+    }
+
+    #[test]
+    fn braking_alerts_are_scored_by_their_vehicle_and_time() {
+        let rows = braking(1, 6.0);
+        let seen = |v: &str, raised: f64, last: f64| Seen {
+            kind: "hard_braking".into(),
+            vehicles: vec![v.into()],
+            zone: None,
+            raised,
+            last,
+        };
+        // ahead by 1.2 s, and a false one of a vehicle that never braked
+        let mut s = AlertScore::default();
+        score_braking(
+            &mut s,
+            &[seen("1", 4.5, 7.0), seen("9", 3.0, 4.0)],
+            &rows,
+            &truth(),
+        );
+        assert_eq!(
+            (
+                s.n_braking_events,
+                s.n_braking_alerted,
+                s.n_braking_alerted_1s
+            ),
+            (1, 1, 1)
+        );
+        assert!((s.braking_lead_s_median - 1.2).abs() < 0.11, "{s:?}");
+        assert_eq!((s.n_braking_alerts, s.n_braking_true_alerts), (2, 1));
+        // measured as it happens, with the next tick: alerted, with no lead
+        let mut s = AlertScore::default();
+        score_braking(&mut s, &[seen("1", 5.8, 7.0)], &rows, &truth());
+        assert_eq!((s.n_braking_alerted, s.n_braking_alerted_1s), (1, 0));
+        // too late
+        let mut s = AlertScore::default();
+        score_braking(&mut s, &[seen("1", 6.5, 7.0)], &rows, &truth());
+        assert_eq!((s.n_braking_alerted, s.n_braking_true_alerts), (0, 1));
+    }
 }

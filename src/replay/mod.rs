@@ -384,19 +384,26 @@ pub fn table(r: &Report) -> String {
         );
     }
     if let Some(a) = &r.alerts {
-        s += &format!(
-            "  alerts raised: {}\n  conflicts (TTC <= truth limit): {} of {} recalled ({:.3}), median lead {:.2} s; conflict alerts {}: precision {:.3}, F1 {:.3}, false alarms {} ({:.3} per 100 vehicle-minutes of {:.1})\n  zone entries: {} of {} alerted >= 2 s before ({:.3}), median lead {:.2} s\n",
-            a.raised.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "),
-            a.n_recalled, a.n_conflicts, a.recall, a.lead_s_median, a.n_conflict_alerts, a.precision, a.f1,
-            a.false_alarms, a.false_alarms_per_100_vehicle_minutes, a.vehicle_minutes,
-            a.n_zone_entries_alerted_2s, a.n_zone_entries, a.zone_alerted_2s_share, a.zone_lead_s_median
-        );
+        s += &alert_lines(a);
     }
     s += &format!(
         "  client: {:.0} updates/s, update-to-prediction latency p50 {:.1} ms, p99 {:.1} ms; wall {:.1} s\n",
         r.updates_per_s, r.latency_ms.p50, r.latency_ms.p99, r.wall_s
     );
     s
+}
+
+/// The summary's lines on the alerts against what happened.
+fn alert_lines(a: &alerts::AlertScore) -> String {
+    format!(
+        "  alerts raised: {}\n  conflicts (TTC <= truth limit): {} of {} recalled ({:.3}), median lead {:.2} s; conflict alerts {}: precision {:.3}, F1 {:.3}, false alarms {} ({:.3} per 100 vehicle-minutes of {:.1})\n  zone entries: {} of {} alerted >= 2 s before ({:.3}), median lead {:.2} s\n  hard braking: {} of {} alerted by the tick that measures it, {} >= 1 s before, median lead {:.2} s; braking alerts {}: precision {:.3}\n",
+        a.raised.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "),
+        a.n_recalled, a.n_conflicts, a.recall, a.lead_s_median, a.n_conflict_alerts, a.precision, a.f1,
+        a.false_alarms, a.false_alarms_per_100_vehicle_minutes, a.vehicle_minutes,
+        a.n_zone_entries_alerted_2s, a.n_zone_entries, a.zone_alerted_2s_share, a.zone_lead_s_median,
+        a.n_braking_alerted, a.n_braking_events, a.n_braking_alerted_1s, a.braking_lead_s_median,
+        a.n_braking_alerts, a.braking_precision
+    )
 }
 
 /// Parses `--speed`: a positive number or `max`.
