@@ -84,6 +84,9 @@ fn headings_choose_and_refuse() {
     let r = site.locate(p, Some(270.0), None).unwrap_err();
     assert_eq!(r.label, "implausible_heading", "{}", r.reason);
     assert!(r.reason.contains("eastbound"), "{}", r.reason);
+    // against the road it keeps its place there (the wrong-way alert's); across it, none
+    assert_eq!(site.against(p, 270.0, None).map(|m| m.carriageway), Some(0));
+    assert!(site.against(p, 0.0, None).is_none() && site.against(p, 95.0, None).is_none());
     // in the median, within both carriageways' tolerance: the heading decides
     let median = {
         let w = site.world(0, -2.0, 200.0, (1.0, 1.0, 0.0));

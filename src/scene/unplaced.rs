@@ -57,7 +57,7 @@ impl Unplaced {
             against: None,
         });
         let since = e.against.map(|(_, since)| since).filter(|_| t >= e.t);
-        e.against = against.map(|m| (m, since.unwrap_or(t).min(t)));
+        e.against = against.map(|m| (m, since.unwrap_or(t)));
         (e.t, e.why) = (e.t.max(t), why);
     }
 

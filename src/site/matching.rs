@@ -72,11 +72,7 @@ impl Site {
             if beyond > 0.0 || outside > tolerance {
                 continue;
             }
-            let deviation = heading.map_or(0.0, |h| {
-                let (hx, hy) = self.frame.heading_dir(h);
-                let cos = (hx * pr.dir.0 + hy * pr.dir.1).clamp(-1.0, 1.0);
-                cos.acos().to_degrees()
-            });
+            let deviation = heading.map_or(0.0, |h| self.deviation_deg(h, pr.dir));
             cands.push(Candidate {
                 k,
                 s: pr.s,
@@ -138,12 +134,16 @@ impl Site {
             .line
             .project(p)
             .dir;
+        (self.deviation_deg(heading, dir) >= 180.0 - self.max_heading_deviation_deg).then_some(m)
+    }
+
+    /// Degrees between a heading (clockwise from north) and a direction of the site frame.
+    fn deviation_deg(&self, heading: f64, dir: (f64, f64)) -> f64 {
         let (hx, hy) = self.frame.heading_dir(heading);
-        let deviation = (hx * dir.0 + hy * dir.1)
+        (hx * dir.0 + hy * dir.1)
             .clamp(-1.0, 1.0)
             .acos()
-            .to_degrees();
-        (deviation >= 180.0 - self.max_heading_deviation_deg).then_some(m)
+            .to_degrees()
     }
 
     /// Places a road-frame position (`x` from the left edge, `y` along) on the first carriageway,
