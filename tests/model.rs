@@ -206,19 +206,19 @@ fn whole_tick_split_equals_dense(path: &std::path::Path) {
 
 /// The floor bench counts what the shipped head asks, product by product: the same numbers worked
 /// out by hand from its architecture (LSTM of 64 units over 25 steps, encodings of 66 channels, a
-/// 32-unit ego projection, the VIAC convolutions over the 3 x 13 grid).
+/// 32-unit ego projection, the VIAC convolutions over the 3 x 13 grid, the neighbour-offset term
+/// folded into the first of them as three more channels: dx, dy and 1).
 #[test]
 fn the_floor_bench_counts_the_heads_multiply_adds_as_its_architecture_has_them() {
     let stages = floor::macs_per_row(std::path::Path::new("models/deeptrack.head.onnx")).unwrap();
     let (h, c, e) = (64.0, 66.0, 32.0);
-    let (pooled, lanes, cells) = (16.0 * 5.0, 3.0, 13.0);
+    let (pooled, lanes) = (16.0 * 5.0, 3.0);
     // decoder: the input projection once, 24 recurrent products (the first step has no hidden
     // state yet) and the output layer on each of the 25 steps
     let decoder = (e + pooled) * 4.0 * h + 24.0 * h * 4.0 * h + 25.0 * h * 5.0;
     // interaction: 3x3 convolution (16 filters) on 11 cells, 3x1 (16) on 9, the ego projection
-    let inter = 11.0 * (3.0 * lanes * c) * 16.0 + 9.0 * (3.0 * 16.0) * 16.0 + c * e;
+    let inter = 11.0 * (3.0 * lanes * (c + 3.0)) * 16.0 + 9.0 * (3.0 * 16.0) * 16.0 + c * e;
     assert_eq!(stages["(top)"], decoder);
     assert_eq!(stages["inter"], inter);
-    assert_eq!(stages["offset"], lanes * cells * 2.0 * c);
-    assert_eq!(stages.len(), 3, "{stages:?}");
+    assert_eq!(stages.len(), 2, "{stages:?}");
 }

@@ -8,9 +8,11 @@ function (tests/test_fast.py checks equality), into graphs made of channels-last
     on the flattened history; pointwise convolutions as products on [N*T, C];
   * depthwise convolutions as grouped convolutions (tract's depthwise kernel beats shifted products);
   * the VIAC grid convolutions as products over slices of the [B, 3, 13, C] grid, max-pool by slices;
+    the scene-level variant's neighbour-offset term (linear) folded into the first of them;
+  * the attention's scores as products, its repeated term stacked to the full shape;
   * the decoder's input projection W_ih·z computed once instead of at each of the 25 steps (the
     input is the same at every step), and the LSTM unrolled with gates reordered (i, f, o | g) so
-    one sigmoid and one tanh cover them.
+    one sigmoid and one tanh cover them, sliced after a reshape to [B, 4, H].
 
 docs/benchmarks.md times these graphs against the reference export (`export.py --form reference`)
 in tract and onnxruntime, and says how the forms were chosen.
@@ -202,8 +204,11 @@ class FastEncoder(nn.Module):
         h = self.h2(self.h1(self.act(self.h0(hist))))  # [N, T, C]
         last = h[:, -1, :]
         if self.attention:
-            e = (torch.tanh(self.att_w(h) + (last @ self.att_u).unsqueeze(1)) * self.att_v[:, 0]).sum(-1, keepdim=True)
-            a = torch.softmax(e, dim=1)
+            # u repeated by stacking, not broadcast: tract adds equal shapes with its fast kernel and
+            # a broadcast over the middle axis with a generic loop; the scores as a product with v
+            u = last @ self.att_u
+            z = torch.tanh(self.att_w(h) + torch.stack([u] * h.shape[1], 1))
+            a = torch.softmax(z @ self.att_v, dim=1)  # [N, T, 1]
             last = (a * h).sum(1)
         if self.kinematic:
             last = torch.cat([last, (hist[:, -KIN_POINTS:, :] * self.kin_w).sum(1)], 1)
@@ -214,12 +219,19 @@ class FastVIAC(nn.Module):
     """VIAC on a channels-last grid [B, 39, C] (slot = lane*13 + cell); output in the order the
     decoder's folded input weights expect (see FastHead)."""
 
-    def __init__(self, inter: VIAC):
+    def __init__(self, inter: VIAC, offset: CLLinear | None = None):
+        """With `offset` (the scene-level variant's linear offset term, added to every occupied slot's
+        encoding before the convolution), its grid has three more channels, (dx, dy, 1) times the
+        mask, and the term is folded into the first convolution's weights (it is linear)."""
         super().__init__()
         w1, b1 = inter.conv1.weight.detach(), inter.conv1.bias.detach()  # [16, C, 3 cells, 3 lanes]
         o1, c = w1.shape[:2]
         # cols = cat over (lane l, cell offset i) of grid[:, l, i:i+11, :] -> rows (l, i, c)
-        self.register_buffer("w1", w1.permute(3, 2, 1, 0).reshape(9 * c, o1).contiguous())
+        w1 = w1.permute(3, 2, 1, 0)  # [lanes, cells, C, 16]
+        if offset is not None:
+            aux = torch.cat([offset.w, offset.b.unsqueeze(0)]).to(w1.dtype)  # [3, C]: (dx, dy, 1) -> C
+            w1 = torch.cat([w1, torch.einsum("ac,lico->liao", aux.double(), w1.double()).to(w1.dtype)], 2)
+        self.register_buffer("w1", w1.reshape(-1, o1).contiguous())
         self.register_buffer("b1", b1)
         w2, b2 = inter.conv2.weight.detach(), inter.conv2.bias.detach()  # [16, 16, 3, 1]
         self.register_buffer("w2", w2[..., 0].permute(2, 1, 0).reshape(-1, w2.shape[0]).contiguous())
@@ -247,7 +259,11 @@ class FastHead(nn.Module):
     def __init__(self, model: TrajectoryModel):
         super().__init__()
         assert isinstance(model.inter, VIAC), "serving forms cover the VIAC interaction"
-        self.inter = FastVIAC(model.inter)
+        self.own = model.nbr_offset is not None
+        offset = None
+        if self.own:
+            offset = CLLinear(model.nbr_offset.lin.weight.detach() / POS_SCALE, model.nbr_offset.lin.bias.detach())
+        self.inter = FastVIAC(model.inter, offset)
         lstm = model.dec.lstm
         H = lstm.hidden_size
         # gate rows of torch's LSTM are (i, f, g, o); reorder to (i, f, o, g)
@@ -271,25 +287,25 @@ class FastHead(nn.Module):
         self.kinematic = model.kinematic
         if model.kinematic:  # mu = v * t + residual, v = the ego encoding's last two channels
             self.register_buffer("kin_t", (horizon_times(torch.float64) * VEL_SCALE).to(op_w.dtype).view(1, -1, 1))
-        self.offset = None
-        if model.nbr_offset is not None:
-            self.offset = CLLinear(model.nbr_offset.lin.weight.detach() / POS_SCALE,
-                                   model.nbr_offset.lin.bias.detach())  # fmt: skip
 
     def forward(self, ego_enc: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor,
                 offset: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
-        if self.offset is not None:
-            grid = grid + self.offset(offset)
-        ego_d, soc = self.inter(ego_enc, grid * mask.unsqueeze(2))
+        """With the offset term (scene-level variant) `grid` must be zero at empty slots (the daemon
+        and `export.run_parts` build it so; FastModel masks it): only the offset channels are masked."""
+        m = mask.unsqueeze(2)
+        grid = torch.cat([grid, offset * m, m], -1) if self.own else grid * m
+        ego_d, soc = self.inter(ego_enc, grid)
         gx = ego_d @ self.w_ego + soc @ self.w_soc + self.b_x  # the input projection, once
         H = self.H
         hs = []
         h = c = None
         for _ in range(IFACE.fut_len):
-            gates = gx if h is None else gx + h @ self.w_hh
-            s = torch.sigmoid(gates[:, :3 * H])
-            g = torch.tanh(gates[:, 3 * H:])
-            i, f, o = s[:, :H], s[:, H:2 * H], s[:, 2 * H:]
+            # [B, 4, H]: sliced after a reshape, the gates keep one recurrent product a step (tract
+            # pushes slices of a product's output up into its weights: four products of H columns)
+            gates = (gx if h is None else gx + h @ self.w_hh).reshape(-1, 4, H)
+            s = torch.sigmoid(gates[:, :3])
+            g = torch.tanh(gates[:, 3])
+            i, f, o = s[:, 0], s[:, 1], s[:, 2]
             c = i * g if c is None else f * c + i * g
             h = o * torch.tanh(c)
             hs.append(h)
@@ -332,4 +348,6 @@ class FastModel(nn.Module):
         if self.own:
             flat = flat - off.unsqueeze(1)
         n = self.nbr(flat).view(B, IFACE.n_slots, -1)
+        if self.own:  # the head takes empty slots as zero
+            n = n * mask.unsqueeze(2)
         return self.head(self.ego(ego), n, mask, off.view(B, IFACE.n_slots, 2) if self.own else None)

@@ -9,6 +9,7 @@ the split graphs' initializers under the buffers' own names. This module undoes 
     same function in eval mode, not the same parametrisation for training with batch statistics;
   * the first layer's causal Toeplitz matrix (with the velocity channels and the input scaling folded
     in) is solved for its taps, by least squares in float64: exact up to float32 rounding;
+  * the neighbour-offset term folded into the first VIAC convolution is solved for, by least squares;
   * the LSTM's two biases come back as their sum (bias_ih; bias_hh is zero);
   * everything else is a transpose, a reshape or the gates' reordering.
 
@@ -130,7 +131,10 @@ def load_encoder(enc: TCNEncoder, w: dict[str, torch.Tensor]) -> None:
         _set(enc.att_w.weight, w["att_w.w"].t())
         _set(enc.att_w.bias, w["att_w.b"])
         _set(enc.att_u.weight, w["att_u"].t())
-        # att_v [C, 1] reaches the graph as the constant-folded att_v[:, 0]: the one unnamed [C] vector
+        if "att_v" in w:  # [C, 1], a product's operand
+            _set(enc.att_v.weight, w["att_v"].t())
+            return
+        # graphs before 2026-12-22: att_v[:, 0] constant-folded, the one unnamed [C] vector
         v = [t for n, t in w.items() if n.startswith("onnx::") and tuple(t.shape) == (c,)]
         if len(v) != 1:
             raise ValueError(f"expected one folded attention vector of {c}, found {len(v)}")
@@ -141,7 +145,13 @@ def load_head(model: TrajectoryModel, w: dict[str, torch.Tensor]) -> None:
     """FastHead's initializers (the head graph) -> interaction, decoder, offset and calibration."""
     inter, lstm, op = model.inter, model.dec.lstm, model.dec.op
     o1, c = inter.conv1.weight.shape[:2]
-    _set(inter.conv1.weight, w["inter.w1"].reshape(3, 3, c, o1).permute(3, 2, 1, 0))
+    w1 = w["inter.w1"].reshape(3, 3, -1, o1)  # [lanes, cells, grid channels, 16]
+    if model.nbr_offset is not None and w1.shape[2] == c + 3:
+        _unfold_offset(model, w1[:, :, :c], w1[:, :, c:])
+    elif model.nbr_offset is not None:  # graphs before 2026-12-22: the offset term on its own
+        _set(model.nbr_offset.lin.weight, w["offset.w"].t() * POS_SCALE)
+        _set(model.nbr_offset.lin.bias, w["offset.b"])
+    _set(inter.conv1.weight, w1[:, :, :c].permute(3, 2, 1, 0))
     _set(inter.conv1.bias, w["inter.b1"])
     o2 = inter.conv2.weight.shape[0]
     _set(inter.conv2.weight, w["inter.w2"].reshape(3, o1, o2).permute(2, 1, 0).unsqueeze(3))
@@ -165,9 +175,21 @@ def load_head(model: TrajectoryModel, w: dict[str, torch.Tensor]) -> None:
     _set(op.bias, op_b)
     _set(model.sigma_scale, w["sig_scale"].reshape(-1) / POS_SCALE)
     _set(model.sigma_floor, w["sig_floor2"].reshape(-1).clamp(min=0).sqrt())
-    if model.nbr_offset is not None:
-        _set(model.nbr_offset.lin.weight, w["offset.w"].t() * POS_SCALE)
-        _set(model.nbr_offset.lin.bias, w["offset.b"])
+
+
+def _unfold_offset(model: TrajectoryModel, w1: torch.Tensor, folded: torch.Tensor) -> None:
+    """fast.FastVIAC folds the offset term A [3, C] ((dx, dy, 1) -> C) into the first convolution:
+    folded = A @ w1 for each of the 9 (lane, cell) blocks. Stacked, A @ [C, 9*16] = [3, 9*16]: solved
+    by least squares in float64, exact up to float32 rounding when the stacked w1 has rank C."""
+    c, o1 = w1.shape[2], w1.shape[3]
+    wcat = w1.double().permute(2, 0, 1, 3).reshape(c, 9 * o1)
+    acat = folded.double().permute(2, 0, 1, 3).reshape(3, 9 * o1)
+    a = torch.linalg.lstsq(wcat.t(), acat.t()).solution.t()  # [3, C]
+    resid = (a @ wcat - acat).abs().max().item()
+    if resid > 1e-4 * max(1.0, acat.abs().max().item()):
+        raise ValueError(f"the folded offset term does not solve (residual {resid:.1e})")
+    _set(model.nbr_offset.lin.weight, (a[:2].t() * POS_SCALE).float())
+    _set(model.nbr_offset.lin.bias, a[2].float())
 
 
 def recover(dense_path: Path) -> tuple[TrajectoryModel, dict]:

@@ -84,3 +84,42 @@ def test_recovery_of_a_fresh_model_with_real_batchnorm_statistics(tmp_path):
     load_head(r, inits("head"))
     ego, nbr, mask = random_inputs(9, seed=2)
     assert np.abs(run_torch(r, ego, nbr, mask) - run_torch(m, ego, nbr, mask)).max() <= 1e-4
+
+
+def test_reexport_keeps_the_function_and_the_metadata_and_refuses_what_is_not_it(tmp_path):
+    """reexport.py writes a model's graphs again in the current serving forms, in place."""
+    import json
+
+    from deeptrack_train.export import export_onnx, test_vectors
+    from deeptrack_train.reexport import reexport
+
+    cfg = DeepTrackConfig(features=(8, 8, 16), decoder_hidden=16, ego_dense=8, soc_conv=(4, 4),
+                          nbr_frame="own", kinematic_prior=True, velocity_inputs=True)  # fmt: skip
+    torch.manual_seed(3)
+    m = build_deeptrack(cfg).eval()
+    with torch.no_grad():
+        m.nbr_offset.lin.weight.normal_(0, 0.1)
+        m.nbr_offset.lin.bias.normal_(0, 0.1)
+    md = metadata("small", {"x": 1}, {"model_config": json.dumps(m.config), "graph_form": "fast", "nbr_frame": "own"})
+    path = tmp_path / "small.onnx"
+    export_onnx(m, path, md)
+    export_parts(m, path, md)
+    tv = test_vectors(m, path, None)
+    # outputs reach 150 m, where float32's step is 1.5e-5 m: the recovery is given 1e-4 m here
+    tv["max_abs_diff_ort_torch64"] = max(tv["max_abs_diff_ort_torch64"], 5e-5)
+    (tmp_path / "test_vectors.json").write_text(json.dumps(tv))
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("small*.onnx")}
+    checks = reexport(path)
+    assert checks["split_vs_test_vectors"] <= checks["tolerance"], checks
+    assert checks["dense_vs_old_relative"] <= 1e-4, checks
+    head = onnx.load(str(tmp_path / "small.head.onnx"))
+    assert {p.key: p.value for p in head.metadata_props}["model_version"] == "small"
+    # test vectors that the model does not compute: nothing is written
+    tv = json.loads((tmp_path / "test_vectors.json").read_text())
+    tv["cases"][0]["pred"][0][0] += 0.5
+    (tmp_path / "test_vectors.json").write_text(json.dumps(tv))
+    after = {p.name: p.read_bytes() for p in tmp_path.glob("small*.onnx")}
+    with pytest.raises(SystemExit, match="does not compute the shipped function"):
+        reexport(path)
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("small*.onnx")} == after
+    assert after.keys() == before.keys()
