@@ -5,7 +5,9 @@
 //!   cargo run --release --example bench_infer -- --inputs /tmp/bench_inputs.bin > /tmp/tract.jsonl
 //! It first measures the floor in the same run (examples/common/floor.rs: the graphs' multiply-adds
 //! per vehicle over this core's best single-thread product throughput) and gives every per-vehicle
-//! time also as a multiple of it (`x_floor`).
+//! time also as a multiple of it (`x_floor`). `--beside OTHER.onnx` also times the split tick of
+//! another build's graphs alternately with this one's (`tick_beside`: the ratio of the two; with
+//! `--beside-only`, only that after the floor and the per-batch lines).
 
 use std::io::Write;
 
@@ -88,6 +90,14 @@ fn main() -> anyhow::Result<()> {
             println!("{{\"kind\": \"infer\", \"engine\": \"{name}\", \"batch\": {b}, \"us_per_vehicle\": {us:.1}, \"x_floor\": {:.2}}}", us / floor_us);
         }
     }
+    let beside = arg("--beside", "");
+    if !beside.is_empty() {
+        let other = Model::load(std::path::Path::new(&beside), &batches)?;
+        tick_beside(&split, &other, &beside, budget, floor_us)?;
+        if std::env::args().any(|a| a == "--beside-only") {
+            return Ok(());
+        }
+    }
     for n in [50, 200, 500] {
         for (name, m) in [("dense", &dense), ("split", &split)] {
             let (mut sc, g) = synth::loaded_scene(n, &m.iface);
@@ -161,6 +171,50 @@ fn main() -> anyhow::Result<()> {
                 t_infer * 1e6 / job.inputs.len() as f64 / floor_us,
             );
         }
+    }
+    Ok(())
+}
+
+/// The split tick and inference of this model and of `other` (another build's graphs, `--beside
+/// PATH`), alternately on the same scenes: this machine's speed drifts by 2x within minutes, so only
+/// a ratio measured side by side shows what a change of graph form buys.
+fn tick_beside(
+    m: &Model,
+    other: &Model,
+    other_path: &str,
+    budget: f64,
+    floor_us: f64,
+) -> anyhow::Result<()> {
+    let models = [m, other];
+    for n in [50, 200, 500] {
+        let (mut sc, g) = synth::loaded_scene(n, &m.iface);
+        let cfg = deeptrack::config::Config::default();
+        let pls = models.map(|x| Pipeline::new(&cfg, &x.iface, None, None));
+        let mut next = 0;
+        let (t, t_other) = median_pair(budget * 2.0, |which| {
+            let mut job = sc.snapshot(g);
+            job.g += next / 2;
+            next += 1;
+            let r = run_job(models[which], &job, &pls[which]).unwrap();
+            std::hint::black_box(serde_json::to_string(&r).unwrap());
+        });
+        let job = sc.snapshot(g);
+        let (i, i_other) = median_pair(budget, |which| {
+            std::hint::black_box(models[which].predict(&job.inputs).unwrap());
+        });
+        let per = |t: f64| t * 1e6 / job.inputs.len().max(1) as f64 / floor_us;
+        println!(
+            "{{\"kind\": \"tick_beside\", \"vehicles\": {n}, \"beside\": {}, \"tick_ms\": {:.2}, \"beside_tick_ms\": {:.2}, \"tick_ratio\": {:.3}, \"inference_ms\": {:.2}, \"beside_inference_ms\": {:.2}, \"inference_ratio\": {:.3}, \"inference_x_floor\": {:.2}, \"beside_inference_x_floor\": {:.2}}}",
+            serde_json::to_string(other_path)?,
+            t * 1e3,
+            t_other * 1e3,
+            t / t_other,
+            i * 1e3,
+            i_other * 1e3,
+            i / i_other,
+            per(i),
+            per(i_other),
+        );
     }
     Ok(())
 }

@@ -19,7 +19,8 @@ CKPT=${CKPT:-training/runs/dt_own/best.pt}
 TARGET=${CARGO_TARGET_DIR:-target}
 cargo build --release --locked --example bench_infer --example time_graph
 OUT=$(mktemp -d)
-taskset -c "$CORE" "$TARGET/release/examples/bench_infer" --inputs "$OUT/inputs.bin" > "$OUT/tract.jsonl"
+# BESIDE=OTHER/deeptrack.onnx: also the split tick of another build's graphs, alternately with these
+taskset -c "$CORE" "$TARGET/release/examples/bench_infer" --inputs "$OUT/inputs.bin" ${BESIDE:+--beside "$BESIDE"} > "$OUT/tract.jsonl"
 GRAPHS="models/deeptrack.ego_encoder.onnx models/deeptrack.nbr_encoder.onnx models/deeptrack.head.onnx models/deeptrack.onnx"
 if [ "${REFERENCE:-0}" = 1 ]; then
   $PY -m deeptrack_train.export --ckpt "$CKPT" --form reference --out "$OUT/reference/deeptrack.onnx" > /dev/null

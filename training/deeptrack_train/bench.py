@@ -150,6 +150,15 @@ def main(argv=None) -> None:
                   f"{r['predicted']} | {r['tick_ms']:.1f} ms | {r['resample_grid_ms']:.2f} ms | "
                   f"{r.get('inference_ms', float('nan')):.1f} ms | {r.get('tick_x_floor', float('nan')):.1f}x | "
                   f"{r.get('inference_x_floor', float('nan')):.1f}x |")  # fmt: skip
+    beside = [r for r in rows if r["kind"] == "tick_beside"]
+    if beside:
+        print(f"\nBeside {beside[0]['beside']}, alternately:\n")
+        print("| vehicles | tick | tick beside | ratio | inference | inference beside | ratio |")
+        print("|---|---|---|---|---|---|---|")
+        for r in beside:
+            print(f"| {r['vehicles']} | {r['tick_ms']:.1f} ms | {r['beside_tick_ms']:.1f} ms | {r['tick_ratio']:.3f} |"
+                  f" {r['inference_ms']:.1f} ms | {r['beside_inference_ms']:.1f} ms |"
+                  f" {r['inference_ratio']:.3f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
