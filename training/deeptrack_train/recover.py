@@ -208,12 +208,9 @@ def recover(dense_path: Path) -> tuple[TrajectoryModel, dict]:
     return model, mc
 
 
-def recovered_matches(model: TrajectoryModel, dense_path: Path) -> dict[str, float]:
-    """Max |difference| in metres of the recovered model (model.py's own forward, float64) against
-    the test vectors beside `dense_path` (the original model's float64 outputs) and against the
-    shipped dense graph in onnxruntime on the same inputs, and the tolerance they must meet."""
-    from .export import run_ort
-
+def inputs_of_test_vectors(dense_path: Path) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """The dense inputs (ego, nbr, mask) of the test vectors beside `dense_path`, and their float64
+    predictions."""
     tv = json.loads(dense_path.with_name("test_vectors.json").read_text())
     n = len(tv["cases"])
     ego = np.array([c["ego_hist"] for c in tv["cases"]], np.float32)
@@ -222,7 +219,18 @@ def recovered_matches(model: TrajectoryModel, dense_path: Path) -> dict[str, flo
     for i, c in enumerate(tv["cases"]):
         for s, h in c["nbr"].items():
             nbr[i, int(s)], mask[i, int(s)] = h, 1.0
-    want = np.array([c["pred"] for c in tv["cases"]], np.float64)
+    return (ego, nbr, mask), np.array([c["pred"] for c in tv["cases"]], np.float64)
+
+
+def recovered_matches(model: TrajectoryModel, dense_path: Path) -> dict[str, float]:
+    """Max |difference| in metres of the recovered model (model.py's own forward, float64) against
+    the test vectors beside `dense_path` (the original model's float64 outputs) and against the
+    shipped dense graph in onnxruntime on the same inputs, and the tolerance they must meet."""
+    from .export import run_ort
+
+    tv = json.loads(dense_path.with_name("test_vectors.json").read_text())
+    (ego, nbr, mask), want = inputs_of_test_vectors(dense_path)
+    n = len(want)
     m64 = copy.deepcopy(model).double()
     with torch.no_grad():
         got = m64(*(torch.from_numpy(x).double() for x in (ego, nbr, mask))).numpy()

@@ -14,7 +14,6 @@ recovered model's own error: the new graphs carry the recovered weights.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .export import export_onnx, export_parts, random_inputs, run_ort, run_parts_ort
-from .recover import _metadata, recover, recovered_matches
+from .recover import _metadata, inputs_of_test_vectors, recover, recovered_matches
 
 PARTS = ("ego_encoder", "nbr_encoder", "head")
 
@@ -30,20 +29,6 @@ PARTS = ("ego_encoder", "nbr_encoder", "head")
 def _graphs(dense: Path) -> list[Path]:
     stem = dense.with_suffix("")
     return [dense] + [Path(f"{stem}.{p}.onnx") for p in PARTS]
-
-
-def _test_vector_inputs(dense: Path):
-    from .interface import IFACE
-
-    tv = json.loads(dense.with_name("test_vectors.json").read_text())
-    n = len(tv["cases"])
-    ego = np.array([c["ego_hist"] for c in tv["cases"]], np.float32)
-    nbr = np.zeros((n, IFACE.n_slots, IFACE.hist_len, 2), np.float32)
-    mask = np.zeros((n, IFACE.n_slots), np.float32)
-    for i, c in enumerate(tv["cases"]):
-        for s, h in c["nbr"].items():
-            nbr[i, int(s)], mask[i, int(s)] = h, 1.0
-    return (ego, nbr, mask), np.array([c["pred"] for c in tv["cases"]], np.float64)
 
 
 def _relative(got: np.ndarray, want: np.ndarray) -> float:
@@ -66,7 +51,7 @@ def reexport(dense: Path) -> dict[str, float]:
         shutil.copy(dense.with_name("test_vectors.json"), new.with_name("test_vectors.json"))
         export_onnx(model, new, md)
         export_parts(model, new, md)
-        inputs, want = _test_vector_inputs(new)
+        inputs, want = inputs_of_test_vectors(new)
         checks = {
             "recovered_vs_test_vectors": before["test_vectors"],
             "dense_vs_test_vectors": float(np.abs(run_ort(new, *inputs) - want).max()),
