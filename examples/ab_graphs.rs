@@ -29,25 +29,9 @@ fn plan(spec: &str, batch: usize) -> anyhow::Result<(Plan, TVec<TValue>, usize)>
         None => (spec, None),
     };
     let proto = tract_onnx::onnx().proto_model_for_path(path)?;
-    let mut m = tract_onnx::onnx()
-        .with_ignore_value_info(true)
-        .model_for_proto_model(&proto)?;
-    let mut inputs = TVec::new();
-    for (i, dims) in floor::input_shapes(&proto, batch)?.into_iter().enumerate() {
-        m = m.with_input_fact(i, f32::fact(&dims).into())?;
-        let n: usize = dims.iter().product();
-        inputs.push(Tensor::from_shape(&dims, &floor::filled(n, 0))?.into_tvalue());
-    }
+    let (m, inputs) = floor::fixed_batch(&proto, batch)?;
     let plan = match skip {
-        Some(skip) => {
-            let mut t = m.into_typed()?;
-            let mut opt = tract_onnx::tract_core::optim::Optimizer::declutter();
-            opt.passes
-                .retain(|p| !skip.split(',').any(|s| format!("{p:?}").starts_with(s)));
-            opt.session().optimize(&mut t)?;
-            t.optimize()?;
-            t.into_runnable()?
-        }
+        Some(skip) => floor::optimized_skipping(m, skip)?,
         None => m.into_optimized()?.into_runnable()?,
     };
     Ok((plan, inputs, batch))

@@ -33,24 +33,11 @@ fn main() -> anyhow::Result<()> {
         .collect::<Result<_, _>>()?;
     let proto = tract_onnx::onnx().proto_model_for_path(path)?;
     for b in batches {
-        let onnx = tract_onnx::onnx().with_ignore_value_info(true);
-        let mut m = onnx.model_for_proto_model(&proto)?;
-        let mut inputs = TVec::new();
-        for (i, dims) in floor::input_shapes(&proto, b)?.into_iter().enumerate() {
-            m = m.with_input_fact(i, f32::fact(&dims).into())?;
-            let n: usize = dims.iter().product();
-            inputs.push(Tensor::from_shape(&dims, &floor::filled(n, 0))?.into_tvalue());
-        }
+        let (m, inputs) = floor::fixed_batch(&proto, b)?;
         let plan = if std::env::var("TRACT_MODE").as_deref() == Ok("declutter") {
             m.into_typed()?.into_decluttered()?.into_runnable()?
         } else if let Ok(skip) = std::env::var("TRACT_SKIP") {
-            let mut t = m.into_typed()?;
-            let mut opt = tract_onnx::tract_core::optim::Optimizer::declutter();
-            opt.passes
-                .retain(|p| !skip.split(',').any(|s| format!("{p:?}").starts_with(s)));
-            opt.session().optimize(&mut t)?;
-            t.optimize()?;
-            t.into_runnable()?
+            floor::optimized_skipping(m, &skip)?
         } else {
             m.into_optimized()?.into_runnable()?
         };

@@ -100,6 +100,39 @@ pub struct Throughput {
     pub gmacs: f64,
 }
 
+/// The graph with every input's batch fixed to `batch`, and the deterministic inputs of that shape
+/// (`filled`, seed 0): what `time_graph` and `ab_graphs` time.
+pub fn fixed_batch(
+    proto: &tract_onnx::pb::ModelProto,
+    batch: usize,
+) -> anyhow::Result<(InferenceModel, TVec<TValue>)> {
+    let mut m = tract_onnx::onnx()
+        .with_ignore_value_info(true)
+        .model_for_proto_model(proto)?;
+    let mut inputs = TVec::new();
+    for (i, dims) in input_shapes(proto, batch)?.into_iter().enumerate() {
+        m = m.with_input_fact(i, f32::fact(&dims).into())?;
+        let n: usize = dims.iter().product();
+        inputs.push(Tensor::from_shape(&dims, &filled(n, 0))?.into_tvalue());
+    }
+    Ok((m, inputs))
+}
+
+/// The plan optimized as tract optimizes it, without the declutter passes whose Debug form begins
+/// with one of the comma-separated names of `skip` (to see what a pass does to a graph form).
+pub fn optimized_skipping(
+    m: InferenceModel,
+    skip: &str,
+) -> anyhow::Result<Arc<TypedRunnableModel>> {
+    let mut t = m.into_typed()?;
+    let mut opt = tract_onnx::tract_core::optim::Optimizer::declutter();
+    opt.passes
+        .retain(|p| !skip.split(',').any(|s| format!("{p:?}").starts_with(s)));
+    opt.session().optimize(&mut t)?;
+    t.optimize()?;
+    t.into_runnable()
+}
+
 /// `len` deterministic floats in [-1, 1): element k is (((k + seed) * 7919) % 1000) / 500 - 1 (with
 /// seed 0, the inputs `deeptrack_train.bench` regenerates for `time_graph`).
 pub fn filled(len: usize, seed: usize) -> Vec<f32> {
