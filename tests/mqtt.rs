@@ -167,22 +167,19 @@ async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
     }
     // every message the daemon handed to its client arrived (the quiet clock may still be
     // ticking: count until the two agree)
-    let mut received = over_mqtt.len();
+    let mut ticks_after = 0;
     let mut alerts: Vec<AlertsReply> = Vec::new();
     let t0 = Instant::now();
     loop {
         while let Ok(m) = got.ticks.try_recv() {
-            assert_eq!(
-                m.1.tick,
-                last + 1 + (received - over_mqtt.len()) as i64,
-                "in order"
-            );
-            received += 1;
+            // ticks only: an alerts message drained before a later tick does not shift its number
+            assert_eq!(m.1.tick, last + 1 + ticks_after as i64, "in order");
+            ticks_after += 1;
         }
         while let Ok(a) = got.alerts.try_recv() {
             alerts.push(a);
-            received += 1;
         }
+        let received = over_mqtt.len() + ticks_after + alerts.len();
         let published = metric(
             &metrics_text(&d.base).await,
             "deeptrack_mqtt_published_total",
