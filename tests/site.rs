@@ -672,7 +672,7 @@ async fn a_wrong_way_driver_on_a_site_map_is_alerted_where_it_is() {
         ]);
         common::post_updates(&client, &d.base, &batch).await;
     }
-    let mut alerts = Vec::new();
+    let (mut alerts, mut t0) = (Vec::new(), 0.0);
     for _ in 0..100 {
         let r: deeptrack::api::AlertsReply = reqwest::get(format!("{}/v1/alerts", d.base))
             .await
@@ -681,12 +681,16 @@ async fn a_wrong_way_driver_on_a_site_map_is_alerted_where_it_is() {
             .await
             .unwrap();
         alerts = r.alerts;
-        if !alerts.is_empty() {
+        // the tick of the last updates (t = 3 s): an earlier one has the alert already, a sample
+        // or more behind
+        t0 = r.t0;
+        if !alerts.is_empty() && t0 >= 3.0 - 1e-6 {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(30)).await;
     }
     assert_eq!(alerts.len(), 1, "{alerts:?}");
+    assert!(t0 >= 3.0 - 1e-6, "the latest tick is at {t0} s");
     let a = &alerts[0];
     assert_eq!(
         (a.kind.as_str(), a.vehicles.as_slice()),
