@@ -119,6 +119,14 @@ class _OwnHead(torch.nn.Module):
         return self.model.head(ego_enc, g, mask)
 
 
+PARTS = ("ego_encoder", "nbr_encoder", "head")
+
+
+def part_path(dense_path: Path, part: str) -> Path:
+    """Where the split graph `part` of the dense graph `dense_path` lies: `<stem>.<part>.onnx`."""
+    return Path(f"{dense_path.with_suffix('')}.{part}.onnx")
+
+
 def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, form: str = "fast") -> list[Path]:
     """The same model in three graphs, so that the daemon encodes only occupied neighbour slots:
     `<stem>.ego_encoder.onnx` and `<stem>.nbr_encoder.onnx` ([N,16,2] -> [N,C]) and `<stem>.head.onnx`
@@ -131,7 +139,6 @@ def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, f
     model.eval()
     c = model.ego_enc.out_dim
     own = model.nbr_offset is not None
-    stem = dense_path.with_suffix("")
     if form == "fast":
         from .fast import FastEncoder, FastHead
 
@@ -152,7 +159,7 @@ def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, f
     out = []
     for mod, name, ex, ins, outs in parts:
         mod.eval()  # a new wrapper is in training mode; the exporter would restore that on the shared layers
-        path = Path(f"{stem}.{name}.onnx")
+        path = part_path(dense_path, name)
         torch.onnx.export(mod, ex, str(path), input_names=ins, output_names=outs, opset_version=opset,
                           dynamic_axes={n: {0: "N"} for n in ins + outs}, dynamo=False)  # fmt: skip
         m = onnx.load(str(path))
@@ -171,12 +178,11 @@ def load_parts_ort(dense_path: Path) -> dict:
     """onnxruntime sessions (one thread) for the three split graphs beside `dense_path`."""
     import onnxruntime as ort
 
-    stem = dense_path.with_suffix("")
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.inter_op_num_threads = 1
-    return {k: ort.InferenceSession(f"{stem}.{k}.onnx", so, providers=["CPUExecutionProvider"])
-            for k in ("ego_encoder", "nbr_encoder", "head")}  # fmt: skip
+    return {k: ort.InferenceSession(str(part_path(dense_path, k)), so, providers=["CPUExecutionProvider"])
+            for k in PARTS}  # fmt: skip
 
 
 def nbr_rows(ego, nbr, mask, own: bool, src=None):

@@ -200,10 +200,11 @@ def recover(dense_path: Path) -> tuple[TrajectoryModel, dict]:
         raise ValueError(f"{dense_path}: graph_form {meta['graph_form']!r}; this reads the fast form")
     mc = json.loads(meta["model_config"])
     model = build("deeptrack", **{k: v for k, v in mc.items() if k != "extra"})
-    stem = dense_path.with_suffix("")
-    load_encoder(model.ego_enc, _initializers(Path(f"{stem}.ego_encoder.onnx")))
-    load_encoder(model.nbr_enc, _initializers(Path(f"{stem}.nbr_encoder.onnx")))
-    load_head(model, _initializers(Path(f"{stem}.head.onnx")))
+    from .export import part_path
+
+    load_encoder(model.ego_enc, _initializers(part_path(dense_path, "ego_encoder")))
+    load_encoder(model.nbr_enc, _initializers(part_path(dense_path, "nbr_encoder")))
+    load_head(model, _initializers(part_path(dense_path, "head")))
     model.eval()
     return model, mc
 

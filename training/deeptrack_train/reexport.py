@@ -20,15 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .export import export_onnx, export_parts, random_inputs, run_ort, run_parts_ort
+from .export import PARTS, export_onnx, export_parts, part_path, random_inputs, run_ort, run_parts_ort
 from .recover import _metadata, inputs_of_test_vectors, recover, recovered_matches
-
-PARTS = ("ego_encoder", "nbr_encoder", "head")
 
 
 def _graphs(dense: Path) -> list[Path]:
-    stem = dense.with_suffix("")
-    return [dense] + [Path(f"{stem}.{p}.onnx") for p in PARTS]
+    return [dense] + [part_path(dense, p) for p in PARTS]
 
 
 def _relative(got: np.ndarray, want: np.ndarray) -> float:
@@ -40,8 +37,7 @@ def reexport(dense: Path) -> dict[str, float]:
     """Exports the model of `dense` (and its split graphs) again in place; returns the checks."""
     model, _ = recover(dense)
     before = recovered_matches(model, dense)
-    tol = before["tolerance"]
-    if max(before["test_vectors"], before["dense_graph"]) > tol:
+    if max(before["test_vectors"], before["dense_graph"]) > before["tolerance"]:
         raise SystemExit(f"{dense}: the recovered model does not compute the shipped function ({before})")
     rand = random_inputs(32, seed=11)
     old_dense, old_split = run_ort(dense, *rand), run_parts_ort(dense, *rand)
@@ -58,10 +54,10 @@ def reexport(dense: Path) -> dict[str, float]:
             "split_vs_test_vectors": float(np.abs(run_parts_ort(new, *inputs) - want).max()),
             "dense_vs_old_relative": _relative(run_ort(new, *rand), old_dense),
             "split_vs_old_relative": _relative(run_parts_ort(new, *rand), old_split),
-            "tolerance": tol,
+            # the new graphs carry the recovered weights: their error may add to the export's own
+            "tolerance": before["tolerance"] + before["test_vectors"],
         }  # fmt: skip
-        # the new graphs carry the recovered weights: their error may add to the export's own
-        checks["tolerance"] = tol = tol + before["test_vectors"]
+        tol = checks["tolerance"]
         bad = [k for k in ("dense_vs_test_vectors", "split_vs_test_vectors") if checks[k] > tol]
         bad += [k for k in ("dense_vs_old_relative", "split_vs_old_relative") if checks[k] > 1e-4]
         if bad:
