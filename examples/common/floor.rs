@@ -2,7 +2,7 @@
 //! The floor an engine is measured against (issue 23): how many multiply-adds the model's graphs ask
 //! per vehicle, counted from the graphs themselves, and how many multiply-adds a second this core
 //! runs in one thread, measured in the same run. Shared by `bench_infer` (the ratios) and
-//! `time_graph` (fixed-batch inputs).
+//! `time_graph` and `ab_graphs` (fixed-batch graphs and inputs, plans without some passes).
 //!
 //! The count is tract's own cost model (`TypedOp::cost`, `Cost::FMA`) over the products and
 //! convolutions of the decluttered graph (`EinSum`, `Conv`): the serving forms as exported, so a
