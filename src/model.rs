@@ -11,6 +11,9 @@ use std::sync::Arc;
 use anyhow::{bail, ensure, Context, Result};
 use tract_onnx::prelude::*;
 
+mod decoder;
+use decoder::Decoder;
+
 /// The interface version this daemon implements.
 pub const INTERFACE_VERSION: &str = "deeptrack-interface/1";
 
@@ -146,6 +149,8 @@ pub struct Gaussian {
 }
 
 type Plan = Arc<TypedRunnableModel>;
+/// Plans of one graph, one per batch size, ascending.
+type Plans = Vec<(usize, Plan)>;
 
 /// The loaded model: one optimized fixed-batch plan per bucket size, and — when the split graphs
 /// exported beside the model are present — plans for them, so that only occupied neighbour slots are
@@ -161,7 +166,11 @@ pub struct Model {
 struct Parts {
     ego: Vec<(usize, Plan)>,
     nbr: Vec<(usize, Plan)>,
+    /// The head up to the decoder's input projection `gx` when `decoder` is set, else the whole head.
     head: Vec<(usize, Plan)>,
+    /// The LSTM decoder run in Rust (`model/decoder.rs`), when the head graph has the known form and
+    /// agreed with it on the load-time probe.
+    decoder: Option<Decoder>,
     enc_dim: usize,
     /// Scene-level variant: the neighbour encoder takes histories in their own frame and the head a
     /// fourth input, each neighbour's t0 offset from the ego ([B, n_slots, 2]).
@@ -186,11 +195,16 @@ fn read_proto(path: &Path) -> Result<(tract_onnx::pb::ModelProto, HashMap<String
     Ok((proto, md))
 }
 
-fn load_part(
-    path: &Path,
-    dense_md: &HashMap<String, String>,
-    part: &str,
-) -> Result<(InferenceModel, usize, bool)> {
+/// One split graph as loaded: the graph, its protobuf and metadata, encoding width and frame.
+struct Part {
+    graph: InferenceModel,
+    proto: tract_onnx::pb::ModelProto,
+    md: HashMap<String, String>,
+    enc_dim: usize,
+    own_frame: bool,
+}
+
+fn load_part(path: &Path, dense_md: &HashMap<String, String>, part: &str) -> Result<Part> {
     let onnx = tract_onnx::onnx().with_ignore_value_info(true);
     let (proto, md) = read_proto(path)?;
     ensure!(
@@ -214,7 +228,13 @@ fn load_part(
         Some("own") => true,
         Some(other) => bail!("{}: unknown nbr_frame {other:?}", path.display()),
     };
-    Ok((onnx.model_for_proto_model(&proto)?, c, own))
+    Ok(Part {
+        graph: onnx.model_for_proto_model(&proto)?,
+        proto,
+        md,
+        enc_dim: c,
+        own_frame: own,
+    })
 }
 
 fn plans_for(
@@ -271,6 +291,16 @@ pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
 impl Model {
     /// Loads and optimizes the model for each batch size in `buckets`.
     pub fn load(path: &Path, buckets: &[usize]) -> Result<Model> {
+        Self::load_with(path, buckets, true)
+    }
+
+    /// The same model with tract running the whole head, decoder included (for comparisons:
+    /// `bench_infer --beside-tract-head`).
+    pub fn load_tract_head(path: &Path, buckets: &[usize]) -> Result<Model> {
+        Self::load_with(path, buckets, false)
+    }
+
+    fn load_with(path: &Path, buckets: &[usize], rust_decoder: bool) -> Result<Model> {
         ensure!(
             path.exists(),
             "model file {} does not exist",
@@ -308,7 +338,7 @@ impl Model {
             }
             plans.push((b, m.into_runnable()?));
         }
-        let parts = Self::load_parts(path, &metadata, &iface, &buckets)?;
+        let parts = Self::load_parts(path, &metadata, &iface, &buckets, rust_decoder)?;
         Ok(Model {
             iface,
             metadata,
@@ -323,6 +353,7 @@ impl Model {
         md: &HashMap<String, String>,
         iface: &Interface,
         buckets: &[usize],
+        rust_decoder: bool,
     ) -> Result<Option<Parts>> {
         let stem = path.with_extension("");
         let p = |name: &str| std::path::PathBuf::from(format!("{}.{name}.onnx", stem.display()));
@@ -330,23 +361,69 @@ impl Model {
         if !(pe.exists() && pn.exists() && ph.exists()) {
             return Ok(None);
         }
-        let (h, s) = (iface.hist_len, iface.n_slots());
-        let (ego, c, _) = load_part(&pe, md, "ego_encoder")?;
-        let (nbr, _, _) = load_part(&pn, md, "nbr_encoder")?;
-        let (head, _, own) = load_part(&ph, md, "head")?;
+        let h = iface.hist_len;
+        let ego = load_part(&pe, md, "ego_encoder")?;
+        let nbr = load_part(&pn, md, "nbr_encoder")?;
+        let head = load_part(&ph, md, "head")?;
+        let (head_plans, decoder) = Self::head_plans(&head, iface, buckets, rust_decoder)?;
         Ok(Some(Parts {
-            ego: plans_for(&ego, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
-            nbr: plans_for(&nbr, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
-            head: plans_for(&head, buckets, |b| {
-                let mut f = vec![vec![b, c], vec![b, s, c], vec![b, s]];
-                if own {
-                    f.push(vec![b, s, 2]);
-                }
-                f
-            })?,
-            enc_dim: c,
-            own_frame: own,
+            ego: plans_for(&ego.graph, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
+            nbr: plans_for(&nbr.graph, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
+            head: head_plans,
+            decoder,
+            enc_dim: head.enc_dim,
+            own_frame: head.own_frame,
         }))
+    }
+
+    /// The head's plans: cut at `gx` with the decoder in Rust when the graph has the known form and
+    /// the two agree on a probe batch (`HeadInputs::probe`), else the whole graph in tract.
+    fn head_plans(
+        head: &Part,
+        iface: &Interface,
+        buckets: &[usize],
+        rust_decoder: bool,
+    ) -> Result<(Plans, Option<Decoder>)> {
+        let (s, c, own) = (iface.n_slots(), head.enc_dim, head.own_frame);
+        let facts = |b: usize| {
+            let mut f = vec![vec![b, c], vec![b, s, c], vec![b, s]];
+            if own {
+                f.push(vec![b, s, 2]);
+            }
+            f
+        };
+        let form = head
+            .md
+            .get("graph_form")
+            .map(String::as_str)
+            .filter(|_| rust_decoder);
+        let Some((dec, gx)) = Decoder::from_head(&head.proto, form, iface.fut_len)? else {
+            return Ok((plans_for(&head.graph, buckets, facts)?, None));
+        };
+        let cut = head.graph.clone().with_outputs_by_name([gx.as_str()])?;
+        let plans = plans_for(&cut, buckets, facts)?;
+        let probe = HeadInputs::probe(s, c, own, 5);
+        let whole = plans_for(&head.graph, &[probe.rows], facts)?;
+        let want = run_chunked(&whole, probe.rows, iface.fut_len * 5, |st, len, bk| {
+            probe.tensors(s, c, st, len, bk)
+        })?;
+        let mut got = run_chunked(&plans, probe.rows, dec.gx_width(), |st, len, bk| {
+            probe.tensors(s, c, st, len, bk)
+        })?;
+        let got = dec.run(&mut got, &probe.ego_enc, c)?;
+        let worst = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
+            .fold(0f32, f32::max);
+        if worst.is_finite() && worst <= 1e-4 {
+            return Ok((plans, Some(dec)));
+        }
+        tracing::warn!(
+            worst,
+            "the Rust decoder disagrees with the head graph on the probe; tract runs the whole head"
+        );
+        Ok((plans_for(&head.graph, buckets, facts)?, None))
     }
 
     /// Whether the split (occupied slots only) path is in use.
@@ -357,6 +434,12 @@ impl Model {
     /// Whether the split path encodes each vehicle once per tick (a model with `nbr_frame = own`).
     pub fn is_scene_level(&self) -> bool {
         self.parts.as_ref().is_some_and(|p| p.own_frame)
+    }
+
+    /// Whether the split path runs the head's LSTM decoder in Rust (`model/decoder.rs`) rather than
+    /// in tract: the head graph has the known form and agreed with it on the load-time probe.
+    pub fn decoder_in_rust(&self) -> bool {
+        self.parts.as_ref().is_some_and(|p| p.decoder.is_some())
     }
 
     /// Drops the split graphs: every tick then runs the dense graph (for comparisons).
@@ -418,24 +501,22 @@ impl Model {
         for &(o, k) in &er.occupied {
             grid[o * c..(o + 1) * c].copy_from_slice(&nbr_enc[k * c..(k + 1) * c]);
         }
-        let offset = er.offset;
-        let mask: Vec<f32> = inputs.iter().flat_map(|i| i.mask.iter().copied()).collect();
-        let pad = |src: &[f32], st: usize, len: usize, bk: usize, w: usize| {
-            let mut v = vec![0f32; bk * w];
-            v[..len * w].copy_from_slice(&src[st * w..(st + len) * w]);
-            v
+        let head = HeadInputs {
+            rows: b,
+            ego_enc,
+            grid,
+            mask: inputs.iter().flat_map(|i| i.mask.iter().copied()).collect(),
+            offset: p.own_frame.then_some(er.offset),
         };
-        let out = run_chunked(&p.head, b, f * 5, |st, len, bk| {
-            let mut t: TVec<TValue> = tvec!(
-                Tensor::from_shape(&[bk, c], &pad(&ego_enc, st, len, bk, c))?.into(),
-                Tensor::from_shape(&[bk, s, c], &pad(&grid, st, len, bk, s * c))?.into(),
-                Tensor::from_shape(&[bk, s], &pad(&mask, st, len, bk, s))?.into(),
-            );
-            if p.own_frame {
-                t.push(Tensor::from_shape(&[bk, s, 2], &pad(&offset, st, len, bk, s * 2))?.into());
-            }
-            Ok(t)
-        })?;
+        let run = |width| {
+            run_chunked(&p.head, b, width, |st, len, bk| {
+                head.tensors(s, c, st, len, bk)
+            })
+        };
+        let out = match &p.decoder {
+            Some(d) => d.run(&mut run(d.gx_width())?, &head.ego_enc, c)?,
+            None => run(f * 5)?,
+        };
         Ok(out
             .chunks(f * 5)
             .map(|row| row.chunks(5).map(gaussian).collect())
@@ -506,6 +587,72 @@ impl Model {
             .chunks(f * 5)
             .map(|row| row.chunks(5).map(gaussian).collect())
             .collect())
+    }
+}
+
+/// The head's inputs for a batch: ego encodings [B, c], the grid of neighbour encodings [B, s, c]
+/// (zero at empty slots), the mask [B, s] and, own frame only, the t0 offsets [B, s, 2].
+struct HeadInputs {
+    rows: usize,
+    ego_enc: Vec<f32>,
+    grid: Vec<f32>,
+    mask: Vec<f32>,
+    offset: Option<Vec<f32>>,
+}
+
+impl HeadInputs {
+    /// Tensors of rows `st..st + len`, padded with zero rows to the plan's batch `bk`.
+    fn tensors(
+        &self,
+        s: usize,
+        c: usize,
+        st: usize,
+        len: usize,
+        bk: usize,
+    ) -> Result<TVec<TValue>> {
+        let pad = |src: &[f32], w: usize| {
+            let mut v = vec![0f32; bk * w];
+            v[..len * w].copy_from_slice(&src[st * w..(st + len) * w]);
+            v
+        };
+        let mut t: TVec<TValue> = tvec!(
+            Tensor::from_shape(&[bk, c], &pad(&self.ego_enc, c))?.into(),
+            Tensor::from_shape(&[bk, s, c], &pad(&self.grid, s * c))?.into(),
+            Tensor::from_shape(&[bk, s], &pad(&self.mask, s))?.into(),
+        );
+        if let Some(off) = &self.offset {
+            t.push(Tensor::from_shape(&[bk, s, 2], &pad(off, s * 2))?.into());
+        }
+        Ok(t)
+    }
+
+    /// Deterministic inputs of the range a tick feeds (encodings in [-1, 1], half the slots
+    /// occupied, offsets up to 30 m, zero at empty slots), for the load-time decoder check.
+    fn probe(s: usize, c: usize, own: bool, rows: usize) -> HeadInputs {
+        let mut state = 0x2545_f491_u32;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as f32 / u32::MAX as f32 * 2.0 - 1.0
+        };
+        let mask: Vec<f32> = (0..rows * s)
+            .map(|k| ((k * 7 + k / s) % 2) as f32)
+            .collect();
+        let ego_enc = (0..rows * c).map(|_| next()).collect();
+        let grid = (0..rows * s * c).map(|k| next() * mask[k / c]).collect();
+        let offset = own.then(|| {
+            (0..rows * s * 2)
+                .map(|k| 30.0 * next() * mask[k / 2])
+                .collect()
+        });
+        HeadInputs {
+            rows,
+            ego_enc,
+            grid,
+            mask,
+            offset,
+        }
     }
 }
 
@@ -631,6 +778,41 @@ mod tests {
             })
             .collect();
         build_inputs(&parts, iface)
+    }
+
+    /// The load-time probe guards the Rust decoder: the shipped head passes it; a head whose decoder
+    /// weights differ from what its graph computes (one output bias moved by 1 cm), or a head of
+    /// another graph form, gets tract for the whole head.
+    #[test]
+    fn the_rust_decoder_serves_only_a_head_it_agrees_with() {
+        let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
+        let md = read_metadata(&dense).unwrap();
+        let iface = Interface::from_metadata(&md).unwrap();
+        let head_path = dense.with_file_name("deeptrack.head.onnx");
+        let head = load_part(&head_path, &md, "head").unwrap();
+        let (plans, dec) = Model::head_plans(&head, &iface, &[1, 8], true).unwrap();
+        assert!(dec.is_some(), "the shipped head has the known form");
+        assert_eq!(plans.len(), 2);
+
+        let mut moved = load_part(&head_path, &md, "head").unwrap();
+        let graph = moved.proto.graph.as_mut().unwrap();
+        let op_b = graph
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "op_b")
+            .unwrap();
+        let x = f32::from_le_bytes(op_b.raw_data[..4].try_into().unwrap()) + 0.01;
+        op_b.raw_data[..4].copy_from_slice(&x.to_le_bytes());
+        let (_, dec) = Model::head_plans(&moved, &iface, &[1, 8], true).unwrap();
+        assert!(
+            dec.is_none(),
+            "a decoder that disagrees with its graph is not served"
+        );
+
+        let mut other = load_part(&head_path, &md, "head").unwrap();
+        other.md.insert("graph_form".into(), "torch".into());
+        let (plans, dec) = Model::head_plans(&other, &iface, &[1, 8], true).unwrap();
+        assert!(dec.is_none() && plans.len() == 2);
     }
 
     #[test]

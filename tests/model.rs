@@ -171,10 +171,16 @@ fn a_whole_tick_through_the_split_graphs_equals_the_dense_graph() {
 /// model uses to encode every vehicle once) against the dense graph on the same inputs.
 fn whole_tick_split_equals_dense(path: &std::path::Path) {
     let split = Model::load(path, &[1, 8, 32]).unwrap();
+    assert!(
+        split.decoder_in_rust(),
+        "{}: the head's decoder runs in Rust",
+        path.display()
+    );
     let dense = Model::load(path, &[1, 8, 32]).unwrap().dense_only();
-    let (mut sc, g) = deeptrack::synth::loaded_scene(60, &split.iface);
+    // 70 vehicles: more than one chunk of the Rust decoder (64 rows) and of the head's plans (32)
+    let (mut sc, g) = deeptrack::synth::loaded_scene(70, &split.iface);
     let job = sc.snapshot(g);
-    assert_eq!(job.inputs.len(), 60);
+    assert_eq!(job.inputs.len(), 70);
     let occupied: usize = job
         .inputs
         .iter()

@@ -1,0 +1,279 @@
+//! The head's LSTM decoder, run here instead of in tract.
+//!
+//! Why: the decoder is 25 steps of a `[B, 64] x [64, 256]` product followed by six element-wise
+//! passes (reshape, slice, sigmoid, tanh, multiply, add), and tract runs each pass as its own node
+//! over the whole gate tensor. Measured on the shipped head at batch 64, those 25 steps were about
+//! two thirds of the head's time and the reason tract was 1.5-1.9x slower than onnxruntime on it
+//! (`docs/benchmarks.md`). Here a step is one product (`matrixmultiply`'s sgemm, the reference the
+//! floor bench measures), one sigmoid pass over every gate (tract's own kernel) and one fused loop
+//! for the cell update.
+//!
+//! The graph stays the contract: the weights are the head graph's initializers, read by name, and
+//! tract runs the head up to `gx`, the decoder's input projection (the tensor that the node adding
+//! `b_x` writes). [`Decoder::from_head`] finds both in a `graph_form = fast` head; `Model::load`
+//! then checks this decoder against the whole head graph on a probe batch before serving with it,
+//! so a graph of another form falls back to tract for the whole head instead of serving wrong.
+use anyhow::{bail, ensure, Context, Result};
+use tract_onnx::pb::{ModelProto, TensorProto};
+use tract_onnx::tract_core::tract_linalg::element_wise::ElementWise;
+use tract_onnx::tract_core::tract_linalg::routines::Func;
+
+/// Rows decoded together: a chunk's gates ([64, 256] floats, 64 KiB) and states stay in L2.
+const CHUNK: usize = 64;
+
+/// The decoder weights of one head graph, laid out for the recurrence.
+pub struct Decoder {
+    /// Hidden units (64).
+    hidden: usize,
+    /// Output steps (25).
+    steps: usize,
+    /// Recurrent weights `[H, 4H]`, gate blocks (i, f, o, g); the g block is doubled so that one
+    /// sigmoid pass covers every gate: tanh(x) = 2 sigmoid(2x) - 1.
+    w_hh: Vec<f32>,
+    /// Output layer `[H, 5]` and its bias (mu in metres straight out of the product).
+    op_w: Vec<f32>,
+    op_b: Vec<f32>,
+    /// Per step: sigma scale, squared sigma floor and (kinematic prior) the time the ego's velocity
+    /// is multiplied by.
+    sig_scale: Vec<f32>,
+    sig_floor2: Vec<f32>,
+    kin_t: Option<Vec<f32>>,
+    sigmoid: Box<dyn ElementWise<f32>>,
+    tanh: Box<dyn ElementWise<f32>>,
+}
+
+/// A float initializer of the graph by name, with its dims.
+fn initializer(proto: &ModelProto, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
+    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
+    let Some(t) = graph.initializer.iter().find(|t| t.name == name) else {
+        return Ok(None);
+    };
+    Ok(Some((
+        t.dims.iter().map(|&d| d as usize).collect(),
+        floats(t)?,
+    )))
+}
+
+fn floats(t: &TensorProto) -> Result<Vec<f32>> {
+    ensure!(t.data_type == 1, "initializer {} is not float32", t.name);
+    if !t.float_data.is_empty() {
+        return Ok(t.float_data.clone());
+    }
+    ensure!(
+        t.raw_data.len().is_multiple_of(4),
+        "initializer {}: bad raw data",
+        t.name
+    );
+    Ok(t.raw_data
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}
+
+/// The initializer `name` with exactly the dims `dims`.
+fn weight(proto: &ModelProto, name: &str, dims: &[usize]) -> Result<Vec<f32>> {
+    match initializer(proto, name)? {
+        Some((d, v)) if d == dims && v.len() == dims.iter().product::<usize>() => Ok(v),
+        Some((d, _)) => bail!("head initializer {name} has dims {d:?}, expected {dims:?}"),
+        None => bail!("head graph lacks the initializer {name}"),
+    }
+}
+
+/// The name of the tensor written by the only `Add` that takes `b_x`: the input projection `gx`.
+fn gx_tensor(proto: &ModelProto) -> Result<String> {
+    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
+    let adds: Vec<_> = graph
+        .node
+        .iter()
+        .filter(|n| n.op_type == "Add" && n.input.iter().any(|i| i == "b_x"))
+        .collect();
+    ensure!(
+        adds.len() == 1,
+        "{} nodes add b_x, expected one",
+        adds.len()
+    );
+    adds[0]
+        .output
+        .first()
+        .cloned()
+        .context("the b_x Add has no output")
+}
+
+impl Decoder {
+    /// The decoder of a head graph and the name of its `gx` tensor, or `None` when the graph is not
+    /// of the form this code knows (`graph_form` other than `fast`: tract then runs the whole head).
+    pub fn from_head(
+        proto: &ModelProto,
+        graph_form: Option<&str>,
+        steps: usize,
+    ) -> Result<Option<(Decoder, String)>> {
+        if graph_form != Some("fast") || initializer(proto, "w_hh")?.is_none() {
+            return Ok(None);
+        }
+        let (dims, _) = initializer(proto, "w_hh")?.context("w_hh")?;
+        ensure!(
+            dims.len() == 2 && dims[1] == 4 * dims[0],
+            "w_hh dims {dims:?}"
+        );
+        let hidden = dims[0];
+        let mut w_hh = weight(proto, "w_hh", &[hidden, 4 * hidden])?;
+        for row in w_hh.chunks_mut(4 * hidden) {
+            row[3 * hidden..].iter_mut().for_each(|w| *w *= 2.0);
+        }
+        let per_step = |name: &str| weight(proto, name, &[1, steps, 1]);
+        let decoder = Decoder {
+            hidden,
+            steps,
+            w_hh,
+            op_w: weight(proto, "op_w", &[hidden, 5])?,
+            op_b: weight(proto, "op_b", &[5])?,
+            sig_scale: per_step("sig_scale")?,
+            sig_floor2: per_step("sig_floor2")?,
+            // present exactly when the model adds the constant-velocity prior
+            kin_t: match initializer(proto, "kin_t")? {
+                Some(_) => Some(per_step("kin_t")?),
+                None => None,
+            },
+            sigmoid: Func::Sigmoid.ew_f32()?,
+            tanh: Func::Tanh.ew_f32()?,
+        };
+        Ok(Some((decoder, gx_tensor(proto)?)))
+    }
+
+    /// Width of a `gx` row (4H).
+    pub fn gx_width(&self) -> usize {
+        4 * self.hidden
+    }
+
+    /// Decodes `gx` ([B, 4H], consumed as scratch) into predictions [B, steps, 5] (mu_x, mu_y,
+    /// sigma_x, sigma_y, rho), exactly the head graph's output; `ego_enc` ([B, c]) gives the
+    /// kinematic prior its velocity (the encoding's last two channels).
+    pub fn run(&self, gx: &mut [f32], ego_enc: &[f32], c: usize) -> Result<Vec<f32>> {
+        let w = self.gx_width();
+        ensure!(gx.len().is_multiple_of(w), "gx is not [B, {w}]");
+        let b = gx.len() / w;
+        ensure!(
+            ego_enc.len() == b * c && c >= 2,
+            "ego encodings are not [B, c]"
+        );
+        let mut out = vec![0f32; b * self.steps * 5];
+        for start in (0..b).step_by(CHUNK) {
+            let n = CHUNK.min(b - start);
+            let rows = start..start + n;
+            self.run_chunk(
+                &mut gx[rows.start * w..rows.end * w],
+                &ego_enc[rows.start * c..rows.end * c],
+                c,
+                &mut out[rows.start * self.steps * 5..rows.end * self.steps * 5],
+            )?;
+        }
+        Ok(out)
+    }
+
+    fn run_chunk(&self, gx: &mut [f32], ego_enc: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
+        let (hd, w, t_n) = (self.hidden, self.gx_width(), self.steps);
+        let n = gx.len() / w;
+        for row in gx.chunks_mut(w) {
+            row[3 * hd..].iter_mut().for_each(|x| *x *= 2.0);
+        }
+        // every step's hidden state, [n, steps, H]: the output layer runs once over all of them
+        let mut hs = vec![0f32; n * t_n * hd];
+        let mut cell = vec![0f32; n * hd];
+        let mut gates = vec![0f32; n * w];
+        for t in 0..t_n {
+            gates.copy_from_slice(gx);
+            if t > 0 {
+                // the previous hidden states: rows of hs at stride steps*H
+                sgemm_acc(
+                    n,
+                    hd,
+                    w,
+                    &hs[(t - 1) * hd..],
+                    t_n * hd,
+                    &self.w_hh,
+                    &mut gates,
+                );
+            }
+            self.cell_step(t, &mut gates, &mut cell, &mut hs)?;
+        }
+        for o in out.chunks_mut(5) {
+            o.copy_from_slice(&self.op_b);
+        }
+        sgemm_acc(n * t_n, hd, 5, &hs, hd, &self.op_w, out);
+        for (r, row) in out.chunks_mut(t_n * 5).enumerate() {
+            let v = &ego_enc[r * c + c - 2..(r + 1) * c];
+            for (t, o) in row.chunks_mut(5).enumerate() {
+                self.finish(t, o, v);
+            }
+        }
+        Ok(())
+    }
+
+    /// One step's cell update from its pre-activation gates [n, 4H]: c = f c + i g, h = o tanh(c),
+    /// written to step `t` of `hs`.
+    fn cell_step(
+        &self,
+        t: usize,
+        gates: &mut [f32],
+        cell: &mut [f32],
+        hs: &mut [f32],
+    ) -> Result<()> {
+        let (hd, w, t_n) = (self.hidden, self.gx_width(), self.steps);
+        self.sigmoid.run(gates)?;
+        for (g, cr) in gates.chunks(w).zip(cell.chunks_mut(hd)) {
+            let (i, f, gg) = (&g[..hd], &g[hd..2 * hd], &g[3 * hd..]);
+            for u in 0..hd {
+                cr[u] = f[u] * cr[u] + i[u] * (2.0 * gg[u] - 1.0);
+            }
+        }
+        let mut tc = cell.to_vec();
+        self.tanh.run(&mut tc)?;
+        for (r, (g, tc)) in gates.chunks(w).zip(tc.chunks(hd)).enumerate() {
+            let o = &g[2 * hd..3 * hd];
+            let h = &mut hs[(r * t_n + t) * hd..(r * t_n + t + 1) * hd];
+            for u in 0..hd {
+                h[u] = o[u] * tc[u];
+            }
+        }
+        Ok(())
+    }
+
+    /// The head graph's last nodes for one step: the kinematic prior, sigma from its logit (clamped
+    /// to [-8, 6], scaled, floored) and rho squashed into (-0.999, 0.999) (`fast.py`, `FastHead`).
+    fn finish(&self, t: usize, o: &mut [f32], v: &[f32]) {
+        if let Some(kin_t) = &self.kin_t {
+            o[0] += v[0] * kin_t[t];
+            o[1] += v[1] * kin_t[t];
+        }
+        for s in &mut o[2..4] {
+            let sig = s.clamp(-8.0, 6.0).exp() * self.sig_scale[t];
+            *s = (sig * sig + self.sig_floor2[t]).sqrt();
+        }
+        o[4] = o[4].tanh() * 0.999;
+    }
+}
+
+/// `c += a b` for row-major `a` [m, k] (row stride `rsa`), `b` [k, n] and `c` [m, n], checked to fit.
+fn sgemm_acc(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, b: &[f32], c: &mut [f32]) {
+    assert!(m > 0 && rsa >= k && a.len() >= (m - 1) * rsa + k);
+    assert!(b.len() >= k * n && c.len() >= m * n);
+    // SAFETY: the asserts keep every element sgemm reads or writes inside a, b and c.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            1,
+            b.as_ptr(),
+            n as isize,
+            1,
+            1.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
