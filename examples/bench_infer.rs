@@ -7,7 +7,9 @@
 //! per vehicle over this core's best single-thread product throughput) and gives every per-vehicle
 //! time also as a multiple of it (`x_floor`). `--beside OTHER.onnx` also times the split tick of
 //! another build's graphs alternately with this one's (`tick_beside`: the ratio of the two; with
-//! `--beside-only`, only that after the floor and the per-batch lines).
+//! `--beside-only`, only that after the floor and the per-batch lines). `--beside-tract-head` does the
+//! same with these graphs and tract running the whole head, decoder included (`model/decoder.rs`),
+//! and also prints the per-batch ratio (`infer_beside`).
 
 use std::io::Write;
 
@@ -91,9 +93,35 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let beside = arg("--beside", "");
-    if !beside.is_empty() {
-        let other = Model::load(std::path::Path::new(&beside), &batches)?;
-        tick_beside(&split, &other, &beside, budget, floor_us)?;
+    let tract_head = std::env::args().any(|a| a == "--beside-tract-head");
+    if !beside.is_empty() || tract_head {
+        // another build's graphs, or these graphs with tract running the whole head (decoder too)
+        let (other, label) = if tract_head {
+            (
+                Model::load_tract_head(&path, &batches)?,
+                "tract-head".to_string(),
+            )
+        } else {
+            (
+                Model::load(std::path::Path::new(&beside), &batches)?,
+                beside,
+            )
+        };
+        for &b in &batches {
+            let ms = [&split, &other];
+            let (t, t_other) = median_pair(budget, |which| {
+                std::hint::black_box(ms[which].predict(&inputs[..b]).unwrap());
+            });
+            let us = |t: f64| t * 1e6 / b as f64;
+            println!(
+                "{{\"kind\": \"infer_beside\", \"batch\": {b}, \"beside\": {}, \"us_per_vehicle\": {:.1}, \"beside_us_per_vehicle\": {:.1}, \"ratio\": {:.3}}}",
+                serde_json::to_string(&label)?,
+                us(t),
+                us(t_other),
+                t / t_other
+            );
+        }
+        tick_beside(&split, &other, &label, budget, floor_us)?;
         if std::env::args().any(|a| a == "--beside-only") {
             return Ok(());
         }
