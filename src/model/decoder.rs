@@ -2,9 +2,9 @@
 //!
 //! Why: the decoder is 25 steps of a `[B, 64] x [64, 256]` product followed by six element-wise
 //! passes (reshape, slice, sigmoid, tanh, multiply, add), and tract runs each pass as its own node
-//! over the whole gate tensor. Measured on the shipped head at batch 64, those 25 steps were about
-//! two thirds of the head's time and the reason tract was 1.5-1.9x slower than onnxruntime on it
-//! (`docs/benchmarks.md`). Here a step is one product (`matrixmultiply`'s sgemm, the reference the
+//! over the whole gate tensor. In tract's profile of the shipped head at batch 64 the recurrent
+//! products and the gates were more than half of its time, and the head was the graph where tract
+//! was 1.5-1.9x slower than onnxruntime (`docs/benchmarks.md`). Here a step is one product (`matrixmultiply`'s sgemm, the reference the
 //! floor bench measures), one sigmoid pass over every gate (tract's own kernel) and one fused loop
 //! for the cell update.
 //!
@@ -18,7 +18,7 @@ use tract_onnx::pb::{ModelProto, TensorProto};
 use tract_onnx::tract_core::tract_linalg::element_wise::ElementWise;
 use tract_onnx::tract_core::tract_linalg::routines::Func;
 
-/// Rows decoded together: a chunk's gates ([64, 256] floats, 64 KiB) and states stay in L2.
+/// Rows decoded together, which bounds the scratch of a call (a chunk's gates are 64 KiB).
 const CHUNK: usize = 64;
 
 /// The decoder weights of one head graph, laid out for the recurrence.
@@ -107,16 +107,17 @@ impl Decoder {
         graph_form: Option<&str>,
         steps: usize,
     ) -> Result<Option<(Decoder, String)>> {
-        if graph_form != Some("fast") || initializer(proto, "w_hh")?.is_none() {
+        if graph_form != Some("fast") {
             return Ok(None);
         }
-        let (dims, _) = initializer(proto, "w_hh")?.context("w_hh")?;
+        let Some((dims, mut w_hh)) = initializer(proto, "w_hh")? else {
+            return Ok(None);
+        };
         ensure!(
-            dims.len() == 2 && dims[1] == 4 * dims[0],
+            dims.len() == 2 && dims[1] == 4 * dims[0] && w_hh.len() == dims[0] * dims[1],
             "w_hh dims {dims:?}"
         );
         let hidden = dims[0];
-        let mut w_hh = weight(proto, "w_hh", &[hidden, 4 * hidden])?;
         for row in w_hh.chunks_mut(4 * hidden) {
             row[3 * hidden..].iter_mut().for_each(|w| *w *= 2.0);
         }
@@ -131,7 +132,8 @@ impl Decoder {
             sig_floor2: per_step("sig_floor2")?,
             // present exactly when the model adds the constant-velocity prior
             kin_t: match initializer(proto, "kin_t")? {
-                Some(_) => Some(per_step("kin_t")?),
+                Some((d, v)) if d == [1, steps, 1] && v.len() == steps => Some(v),
+                Some((d, _)) => bail!("head initializer kin_t has dims {d:?}"),
                 None => None,
             },
             sigmoid: Func::Sigmoid.ew_f32()?,
@@ -179,6 +181,7 @@ impl Decoder {
         // every step's hidden state, [n, steps, H]: the output layer runs once over all of them
         let mut hs = vec![0f32; n * t_n * hd];
         let mut cell = vec![0f32; n * hd];
+        let mut tanh_c = vec![0f32; n * hd];
         let mut gates = vec![0f32; n * w];
         for t in 0..t_n {
             gates.copy_from_slice(gx);
@@ -194,7 +197,7 @@ impl Decoder {
                     &mut gates,
                 );
             }
-            self.cell_step(t, &mut gates, &mut cell, &mut hs)?;
+            self.cell_step(t, &mut gates, &mut cell, &mut tanh_c, &mut hs)?;
         }
         for o in out.chunks_mut(5) {
             o.copy_from_slice(&self.op_b);
@@ -210,12 +213,13 @@ impl Decoder {
     }
 
     /// One step's cell update from its pre-activation gates [n, 4H]: c = f c + i g, h = o tanh(c),
-    /// written to step `t` of `hs`.
+    /// written to step `t` of `hs` (`tanh_c`: scratch of the cell's size).
     fn cell_step(
         &self,
         t: usize,
         gates: &mut [f32],
         cell: &mut [f32],
+        tanh_c: &mut [f32],
         hs: &mut [f32],
     ) -> Result<()> {
         let (hd, w, t_n) = (self.hidden, self.gx_width(), self.steps);
@@ -226,9 +230,9 @@ impl Decoder {
                 cr[u] = f[u] * cr[u] + i[u] * (2.0 * gg[u] - 1.0);
             }
         }
-        let mut tc = cell.to_vec();
-        self.tanh.run(&mut tc)?;
-        for (r, (g, tc)) in gates.chunks(w).zip(tc.chunks(hd)).enumerate() {
+        tanh_c.copy_from_slice(cell);
+        self.tanh.run(tanh_c)?;
+        for (r, (g, tc)) in gates.chunks(w).zip(tanh_c.chunks(hd)).enumerate() {
             let o = &g[2 * hd..3 * hd];
             let h = &mut hs[(r * t_n + t) * hd..(r * t_n + t + 1) * hd];
             for u in 0..hd {
