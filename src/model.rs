@@ -158,16 +158,16 @@ type Plans = Vec<(usize, Plan)>;
 pub struct Model {
     pub iface: Interface,
     pub metadata: HashMap<String, String>,
-    plans: Vec<(usize, Plan)>,
+    plans: Plans,
     parts: Option<Parts>,
 }
 
 /// Plans of the split graphs: ego and neighbour encoders ([N,16,2] -> [N,C]) and the head.
 struct Parts {
-    ego: Vec<(usize, Plan)>,
-    nbr: Vec<(usize, Plan)>,
+    ego: Plans,
+    nbr: Plans,
     /// The head up to the decoder's input projection `gx` when `decoder` is set, else the whole head.
-    head: Vec<(usize, Plan)>,
+    head: Plans,
     /// The LSTM decoder run in Rust (`model/decoder.rs`), when the head graph has the known form and
     /// agreed with it on the load-time probe.
     decoder: Option<Decoder>,
@@ -193,6 +193,15 @@ fn read_proto(path: &Path) -> Result<(tract_onnx::pb::ModelProto, HashMap<String
         .map(|e| (e.key.clone(), e.value.clone()))
         .collect();
     Ok((proto, md))
+}
+
+/// Where the split graph `part` of the dense graph `dense` lies: `<stem>.<part>.onnx` (the rule of
+/// `export.part_path` in training).
+fn part_path(dense: &Path, part: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(format!(
+        "{}.{part}.onnx",
+        dense.with_extension("").display()
+    ))
 }
 
 /// One split graph as loaded: the graph, its protobuf and metadata, encoding width and frame.
@@ -241,7 +250,7 @@ fn plans_for(
     model: &InferenceModel,
     buckets: &[usize],
     facts: impl Fn(usize) -> Vec<Vec<usize>>,
-) -> Result<Vec<(usize, Plan)>> {
+) -> Result<Plans> {
     let mut out = Vec::new();
     for &b in buckets {
         let mut m = model.clone();
@@ -355,8 +364,7 @@ impl Model {
         buckets: &[usize],
         rust_decoder: bool,
     ) -> Result<Option<Parts>> {
-        let stem = path.with_extension("");
-        let p = |name: &str| std::path::PathBuf::from(format!("{}.{name}.onnx", stem.display()));
+        let p = |name: &str| part_path(path, name);
         let (pe, pn, ph) = (p("ego_encoder"), p("nbr_encoder"), p("head"));
         if !(pe.exists() && pn.exists() && ph.exists()) {
             return Ok(None);
@@ -788,7 +796,7 @@ mod tests {
         let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
         let md = read_metadata(&dense).unwrap();
         let iface = Interface::from_metadata(&md).unwrap();
-        let head_path = dense.with_file_name("deeptrack.head.onnx");
+        let head_path = part_path(&dense, "head");
         let head = load_part(&head_path, &md, "head").unwrap();
         let (plans, dec) = Model::head_plans(&head, &iface, &[1, 8], true).unwrap();
         assert!(dec.is_some(), "the shipped head has the known form");
