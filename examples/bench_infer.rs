@@ -7,13 +7,15 @@
 //! per vehicle over this core's best single-thread product throughput) and gives every per-vehicle
 //! time also as a multiple of it (`x_floor`). `--beside OTHER.onnx` also times the split tick of
 //! another build's graphs alternately with this one's (`tick_beside`: the ratio of the two; with
-//! `--beside-only`, only that after the floor and the per-batch lines). `--beside-tract-head` does the
-//! same with these graphs and tract running the whole head, decoder included (`model/decoder.rs`),
-//! and also prints the per-batch ratio (`infer_beside`).
+//! `--beside-only`, only that after the floor and the per-batch lines). `--beside-tract PARTS` does the
+//! same with these graphs run by tract where the daemon runs them in Rust, PARTS a comma list of
+//! `encoders` (`model/encoder.rs`), `interaction` (`model/interaction.rs`), `head` (interaction and
+//! decoder, `model/decoder.rs`; `--beside-tract-head` is the same) or `all`, and also prints the
+//! per-batch ratio (`infer_beside`).
 
 use std::io::Write;
 
-use deeptrack::model::{Model, ModelInput};
+use deeptrack::model::{Model, ModelInput, RustParts};
 use deeptrack::pipeline::{run_job, Pipeline};
 use deeptrack::synth;
 
@@ -93,13 +95,31 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let beside = arg("--beside", "");
-    let tract_head = std::env::args().any(|a| a == "--beside-tract-head");
-    if !beside.is_empty() || tract_head {
-        // another build's graphs, or these graphs with tract running the whole head (decoder too)
-        let (other, label) = if tract_head {
+    let tract = match std::env::args().any(|a| a == "--beside-tract-head") {
+        true => "head".to_string(),
+        false => arg("--beside-tract", ""),
+    };
+    if !beside.is_empty() || !tract.is_empty() {
+        // another build's graphs, or these graphs with tract running what the daemon runs in Rust
+        let (other, label) = if !tract.is_empty() {
+            let mut rust = RustParts::ALL;
+            for part in tract.split(',') {
+                match part {
+                    "encoders" => rust.encoders = false,
+                    "interaction" => rust.interaction = false,
+                    // the interaction runs in Rust only with the decoder
+                    "head" | "decoder" => (rust.decoder, rust.interaction) = (false, false),
+                    "all" => {
+                        (rust.encoders, rust.decoder, rust.interaction) = (false, false, false)
+                    }
+                    other => anyhow::bail!(
+                        "--beside-tract takes encoders, interaction, head or all, not {other:?}"
+                    ),
+                }
+            }
             (
-                Model::load_tract_head(&path, &batches)?,
-                "tract-head".to_string(),
+                Model::load_with(&path, &batches, rust)?,
+                format!("tract-{tract}"),
             )
         } else {
             (

@@ -12,7 +12,12 @@ use anyhow::{bail, ensure, Context, Result};
 use tract_onnx::prelude::*;
 
 mod decoder;
+pub mod encoder;
+mod interaction;
+mod weights;
 use decoder::Decoder;
+use encoder::Encoder;
+use interaction::Interaction;
 
 /// The interface version this daemon implements.
 pub const INTERFACE_VERSION: &str = "deeptrack-interface/1";
@@ -162,15 +167,73 @@ pub struct Model {
     parts: Option<Parts>,
 }
 
+/// Which parts of the split path run in Rust rather than in tract. Each does only where its graph
+/// has the form the Rust code knows and agrees with tract on a probe at load; otherwise tract runs it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RustParts {
+    /// The ego and neighbour encoders (`model/encoder.rs`).
+    pub encoders: bool,
+    /// The head's LSTM decoder (`model/decoder.rs`).
+    pub decoder: bool,
+    /// The head's interaction and the decoder's input projection (`model/interaction.rs`); only
+    /// with the decoder.
+    pub interaction: bool,
+}
+
+impl RustParts {
+    /// What the daemon serves with.
+    pub const ALL: RustParts = RustParts {
+        encoders: true,
+        decoder: true,
+        interaction: true,
+    };
+}
+
+/// One encoder of the split path ([N,16,2] -> [N,C]): tract's plans of its graph, or the same
+/// function in Rust.
+enum EncoderRun {
+    Tract(Plans),
+    Rust(Box<Encoder>),
+}
+
+impl EncoderRun {
+    fn encode(&self, hists: &[&[[f32; 2]]], h: usize, c: usize) -> Result<Vec<f32>> {
+        match self {
+            EncoderRun::Rust(e) => e.run(hists),
+            EncoderRun::Tract(plans) => run_chunked(plans, hists.len(), c, |st, len, bk| {
+                hist_tensor(&hists[st..st + len], h, bk)
+            }),
+        }
+    }
+}
+
+/// Histories as the `[bucket, h, 2]` input of an encoder plan, zero rows after the given ones.
+fn hist_tensor(hists: &[&[[f32; 2]]], h: usize, bucket: usize) -> Result<TVec<TValue>> {
+    let mut data = vec![0f32; bucket * h * 2];
+    for (i, r) in hists.iter().enumerate() {
+        for (k, pt) in r.iter().enumerate() {
+            data[(i * h + k) * 2..(i * h + k) * 2 + 2].copy_from_slice(pt);
+        }
+    }
+    Ok(tvec!(Tensor::from_shape(&[bucket, h, 2], &data)?.into()))
+}
+
+/// The head of the split path, as far as its graph has the known form and the Rust parts agreed with
+/// tract running the whole graph on the load-time probe (`HeadInputs::probe`).
+enum HeadRun {
+    /// tract runs the whole head graph.
+    Tract(Plans),
+    /// tract runs the head up to the decoder's input projection `gx`; the decoder runs in Rust.
+    TractToGx(Plans, Decoder),
+    /// The interaction and the decoder in Rust.
+    Rust(Box<Interaction>, Decoder),
+}
+
 /// Plans of the split graphs: ego and neighbour encoders ([N,16,2] -> [N,C]) and the head.
 struct Parts {
-    ego: Plans,
-    nbr: Plans,
-    /// The head up to the decoder's input projection `gx` when `decoder` is set, else the whole head.
-    head: Plans,
-    /// The LSTM decoder run in Rust (`model/decoder.rs`), when the head graph has the known form and
-    /// agreed with it on the load-time probe.
-    decoder: Option<Decoder>,
+    ego: EncoderRun,
+    nbr: EncoderRun,
+    head: HeadRun,
     enc_dim: usize,
     /// Scene-level variant: the neighbour encoder takes histories in their own frame and the head a
     /// fourth input, each neighbour's t0 offset from the ego ([B, n_slots, 2]).
@@ -300,16 +363,12 @@ pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
 impl Model {
     /// Loads and optimizes the model for each batch size in `buckets`.
     pub fn load(path: &Path, buckets: &[usize]) -> Result<Model> {
-        Self::load_with(path, buckets, true)
+        Self::load_with(path, buckets, RustParts::ALL)
     }
 
-    /// The same model with tract running the whole head, decoder included (for comparisons:
-    /// `bench_infer --beside-tract-head`).
-    pub fn load_tract_head(path: &Path, buckets: &[usize]) -> Result<Model> {
-        Self::load_with(path, buckets, false)
-    }
-
-    fn load_with(path: &Path, buckets: &[usize], rust_decoder: bool) -> Result<Model> {
+    /// The same, with only the `rust` parts run in Rust (for comparisons: `bench_infer
+    /// --beside-tract`).
+    pub fn load_with(path: &Path, buckets: &[usize], rust: RustParts) -> Result<Model> {
         ensure!(
             path.exists(),
             "model file {} does not exist",
@@ -347,7 +406,7 @@ impl Model {
             }
             plans.push((b, m.into_runnable()?));
         }
-        let parts = Self::load_parts(path, &metadata, &iface, &buckets, rust_decoder)?;
+        let parts = Self::load_parts(path, &metadata, &iface, &buckets, rust)?;
         Ok(Model {
             iface,
             metadata,
@@ -362,36 +421,72 @@ impl Model {
         md: &HashMap<String, String>,
         iface: &Interface,
         buckets: &[usize],
-        rust_decoder: bool,
+        rust: RustParts,
     ) -> Result<Option<Parts>> {
         let p = |name: &str| part_path(path, name);
         let (pe, pn, ph) = (p("ego_encoder"), p("nbr_encoder"), p("head"));
         if !(pe.exists() && pn.exists() && ph.exists()) {
             return Ok(None);
         }
-        let h = iface.hist_len;
         let ego = load_part(&pe, md, "ego_encoder")?;
         let nbr = load_part(&pn, md, "nbr_encoder")?;
         let head = load_part(&ph, md, "head")?;
-        let (head_plans, decoder) = Self::head_plans(&head, iface, buckets, rust_decoder)?;
+        let head_run = Self::head_run(&head, iface, buckets, rust)?;
         Ok(Some(Parts {
-            ego: plans_for(&ego.graph, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
-            nbr: plans_for(&nbr.graph, ENCODER_BUCKETS, |b| vec![vec![b, h, 2]])?,
-            head: head_plans,
-            decoder,
+            ego: Self::encoder_run(&ego, iface, rust.encoders)?,
+            nbr: Self::encoder_run(&nbr, iface, rust.encoders)?,
+            head: head_run,
             enc_dim: head.enc_dim,
             own_frame: head.own_frame,
         }))
     }
 
-    /// The head's plans: cut at `gx` with the decoder in Rust when the graph has the known form and
-    /// the two agree on a probe batch (`HeadInputs::probe`), else the whole graph in tract.
-    fn head_plans(
+    /// An encoder graph run in Rust when it has the known form and the two agree on probe histories
+    /// (`probe_histories`), else tract's plans of it.
+    fn encoder_run(part: &Part, iface: &Interface, rust: bool) -> Result<EncoderRun> {
+        let h = iface.hist_len;
+        let facts = |b: usize| vec![vec![b, h, 2]];
+        let rust = match rust {
+            true => Encoder::from_graph(&part.proto, &part.md, h)?,
+            false => None,
+        };
+        let Some(enc) = rust.filter(|e| e.out_dim() == part.enc_dim) else {
+            return Ok(EncoderRun::Tract(plans_for(
+                &part.graph,
+                ENCODER_BUCKETS,
+                facts,
+            )?));
+        };
+        let probe = probe_histories(h, iface.dt_s as f32, 12);
+        let hists: Vec<&[[f32; 2]]> = probe.iter().map(Vec::as_slice).collect();
+        let whole = EncoderRun::Tract(plans_for(&part.graph, &[hists.len()], facts)?);
+        let want = whole.encode(&hists, h, part.enc_dim)?;
+        let got = enc.run(&hists)?;
+        let worst = worst_difference(&want, &got);
+        if worst.is_finite() && worst <= 1e-4 {
+            return Ok(EncoderRun::Rust(Box::new(enc)));
+        }
+        tracing::warn!(
+            worst,
+            part = part.md.get("part").map(String::as_str).unwrap_or("?"),
+            "the Rust encoder disagrees with its graph on the probe; tract runs it"
+        );
+        Ok(EncoderRun::Tract(plans_for(
+            &part.graph,
+            ENCODER_BUCKETS,
+            facts,
+        )?))
+    }
+
+    /// The head: all in Rust when its graph has the known form and the Rust interaction and decoder
+    /// agree with the whole graph on a probe batch; else tract up to `gx` and the Rust decoder when
+    /// that agrees; else the whole graph in tract.
+    fn head_run(
         head: &Part,
         iface: &Interface,
         buckets: &[usize],
-        rust_decoder: bool,
-    ) -> Result<(Plans, Option<Decoder>)> {
+        rust: RustParts,
+    ) -> Result<HeadRun> {
         let (s, c, own) = (iface.n_slots(), head.enc_dim, head.own_frame);
         let facts = |b: usize| {
             let mut f = vec![vec![b, c], vec![b, s, c], vec![b, s]];
@@ -404,34 +499,46 @@ impl Model {
             .md
             .get("graph_form")
             .map(String::as_str)
-            .filter(|_| rust_decoder);
+            .filter(|_| rust.decoder);
         let Some((dec, gx)) = Decoder::from_head(&head.proto, form, iface.fut_len)? else {
-            return Ok((plans_for(&head.graph, buckets, facts)?, None));
+            return Ok(HeadRun::Tract(plans_for(&head.graph, buckets, facts)?));
         };
-        let cut = head.graph.clone().with_outputs_by_name([gx.as_str()])?;
-        let plans = plans_for(&cut, buckets, facts)?;
         let probe = HeadInputs::probe(s, c, own, 5);
         let whole = plans_for(&head.graph, &[probe.rows], facts)?;
         let want = run_chunked(&whole, probe.rows, iface.fut_len * 5, |st, len, bk| {
             probe.tensors(s, c, st, len, bk)
         })?;
+        let grid = (iface.grid_lanes, iface.grid_cells);
+        let inter = match rust.interaction {
+            true => Interaction::from_head(&head.proto, grid, c, own, dec.gx_width())?,
+            false => None,
+        };
+        if let Some(inter) = inter {
+            let got = dec.run(&mut inter.run(&probe.batch())?, &probe.ego_enc, c)?;
+            let worst = worst_difference(&want, &got);
+            if worst.is_finite() && worst <= 1e-4 {
+                return Ok(HeadRun::Rust(Box::new(inter), dec));
+            }
+            tracing::warn!(
+                worst,
+                "the Rust interaction disagrees with the head graph on the probe; tract runs it"
+            );
+        }
+        let cut = head.graph.clone().with_outputs_by_name([gx.as_str()])?;
+        let plans = plans_for(&cut, buckets, facts)?;
         let mut got = run_chunked(&plans, probe.rows, dec.gx_width(), |st, len, bk| {
             probe.tensors(s, c, st, len, bk)
         })?;
         let got = dec.run(&mut got, &probe.ego_enc, c)?;
-        let worst = want
-            .iter()
-            .zip(&got)
-            .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
-            .fold(0f32, f32::max);
+        let worst = worst_difference(&want, &got);
         if worst.is_finite() && worst <= 1e-4 {
-            return Ok((plans, Some(dec)));
+            return Ok(HeadRun::TractToGx(plans, dec));
         }
         tracing::warn!(
             worst,
             "the Rust decoder disagrees with the head graph on the probe; tract runs the whole head"
         );
-        Ok((plans_for(&head.graph, buckets, facts)?, None))
+        Ok(HeadRun::Tract(plans_for(&head.graph, buckets, facts)?))
     }
 
     /// Whether the split (occupied slots only) path is in use.
@@ -447,7 +554,25 @@ impl Model {
     /// Whether the split path runs the head's LSTM decoder in Rust (`model/decoder.rs`) rather than
     /// in tract: the head graph has the known form and agreed with it on the load-time probe.
     pub fn decoder_in_rust(&self) -> bool {
-        self.parts.as_ref().is_some_and(|p| p.decoder.is_some())
+        self.parts
+            .as_ref()
+            .is_some_and(|p| !matches!(p.head, HeadRun::Tract(_)))
+    }
+
+    /// Whether the split path runs the head's interaction in Rust too (`model/interaction.rs`), so
+    /// that tract runs nothing of the head.
+    pub fn interaction_in_rust(&self) -> bool {
+        self.parts
+            .as_ref()
+            .is_some_and(|p| matches!(p.head, HeadRun::Rust(..)))
+    }
+
+    /// Whether the split path runs both encoders in Rust (`model/encoder.rs`): their graphs have the
+    /// known form and agreed with tract on the load-time probe.
+    pub fn encoders_in_rust(&self) -> bool {
+        self.parts.as_ref().is_some_and(|p| {
+            matches!(p.ego, EncoderRun::Rust(_)) && matches!(p.nbr, EncoderRun::Rust(_))
+        })
     }
 
     /// Drops the split graphs: every tick then runs the dense graph (for comparisons).
@@ -485,26 +610,11 @@ impl Model {
                 "bad input shape"
             );
         }
-        let hist_rows = |rows: &[&[[f32; 2]]],
-                         start: usize,
-                         len: usize,
-                         bucket: usize|
-         -> Result<TVec<TValue>> {
-            let mut data = vec![0f32; bucket * h * 2];
-            for (i, r) in rows[start..start + len].iter().enumerate() {
-                for (k, pt) in r.iter().enumerate() {
-                    data[(i * h + k) * 2..(i * h + k) * 2 + 2].copy_from_slice(pt);
-                }
-            }
-            Ok(tvec!(Tensor::from_shape(&[bucket, h, 2], &data)?.into()))
-        };
         let egos: Vec<&[[f32; 2]]> = inputs.iter().map(|i| i.ego.as_slice()).collect();
-        let ego_enc = run_chunked(&p.ego, b, c, |st, len, bk| hist_rows(&egos, st, len, bk))?;
+        let ego_enc = p.ego.encode(&egos, h, c)?;
         let er = encoder_rows(inputs, s, p.own_frame)?;
         let rows: Vec<&[[f32; 2]]> = er.rows.iter().map(|r| &**r).collect();
-        let nbr_enc = run_chunked(&p.nbr, rows.len(), c, |st, len, bk| {
-            hist_rows(&rows, st, len, bk)
-        })?;
+        let nbr_enc = p.nbr.encode(&rows, h, c)?;
         let mut grid = vec![0f32; b * s * c];
         for &(o, k) in &er.occupied {
             grid[o * c..(o + 1) * c].copy_from_slice(&nbr_enc[k * c..(k + 1) * c]);
@@ -516,14 +626,17 @@ impl Model {
             mask: inputs.iter().flat_map(|i| i.mask.iter().copied()).collect(),
             offset: p.own_frame.then_some(er.offset),
         };
-        let run = |width| {
-            run_chunked(&p.head, b, width, |st, len, bk| {
+        let run = |plans, width| {
+            run_chunked(plans, b, width, |st, len, bk| {
                 head.tensors(s, c, st, len, bk)
             })
         };
-        let out = match &p.decoder {
-            Some(d) => d.run(&mut run(d.gx_width())?, &head.ego_enc, c)?,
-            None => run(f * 5)?,
+        let out = match &p.head {
+            HeadRun::Rust(inter, d) => d.run(&mut inter.run(&head.batch())?, &head.ego_enc, c)?,
+            HeadRun::TractToGx(plans, d) => {
+                d.run(&mut run(plans, d.gx_width())?, &head.ego_enc, c)?
+            }
+            HeadRun::Tract(plans) => run(plans, f * 5)?,
         };
         Ok(out
             .chunks(f * 5)
@@ -609,6 +722,16 @@ struct HeadInputs {
 }
 
 impl HeadInputs {
+    /// The batch as the Rust interaction takes it.
+    fn batch(&self) -> interaction::Batch<'_> {
+        interaction::Batch {
+            ego_enc: &self.ego_enc,
+            grid: &self.grid,
+            mask: &self.mask,
+            offset: self.offset.as_deref(),
+        }
+    }
+
     /// Tensors of rows `st..st + len`, padded with zero rows to the plan's batch `bk`.
     fn tensors(
         &self,
@@ -637,13 +760,7 @@ impl HeadInputs {
     /// Deterministic inputs of the range a tick feeds (encodings in [-1, 1], half the slots
     /// occupied, offsets up to 30 m, zero at empty slots), for the load-time decoder check.
     fn probe(s: usize, c: usize, own: bool, rows: usize) -> HeadInputs {
-        let mut state = 0x2545_f491_u32;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            state as f32 / u32::MAX as f32 * 2.0 - 1.0
-        };
+        let mut next = probe_noise(0x2545_f491);
         let mask: Vec<f32> = (0..rows * s)
             .map(|k| ((k * 7 + k / s) % 2) as f32)
             .collect();
@@ -662,6 +779,55 @@ impl HeadInputs {
             offset,
         }
     }
+}
+
+/// The largest difference of `got` from `want`, relative to 1 + |want| (the load-time probes' measure).
+fn worst_difference(want: &[f32], got: &[f32]) -> f32 {
+    if want.len() != got.len() {
+        return f32::INFINITY;
+    }
+    want.iter()
+        .zip(got)
+        .map(|(a, b)| (a - b).abs() / (1.0 + a.abs()))
+        .fold(0f32, f32::max)
+}
+
+/// The load-time probes' numbers: a xorshift sequence from `seed`, uniform in [-1, 1].
+fn probe_noise(mut state: u32) -> impl FnMut() -> f32 {
+    move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state as f32 / u32::MAX as f32 * 2.0 - 1.0
+    }
+}
+
+/// Deterministic histories of the kind the encoders see, for the load-time encoder check: `rows`
+/// tracks of `h` points `dt` apart ending at the origin (own frame) or, every third one, at an
+/// offset of up to 60 m (ego frame), at speeds of -5 to 45 m/s with lateral drift, acceleration and
+/// 10 cm of jitter; one is a stopped vehicle.
+fn probe_histories(h: usize, dt: f32, rows: usize) -> Vec<Vec<[f32; 2]>> {
+    let mut next = probe_noise(0x9e37_79b9);
+    (0..rows)
+        .map(|r| {
+            let (vy, vx, ay) = (20.0 + 25.0 * next(), 1.5 * next(), 3.0 * next());
+            let off = match r % 3 {
+                2 => [7.0 * next(), 60.0 * next()],
+                _ => [0.0, 0.0],
+            };
+            let moving = if r == 0 { 0.0 } else { 1.0 };
+            (0..h)
+                .map(|k| {
+                    let t = (k as f32 - (h - 1) as f32) * dt;
+                    let jitter = if k + 1 == h { 0.0 } else { 0.1 };
+                    [
+                        off[0] + moving * (vx * t + jitter * next()),
+                        off[1] + moving * (vy * t + 0.5 * ay * t * t + jitter * next()),
+                    ]
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// What the neighbour encoder runs on for one batch of inputs.
@@ -788,39 +954,102 @@ mod tests {
         build_inputs(&parts, iface)
     }
 
-    /// The load-time probe guards the Rust decoder: the shipped head passes it; a head whose decoder
-    /// weights differ from what its graph computes (one output bias moved by 1 cm), or a head of
-    /// another graph form, gets tract for the whole head.
+    /// The load-time probe guards the Rust head: the shipped head passes it whole; a head whose
+    /// interaction weights differ from what its graph computes (a first-convolution bias moved by
+    /// 0.01) keeps only the Rust decoder; one whose decoder differs (an output bias moved by 1 cm),
+    /// or a head of another graph form, gets tract for the whole head.
     #[test]
-    fn the_rust_decoder_serves_only_a_head_it_agrees_with() {
+    fn the_rust_head_serves_only_a_graph_it_agrees_with() {
         let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
         let md = read_metadata(&dense).unwrap();
         let iface = Interface::from_metadata(&md).unwrap();
         let head_path = part_path(&dense, "head");
+        let run =
+            |part: &Part, rust: RustParts| Model::head_run(part, &iface, &[1, 8], rust).unwrap();
         let head = load_part(&head_path, &md, "head").unwrap();
-        let (plans, dec) = Model::head_plans(&head, &iface, &[1, 8], true).unwrap();
-        assert!(dec.is_some(), "the shipped head has the known form");
-        assert_eq!(plans.len(), 2);
-
-        let mut moved = load_part(&head_path, &md, "head").unwrap();
-        let graph = moved.proto.graph.as_mut().unwrap();
-        let op_b = graph
-            .initializer
-            .iter_mut()
-            .find(|t| t.name == "op_b")
-            .unwrap();
-        let x = f32::from_le_bytes(op_b.raw_data[..4].try_into().unwrap()) + 0.01;
-        op_b.raw_data[..4].copy_from_slice(&x.to_le_bytes());
-        let (_, dec) = Model::head_plans(&moved, &iface, &[1, 8], true).unwrap();
         assert!(
-            dec.is_none(),
+            matches!(run(&head, RustParts::ALL), HeadRun::Rust(..)),
+            "the shipped head has the known form"
+        );
+        let no_inter = RustParts {
+            interaction: false,
+            ..RustParts::ALL
+        };
+        assert!(matches!(run(&head, no_inter), HeadRun::TractToGx(p, _) if p.len() == 2));
+
+        let moved = |name: &str, by: f32| {
+            let mut part = load_part(&head_path, &md, "head").unwrap();
+            let graph = part.proto.graph.as_mut().unwrap();
+            let t = graph
+                .initializer
+                .iter_mut()
+                .find(|t| t.name == name)
+                .unwrap();
+            let x = f32::from_le_bytes(t.raw_data[..4].try_into().unwrap()) + by;
+            t.raw_data[..4].copy_from_slice(&x.to_le_bytes());
+            part
+        };
+        assert!(
+            matches!(
+                run(&moved("inter.b1", 0.01), RustParts::ALL),
+                HeadRun::TractToGx(..)
+            ),
+            "an interaction that disagrees with its graph is not served"
+        );
+        assert!(
+            matches!(run(&moved("op_b", 0.01), RustParts::ALL), HeadRun::Tract(_)),
             "a decoder that disagrees with its graph is not served"
         );
 
         let mut other = load_part(&head_path, &md, "head").unwrap();
         other.md.insert("graph_form".into(), "torch".into());
-        let (plans, dec) = Model::head_plans(&other, &iface, &[1, 8], true).unwrap();
-        assert!(dec.is_none() && plans.len() == 2);
+        assert!(matches!(run(&other, RustParts::ALL), HeadRun::Tract(p) if p.len() == 2));
+    }
+
+    /// The load-time probe guards the Rust encoders: both shipped encoders pass it; an encoder
+    /// graph whose weights differ from what the Rust code computes (one bias of the last block moved
+    /// by 0.01), or a graph of another form, is run by tract.
+    #[test]
+    fn the_rust_encoder_serves_only_a_graph_it_agrees_with() {
+        let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
+        let md = read_metadata(&dense).unwrap();
+        let iface = Interface::from_metadata(&md).unwrap();
+        let rust = |part: &Part| {
+            matches!(
+                Model::encoder_run(part, &iface, true).unwrap(),
+                EncoderRun::Rust(_)
+            )
+        };
+        for name in ["ego_encoder", "nbr_encoder"] {
+            let path = part_path(&dense, name);
+            assert!(
+                rust(&load_part(&path, &md, name).unwrap()),
+                "{name} has the known form"
+            );
+
+            let mut moved = load_part(&path, &md, name).unwrap();
+            let graph = moved.proto.graph.as_mut().unwrap();
+            let b = graph
+                .initializer
+                .iter_mut()
+                .find(|t| t.name == "h2.pw2.b")
+                .unwrap();
+            let x = f32::from_le_bytes(b.raw_data[..4].try_into().unwrap()) + 0.01;
+            b.raw_data[..4].copy_from_slice(&x.to_le_bytes());
+            assert!(
+                !rust(&moved),
+                "{name}: an encoder that disagrees with its graph is not served"
+            );
+
+            let mut other = load_part(&path, &md, name).unwrap();
+            other.md.insert("graph_form".into(), "torch".into());
+            assert!(!rust(&other), "{name}: another graph form is left to tract");
+            let mut swish = load_part(&path, &md, name).unwrap();
+            swish
+                .md
+                .insert("model_config".into(), r#"{"activation": "swish"}"#.into());
+            assert!(!rust(&swish), "{name}: another activation is left to tract");
+        }
     }
 
     #[test]

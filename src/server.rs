@@ -278,7 +278,10 @@ async fn load_model(cfg: &Config) -> Result<Model> {
     let model = tokio::task::spawn_blocking(move || load_model_blocking(&c)).await??;
     tracing::info!(model = %cfg.model.display(), version = %model.iface.model_version,
         load_s = t.elapsed().as_secs_f64(), buckets = ?cfg.inference.batch_buckets,
-        occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(), "model loaded");
+        occupied_slots_only = model.is_split(), scene_level = model.is_scene_level(),
+        encoders_in_rust = model.encoders_in_rust(), decoder_in_rust = model.decoder_in_rust(),
+        interaction_in_rust = model.interaction_in_rust(),
+        "model loaded");
     Ok(model)
 }
 

@@ -176,8 +176,19 @@ fn whole_tick_split_equals_dense(path: &std::path::Path) {
         "{}: the head's decoder runs in Rust",
         path.display()
     );
+    assert!(
+        split.encoders_in_rust(),
+        "{}: both encoders run in Rust",
+        path.display()
+    );
+    assert!(
+        split.interaction_in_rust(),
+        "{}: the head's interaction runs in Rust",
+        path.display()
+    );
     let dense = Model::load(path, &[1, 8, 32]).unwrap().dense_only();
-    // 70 vehicles: more than one chunk of the Rust decoder (64 rows) and of the head's plans (32)
+    // 70 vehicles: more than one chunk of the Rust decoder (64 rows), of the Rust encoders (8 rows,
+    // 70 is not a multiple) and of the head's plans (32)
     let (mut sc, g) = deeptrack::synth::loaded_scene(70, &split.iface);
     let job = sc.snapshot(g);
     assert_eq!(job.inputs.len(), 70);

@@ -14,9 +14,11 @@
 //! then checks this decoder against the whole head graph on a probe batch before serving with it,
 //! so a graph of another form falls back to tract for the whole head instead of serving wrong.
 use anyhow::{bail, ensure, Context, Result};
-use tract_onnx::pb::{ModelProto, TensorProto};
+use tract_onnx::pb::ModelProto;
 use tract_onnx::tract_core::tract_linalg::element_wise::ElementWise;
 use tract_onnx::tract_core::tract_linalg::routines::Func;
+
+use super::weights::{initializer, sgemm_acc, weight};
 
 /// Rows decoded together, which bounds the scratch of a call (a chunk's gates are 64 KiB).
 const CHUNK: usize = 64;
@@ -40,43 +42,6 @@ pub struct Decoder {
     kin_t: Option<Vec<f32>>,
     sigmoid: Box<dyn ElementWise<f32>>,
     tanh: Box<dyn ElementWise<f32>>,
-}
-
-/// A float initializer of the graph by name, with its dims.
-fn initializer(proto: &ModelProto, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
-    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
-    let Some(t) = graph.initializer.iter().find(|t| t.name == name) else {
-        return Ok(None);
-    };
-    Ok(Some((
-        t.dims.iter().map(|&d| d as usize).collect(),
-        floats(t)?,
-    )))
-}
-
-fn floats(t: &TensorProto) -> Result<Vec<f32>> {
-    ensure!(t.data_type == 1, "initializer {} is not float32", t.name);
-    if !t.float_data.is_empty() {
-        return Ok(t.float_data.clone());
-    }
-    ensure!(
-        t.raw_data.len().is_multiple_of(4),
-        "initializer {}: bad raw data",
-        t.name
-    );
-    Ok(t.raw_data
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
-}
-
-/// The initializer `name` with exactly the dims `dims`.
-fn weight(proto: &ModelProto, name: &str, dims: &[usize]) -> Result<Vec<f32>> {
-    match initializer(proto, name)? {
-        Some((d, v)) if d == dims && v.len() == dims.iter().product::<usize>() => Ok(v),
-        Some((d, _)) => bail!("head initializer {name} has dims {d:?}, expected {dims:?}"),
-        None => bail!("head graph lacks the initializer {name}"),
-    }
 }
 
 /// The name of the tensor written by the only `Add` that takes `b_x`: the input projection `gx`.
@@ -188,13 +153,10 @@ impl Decoder {
             if t > 0 {
                 // the previous hidden states: rows of hs at stride steps*H
                 sgemm_acc(
-                    n,
-                    hd,
-                    w,
-                    &hs[(t - 1) * hd..],
-                    t_n * hd,
+                    (n, hd, w),
+                    (&hs[(t - 1) * hd..], t_n * hd),
                     &self.w_hh,
-                    &mut gates,
+                    (&mut gates, w),
                 );
             }
             self.cell_step(t, &mut gates, &mut cell, &mut tanh_c, &mut hs)?;
@@ -202,7 +164,7 @@ impl Decoder {
         for o in out.chunks_mut(5) {
             o.copy_from_slice(&self.op_b);
         }
-        sgemm_acc(n * t_n, hd, 5, &hs, hd, &self.op_w, out);
+        sgemm_acc((n * t_n, hd, 5), (&hs, hd), &self.op_w, (out, 5));
         for (r, row) in out.chunks_mut(t_n * 5).enumerate() {
             let v = &ego_enc[r * c + c - 2..(r + 1) * c];
             for (t, o) in row.chunks_mut(5).enumerate() {
@@ -254,30 +216,5 @@ impl Decoder {
             *s = (sig * sig + self.sig_floor2[t]).sqrt();
         }
         o[4] = o[4].tanh() * 0.999;
-    }
-}
-
-/// `c += a b` for row-major `a` [m, k] (row stride `rsa`), `b` [k, n] and `c` [m, n], checked to fit.
-fn sgemm_acc(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, b: &[f32], c: &mut [f32]) {
-    assert!(m > 0 && rsa >= k && a.len() >= (m - 1) * rsa + k);
-    assert!(b.len() >= k * n && c.len() >= m * n);
-    // SAFETY: the asserts keep every element sgemm reads or writes inside a, b and c.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa as isize,
-            1,
-            b.as_ptr(),
-            n as isize,
-            1,
-            1.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
     }
 }
