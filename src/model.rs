@@ -12,7 +12,7 @@ use anyhow::{bail, ensure, Context, Result};
 use tract_onnx::prelude::*;
 
 mod decoder;
-pub mod encoder;
+mod encoder;
 mod interaction;
 mod weights;
 use decoder::Decoder;
@@ -447,7 +447,7 @@ impl Model {
         let h = iface.hist_len;
         let facts = |b: usize| vec![vec![b, h, 2]];
         let rust = match rust {
-            true => Encoder::from_graph(&part.proto, &part.md, h)?,
+            true => or_tract(Encoder::from_graph(&part.proto, &part.md, h), "encoder"),
             false => None,
         };
         let Some(enc) = rust.filter(|e| e.out_dim() == part.enc_dim) else {
@@ -500,7 +500,10 @@ impl Model {
             .get("graph_form")
             .map(String::as_str)
             .filter(|_| rust.decoder);
-        let Some((dec, gx)) = Decoder::from_head(&head.proto, form, iface.fut_len)? else {
+        let Some((dec, gx)) = or_tract(
+            Decoder::from_head(&head.proto, form, iface.fut_len),
+            "decoder",
+        ) else {
             return Ok(HeadRun::Tract(plans_for(&head.graph, buckets, facts)?));
         };
         let probe = HeadInputs::probe(s, c, own, 5);
@@ -510,7 +513,10 @@ impl Model {
         })?;
         let grid = (iface.grid_lanes, iface.grid_cells);
         let inter = match rust.interaction {
-            true => Interaction::from_head(&head.proto, grid, c, own, dec.gx_width())?,
+            true => or_tract(
+                Interaction::from_head(&head.proto, grid, c, own, dec.gx_width()),
+                "interaction",
+            ),
             false => None,
         };
         if let Some(inter) = inter {
@@ -781,6 +787,15 @@ impl HeadInputs {
     }
 }
 
+/// A Rust part read from a graph, or `None` (tract runs that part) when the graph declares the known
+/// form but its weights do not have the expected names or shapes: a model tract can run is served.
+fn or_tract<T>(part: Result<Option<T>>, what: &str) -> Option<T> {
+    part.unwrap_or_else(|e| {
+        tracing::warn!(error = %format!("{e:#}"), "the Rust {what} cannot read its graph; tract runs it");
+        None
+    })
+}
+
 /// The largest difference of `got` from `want`, relative to 1 + |want| (the load-time probes' measure).
 fn worst_difference(want: &[f32], got: &[f32]) -> f32 {
     if want.len() != got.len() {
@@ -1008,7 +1023,7 @@ mod tests {
 
     /// The load-time probe guards the Rust encoders: both shipped encoders pass it; an encoder
     /// graph whose weights differ from what the Rust code computes (one bias of the last block moved
-    /// by 0.01), or a graph of another form, is run by tract.
+    /// by 0.01), a graph of another form or one lacking a weight the Rust code reads is run by tract.
     #[test]
     fn the_rust_encoder_serves_only_a_graph_it_agrees_with() {
         let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
@@ -1044,6 +1059,13 @@ mod tests {
             let mut other = load_part(&path, &md, name).unwrap();
             other.md.insert("graph_form".into(), "torch".into());
             assert!(!rust(&other), "{name}: another graph form is left to tract");
+            let mut lacking = load_part(&path, &md, name).unwrap();
+            let graph = lacking.proto.graph.as_mut().unwrap();
+            graph.initializer.retain(|t| t.name != "h1.dw.b");
+            assert!(
+                !rust(&lacking),
+                "{name}: a graph without a known weight is left to tract, not refused"
+            );
             let mut swish = load_part(&path, &md, name).unwrap();
             swish
                 .md
