@@ -866,9 +866,12 @@ fn same_track(own: &[[f32; 2]], pair: &[[f32; 2]], last: [f32; 2]) -> bool {
 }
 
 /// Plans the neighbour encoder's rows. Ego frame: one row per occupied (ego, slot) pair. Own frame
-/// (scene-level model): a neighbour whose source input is known is the ego history of that input —
-/// its history relative to its own t0 position — so it is encoded once however many egos see it;
-/// a neighbour without a source gets its own-frame history computed from the pair.
+/// (scene-level model): a neighbour whose source input is in the batch is the ego history of that
+/// input — its history relative to its own t0 position — so it is encoded once however many egos
+/// see it. A neighbour whose source lies outside the batch (a caller predicting a scene in chunks)
+/// gets its own-frame history computed from the pair, and is encoded once too: later pairs naming
+/// the same source share that row where their own-frame history is the same. A neighbour without a
+/// source gets a row of its own.
 fn encoder_rows(inputs: &[ModelInput], s: usize, own: bool) -> Result<EncoderRows<'_>> {
     use std::borrow::Cow;
     let b = inputs.len();
@@ -876,6 +879,8 @@ fn encoder_rows(inputs: &[ModelInput], s: usize, own: bool) -> Result<EncoderRow
     let mut occupied = Vec::new();
     let mut offset = vec![0f32; if own { b * s * 2 } else { 0 }];
     let mut row_of_src: Vec<Option<usize>> = vec![None; if own { b } else { 0 }];
+    // sources outside the batch: at most one entry per occupied slot of the batch
+    let mut row_of_outside: HashMap<u32, usize> = HashMap::new();
     for (i, inp) in inputs.iter().enumerate() {
         for (j, m) in inp.mask.iter().enumerate() {
             if *m == 0.0 {
@@ -889,25 +894,34 @@ fn encoder_rows(inputs: &[ModelInput], s: usize, own: bool) -> Result<EncoderRow
             }
             let last = *inp.nbr[j].last().context("empty history")?;
             offset[o * 2..o * 2 + 2].copy_from_slice(&last);
-            let src = inp
-                .nbr_src
-                .get(j)
-                .copied()
-                .flatten()
+            let src = inp.nbr_src.get(j).copied().flatten();
+            let inside = src
                 .map(|k| k as usize)
                 .filter(|&k| k < b && same_track(&inputs[k].ego, &inp.nbr[j], last));
-            let r = match src {
-                Some(k) => *row_of_src[k].get_or_insert_with(|| {
+            let r = if let Some(k) = inside {
+                *row_of_src[k].get_or_insert_with(|| {
                     rows.push(Cow::Borrowed(inputs[k].ego.as_slice()));
                     rows.len() - 1
-                }),
-                None => {
-                    let hist = inp.nbr[j]
-                        .iter()
-                        .map(|q| [q[0] - last[0], q[1] - last[1]])
-                        .collect::<Vec<_>>();
-                    rows.push(Cow::Owned(hist));
-                    rows.len() - 1
+                })
+            } else {
+                let shared = src
+                    .filter(|&k| k as usize >= b)
+                    .and_then(|k| row_of_outside.get(&k))
+                    .copied()
+                    .filter(|&r| same_track(&rows[r], &inp.nbr[j], last));
+                match shared {
+                    Some(r) => r,
+                    None => {
+                        let hist = inp.nbr[j]
+                            .iter()
+                            .map(|q| [q[0] - last[0], q[1] - last[1]])
+                            .collect::<Vec<_>>();
+                        rows.push(Cow::Owned(hist));
+                        if let Some(k) = src.filter(|&k| k as usize >= b) {
+                            row_of_outside.entry(k).or_insert(rows.len() - 1);
+                        }
+                        rows.len() - 1
+                    }
                 }
             };
             occupied.push((o, r));
@@ -1071,6 +1085,66 @@ mod tests {
                 .md
                 .insert("model_config".into(), r#"{"activation": "swish"}"#.into());
             assert!(!rust(&swish), "{name}: another activation is left to tract");
+        }
+    }
+
+    /// A chunk of a tick's inputs (a caller predicting a scene in parts): a neighbour outside the
+    /// chunk seen by several egos inside it is encoded once, from the first pair, as its own-frame
+    /// history; a source index whose pairs disagree is not trusted.
+    #[test]
+    fn a_chunk_encodes_each_outside_neighbour_once() {
+        let iface = crate::grid::tests_support::iface();
+        let s = iface.n_slots();
+        // 300 vehicles on 600 m of 6 lanes: 12 m apart in a lane, so the chunk's front row sees
+        // vehicles outside it, each from up to three egos
+        let (mut sc, g) = crate::synth::loaded_scene(300, &iface);
+        let inputs = sc.snapshot(g).inputs;
+        let chunk = &inputs[..36];
+        let srcs: Vec<u32> = chunk
+            .iter()
+            .flat_map(|i| i.mask.iter().zip(&i.nbr_src))
+            .filter(|(m, _)| **m != 0.0)
+            .map(|(_, k)| k.expect("the daemon's inputs name each neighbour's source"))
+            .collect();
+        let outside: std::collections::HashSet<u32> =
+            srcs.iter().copied().filter(|&k| k >= 36).collect();
+        let inside: std::collections::HashSet<u32> =
+            srcs.iter().copied().filter(|&k| k < 36).collect();
+        let outside_pairs = srcs.iter().filter(|&&k| k >= 36).count();
+        assert!(
+            outside_pairs >= outside.len() + 6,
+            "neighbours outside the chunk seen by several egos: {outside_pairs} pairs, {} vehicles",
+            outside.len()
+        );
+        let rows = encoder_rows(chunk, s, true).unwrap();
+        assert_eq!(rows.rows.len(), inside.len() + outside.len());
+        assert_eq!(rows.occupied.len(), srcs.len());
+        for &(o, r) in &rows.occupied {
+            let n = &chunk[o / s].nbr[o % s];
+            let last = n[n.len() - 1];
+            assert!(
+                same_track(&rows.rows[r], n, last),
+                "slot {o} gets its own history"
+            );
+        }
+        // the same source index on two different tracks: each gets its own row
+        let mut wrong = chunk.to_vec();
+        let k = outside.iter().next().copied().unwrap();
+        for i in &mut wrong {
+            for (src, m) in i.nbr_src.iter_mut().zip(&i.mask) {
+                if *m != 0.0 && src.is_some_and(|q| q >= 36) {
+                    *src = Some(k);
+                }
+            }
+        }
+        let mixed = encoder_rows(&wrong, s, true).unwrap();
+        assert!(
+            mixed.rows.len() > rows.rows.len(),
+            "fewer shared rows, none wrong"
+        );
+        for &(o, r) in &mixed.occupied {
+            let n = &wrong[o / s].nbr[o % s];
+            assert!(same_track(&mixed.rows[r], n, n[n.len() - 1]));
         }
     }
 

@@ -219,6 +219,13 @@ fn whole_tick_split_equals_dense(path: &std::path::Path) {
     }
     let d = max_abs_diff(&flat(&split, &bare), &want);
     assert!(d < 1e-3, "split (per pair) vs dense: max |diff| {d}");
+    // in chunks (neighbours outside a chunk shared by the egos inside that see them): the same
+    let per_vehicle = want.len() / job.inputs.len();
+    for chunk in [(0, 16), (16, 50), (50, 70)] {
+        let got = flat(&split, &job.inputs[chunk.0..chunk.1]);
+        let d = max_abs_diff(&got, &want[chunk.0 * per_vehicle..chunk.1 * per_vehicle]);
+        assert!(d < 1e-3, "split, chunk {chunk:?} vs dense: max |diff| {d}");
+    }
 }
 
 /// The floor bench counts what the shipped head asks, product by product: the same numbers worked

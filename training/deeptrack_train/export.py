@@ -189,7 +189,8 @@ def nbr_rows(ego, nbr, mask, own: bool, src=None):
     """The neighbour encoder's rows as the daemon plans them (src/model.rs, `encoder_rows`): one per
     occupied slot; for a scene-level model (`own`) a history relative to its own t0 position, shared
     through `src` [B, 39] (index of the input whose ego is that neighbour, -1: none) when the source's
-    ego history is that history. Returns (rows, row of each occupied slot, b, s, offsets or None)."""
+    ego history is that history; a source outside the batch (src >= B) is encoded once, from the first
+    pair, for every later pair of the same history. Returns (rows, row of each occupied slot, b, s, offsets or None)."""
     b, s = np.nonzero(mask)
     pairs = nbr[b, s]
     if not own:
@@ -198,17 +199,22 @@ def nbr_rows(ego, nbr, mask, own: bool, src=None):
     offset = np.zeros((len(ego), IFACE.n_slots, 2), np.float32)
     offset[b, s] = last
     own_hist = pairs - last[:, None, :]
-    rows, row_of = [], {}
+    rows, row_of, row_of_outside = [], {}, {}
     idx = np.empty(len(b), np.int64)
     for k, (i, j) in enumerate(zip(b, s, strict=True)):
         q = -1 if src is None else int(src[i, j])
+        shared = row_of_outside.get(q) if q >= len(ego) else None
         if 0 <= q < len(ego) and np.abs(ego[q] - own_hist[k]).max() < 1e-3:
             if q not in row_of:
                 row_of[q] = len(rows)
                 rows.append(ego[q])
             idx[k] = row_of[q]
+        elif shared is not None and np.abs(rows[shared] - own_hist[k]).max() < 1e-3:
+            idx[k] = shared  # a source outside the batch, seen again
         else:
             idx[k] = len(rows)
+            if q >= len(ego):
+                row_of_outside.setdefault(q, len(rows))
             rows.append(own_hist[k])
     return np.array(rows, np.float32).reshape(-1, IFACE.hist_len, 2), idx, b, s, offset
 
