@@ -8,10 +8,14 @@
 //! those declutter passes (named as their Debug form begins). `--profile` also prints, per batch, where a run's time goes:
 //! each operator kind's share (summed over its nodes, per row) and the costliest nodes, timed node
 //! by node through tract's own evaluation hook (what the `tract` CLI's profiler does).
+//! `--engine daemon` (a split graph) also times the graph as the daemon serves it, in Rust where
+//! the model loads the Rust parts (`Model::run_split_graph`), alternately with tract on the same
+//! inputs.
 
 use std::time::Instant;
 
 use anyhow::Context;
+use deeptrack::model::SplitGraph;
 use tract_onnx::prelude::*;
 
 #[path = "common/floor.rs"]
@@ -31,6 +35,14 @@ fn main() -> anyhow::Result<()> {
         .split(',')
         .map(str::parse)
         .collect::<Result<_, _>>()?;
+    let json = args.iter().any(|a| a == "--json");
+    let daemon = match args.iter().position(|a| a == "--engine") {
+        Some(i) if args.get(i + 1).map(String::as_str) == Some("daemon") => {
+            Some(Daemon::load(path, &batches)?)
+        }
+        Some(_) => anyhow::bail!("--engine takes daemon"),
+        None => None,
+    };
     let proto = tract_onnx::onnx().proto_model_for_path(path)?;
     for b in batches {
         let (m, inputs) = floor::fixed_batch(&proto, b)?;
@@ -41,31 +53,81 @@ fn main() -> anyhow::Result<()> {
         } else {
             m.into_optimized()?.into_runnable()?
         };
-        plan.run(inputs.clone())?;
-        let mut times = Vec::new();
-        let start = Instant::now();
-        while times.len() < 5 || (start.elapsed().as_secs_f64() < 1.5 && times.len() < 300) {
-            let t = Instant::now();
-            plan.run(inputs.clone())?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        times.sort_by(f64::total_cmp);
-        let med = times[times.len() / 2] * 1e6;
+        let med = measure::median(1.5, || {
+            plan.run(inputs.clone()).unwrap();
+        }) * 1e6;
         if args.iter().any(|a| a == "--profile") {
             profile(&plan, &inputs, b)?;
         }
-        if args.iter().any(|a| a == "--json") {
-            println!(
-                "{{\"kind\": \"graph\", \"graph\": \"{path}\", \"batch\": {b}, \"us_per_run\": {med:.1}}}"
-            );
-        } else {
-            println!(
-                "{path} B={b:4} tract {med:9.1} us  per-row {:8.2} us",
-                med / b as f64
-            );
+        print_time(json, path, "tract", b, med);
+        if let Some(d) = &daemon {
+            let owned: Vec<Vec<f32>> = inputs
+                .iter()
+                .map(|t| Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
+                .collect::<anyhow::Result<_>>()?;
+            let flat: Vec<&[f32]> = owned.iter().map(Vec::as_slice).collect();
+            // tract and the daemon's engine alternately, so that both see the same machine
+            let (t_tract, t_daemon) = measure::median_pair(1.5, |which| {
+                match which {
+                    0 => drop(plan.run(inputs.clone()).unwrap()),
+                    _ => drop(d.model.run_split_graph(d.graph, &flat, b).unwrap()),
+                };
+            });
+            print_time(json, path, d.engine, b, t_daemon * 1e6);
+            if !json {
+                println!(
+                    "  daemon / tract in the same run: {:.3}",
+                    t_daemon / t_tract
+                );
+            }
         }
     }
     Ok(())
+}
+
+fn print_time(json: bool, path: &str, engine: &str, b: usize, us: f64) {
+    if json {
+        println!(
+            "{{\"kind\": \"graph\", \"graph\": \"{path}\", \"engine\": \"{engine}\", \"batch\": {b}, \"us_per_run\": {us:.1}}}"
+        );
+    } else {
+        println!(
+            "{path} B={b:4} {engine:<24} {us:9.1} us  per-row {:8.2} us",
+            us / b as f64
+        );
+    }
+}
+
+/// `--engine daemon`: the graph run as the daemon serves it (`Model::run_split_graph`: the Rust
+/// encoders, interaction and decoder where the model loaded them, else tract), on the same inputs.
+struct Daemon {
+    model: deeptrack::model::Model,
+    graph: SplitGraph,
+    engine: &'static str,
+}
+
+impl Daemon {
+    fn load(path: &str, batches: &[usize]) -> anyhow::Result<Daemon> {
+        let file = std::path::Path::new(path);
+        let graph = SplitGraph::of_file(file)
+            .context("--engine daemon times a split graph (<stem>.ego_encoder.onnx, ...)")?;
+        // the model file the graph was exported beside: <stem>.onnx
+        let stem = file.with_extension("");
+        let dense = stem.with_extension("onnx");
+        let model = deeptrack::model::Model::load(&dense, batches)?;
+        let engine = match graph {
+            SplitGraph::Head if model.interaction_in_rust() => "daemon (rust)",
+            SplitGraph::Head if model.decoder_in_rust() => "daemon (tract, rust decoder)",
+            SplitGraph::Head => "daemon (tract)",
+            _ if model.encoders_in_rust() => "daemon (rust)",
+            _ => "daemon (tract)",
+        };
+        Ok(Daemon {
+            model,
+            graph,
+            engine,
+        })
+    }
 }
 
 /// Per-node time of `plan` on `inputs`: the median of repeated runs for each node, summed by

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The tables of docs/benchmarks.md, everything pinned to one core (CORE, default 1):
-#  1. each shipped graph alone, tract vs onnxruntime per batch size on the same inputs;
+#  1. each shipped graph alone, tract (and the daemon's engine: Rust for the split graphs) vs
+#     onnxruntime per batch size on the same inputs;
 #  2. model inference per vehicle (dense graph, split graphs as the daemon runs them), tract vs
 #     onnxruntime vs torch on the same inputs (a synthetic 500-vehicle jam);
 #  3. the daemon's full tick (resample + grid + inference + JSON) for 50/200/500 vehicles;
@@ -27,6 +28,8 @@ if [ "${REFERENCE:-0}" = 1 ]; then
   GRAPHS="$GRAPHS $OUT/reference/deeptrack.ego_encoder.onnx $OUT/reference/deeptrack.nbr_encoder.onnx $OUT/reference/deeptrack.head.onnx"
 fi
 for g in $GRAPHS; do
-  taskset -c "$CORE" "$TARGET/release/examples/time_graph" "$g" 1,64,256 --json >> "$OUT/tract.jsonl"
+  # the shipped split graphs also as the daemon serves them (in Rust), alternately with tract
+  case "$g" in models/deeptrack.*.onnx) ENGINE="--engine daemon" ;; *) ENGINE="" ;; esac
+  taskset -c "$CORE" "$TARGET/release/examples/time_graph" "$g" 1,64,256 --json $ENGINE >> "$OUT/tract.jsonl"
 done
 taskset -c "$CORE" $PY -m deeptrack_train.bench --inputs "$OUT/inputs.bin" --tract "$OUT/tract.jsonl" --ckpt "$CKPT"

@@ -229,6 +229,27 @@ enum HeadRun {
     Rust(Box<Interaction>, Decoder),
 }
 
+/// One graph of the split path, named as in `<stem>.<part>.onnx`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SplitGraph {
+    EgoEncoder,
+    NbrEncoder,
+    Head,
+}
+
+impl SplitGraph {
+    /// The graph a split-graph file holds, from its name (`deeptrack.head.onnx`: the head).
+    pub fn of_file(path: &Path) -> Option<SplitGraph> {
+        let name = path.file_name()?.to_str()?.strip_suffix(".onnx")?;
+        match name.rsplit('.').next()? {
+            "ego_encoder" => Some(SplitGraph::EgoEncoder),
+            "nbr_encoder" => Some(SplitGraph::NbrEncoder),
+            "head" => Some(SplitGraph::Head),
+            _ => None,
+        }
+    }
+}
+
 /// Plans of the split graphs: ego and neighbour encoders ([N,16,2] -> [N,C]) and the head.
 struct Parts {
     ego: EncoderRun,
@@ -632,22 +653,77 @@ impl Model {
             mask: inputs.iter().flat_map(|i| i.mask.iter().copied()).collect(),
             offset: p.own_frame.then_some(er.offset),
         };
-        let run = |plans, width| {
-            run_chunked(plans, b, width, |st, len, bk| {
-                head.tensors(s, c, st, len, bk)
-            })
-        };
-        let out = match &p.head {
-            HeadRun::Rust(inter, d) => d.run(&mut inter.run(&head.batch())?, &head.ego_enc, c)?,
-            HeadRun::TractToGx(plans, d) => {
-                d.run(&mut run(plans, d.gx_width())?, &head.ego_enc, c)?
-            }
-            HeadRun::Tract(plans) => run(plans, f * 5)?,
-        };
-        Ok(out
+        Ok(self
+            .run_head(p, &head)?
             .chunks(f * 5)
             .map(|row| row.chunks(5).map(gaussian).collect())
             .collect())
+    }
+
+    /// The head on a batch, by the engine chosen at load: `[rows, fut_len * 5]`.
+    fn run_head(&self, p: &Parts, head: &HeadInputs) -> Result<Vec<f32>> {
+        let (s, c, f) = (self.iface.n_slots(), p.enc_dim, self.iface.fut_len);
+        let run = |plans, width| {
+            run_chunked(plans, head.rows, width, |st, len, bk| {
+                head.tensors(s, c, st, len, bk)
+            })
+        };
+        match &p.head {
+            HeadRun::Rust(inter, d) => d.run(&mut inter.run(&head.batch())?, &head.ego_enc, c),
+            HeadRun::TractToGx(plans, d) => d.run(&mut run(plans, d.gx_width())?, &head.ego_enc, c),
+            HeadRun::Tract(plans) => run(plans, f * 5),
+        }
+    }
+
+    /// One graph of the split path alone, on that graph's own inputs (flat, in its input order,
+    /// `rows` in the batch), run by the engine the daemon serves it with: what `time_graph --engine
+    /// daemon` times beside tract and onnxruntime on the same inputs. Returns the graph's output.
+    pub fn run_split_graph(
+        &self,
+        graph: SplitGraph,
+        inputs: &[&[f32]],
+        rows: usize,
+    ) -> Result<Vec<f32>> {
+        let p = self
+            .parts
+            .as_ref()
+            .context("the model has no split graphs")?;
+        let (h, s, c) = (self.iface.hist_len, self.iface.n_slots(), p.enc_dim);
+        let width = |k: usize| inputs.get(k).map_or(0, |v| v.len());
+        match graph {
+            SplitGraph::EgoEncoder | SplitGraph::NbrEncoder => {
+                ensure!(
+                    width(0) == rows * h * 2,
+                    "an encoder takes [{rows}, {h}, 2]"
+                );
+                let points: Vec<[f32; 2]> = inputs[0].chunks(2).map(|p| [p[0], p[1]]).collect();
+                let hists: Vec<&[[f32; 2]]> = points.chunks(h).collect();
+                let enc = if graph == SplitGraph::EgoEncoder {
+                    &p.ego
+                } else {
+                    &p.nbr
+                };
+                enc.encode(&hists, h, c)
+            }
+            SplitGraph::Head => {
+                let own = p.own_frame;
+                ensure!(
+                    width(0) == rows * c
+                        && width(1) == rows * s * c
+                        && width(2) == rows * s
+                        && (!own || width(3) == rows * s * 2),
+                    "the head's inputs for {rows} rows"
+                );
+                let head = HeadInputs {
+                    rows,
+                    ego_enc: inputs[0].to_vec(),
+                    grid: inputs[1].to_vec(),
+                    mask: inputs[2].to_vec(),
+                    offset: own.then(|| inputs[3].to_vec()),
+                };
+                self.run_head(p, &head)
+            }
+        }
     }
 
     /// The dense graph: all 39 slots encoded, chunks of the bucket sizes, the last one padded.

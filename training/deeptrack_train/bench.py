@@ -75,6 +75,27 @@ def print_floor(floor: dict) -> float:
     return floor["floor_us_per_vehicle"]
 
 
+def print_graphs(graphs: list, so, seconds: float) -> None:
+    """Each graph per batch: every engine time_graph timed on it (tract; with `--engine daemon` also
+    the daemon's engine, Rust where it serves that graph in Rust), onnxruntime on the same inputs."""
+    import onnxruntime as ort
+
+    ort_us = {}
+    print("| graph | batch | engine | per row | onnxruntime per row | engine / onnxruntime |")
+    print("|---|---|---|---|---|---|")
+    for r in graphs:
+        key = (r["graph"], r["batch"])
+        if key not in ort_us:
+            sess = ort.InferenceSession(r["graph"], so, providers=["CPUExecutionProvider"])
+            feed = graph_inputs(sess, r["batch"])
+            ort_us[key] = median(seconds, lambda sess=sess, feed=feed: sess.run(None, feed)) * 1e6
+        o, t = ort_us[key], r["us_per_run"]
+        label = f"{Path(r['graph']).parent.name}/{Path(r['graph']).name}"
+        print(f"| {label} | {r['batch']} | {r.get('engine', 'tract')} | {t / r['batch']:.1f} µs | "
+              f"{o / r['batch']:.1f} µs | {t / o:.2f}x |")  # fmt: skip
+    print()
+
+
 def main(argv=None) -> None:
     import onnxruntime as ort
 
@@ -116,17 +137,7 @@ def main(argv=None) -> None:
           f"neighbour frame {'own (scene-level)' if own else 'ego'}; {torch_note}\n")  # fmt: skip
     floor_us = print_floor(floor) if floor else float("nan")
     if graphs:
-        print("| graph | batch | tract per row | onnxruntime per row | tract / onnxruntime |")
-        print("|---|---|---|---|---|")
-        for r in graphs:
-            sess = ort.InferenceSession(r["graph"], so, providers=["CPUExecutionProvider"])
-            feed = graph_inputs(sess, r["batch"])
-            o = median(a.seconds, lambda sess=sess, feed=feed: sess.run(None, feed)) * 1e6
-            t = r["us_per_run"]
-            label = f"{Path(r['graph']).parent.name}/{Path(r['graph']).name}"
-            print(f"| {label} | {r['batch']} | {t / r['batch']:.1f} µs | {o / r['batch']:.1f} µs | "
-                  f"{t / o:.2f}x |")  # fmt: skip
-        print()
+        print_graphs(graphs, so, a.seconds)
     e, n, m = ego[:64], nbr[:64], mask[:64]
     check = np.abs(ort_split(e, n, m, src[:64]) - dense.run(None, {"ego_hist": e, "nbr_hist": n, "nbr_mask": m})[0])
     print(f"(onnxruntime split path vs dense graph on these inputs: max |diff| {check.max():.1e})\n")
