@@ -339,13 +339,13 @@ impl Encoder {
         }
         sgemm_acc((n * t, c, c), (h, c), &att.w, (z, c));
         self.tanh.run(z)?;
+        let mut e = vec![0f32; t];
         for (r, o) in out.chunks_mut(od).enumerate() {
-            let scores: Vec<f32> = z[r * t * c..(r + 1) * t * c]
-                .chunks(c)
-                .map(|zt| zt.iter().zip(&att.v).map(|(a, b)| a * b).sum())
-                .collect();
-            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let e: Vec<f32> = scores.iter().map(|s| (s - max).exp()).collect();
+            for (s, zt) in e.iter_mut().zip(z[r * t * c..(r + 1) * t * c].chunks(c)) {
+                *s = dot(zt, &att.v);
+            }
+            let max = e.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            e.iter_mut().for_each(|s| *s = (*s - max).exp());
             let total: f32 = e.iter().sum();
             let enc = &mut o[..c];
             enc.fill(0.0);
@@ -356,4 +356,23 @@ impl Encoder {
         }
         Ok(())
     }
+}
+
+/// `a · b` summed in eight lanes: a plain `sum()` of products is one chain of dependent adds that
+/// the compiler may not reorder; eight independent partial sums vectorize.
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a8
+        .remainder()
+        .iter()
+        .zip(b8.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a8.zip(b8) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
