@@ -42,9 +42,10 @@ pub fn leader<'a>(input: &'a ModelInput, iface: &Interface) -> Option<&'a [[f32;
         .map(Vec::as_slice)
 }
 
-/// IDM's acceleration at speed `v`, gap `gap` and closing speed `dv`.
-fn accel(v: f64, gap: f64, dv: f64, p: &Params) -> f64 {
-    let s_star = S0_M + (v * p.t + v * dv / (2.0 * (p.a * B_MPS2).sqrt())).max(0.0);
+/// IDM's acceleration at speed `v`, gap `gap` and closing speed `dv`, with `sqrt_ab` = sqrt(a b)
+/// worked out by the caller (the fit and the rollout evaluate one `a` at many points).
+fn accel(v: f64, gap: f64, dv: f64, p: &Params, sqrt_ab: f64) -> f64 {
+    let s_star = S0_M + (v * p.t + v * dv / (2.0 * sqrt_ab)).max(0.0);
     p.a * (1.0 - (v.max(0.0) / p.v0).powi(4) - (s_star / gap.max(0.5)).powi(2))
 }
 
@@ -57,12 +58,22 @@ struct Params {
 
 /// The grid point that best explains the ego's last [`FIT_POINTS`] accelerations (the first on
 /// ties, as the baseline's strict comparison keeps it), from along-road positions `e` (ego) and `l`
-/// (leader) at step `dt`.
+/// (leader) at step `dt`. What a fit point measures (speed, gap, closing speed, acceleration) does
+/// not depend on the grid point, so it is worked out once, not once per grid point.
 fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
     let n = e.len();
     let v_h: Vec<f64> = (0..n - 2).map(|k| (e[k + 2] - e[k]) / (2.0 * dt)).collect();
     let vmax = v_h.iter().copied().fold(v_now, f64::max);
     let fit_from = n - 2 - FIT_POINTS;
+    // (speed, gap, closing speed, measured acceleration) at each fit point
+    let points: Vec<(f64, f64, f64, f64)> = (fit_from..n - 2)
+        .map(|k| {
+            let acc = (e[k + 2] - 2.0 * e[k + 1] + e[k]) / (dt * dt);
+            let vl = (l[k + 2] - l[k]) / (2.0 * dt);
+            let gap = l[k + 1] - e[k + 1] - VEH_LEN_M;
+            (v_h[k], gap, v_h[k] - vl, acc)
+        })
+        .collect();
     let mut best = Params {
         t: T_S[0],
         a: A_MPS2[0],
@@ -71,19 +82,16 @@ fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
     let mut best_err = f64::INFINITY;
     for t in T_S {
         for a in A_MPS2 {
+            let sqrt_ab = (a * B_MPS2).sqrt();
             for extra in V_EXTRA_MPS {
                 let p = Params {
                     t,
                     a,
                     v0: vmax + extra,
                 };
-                let err = (fit_from..n - 2)
-                    .map(|k| {
-                        let acc = (e[k + 2] - 2.0 * e[k + 1] + e[k]) / (dt * dt);
-                        let vl = (l[k + 2] - l[k]) / (2.0 * dt);
-                        let gap = l[k + 1] - e[k + 1] - VEH_LEN_M;
-                        (accel(v_h[k], gap, v_h[k] - vl, &p) - acc).powi(2)
-                    })
+                let err = points
+                    .iter()
+                    .map(|&(v, gap, dv, acc)| (accel(v, gap, dv, &p, sqrt_ab) - acc).powi(2))
                     .sum::<f64>()
                     / FIT_POINTS as f64;
                 if err < best_err {
@@ -113,12 +121,13 @@ pub fn predict(cv: Vec<Pt>, hist: &[[f32; 2]], leader: Option<&[[f32; 2]]>, dt: 
     let v_now = super::velocity(hist, dt).1;
     let vl = super::velocity(lead, dt).1;
     let p = fit(&e, &l, dt, v_now);
+    let sqrt_ab = (p.a * B_MPS2).sqrt();
     let (mut y, mut v, mut yl) = (0.0, v_now.max(0.0), l[n - 1]);
     let h = dt / SUBSTEPS as f64;
     let mut out = cv;
     for pt in out.iter_mut() {
         for _ in 0..SUBSTEPS {
-            let acc = accel(v, yl - y - VEH_LEN_M, v - vl, &p).max(-MAX_DECEL_MPS2);
+            let acc = accel(v, yl - y - VEH_LEN_M, v - vl, &p, sqrt_ab).max(-MAX_DECEL_MPS2);
             let v_new = (v + acc * h).max(0.0);
             y += 0.5 * (v + v_new) * h;
             v = v_new;
