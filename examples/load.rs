@@ -1,6 +1,6 @@
 //! Load generator: drives N synthetic vehicles at 10 Hz over the ingest WebSocket of a running daemon
 //! and prints the achieved update rate and the update-to-prediction latency seen by a stream client.
-//!   cargo run --release --example load -- --url ws://127.0.0.1:8080 --vehicles 200 --seconds 20
+//!   cargo run --release --example load -- --url ws://127.0.0.1:8080 --vehicles 200 --seconds 20 [--lanes 6]
 //! Traffic goes only to the given address (loopback by default); the run stops by itself.
 
 use std::time::{Duration, Instant};
@@ -19,6 +19,10 @@ async fn main() -> anyhow::Result<()> {
     let url = arg("--url", "ws://127.0.0.1:8080");
     let n: usize = arg("--vehicles", "200").parse()?;
     let seconds: f64 = arg("--seconds", "20").parse()?;
+    // fewer lanes, denser lanes: 200 vehicles on 600 m of 5 lanes have about 9 occupied neighbour
+    // slots each, on 6 lanes about 6
+    let lanes: usize = arg("--lanes", "6").parse()?;
+    anyhow::ensure!((1..=20).contains(&lanes), "--lanes takes 1 to 20");
     let (stream, _) =
         tokio_tungstenite::connect_async(format!("{url}/v1/predictions/stream")).await?;
     let (ingest, _) = tokio_tungstenite::connect_async(format!("{url}/v1/ingest")).await?;
@@ -27,11 +31,12 @@ async fn main() -> anyhow::Result<()> {
     // sensor time starts 1-2 s after whatever the daemon saw before (whole seconds: the daemon refuses
     // updates more than scene.max_lead_s ahead of its clock)
     let http = url.replacen("ws://", "http://", 1);
-    let status: deeptrack::api::Status = reqwest::get(format!("{http}/v1/status"))
+    // read as plain JSON: an older daemon's status (a baseline timed beside this one) has other fields
+    let status: Value = reqwest::get(format!("{http}/v1/status"))
         .await?
         .json()
         .await?;
-    let base = status.clock_s.map_or(0.0, |c| c.ceil() + 1.0);
+    let base = status["clock_s"].as_f64().map_or(0.0, |c| c.ceil() + 1.0);
     let start = Instant::now();
     let sent: std::sync::Arc<std::sync::Mutex<Vec<(f64, Instant)>>> = Default::default();
     let sent2 = sent.clone();
@@ -69,7 +74,7 @@ async fn main() -> anyhow::Result<()> {
         let t = base + t_rel;
         let batch: Vec<WireUpdate> = (0..n)
             .map(|v| {
-                let mut u = deeptrack::synth::update(v, n, 6, t_rel);
+                let mut u = deeptrack::synth::update(v, n, lanes, t_rel);
                 u.t = t;
                 u.wire()
             })

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Issue 23's real-time criterion: the release daemon pinned to one core (CORE, default 1) serving a
+# synthetic scene of VEHICLES (default 200) at 10 Hz on LANES (default 5: about 9 occupied neighbour
+# slots a vehicle), sent from another core (LOAD_CORE, default 0) by examples/load over the ingest
+# WebSocket for RUN_SECONDS (default 20; not SECONDS, bash's own counter). The tick and inference means come from the daemon's own
+# histograms (deeptrack_tick_duration_seconds, deeptrack_inference_duration_seconds) between a
+# scrape after a 5 s warm-up and one at the end.
+#   scripts/realtime-tick.sh
+#   BASE=/work/base BASE_BIN=/work/base/target/release/deeptrack scripts/realtime-tick.sh
+# BASE: a checkout of another commit (its models/ and default config) and BASE_BIN its release daemon,
+# run alternately with this one for ROUNDS rounds (default 3), so that both see the same machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup-rust.sh
+CORE=${CORE:-1}; LOAD_CORE=${LOAD_CORE:-0}; PORT=${PORT:-18099}
+VEHICLES=${VEHICLES:-200}; LANES=${LANES:-5}; SECONDS_RUN=${RUN_SECONDS:-20}; ROUNDS=${ROUNDS:-3}
+cargo build --release --locked --bin deeptrack --example load
+HERE=$(pwd)
+# sum and count of a histogram in one scrape
+scrape() { curl -sf "http://127.0.0.1:$PORT/metrics" | awk -v n="$1" '$1 == n"_sum" {s=$2} $1 == n"_count" {c=$2} END {print s, c}'; }
+one() { # one() LABEL DIR BIN: start, warm up, measure, stop
+  (cd "$2" && exec taskset -c "$CORE" "$3" serve --listen "127.0.0.1:$PORT" 2>/tmp/realtime-tick.log) &
+  local pid=$!
+  for _ in $(seq 300); do curl -sf "http://127.0.0.1:$PORT/healthz" >/dev/null && break; sleep 0.1; done
+  taskset -c "$LOAD_CORE" target/release/examples/load --url "ws://127.0.0.1:$PORT" \
+    --vehicles "$VEHICLES" --lanes "$LANES" --seconds $((SECONDS_RUN + 5)) > /tmp/realtime-load.txt &
+  local load=$!
+  sleep 5
+  read -r t0 n0 < <(scrape deeptrack_tick_duration_seconds)
+  read -r i0 m0 < <(scrape deeptrack_inference_duration_seconds)
+  wait $load
+  read -r t1 n1 < <(scrape deeptrack_tick_duration_seconds)
+  read -r i1 m1 < <(scrape deeptrack_inference_duration_seconds)
+  kill $pid; wait $pid 2>/dev/null || true
+  awk -v l="$1" -v t0="$t0" -v t1="$t1" -v n0="$n0" -v n1="$n1" -v i0="$i0" -v i1="$i1" -v m0="$m0" -v m1="$m1" \
+    'BEGIN {printf "{\"daemon\": \"%s\", \"ticks\": %d, \"tick_mean_ms\": %.2f, \"inference_mean_ms\": %.2f, \"tick_over_inference\": %.3f}\n",
+      l, n1 - n0, 1e3 * (t1 - t0) / (n1 - n0), 1e3 * (i1 - i0) / (m1 - m0), ((t1 - t0) / (n1 - n0)) / ((i1 - i0) / (m1 - m0))}'
+  sed 's/^/  load: /' /tmp/realtime-load.txt
+}
+for r in $(seq "$ROUNDS"); do
+  one this "$HERE" "$HERE/target/release/deeptrack"
+  if [ -n "${BASE:-}" ]; then one base "$BASE" "$BASE_BIN"; fi
+done
