@@ -187,6 +187,7 @@ fn main() -> anyhow::Result<()> {
                 job2.g += 1;
                 std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl));
             });
+            let stages = pipeline_stages(&m.iface, &mut job2, &preds, &pl, budget / 4.0);
             let t_json = median(budget / 2.0, || {
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
             });
@@ -206,7 +207,7 @@ fn main() -> anyhow::Result<()> {
                 ));
             });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"pipeline_stages_ms\": {stages}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
                 t * 1e3,
                 t_quiet * 1e3,
                 t_grid * 1e3,
@@ -221,6 +222,42 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// What follows inference, stage by stage (`pipeline::serve` runs them in this order), as a JSON
+/// object of milliseconds: each vehicle's experts and clamps, live scoring with the mixture's
+/// choice, the alerts, the published tick.
+fn pipeline_stages(
+    iface: &deeptrack::model::Interface,
+    job: &mut deeptrack::scene::TickJob,
+    preds: &[Vec<deeptrack::model::Gaussian>],
+    pl: &Pipeline,
+    budget: f64,
+) -> String {
+    use deeptrack::pipeline::{candidates, publication};
+    let dt = iface.dt_s;
+    let t_candidates = median(budget, || {
+        std::hint::black_box(candidates(iface, job, preds, pl));
+    });
+    let c = candidates(iface, job, preds, pl);
+    let t_choose = median(budget, || {
+        job.g += 1;
+        std::hint::black_box(pl.choose(job, &c, dt));
+    });
+    let served = pl.choose(job, &c, dt);
+    let t_alerts = median(budget, || {
+        std::hint::black_box(pl.raise(job, &c, &served, dt));
+    });
+    let t_publication = median(budget, || {
+        std::hint::black_box(publication(iface, job, &served, None, Vec::new()));
+    });
+    format!(
+        "{{\"candidates\": {:.3}, \"choose\": {:.3}, \"alerts\": {:.3}, \"publication\": {:.3}}}",
+        t_candidates * 1e3,
+        t_choose * 1e3,
+        t_alerts * 1e3,
+        t_publication * 1e3
+    )
 }
 
 /// The split tick and inference of this model and of `other` (another build's graphs, `--beside
