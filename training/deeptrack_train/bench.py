@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .export import load_parts_ort, run_parts, run_torch
+from .export import load_parts_ort, nbr_rows, run_parts, run_torch
 from .interface import IFACE
 
 
@@ -141,8 +141,8 @@ def main(argv=None) -> None:
     e, n, m = ego[:64], nbr[:64], mask[:64]
     check = np.abs(ort_split(e, n, m, src[:64]) - dense.run(None, {"ego_hist": e, "nbr_hist": n, "nbr_mask": m})[0])
     print(f"(onnxruntime split path vs dense graph on these inputs: max |diff| {check.max():.1e})\n")
-    print("| batch | tract dense | tract split | onnxruntime dense | onnxruntime split | torch dense | tract split / ort split | tract dense / ort dense | tract split / floor | ort split / floor |")  # noqa: E501
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| batch | tract dense | tract split | onnxruntime dense | onnxruntime split | torch dense | tract split / ort split | tract dense / ort dense | tract split / floor | ort split / floor | neighbour rows a vehicle |")  # noqa: E501
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for b in batches:
         e, n, m = ego[:b], nbr[:b], mask[:b]
         feed = {"ego_hist": e, "nbr_hist": n, "nbr_mask": m}
@@ -150,8 +150,10 @@ def main(argv=None) -> None:
         o_s = median(a.seconds, lambda x=(e, n, m, src[:b]): ort_split(*x)) * 1e6 / b
         t_d = median(a.seconds, lambda x=(e, n, m): run_torch(model, *x)) * 1e6 / b
         td, ts = tract[("tract_dense", b)], tract[("tract_split", b)]
+        per_vehicle = len(nbr_rows(e, n, m, own, src[:b])[0]) / b  # what the neighbour encoder runs
         print(f"| {b} | {td:.0f} µs | {ts:.0f} µs | {o_d:.0f} µs | {o_s:.0f} µs | {t_d:.0f} µs | "
-              f"{ts / o_s:.2f}x | {td / o_d:.2f}x | {ts / floor_us:.1f}x | {o_s / floor_us:.1f}x |")  # fmt: skip
+              f"{ts / o_s:.2f}x | {td / o_d:.2f}x | {ts / floor_us:.1f}x | {o_s / floor_us:.1f}x | "
+              f"{per_vehicle:.2f} |")  # fmt: skip
     print("\n| vehicles | occupied slots per vehicle | graph | predicted | full tick p50 | of which resample + grid |"
           " of which inference | tick / floor | inference / floor |")
     print("|---|---|---|---|---|---|---|---|---|")
