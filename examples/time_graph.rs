@@ -66,7 +66,9 @@ fn main() -> anyhow::Result<()> {
                 .map(|t| Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
                 .collect::<anyhow::Result<_>>()?;
             let flat: Vec<&[f32]> = owned.iter().map(Vec::as_slice).collect();
-            // tract and the daemon's engine alternately, so that both see the same machine
+            // tract and the daemon's engine alternately, so that both see the same machine: the
+            // ratio comes from this pair, tract's printed time from its run alone above (two
+            // models alternating share the caches, docs/benchmarks.md)
             let (t_tract, t_daemon) = measure::median_pair(1.5, |which| {
                 match which {
                     0 => drop(plan.run(inputs.clone()).unwrap()),
@@ -109,11 +111,8 @@ struct Daemon {
 impl Daemon {
     fn load(path: &str, batches: &[usize]) -> anyhow::Result<Daemon> {
         let file = std::path::Path::new(path);
-        let graph = SplitGraph::of_file(file)
+        let (graph, dense) = SplitGraph::of_file(file)
             .context("--engine daemon times a split graph (<stem>.ego_encoder.onnx, ...)")?;
-        // the model file the graph was exported beside: <stem>.onnx
-        let stem = file.with_extension("");
-        let dense = stem.with_extension("onnx");
         let model = deeptrack::model::Model::load(&dense, batches)?;
         let engine = match graph {
             SplitGraph::Head if model.interaction_in_rust() => "daemon (rust)",

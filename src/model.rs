@@ -238,15 +238,29 @@ pub enum SplitGraph {
 }
 
 impl SplitGraph {
-    /// The graph a split-graph file holds, from its name (`deeptrack.head.onnx`: the head).
-    pub fn of_file(path: &Path) -> Option<SplitGraph> {
-        let name = path.file_name()?.to_str()?.strip_suffix(".onnx")?;
-        match name.rsplit('.').next()? {
-            "ego_encoder" => Some(SplitGraph::EgoEncoder),
-            "nbr_encoder" => Some(SplitGraph::NbrEncoder),
-            "head" => Some(SplitGraph::Head),
-            _ => None,
+    const ALL: [SplitGraph; 3] = [
+        SplitGraph::EgoEncoder,
+        SplitGraph::NbrEncoder,
+        SplitGraph::Head,
+    ];
+
+    /// The part's name in its file name and its `part` metadata.
+    fn part(self) -> &'static str {
+        match self {
+            SplitGraph::EgoEncoder => "ego_encoder",
+            SplitGraph::NbrEncoder => "nbr_encoder",
+            SplitGraph::Head => "head",
         }
+    }
+
+    /// The graph a split-graph file holds and the model file it was exported beside
+    /// (`deeptrack.head.onnx`: the head of `deeptrack.onnx`), the inverse of [`part_path`].
+    pub fn of_file(path: &Path) -> Option<(SplitGraph, std::path::PathBuf)> {
+        let name = path.to_str()?;
+        SplitGraph::ALL.into_iter().find_map(|g| {
+            let stem = name.strip_suffix(&format!(".{}.onnx", g.part()))?;
+            Some((g, std::path::PathBuf::from(format!("{stem}.onnx"))))
+        })
     }
 }
 
@@ -444,14 +458,13 @@ impl Model {
         buckets: &[usize],
         rust: RustParts,
     ) -> Result<Option<Parts>> {
-        let p = |name: &str| part_path(path, name);
-        let (pe, pn, ph) = (p("ego_encoder"), p("nbr_encoder"), p("head"));
+        let [pe, pn, ph] = SplitGraph::ALL.map(|g| part_path(path, g.part()));
         if !(pe.exists() && pn.exists() && ph.exists()) {
             return Ok(None);
         }
-        let ego = load_part(&pe, md, "ego_encoder")?;
-        let nbr = load_part(&pn, md, "nbr_encoder")?;
-        let head = load_part(&ph, md, "head")?;
+        let ego = load_part(&pe, md, SplitGraph::EgoEncoder.part())?;
+        let nbr = load_part(&pn, md, SplitGraph::NbrEncoder.part())?;
+        let head = load_part(&ph, md, SplitGraph::Head.part())?;
         let head_run = Self::head_run(&head, iface, buckets, rust)?;
         Ok(Some(Parts {
             ego: Self::encoder_run(&ego, iface, rust.encoders)?,
@@ -1162,6 +1175,21 @@ mod tests {
                 .insert("model_config".into(), r#"{"activation": "swish"}"#.into());
             assert!(!rust(&swish), "{name}: another activation is left to tract");
         }
+    }
+
+    /// A split graph's file names its part and the model beside it: the inverse of `part_path`.
+    #[test]
+    fn a_split_graph_file_names_its_part_and_model() {
+        let dense = Path::new("models/faithful/deeptrack.onnx");
+        for g in SplitGraph::ALL {
+            let (got, model) = SplitGraph::of_file(&part_path(dense, g.part())).unwrap();
+            assert_eq!((got, model.as_path()), (g, dense));
+        }
+        assert!(
+            SplitGraph::of_file(dense).is_none(),
+            "the dense graph is no part"
+        );
+        assert!(SplitGraph::of_file(Path::new("models/deeptrack.tail.onnx")).is_none());
     }
 
     /// A chunk of a tick's inputs (a caller predicting a scene in parts): a neighbour outside the
