@@ -2,9 +2,9 @@
 //!
 //! A stream filter has two halves. The **format** (`horizons`, `decimals`) changes every number's
 //! text, so it needs its own serialization: each vehicle's prediction is serialized once per tick and
-//! format into one shared buffer ([`Fragments`]), the full format by the inference worker, any other
-//! one by the first client that asks for it. At most `server.max_stream_formats` formats besides the
-//! full one are served at once ([`Formats`]). The **selection** (`ids`, `y_min`/`y_max`,
+//! format into one shared buffer ([`Fragments`]) by the first reader that asks for it (the
+//! inference worker publishes the tick unserialized: serialization is off the tick's path). At most
+//! `server.max_stream_formats` formats besides the full one are served at once ([`Formats`]). The **selection** (`ids`, `y_min`/`y_max`,
 //! `predictions_only`) only picks fragments: a client's message is a list of slices of the shared
 //! buffer ([`Published::view`]), copied once into the socket's frames. So 250 clients with 250
 //! distinct `y_min` cost 250 concatenations, not 250 serializations of every vehicle, and no client
@@ -13,6 +13,7 @@
 //! `StreamFilter::apply` is the same view built with serde from a filtered `TickResult`: the
 //! reference the fragments are tested against, byte for byte.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 use std::ops::Range;
 use std::sync::{Arc, Mutex, OnceLock};
@@ -31,7 +32,7 @@ pub struct Format {
 }
 
 impl Format {
-    /// Every step at full precision: what the worker serializes and `GET /v1/predictions` serves.
+    /// Every step at full precision: what unfiltered streams and `GET /v1/predictions` serve.
     pub fn is_full(&self) -> bool {
         self.horizons.is_none() && self.decimals.is_none()
     }
@@ -54,16 +55,17 @@ impl Format {
         }
     }
 
-    /// A prediction in this format (the one place the rounding rule lives).
-    pub fn prediction(&self, p: &Prediction) -> Prediction {
+    /// A prediction in this format (the one place the rounding rule lives); the full format
+    /// borrows it as it is.
+    pub fn prediction<'a>(&self, p: &'a Prediction) -> Cow<'a, Prediction> {
         if self.is_full() {
-            return p.clone();
+            return Cow::Borrowed(p);
         }
         let pts = match &self.horizons {
             Some(h) => h.iter().filter_map(|&k| p.points.get(k).cloned()).collect(),
             None => p.points.clone(),
         };
-        Prediction {
+        Cow::Owned(Prediction {
             id: p.id.clone(),
             t0: p.t0,
             x0: self.round(p.x0),
@@ -86,7 +88,7 @@ impl Format {
             model: p.model.clone(),
             expert: p.expert.clone(),
             coasted_s: p.coasted_s,
-        }
+        })
     }
 }
 
@@ -135,7 +137,7 @@ impl Fragments {
         let predictions = t
             .predictions
             .iter()
-            .map(|p| push_json(&mut buf, &f.prediction(p)))
+            .map(|p| push_json(&mut buf, &*f.prediction(p)))
             .collect();
         let not_predicted = t
             .not_predicted
@@ -200,33 +202,63 @@ impl Fragments {
 type Lazy = Arc<OnceLock<Arc<Fragments>>>;
 
 /// One tick as readers get it: the full text (shared by `GET /v1/predictions` and unfiltered
-/// streams) and the fragments of each format asked for.
+/// streams) and the fragments of each format asked for. Nothing is serialized when the tick is
+/// published: the first reader of a format builds it (so the tick's duration holds no JSON, and a
+/// tick nobody reads costs none).
 #[derive(Debug)]
 pub struct Published {
     pub tick: Arc<TickResult>,
-    pub text: Bytes,
-    full: Arc<Fragments>,
+    text: OnceLock<Bytes>,
+    full: OnceLock<Arc<Fragments>>,
     /// Other formats, built on first use; as many as [`Formats`] lets clients hold.
     others: Mutex<Vec<(Format, Lazy)>>,
+    /// Observes the full text's size once, when it is built.
+    sizes: Option<prometheus::Histogram>,
 }
 
 impl Published {
     pub fn new(tick: Arc<TickResult>) -> Published {
-        let full = Fragments::build(&tick, &Format::default());
-        let text: Vec<u8> = full
-            .assemble(0..tick.predictions.len(), 0..tick.not_predicted.len(), true)
-            .concat();
         Published {
             tick,
-            text: text.into(),
-            full: Arc::new(full),
+            text: OnceLock::new(),
+            full: OnceLock::new(),
             others: Mutex::new(Vec::new()),
+            sizes: None,
         }
+    }
+
+    /// The same, observing the full text's size in `sizes` when a reader first builds it.
+    pub fn measured(tick: Arc<TickResult>, sizes: prometheus::Histogram) -> Published {
+        Published {
+            sizes: Some(sizes),
+            ..Published::new(tick)
+        }
+    }
+
+    /// The full text: every prediction, not-predicted entry and alert, at full precision.
+    pub fn text(&self) -> &Bytes {
+        self.text.get_or_init(|| {
+            let t = &self.tick;
+            let text: Bytes = self
+                .full()
+                .assemble(0..t.predictions.len(), 0..t.not_predicted.len(), true)
+                .concat()
+                .into();
+            if let Some(h) = &self.sizes {
+                h.observe(text.len() as f64);
+            }
+            text
+        })
+    }
+
+    fn full(&self) -> &Arc<Fragments> {
+        self.full
+            .get_or_init(|| Arc::new(Fragments::build(&self.tick, &Format::default())))
     }
 
     fn fragments(&self, f: &Format) -> Arc<Fragments> {
         if f.is_full() {
-            return self.full.clone();
+            return self.full().clone();
         }
         let cell = {
             let mut o = crate::sync::lock(&self.others);
@@ -251,13 +283,13 @@ impl Published {
         let t = &self.tick;
         let preds = t.predictions.iter().enumerate();
         let preds = preds.filter(|(_, p)| keep(p)).map(|(i, _)| i);
-        self.full.assemble(preds, std::iter::empty(), false)
+        self.full().assemble(preds, std::iter::empty(), false)
     }
 
     /// A client's message: the parts to send, in order.
     pub fn view(&self, filter: &StreamFilter) -> Vec<Bytes> {
         if filter.is_identity() {
-            return vec![self.text.clone()];
+            return vec![self.text().clone()];
         }
         let fr = self.fragments(&filter.format);
         let t = &self.tick;
@@ -445,7 +477,7 @@ impl StreamFilter {
                 .predictions
                 .iter()
                 .filter(|p| self.keeps(&p.id) && self.keeps_y(p.y0))
-                .map(|p| self.format.prediction(p))
+                .map(|p| self.format.prediction(p).into_owned())
                 .collect(),
             not_predicted: if self.predictions_only {
                 Vec::new()
@@ -536,8 +568,23 @@ pub(crate) mod tests {
         for n in [0, 1, 7] {
             let t = tick(n);
             let p = Published::new(Arc::new(t.clone()));
-            assert_eq!(p.text, serde_json::to_vec(&t).unwrap());
+            assert_eq!(p.text(), &serde_json::to_vec(&t).unwrap());
         }
+    }
+
+    #[test]
+    fn the_text_is_built_once_by_its_first_reader() {
+        let h = prometheus::Histogram::with_opts(prometheus::HistogramOpts::new("b", "b")).unwrap();
+        let p = Published::measured(Arc::new(tick(3)), h.clone());
+        assert_eq!(h.get_sample_count(), 0, "publishing serializes nothing");
+        let first = p.text().clone();
+        assert_eq!(
+            p.text().as_ptr(),
+            first.as_ptr(),
+            "the second reader shares the text"
+        );
+        assert_eq!(h.get_sample_count(), 1);
+        assert_eq!(h.get_sample_sum(), first.len() as f64);
     }
 
     #[test]

@@ -27,7 +27,9 @@ pub async fn get_predictions(
 ) -> Response {
     match q.format.as_deref() {
         None | Some("json") => {
-            let text = lock(&state.latest).text.clone();
+            // built outside the lock by the first reader of this tick
+            let published = lock(&state.latest).published.clone();
+            let text = published.text().clone();
             ([(header::CONTENT_TYPE, "application/json")], text).into_response()
         }
         Some("geojson") => {

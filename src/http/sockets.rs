@@ -238,7 +238,7 @@ async fn stream_socket(
                     lost(&state, &rx, "lagging");
                     return socket.close(LAGGING).await;
                 }
-                Ok(p) if !budget.admits(p.tick.tick, p.text.len()) => {
+                Ok(p) if !budget.admits(p.tick.tick, p.text().len()) => {
                     // not admitted to this tick: skip it before building anything for it
                     state.metrics.stream_budget_skips.inc();
                     continue;

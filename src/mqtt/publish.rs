@@ -72,7 +72,7 @@ impl Topics {
             .iter()
             .map(|(topic, cw)| {
                 let body = match cw {
-                    None => p.text.to_vec(),
+                    None => p.text().to_vec(),
                     Some(c) => p
                         .subset(|x| x.carriageway.as_deref() == Some(c.as_str()))
                         .concat(),
@@ -173,7 +173,7 @@ mod tests {
         // without a map: the whole tick, not-predicted entries included, as the stream sends it
         let road = Topics::new(&cfg, &[]);
         let road = road.messages(&p);
-        assert_eq!(road[0].1, p.text.to_vec());
+        assert_eq!(road[0].1, p.text().to_vec());
         // a tick without alerts publishes none
         t.alerts.clear();
         let quiet = Published::new(Arc::new(t));

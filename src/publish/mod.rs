@@ -3,8 +3,9 @@
 //!
 //! Tick jobs come in order over a bounded channel; a dedicated OS thread runs the model (tract is
 //! CPU-bound and must not block the async executor), then stores the tick as the latest result and
-//! broadcasts it, serialized once, to every stream client. The broadcast channel is bounded: a slow
-//! client lags and loses messages (counted) instead of delaying the tick.
+//! broadcasts it to every stream client; its first reader serializes it, once, off the tick's
+//! path. The broadcast channel is bounded: a slow client lags and loses messages (counted) instead
+//! of delaying the tick.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -23,11 +24,12 @@ use crate::view::Published;
 pub use crate::api::{NotPredicted, Point, Prediction, TickResult};
 use crate::pipeline::{run_job, Pipeline};
 
-/// The latest tick, its text (shared by every `GET /v1/predictions`: a reader that does not read
-/// holds a reference count, not a copy) and a per-vehicle index into it.
+/// The latest tick, as published (its text is shared by every `GET /v1/predictions`, built by
+/// the first: a reader that does not read holds a reference count, not a copy) and a per-vehicle
+/// index into it.
 pub struct Latest {
     pub tick: Arc<TickResult>,
-    pub text: Bytes,
+    pub published: Arc<Published>,
     /// The tick as GeoJSON, made by the first reader that asks (None: no lon/lat to give).
     pub geojson: Arc<std::sync::OnceLock<Option<Bytes>>>,
     pub index: HashMap<String, usize>,
@@ -40,7 +42,7 @@ impl Default for Latest {
     fn default() -> Latest {
         let tick = Arc::new(TickResult::default());
         Latest {
-            text: serde_json::to_vec(&*tick).expect("serializable").into(),
+            published: Arc::new(Published::new(tick.clone())),
             tick,
             geojson: Default::default(),
             index: HashMap::new(),
@@ -160,15 +162,16 @@ pub fn spawn_worker(
                     .map(|(i, p)| (p.id.clone(), i))
                     .collect();
                 let skipped = job.skipped.iter().cloned().collect();
-                let published = Arc::new(Published::new(Arc::new(result)));
-                metrics
-                    .ws_message_bytes
-                    .observe(published.text.len() as f64);
+                // serialized by its first reader, off the tick
+                let published = Arc::new(Published::measured(
+                    Arc::new(result),
+                    metrics.ws_message_bytes.clone(),
+                ));
                 {
                     let mut l = crate::sync::lock(&latest);
                     *l = Latest {
                         tick: published.tick.clone(),
-                        text: published.text.clone(),
+                        published: published.clone(),
                         geojson: Default::default(),
                         index,
                         skipped,
