@@ -182,7 +182,7 @@ pub fn upper_tail_z(p: f64) -> f64 {
     let (mut lo, mut hi) = (0.0, 8.0);
     for _ in 0..60 {
         let mid = (lo + hi) / 2.0;
-        if normal_cdf(-mid) > p {
+        if normal_cdf_exact(-mid) > p {
             lo = mid;
         } else {
             hi = mid;
@@ -195,7 +195,28 @@ fn normal_pdf(z: f64) -> f64 {
     (-0.5 * z * z).exp() / (2.0 * std::f64::consts::PI).sqrt()
 }
 
+/// The standard normal CDF by Abramowitz & Stegun, *Handbook of Mathematical Functions*, 7.1.26
+/// (|error of erf| ≤ 1.5e-7, so of the CDF ≤ 7.5e-8): one exp, where libm's erfc takes two and two
+/// rational functions (17 against 42 ns here). The conflict check evaluates it some 80 times a step
+/// of every near pair, and its probabilities are compared with thresholds of 0.01 and more.
 fn normal_cdf(z: f64) -> f64 {
+    let x = z.abs() * std::f64::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x);
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    // P(Z > |z|)
+    let upper = 0.5 * poly * (-x * x).exp();
+    if z >= 0.0 {
+        1.0 - upper
+    } else {
+        upper
+    }
+}
+
+/// The same to full precision (libm), where a tail far below 1e-7 matters: [`upper_tail_z`].
+fn normal_cdf_exact(z: f64) -> f64 {
     0.5 * libm::erfc(-z / std::f64::consts::SQRT_2)
 }
 
@@ -203,15 +224,24 @@ fn normal_cdf(z: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// The standard normal CDF (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+    /// The standard normal CDF to full precision: the reference the fast one is held to.
     fn phi(x: f64) -> f64 {
-        let t = 1.0 / (1.0 + 0.327_591_1 * x.abs() / 2f64.sqrt());
-        let poly = t
-            * (0.254_829_592
-                + t * (-0.284_496_736
-                    + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
-        let erf = 1.0 - poly * (-x * x / 2.0).exp();
-        0.5 * (1.0 + erf.copysign(x))
+        normal_cdf_exact(x)
+    }
+
+    #[test]
+    fn the_fast_normal_cdf_is_within_its_bound_of_the_exact_one() {
+        let mut worst: f64 = 0.0;
+        for i in 0..=24_000 {
+            let z = -12.0 + f64::from(i) * 1e-3;
+            worst = worst.max((normal_cdf(z) - phi(z)).abs());
+        }
+        assert!(worst < 7.5e-8, "worst error {worst:e}");
+        assert_eq!(
+            (normal_cdf(f64::INFINITY), normal_cdf(f64::NEG_INFINITY)),
+            (1.0, 0.0)
+        );
+        assert!(normal_cdf(f64::NAN).is_nan());
     }
 
     #[test]
