@@ -14,10 +14,64 @@ const MS_BUCKETS: &[f64] = &[
     0.14, 0.15, 0.175, 0.2, 0.25, 0.3, 0.5, 1.0, 2.0,
 ];
 
+/// The stages of a tick, in the order they run: what `deeptrack_tick_stage_duration_seconds`
+/// splits a tick into (their sum is the tick, from snapshot to publication).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// Resampling every track and building the model inputs (the scene's side).
+    Snapshot,
+    /// Waiting in the job channel for the inference worker.
+    Queue,
+    /// The network alone.
+    Model,
+    /// Each vehicle's kinematic state, the kinematic experts, plausibility clamps.
+    Candidates,
+    /// Live scoring, the mixture's learning and its served trajectories.
+    Choose,
+    Alerts,
+    /// The counters and the published tick (not serialized: its first reader does that).
+    Publication,
+    /// The latest tick's index, its store and the broadcast to stream clients.
+    Store,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 8] = [
+        Stage::Snapshot,
+        Stage::Queue,
+        Stage::Model,
+        Stage::Candidates,
+        Stage::Choose,
+        Stage::Alerts,
+        Stage::Publication,
+        Stage::Store,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::Snapshot => "snapshot",
+            Stage::Queue => "queue",
+            Stage::Model => "model",
+            Stage::Candidates => "candidates",
+            Stage::Choose => "choose",
+            Stage::Alerts => "alerts",
+            Stage::Publication => "publication",
+            Stage::Store => "store",
+        }
+    }
+}
+
+/// Sub-millisecond buckets too: most stages take 0.05-2 ms.
+const STAGE_BUCKETS: &[f64] = &[
+    0.00005, 0.0001, 0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0,
+];
+
 pub struct Metrics {
     pub registry: Registry,
     pub alerts: AlertMetrics,
     pub tick_duration: Histogram,
+    /// Per [`Stage`], in [`Stage::ALL`]'s order.
+    pub tick_stages: Vec<Histogram>,
     pub inference_duration: Histogram,
     pub inference_batch_size: Histogram,
     pub update_to_prediction: Histogram,
@@ -64,7 +118,11 @@ const TICK_DURATION: Def = Def(
 );
 const INFERENCE_DURATION: Def = Def(
     "deeptrack_inference_duration_seconds",
-    "Model inference per tick",
+    "Model inference per tick (the network alone)",
+);
+const TICK_STAGE_DURATION: Def = Def(
+    "deeptrack_tick_stage_duration_seconds",
+    "Each stage of a tick: snapshot, queue, model, candidates, choose, alerts, publication, store",
 );
 const INFERENCE_BATCH_SIZE: Def = Def(
     "deeptrack_inference_batch_size",
@@ -326,6 +384,13 @@ impl Reg {
     }
 }
 
+impl Metrics {
+    /// Observes `seconds` of one tick's `stage`.
+    pub fn stage(&self, stage: Stage, seconds: f64) {
+        self.tick_stages[stage as usize].observe(seconds);
+    }
+}
+
 /// The alerts' series ([`crate::alerts`]), every kind created at zero.
 pub struct AlertMetrics {
     pub raised: IntCounterVec,
@@ -381,6 +446,15 @@ impl Metrics {
         Metrics {
             alerts: AlertMetrics::new(&r),
             tick_duration: r.hist(TICK_DURATION, MS_BUCKETS),
+            tick_stages: {
+                let o = HistogramOpts::new(TICK_STAGE_DURATION.0, TICK_STAGE_DURATION.1)
+                    .buckets(STAGE_BUCKETS.to_vec());
+                let v = r.add(prometheus::HistogramVec::new(o, &["stage"]).expect("histograms"));
+                Stage::ALL
+                    .iter()
+                    .map(|s| v.with_label_values(&[s.as_str()]))
+                    .collect()
+            },
             inference_duration: r.hist(INFERENCE_DURATION, MS_BUCKETS),
             inference_batch_size: r.hist(INFERENCE_BATCH_SIZE, &batch),
             update_to_prediction: r.hist(UPDATE_TO_PREDICTION, MS_BUCKETS),

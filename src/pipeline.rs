@@ -7,12 +7,13 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use crate::alerts::{detect, detect::Subject, Alerts, Tally};
 use crate::api::{Alert, MapPoint, NotPredicted, Point, Prediction, TickResult};
 use crate::config::{AlertPredictor, Config, KinematicConfig, PlausibilityConfig};
 use crate::kinematic::{self, idm, Kind, Pt};
-use crate::metrics::Metrics;
+use crate::metrics::{Metrics, Stage};
 use crate::model::{Gaussian, Interface, Model};
 use crate::plausible::{self, Violations};
 use crate::quality::{self, mixture::EXPERTS, Quality};
@@ -52,7 +53,14 @@ pub struct Candidates {
 
 /// Runs the model for one job, then every later stage.
 pub fn run_job(model: &Model, job: &TickJob, pl: &Pipeline) -> anyhow::Result<TickResult> {
+    let t = Instant::now();
     let preds = model.predict(&job.inputs)?;
+    if !job.inputs.is_empty() {
+        if let Some(m) = &pl.metrics {
+            m.inference_duration.observe(t.elapsed().as_secs_f64());
+        }
+        pl.lap(Stage::Model, t);
+    }
     Ok(serve(&model.iface, job, &preds, pl))
 }
 
@@ -63,11 +71,17 @@ pub fn serve(
     preds: &[Vec<Gaussian>],
     pl: &Pipeline,
 ) -> TickResult {
+    let t = Instant::now();
     let c = candidates(iface, job, preds, pl);
+    let t = pl.lap(Stage::Candidates, t);
     let served = pl.choose(job, &c, iface.dt_s);
+    let t = pl.lap(Stage::Choose, t);
     let alerts = pl.raise(job, &c, &served, iface.dt_s);
+    let t = pl.lap(Stage::Alerts, t);
     pl.count(job, &c, &served);
-    publication(iface, job, &served, pl.site.as_deref(), alerts)
+    let published = publication(iface, job, &served, pl.site.as_deref(), alerts);
+    pl.lap(Stage::Publication, t);
+    published
 }
 
 /// What one vehicle is served: a trajectory relative to its position at t0, and where it came
@@ -82,6 +96,15 @@ pub struct Served {
 }
 
 impl Pipeline {
+    /// Observes `stage`, run since `since`, when metrics are on; returns the next stage's start.
+    fn lap(&self, stage: Stage, since: Instant) -> Instant {
+        let now = Instant::now();
+        if let Some(m) = &self.metrics {
+            m.stage(stage, now.duration_since(since).as_secs_f64());
+        }
+        now
+    }
+
     /// `site`: the site map, if any (predictions are published on it too, and the mixture learns
     /// per carriageway).
     pub fn new(

@@ -99,6 +99,42 @@ async fn http_ingest_reproduces_the_fixture() {
     assert!(metric(&m, "deeptrack_update_to_prediction_seconds_count") > 1000.0);
     assert!(metric(&m, "deeptrack_inference_batch_size_sum") > 0.0);
     assert!(metric(&m, "deeptrack_predictions_total") > 100.0);
+    // the stages split every tick: each is observed once a tick (the model where it predicts) and
+    // together they are the tick's time, less the few observations between them (a tick in
+    // flight during the scrape may have observed its first stages only)
+    let ticks = metric(&m, "deeptrack_tick_duration_seconds_count");
+    let stage = |s: &str, what: &str| {
+        metric(
+            &m,
+            &format!("deeptrack_tick_stage_duration_seconds_{what}{{stage=\"{s}\"}}"),
+        )
+    };
+    let stages = [
+        "snapshot",
+        "queue",
+        "model",
+        "candidates",
+        "choose",
+        "alerts",
+        "publication",
+        "store",
+    ];
+    for s in stages.iter().filter(|s| **s != "model") {
+        let n = stage(s, "count");
+        assert!(n == ticks || n == ticks + 1.0, "{s}: {n} of {ticks} ticks");
+    }
+    let predicting = metric(&m, "deeptrack_inference_duration_seconds_count");
+    assert_eq!(stage("model", "count"), predicting);
+    assert!(
+        predicting > 0.5 * ticks,
+        "{predicting} of {ticks} ticks predicted"
+    );
+    let sum: f64 = stages.iter().map(|s| stage(s, "sum")).sum();
+    let tick_s = metric(&m, "deeptrack_tick_duration_seconds_sum");
+    assert!(
+        sum <= tick_s * (1.0 + 2.0 / ticks) && sum >= 0.9 * tick_s,
+        "stages {sum} s against ticks {tick_s} s"
+    );
     for name in [
         "deeptrack_inference_duration_seconds_bucket",
         "deeptrack_tracked_vehicles",

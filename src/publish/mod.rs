@@ -16,7 +16,7 @@ use bytes::Bytes;
 use tokio::sync::{broadcast, mpsc};
 
 use crate::grid::Skip;
-use crate::metrics::Metrics;
+use crate::metrics::{Metrics, Stage};
 use crate::model::Model;
 use crate::scene::TickJob;
 use crate::view::Published;
@@ -135,10 +135,13 @@ pub fn spawn_worker(
         .spawn(move || {
             let _alive = AliveGuard(health.clone());
             while let Some(job) = jobs.blocking_recv() {
-                let t_inf = Instant::now();
+                metrics.stage(Stage::Snapshot, job.snapshot_s);
+                let queued = job.started.elapsed().as_secs_f64() - job.snapshot_s;
+                metrics.stage(Stage::Queue, queued.max(0.0));
                 health.set_busy(true);
                 let result = run_job(&model, &job, &pipeline);
                 health.set_busy(false);
+                let t_store = Instant::now();
                 let result = match result {
                     Ok(r) => r,
                     Err(e) => {
@@ -147,9 +150,6 @@ pub fn spawn_worker(
                     }
                 };
                 if !job.inputs.is_empty() {
-                    metrics
-                        .inference_duration
-                        .observe(t_inf.elapsed().as_secs_f64());
                     metrics
                         .inference_batch_size
                         .observe(job.inputs.len() as f64);
@@ -186,6 +186,7 @@ pub fn spawn_worker(
                         .update_to_prediction
                         .observe(now.duration_since(*a).as_secs_f64());
                 }
+                metrics.stage(Stage::Store, now.duration_since(t_store).as_secs_f64());
                 metrics
                     .tick_duration
                     .observe(now.duration_since(job.started).as_secs_f64());

@@ -94,6 +94,8 @@ pub struct TickJob {
     pub tracked: usize,
     pub arrivals: Vec<Instant>,
     pub started: Instant,
+    /// Seconds the snapshot took (resampling, grid, inputs), from `started`.
+    pub snapshot_s: f64,
 }
 
 /// Result of applying one update.
@@ -411,6 +413,7 @@ impl Scene {
             tracked: self.vehicles.len() + self.unplaced.len(),
             arrivals: std::mem::take(&mut self.arrivals),
             started,
+            snapshot_s: started.elapsed().as_secs_f64(),
         }
     }
 }
