@@ -167,20 +167,25 @@ pub fn spawn_worker(
                     Arc::new(result),
                     metrics.ws_message_bytes.clone(),
                 ));
-                {
-                    let mut l = crate::sync::lock(&latest);
-                    *l = Latest {
+                let old = std::mem::replace(
+                    &mut *crate::sync::lock(&latest),
+                    Latest {
                         tick: published.tick.clone(),
                         published: published.clone(),
                         geojson: Default::default(),
                         index,
                         skipped,
                         duration_s: Some(job.started.elapsed().as_secs_f64()),
-                    };
-                }
+                    },
+                );
+                // The tick is published: to `GET` readers now, to stream readers by the send. Its
+                // first stream reader then serializes it, and on a one-core box the scheduler may
+                // run that reader at once, inside `send`: the reader's time, not the tick's, so the
+                // tick ends here.
+                let now = Instant::now();
                 // no receivers is fine: nobody is streaming
                 let _ = stream.send(published);
-                let now = Instant::now();
+                drop(old);
                 for a in &job.arrivals {
                     metrics
                         .update_to_prediction
