@@ -45,8 +45,18 @@ pub fn leader<'a>(input: &'a ModelInput, iface: &Interface) -> Option<&'a [[f32;
 /// IDM's acceleration at speed `v`, gap `gap` and closing speed `dv`, with `sqrt_ab` = sqrt(a b)
 /// worked out by the caller (the fit and the rollout evaluate one `a` at many points).
 fn accel(v: f64, gap: f64, dv: f64, p: &Params, sqrt_ab: f64) -> f64 {
-    let s_star = S0_M + (v * p.t + v * dv / (2.0 * sqrt_ab)).max(0.0);
-    p.a * (1.0 - (v.max(0.0) / p.v0).powi(4) - (s_star / gap.max(0.5)).powi(2))
+    p.a * (1.0 - free_term(v, p.v0) - interaction_term(v, gap, dv, p.t, sqrt_ab))
+}
+
+/// IDM's free-road term, (v / v0)^4.
+fn free_term(v: f64, v0: f64) -> f64 {
+    (v.max(0.0) / v0).powi(4)
+}
+
+/// IDM's interaction term, (s* / gap)^2, with the desired gap s* of time gap `t`.
+fn interaction_term(v: f64, gap: f64, dv: f64, t: f64, sqrt_ab: f64) -> f64 {
+    let s_star = S0_M + (v * t + v * dv / (2.0 * sqrt_ab)).max(0.0);
+    (s_star / gap.max(0.5)).powi(2)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,10 +90,21 @@ fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
         v0: vmax + V_EXTRA_MPS[0],
     };
     let mut best_err = f64::INFINITY;
+    // the free-road term depends on the desired speed alone, the interaction term on the time gap
+    // and a alone: each is worked out once per fit point, not once per grid point (the same
+    // expressions as `accel`, so the same numbers)
+    let free: Vec<[f64; V_EXTRA_MPS.len()]> = points
+        .iter()
+        .map(|&(v, ..)| V_EXTRA_MPS.map(|extra| free_term(v, vmax + extra)))
+        .collect();
+    let mut inter = vec![0.0; points.len()];
     for t in T_S {
         for a in A_MPS2 {
             let sqrt_ab = (a * B_MPS2).sqrt();
-            for extra in V_EXTRA_MPS {
+            for (i, &(v, gap, dv, _)) in points.iter().enumerate() {
+                inter[i] = interaction_term(v, gap, dv, t, sqrt_ab);
+            }
+            for (e, extra) in V_EXTRA_MPS.into_iter().enumerate() {
                 let p = Params {
                     t,
                     a,
@@ -91,7 +112,9 @@ fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
                 };
                 let err = points
                     .iter()
-                    .map(|&(v, gap, dv, acc)| (accel(v, gap, dv, &p, sqrt_ab) - acc).powi(2))
+                    .zip(&free)
+                    .zip(&inter)
+                    .map(|((&(.., acc), f), it)| (a * (1.0 - f[e] - it) - acc).powi(2))
                     .sum::<f64>()
                     / FIT_POINTS as f64;
                 if err < best_err {
