@@ -26,7 +26,7 @@ use args::arg;
 mod floor;
 #[path = "common/measure.rs"]
 mod measure;
-use measure::{median, median_pair};
+use measure::{median, median_after_idle, median_pair};
 
 fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
@@ -179,6 +179,10 @@ fn main() -> anyhow::Result<()> {
             let t_infer = median(budget / 2.0, || {
                 std::hint::black_box(m.predict(&job.inputs).unwrap());
             });
+            // the same after the idle time between two of the daemon's ticks
+            let t_infer_idle = median_after_idle(15, 0.09, || {
+                std::hint::black_box(m.predict(&job.inputs).unwrap());
+            });
             let r = run_job(m, &job, &pl).unwrap();
             // what follows inference (kinematic baselines, clamps, live scoring, the mixture), alone
             let preds = m.predict(&job.inputs).unwrap();
@@ -207,11 +211,12 @@ fn main() -> anyhow::Result<()> {
                 ));
             });
             println!(
-                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"pipeline_stages_ms\": {stages}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
+                "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"inference_after_idle_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"pipeline_stages_ms\": {stages}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
                 t * 1e3,
                 t_quiet * 1e3,
                 t_grid * 1e3,
                 t_infer * 1e3,
+                t_infer_idle * 1e3,
                 t_json * 1e3,
                 t_pipeline * 1e3,
                 t_pipeline_off * 1e3,

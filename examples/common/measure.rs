@@ -17,6 +17,23 @@ pub fn median(budget: f64, mut f: impl FnMut()) -> f64 {
     times[times.len() / 2]
 }
 
+/// Median seconds of `f` run `runs` times, each after `idle_s` of sleep: what a daemon's tick finds
+/// after the 100 ms between ticks (caches and the core's state cold), where [`median`] runs back to
+/// back.
+pub fn median_after_idle(runs: usize, idle_s: f64, mut f: impl FnMut()) -> f64 {
+    f(); // warm-up
+    let mut times: Vec<f64> = (0..runs.max(1))
+        .map(|_| {
+            std::thread::sleep(std::time::Duration::from_secs_f64(idle_s));
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
 /// Median seconds of `f(0)` and of `f(1)`, run alternately (so that both see the same machine:
 /// a drift or a neighbour's burst falls on both), about `budget` seconds in all.
 pub fn median_pair(budget: f64, mut f: impl FnMut(usize)) -> (f64, f64) {
