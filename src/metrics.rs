@@ -358,6 +358,16 @@ impl Reg {
         let o = HistogramOpts::new(d.0, d.1).buckets(buckets.to_vec());
         self.add(Histogram::with_opts(o).expect("histogram"))
     }
+    /// One histogram per [`Stage`], in [`Stage::ALL`]'s order.
+    fn stages(&self) -> Vec<Histogram> {
+        let d = TICK_STAGE_DURATION;
+        let o = HistogramOpts::new(d.0, d.1).buckets(STAGE_BUCKETS.to_vec());
+        let v = self.add(prometheus::HistogramVec::new(o, &["stage"]).expect("histograms"));
+        Stage::ALL
+            .iter()
+            .map(|s| v.with_label_values(&[s.as_str()]))
+            .collect()
+    }
     fn counter(&self, d: Def) -> IntCounter {
         self.add(IntCounter::new(d.0, d.1).expect("counter"))
     }
@@ -446,15 +456,7 @@ impl Metrics {
         Metrics {
             alerts: AlertMetrics::new(&r),
             tick_duration: r.hist(TICK_DURATION, MS_BUCKETS),
-            tick_stages: {
-                let o = HistogramOpts::new(TICK_STAGE_DURATION.0, TICK_STAGE_DURATION.1)
-                    .buckets(STAGE_BUCKETS.to_vec());
-                let v = r.add(prometheus::HistogramVec::new(o, &["stage"]).expect("histograms"));
-                Stage::ALL
-                    .iter()
-                    .map(|s| v.with_label_values(&[s.as_str()]))
-                    .collect()
-            },
+            tick_stages: r.stages(),
             inference_duration: r.hist(INFERENCE_DURATION, MS_BUCKETS),
             inference_batch_size: r.hist(INFERENCE_BATCH_SIZE, &batch),
             update_to_prediction: r.hist(UPDATE_TO_PREDICTION, MS_BUCKETS),
