@@ -31,7 +31,8 @@ pub enum Stage {
     Alerts,
     /// The counters and the published tick (not serialized: its first reader does that).
     Publication,
-    /// The latest tick's index, its store and the broadcast to stream clients.
+    /// The latest tick's index and its store (the tick ends there, before the broadcast to
+    /// stream clients, whose first reader may run at once on this core to serialize it).
     Store,
 }
 

@@ -197,8 +197,8 @@ fn normal_pdf(z: f64) -> f64 {
 
 /// The standard normal CDF by Abramowitz & Stegun, *Handbook of Mathematical Functions*, 7.1.26
 /// (|error of erf| ≤ 1.5e-7, so of the CDF ≤ 7.5e-8): one exp, where libm's erfc takes two and two
-/// rational functions (17 against 42 ns here). The conflict check evaluates it some 80 times a step
-/// of every near pair, and its probabilities are compared with thresholds of 0.01 and more.
+/// rational functions. The conflict check evaluates it up to 80 times a step of every near pair, and
+/// its probabilities are compared with thresholds of 0.01 and more.
 fn normal_cdf(z: f64) -> f64 {
     let x = z.abs() * std::f64::consts::FRAC_1_SQRT_2;
     let t = 1.0 / (1.0 + 0.327_591_1 * x);

@@ -36,7 +36,7 @@ pub async fn get_predictions(
             let text = georeferenced(&state.cfg.site).then(|| {
                 let (tick, cell) = {
                     let l = lock(&state.latest);
-                    (l.tick.clone(), l.geojson.clone())
+                    (l.published.tick.clone(), l.geojson.clone())
                 };
                 let text = cell.get_or_init(|| {
                     let fc = crate::geojson_out::collection(&tick)?;
@@ -90,7 +90,10 @@ pub async fn get_vehicle(State(state): State<Arc<AppState>>, Path(id): Path<Stri
     };
     let (prediction, reason) = {
         let l = lock(&state.latest);
-        let p = l.index.get(&id).map(|&i| l.tick.predictions[i].clone());
+        let p = l
+            .index
+            .get(&id)
+            .map(|&i| l.published.tick.predictions[i].clone());
         let r = l.skipped.get(&id).map(|s| s.as_str().to_string());
         (p, r)
     };
@@ -114,7 +117,7 @@ pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
         let sc = lock(&state.feed.scene);
         (sc.clock(), sc.len(), sc.next_tick())
     };
-    let last_tick = lock(&state.latest).tick.tick;
+    let last_tick = lock(&state.latest).published.tick.tick;
     let i = &state.iface;
     let s = &state.cfg.scene;
     Json(api::Status {
@@ -172,7 +175,7 @@ pub async fn get_quality(State(state): State<Arc<AppState>>) -> Response {
 
 /// The alerts of the latest tick (`crate::alerts`): active ones and those it cleared.
 pub async fn get_alerts(State(state): State<Arc<AppState>>) -> Response {
-    let tick = lock(&state.latest).tick.clone();
+    let tick = lock(&state.latest).published.tick.clone();
     Json(api::AlertsReply {
         tick: tick.tick,
         t0: tick.t0,

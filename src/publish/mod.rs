@@ -28,7 +28,6 @@ use crate::pipeline::{run_job, Pipeline};
 /// the first: a reader that does not read holds a reference count, not a copy) and a per-vehicle
 /// index into it.
 pub struct Latest {
-    pub tick: Arc<TickResult>,
     pub published: Arc<Published>,
     /// The tick as GeoJSON, made by the first reader that asks (None: no lon/lat to give).
     pub geojson: Arc<std::sync::OnceLock<Option<Bytes>>>,
@@ -40,10 +39,8 @@ pub struct Latest {
 
 impl Default for Latest {
     fn default() -> Latest {
-        let tick = Arc::new(TickResult::default());
         Latest {
-            published: Arc::new(Published::new(tick.clone())),
-            tick,
+            published: Arc::new(Published::new(Arc::new(TickResult::default()))),
             geojson: Default::default(),
             index: HashMap::new(),
             skipped: HashMap::new(),
@@ -170,7 +167,6 @@ pub fn spawn_worker(
                 let old = std::mem::replace(
                     &mut *crate::sync::lock(&latest),
                     Latest {
-                        tick: published.tick.clone(),
                         published: published.clone(),
                         geojson: Default::default(),
                         index,
