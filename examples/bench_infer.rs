@@ -37,9 +37,11 @@ fn write_inputs(path: &str, inputs: &[ModelInput]) -> std::io::Result<()> {
             f.write_all(&p[1].to_le_bytes())?;
         }
     }
+    // an unoccupied slot may hold no history: zeros, as the graphs read it
+    let zeros = vec![[0f32; 2]; inputs.first().map_or(0, |i| i.ego.len())];
     for i in inputs {
         for h in &i.nbr {
-            for p in h {
+            for p in if h.is_empty() { &zeros } else { h } {
                 f.write_all(&p[0].to_le_bytes())?;
                 f.write_all(&p[1].to_le_bytes())?;
             }

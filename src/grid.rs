@@ -188,9 +188,9 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
                 let Some((_, _, _, j)) = b else { continue };
                 inp.mask[slot] = 1.0;
                 inp.nbr_src[slot] = Some(*j as u32);
-                for (k, p) in parts[*j].hist.iter().enumerate() {
-                    inp.nbr[slot][k] = [(p.0 - ox) as f32, (p.1 - oy) as f32];
-                }
+                inp.nbr[slot] = (parts[*j].hist.iter())
+                    .map(|p| [(p.0 - ox) as f32, (p.1 - oy) as f32])
+                    .collect();
             }
             inp
         })

@@ -119,7 +119,9 @@ impl Interface {
 }
 
 /// Model input for one vehicle: ego history `[hist_len][2]`, neighbour histories `[n_slots][hist_len][2]`
-/// and the occupancy mask `[n_slots]`, all relative to the ego's position at t0 (metres).
+/// and the occupancy mask `[n_slots]`, all relative to the ego's position at t0 (metres). A slot
+/// whose mask is 0 may hold an empty history (the graphs read zeros there): a tick's snapshot
+/// allocates only the occupied ones, some 6–9 of 39 a vehicle.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelInput {
     pub ego: Vec<[f32; 2]>,
@@ -136,10 +138,20 @@ impl ModelInput {
     pub fn empty(iface: &Interface) -> ModelInput {
         ModelInput {
             ego: vec![[0.0; 2]; iface.hist_len],
-            nbr: vec![vec![[0.0; 2]; iface.hist_len]; iface.n_slots()],
+            nbr: vec![Vec::new(); iface.n_slots()],
             mask: vec![0.0; iface.n_slots()],
             nbr_src: vec![None; iface.n_slots()],
         }
+    }
+
+    /// The shape the graphs take: `hist_len` ego points, `n_slots` slots, and `hist_len` points
+    /// in every occupied slot (an unoccupied one may be empty).
+    pub fn fits(&self, iface: &Interface) -> bool {
+        let (h, s) = (iface.hist_len, iface.n_slots());
+        self.ego.len() == h
+            && self.nbr.len() == s
+            && self.mask.len() == s
+            && (self.nbr.iter().zip(&self.mask)).all(|(n, m)| *m == 0.0 || n.len() == h)
     }
 }
 
@@ -645,10 +657,7 @@ impl Model {
         );
         let b = inputs.len();
         for inp in inputs {
-            ensure!(
-                inp.ego.len() == h && inp.nbr.len() == s && inp.mask.len() == s,
-                "bad input shape"
-            );
+            ensure!(inp.fits(&self.iface), "bad input shape");
         }
         let egos: Vec<&[[f32; 2]]> = inputs.iter().map(|i| i.ego.as_slice()).collect();
         let ego_enc = p.ego.encode(&egos, h, c)?;
@@ -773,10 +782,7 @@ impl Model {
         let mut nbr = vec![0f32; b * s * h * 2];
         let mut mask = vec![0f32; b * s];
         for (i, inp) in inputs.iter().enumerate() {
-            ensure!(
-                inp.ego.len() == h && inp.nbr.len() == s && inp.mask.len() == s,
-                "bad input shape"
-            );
+            ensure!(inp.fits(&self.iface), "bad input shape");
             for (k, p) in inp.ego.iter().enumerate() {
                 ego[(i * h + k) * 2..(i * h + k) * 2 + 2].copy_from_slice(p);
             }
@@ -1070,6 +1076,29 @@ mod tests {
             })
             .collect();
         build_inputs(&parts, iface)
+    }
+
+    /// A snapshot allocates only the occupied slots' histories, and an input fits the graphs
+    /// only with a whole history in each occupied slot.
+    #[test]
+    fn only_occupied_slots_hold_a_history_and_each_must_be_whole() {
+        let iface = crate::grid::tests_support::iface();
+        let inputs = three(&iface);
+        for inp in &inputs {
+            assert!(inp.fits(&iface));
+            for (n, m) in inp.nbr.iter().zip(&inp.mask) {
+                assert_eq!(n.len(), if *m == 0.0 { 0 } else { iface.hist_len });
+            }
+        }
+        let mut short = inputs[1].clone();
+        let slot = short.mask.iter().position(|m| *m != 0.0).unwrap();
+        short.nbr[slot].pop();
+        assert!(!short.fits(&iface));
+        short.mask[slot] = 0.0;
+        assert!(
+            short.fits(&iface),
+            "an unoccupied slot's history is not read"
+        );
     }
 
     /// The load-time probe guards the Rust head: the shipped head passes it whole; a head whose

@@ -134,9 +134,7 @@ pub fn input_from_json(
     for (slot, h) in nbr.as_object().unwrap() {
         let s: usize = slot.parse().unwrap();
         inp.mask[s] = 1.0;
-        for (k, p) in as_f32s(h).chunks(2).enumerate() {
-            inp.nbr[s][k] = [p[0], p[1]];
-        }
+        inp.nbr[s] = as_f32s(h).chunks(2).map(|p| [p[0], p[1]]).collect();
     }
     inp
 }
