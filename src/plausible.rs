@@ -56,6 +56,16 @@ pub fn clamp(pts: &mut [Pt], dt: f64, reversing: bool, cfg: &PlausibilityConfig)
         v.0 |= Violations::NON_FINITE;
         return v;
     }
+    if within(pts, dt, reversing, cfg) {
+        return v;
+    }
+    repair(pts, dt, reversing, cfg)
+}
+
+/// `clamp`'s work on finite points that are not [`within`] the bounds: each step's speed, clamped,
+/// sets where the next step starts.
+fn repair(pts: &mut [Pt], dt: f64, reversing: bool, cfg: &PlausibilityConfig) -> Violations {
+    let mut v = Violations::default();
     let (mut px, mut py) = (0.0f64, 0.0f64);
     let mut prev_vy: Option<f64> = None;
     let (acc, dec) = (cfg.max_accel_mps2 * dt, cfg.max_decel_mps2 * dt);
@@ -102,8 +112,7 @@ pub fn clamp(pts: &mut [Pt], dt: f64, reversing: bool, cfg: &PlausibilityConfig)
         py = p.y;
         prev_vy = Some(vy);
         // covariance: positive definite, never degenerate
-        let bad_sigma = |s: f64| !(s >= cfg.min_sigma_m) || !s.is_finite();
-        if bad_sigma(p.sx) || bad_sigma(p.sy) || !(p.rho.abs() <= cfg.max_abs_rho) {
+        if !covariance_ok(p, cfg) {
             v.0 |= Violations::COVARIANCE;
             p.sx = if p.sx.is_finite() {
                 p.sx.max(cfg.min_sigma_m)
@@ -123,6 +132,35 @@ pub fn clamp(pts: &mut [Pt], dt: f64, reversing: bool, cfg: &PlausibilityConfig)
         }
     }
     v
+}
+
+/// A covariance `clamp` keeps: sigmas finite and at least `min_sigma_m`, `|rho| <= max_abs_rho`.
+fn covariance_ok(p: &Pt, cfg: &PlausibilityConfig) -> bool {
+    let good_sigma = |s: f64| s >= cfg.min_sigma_m && s.is_finite();
+    good_sigma(p.sx) && good_sigma(p.sy) && p.rho.abs() <= cfg.max_abs_rho
+}
+
+/// Whether `clamp` finds nothing to change in finite `pts`: its checks on the points as they are.
+/// Most trajectories pass, and here each step's speed comes from the given points, not from the
+/// clamped one before it, so the steps do not wait on each other's divisions (the clamping loop is
+/// one chain of them; it was a third of each vehicle's experts' cost).
+fn within(pts: &[Pt], dt: f64, reversing: bool, cfg: &PlausibilityConfig) -> bool {
+    let lo = if reversing { -cfg.max_speed_mps } else { 0.0 };
+    let (acc, dec) = (cfg.max_accel_mps2 * dt, cfg.max_decel_mps2 * dt);
+    let mut ok = true;
+    // no speed before the first step: no acceleration to check there (NaN compares false)
+    let (mut px, mut py, mut pv) = (0.0f64, 0.0f64, f64::NAN);
+    for p in pts {
+        let (vy, vx) = ((p.y - py) / dt, (p.x - px) / dt);
+        ok &= vy >= lo
+            && vy <= cfg.max_speed_mps
+            && !(vy > pv + acc + 1e-6)
+            && !(vy < pv - dec - 1e-6)
+            && vx.abs() <= cfg.max_lateral_speed_mps
+            && covariance_ok(p, cfg);
+        (px, py, pv) = (p.x, p.y, vy);
+    }
+    ok
 }
 
 #[cfg(test)]
@@ -204,6 +242,50 @@ mod tests {
         for (a, b) in t.iter().zip(&before) {
             assert!((a.y - b.y).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn the_quick_check_passes_exactly_what_the_repair_leaves_alone() {
+        let cfg = PlausibilityConfig::default();
+        // a small LCG: trajectories near and across every bound
+        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+        let mut u = move || {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut passed, mut failed) = (0, 0);
+        for case in 0..4000 {
+            let (v0, a) = (45.0 * u() - 2.0, 6.0 * u() - 4.0);
+            let mut t: Vec<Pt> = (1..=25)
+                .map(|k| {
+                    let tk = k as f64 * 0.2;
+                    Pt {
+                        x: (2.0 * u() - 1.0) * 0.02 * tk,
+                        y: v0 * tk + 0.5 * a * tk * tk + 0.01 * u(),
+                        sx: 0.5 + u() - 0.002 * f64::from(case % 7 == 0),
+                        sy: 1.0,
+                        rho: 0.99 * (2.0 * u() - 1.0),
+                    }
+                })
+                .collect();
+            let reversing = case % 5 == 0;
+            let quick = within(&t, 0.2, reversing, &cfg);
+            let before = t.clone();
+            let v = repair(&mut t, 0.2, reversing, &cfg);
+            assert_eq!(quick, v == Violations::default(), "case {case}: {v:?}");
+            if quick {
+                passed += 1;
+                for (a, b) in t.iter().zip(&before) {
+                    assert!((a.y - b.y).abs() < 1e-9 && (a.x - b.x).abs() < 1e-9);
+                }
+            } else {
+                failed += 1;
+            }
+        }
+        assert!(
+            passed > 400 && failed > 400,
+            "{passed} passed, {failed} not"
+        );
     }
 
     #[test]
