@@ -72,18 +72,18 @@ struct Params {
 /// not depend on the grid point, so it is worked out once, not once per grid point.
 fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
     let n = e.len();
-    let v_h: Vec<f64> = (0..n - 2).map(|k| (e[k + 2] - e[k]) / (2.0 * dt)).collect();
-    let vmax = v_h.iter().copied().fold(v_now, f64::max);
+    let v_h = |k: usize| (e[k + 2] - e[k]) / (2.0 * dt);
+    let vmax = (0..n - 2).map(v_h).fold(v_now, f64::max);
     let fit_from = n - 2 - FIT_POINTS;
-    // (speed, gap, closing speed, measured acceleration) at each fit point
-    let points: Vec<(f64, f64, f64, f64)> = (fit_from..n - 2)
-        .map(|k| {
-            let acc = (e[k + 2] - 2.0 * e[k + 1] + e[k]) / (dt * dt);
-            let vl = (l[k + 2] - l[k]) / (2.0 * dt);
-            let gap = l[k + 1] - e[k + 1] - VEH_LEN_M;
-            (v_h[k], gap, v_h[k] - vl, acc)
-        })
-        .collect();
+    // (speed, gap, closing speed, measured acceleration) at each fit point; arrays, as the fit
+    // runs for most vehicles of every tick
+    let points: [(f64, f64, f64, f64); FIT_POINTS] = std::array::from_fn(|i| {
+        let k = fit_from + i;
+        let acc = (e[k + 2] - 2.0 * e[k + 1] + e[k]) / (dt * dt);
+        let vl = (l[k + 2] - l[k]) / (2.0 * dt);
+        let gap = l[k + 1] - e[k + 1] - VEH_LEN_M;
+        (v_h(k), gap, v_h(k) - vl, acc)
+    });
     let mut best = Params {
         t: T_S[0],
         a: A_MPS2[0],
@@ -93,11 +93,8 @@ fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
     // the free-road term depends on the desired speed alone, the interaction term on the time gap
     // and a alone: each is worked out once per fit point, not once per grid point (the same
     // expressions as `accel`, so the same numbers)
-    let free: Vec<[f64; V_EXTRA_MPS.len()]> = points
-        .iter()
-        .map(|&(v, ..)| V_EXTRA_MPS.map(|extra| free_term(v, vmax + extra)))
-        .collect();
-    let mut inter = vec![0.0; points.len()];
+    let free = points.map(|(v, ..)| V_EXTRA_MPS.map(|extra| free_term(v, vmax + extra)));
+    let mut inter = [0.0; FIT_POINTS];
     for t in T_S {
         for a in A_MPS2 {
             let sqrt_ab = (a * B_MPS2).sqrt();

@@ -179,27 +179,28 @@ pub fn predict(kind: Kind, st: &State, dt: f64, fut_len: usize, cfg: &KinematicC
     } else {
         None
     };
-    let lon = |t: f64| -> f64 {
-        match kind {
-            Kind::Decay => {
-                let t = t_stop.map_or(t, |s| t.min(s));
-                vy * t + ay * tau * (t - tau * (1.0 - (-t / tau).exp()))
-            }
-            _ => vy * t,
-        }
-    };
-    let lat = |t: f64| -> f64 {
-        match kind {
-            Kind::Decay => vx * tau_lat * (1.0 - (-t / tau_lat).exp()),
-            _ => vx * t,
-        }
-    };
+    // e^{-t/tau} at t = k dt is the k-th power of one step's factor: one exp a trajectory, not
+    // two a point (a tick predicts 200 of them); and e^{-t_stop/tau} once
+    let (step, step_lat) = ((-dt / tau).exp(), (-dt / tau_lat).exp());
+    let at_stop = t_stop.map(|s| (s, (-s / tau).exp()));
+    let (mut e, mut e_lat) = (1.0f64, 1.0f64);
     (1..=fut_len)
         .map(|k| {
             let t = k as f64 * dt;
+            (e, e_lat) = (e * step, e_lat * step_lat);
+            let (x, y) = match kind {
+                Kind::Decay => {
+                    let (tl, el) = at_stop.filter(|&(s, _)| t > s).unwrap_or((t, e));
+                    (
+                        vx * tau_lat * (1.0 - e_lat),
+                        vy * tl + ay * tau * (tl - tau * (1.0 - el)),
+                    )
+                }
+                _ => (vx * t, vy * t),
+            };
             Pt {
-                x: lat(t),
-                y: lon(t),
+                x,
+                y,
                 sx: sigma_at(&cfg.sigma_lat_m, t, cfg.sigma_floor_m),
                 sy: sigma_at(&cfg.sigma_lon_m, t, cfg.sigma_floor_m),
                 rho: 0.0,
@@ -255,6 +256,41 @@ mod tests {
             cv[24].y
         );
         assert_eq!(dc[24].y, dc[10].y, "stopped for good");
+    }
+
+    /// The step factors' powers give the closed form's points: braking to a stop within the
+    /// horizon, and accelerating while drifting across.
+    #[test]
+    fn decay_points_are_the_closed_form() {
+        let cfg = KinematicConfig::default();
+        let (tau, tau_lat) = (cfg.decay_tau_s, cfg.lateral_tau_s);
+        for st in [
+            State {
+                vx: 0.4,
+                vy: 3.0,
+                ay: -6.0,
+            },
+            State {
+                vx: -0.8,
+                vy: 20.0,
+                ay: 1.5,
+            },
+        ] {
+            let t_stop =
+                (st.vy + st.ay * tau < 0.0).then(|| -tau * (1.0 + st.vy / (st.ay * tau)).ln());
+            let pts = predict(Kind::Decay, &st, 0.2, 25, &cfg);
+            for (k, p) in pts.iter().enumerate() {
+                let t = (k + 1) as f64 * 0.2;
+                let tl = t_stop.map_or(t, |s| t.min(s));
+                let y = st.vy * tl + st.ay * tau * (tl - tau * (1.0 - (-tl / tau).exp()));
+                let x = st.vx * tau_lat * (1.0 - (-t / tau_lat).exp());
+                assert!(
+                    (p.y - y).abs() < 1e-9 && (p.x - x).abs() < 1e-9,
+                    "{k}: {p:?}"
+                );
+            }
+            assert_eq!(t_stop.is_some(), st.ay < 0.0, "the first case stops");
+        }
     }
 
     #[test]

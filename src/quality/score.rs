@@ -35,9 +35,9 @@ impl PointError {
             lon2: dy * dy,
             lat2: dx * dx,
             m2: z / omr,
+            // ln(sx sy) + ln(omr) / 2 as one logarithm: the scoring takes 25 a vehicle a tick
             nll: z / (2.0 * omr)
-                + (sx * sy).ln()
-                + 0.5 * omr.ln()
+                + 0.5 * (sx * sx * sy * sy * omr).ln()
                 + (2.0 * std::f64::consts::PI).ln(),
         }
     }
