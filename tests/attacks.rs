@@ -619,6 +619,8 @@ async fn stuck_stream_clients_are_dropped_and_their_losses_counted() {
     ) + metric(&m, "deeptrack_ws_clients_dropped_total{reason=\"lagging\"}");
     assert_eq!(dropped, 3.0, "{m}");
     assert!(metric(&m, "deeptrack_ws_dropped_messages_total") >= 3.0);
+    // (test_config's stream budgets do not bind: a skip would be the budget's, not a loss)
+    assert_eq!(metric(&m, "deeptrack_stream_budget_skips_total"), 0.0);
     // the reader has gone (the daemon notices its close on its next read or write); the stuck
     // clients are gone too, though the test still holds their sockets
     let until = Instant::now() + Duration::from_secs(5);

@@ -119,9 +119,12 @@ async fn a_subscriber_on_a_real_mosquitto_gets_every_tick_in_order() {
     let mut got = subscriber(broker.port).await;
     let d = start(mqtt_config(broker.port)).await;
     let stream = subscribe(&d).await;
-    let report = deeptrack::replay::run(&parity_replay(&d.base))
-        .await
-        .unwrap();
+    // at 20 times real time: as fast as the replay goes, a fast machine makes ticks faster than
+    // the broker acknowledges them, and the daemon drops what its bounded queue cannot hold
+    // (counted; a test of its own below): here every tick is to arrive
+    let mut args = parity_replay(&d.base);
+    args.speed = Some(20.0);
+    let report = deeptrack::replay::run(&args).await.unwrap();
     assert!(report.n_scored > 0 && report.n_rejected == 0, "{report:?}");
     let last = settle(&d).await;
     // (the quiet clock may publish one more tick after `last`: compare up to `last`)

@@ -110,6 +110,11 @@ pub fn test_config() -> Config {
         ..Default::default()
     };
     c.mixture.enabled = false;
+    // replays at full speed: on a fast machine the ticks' bytes a second outrun the default
+    // per-source stream budget, and the replay's own reader would skip ticks by its rule (which
+    // tests/client_costs.rs checks, with budgets of its own)
+    c.server.stream_bytes_per_s = 1e10;
+    c.server.stream_bytes_per_s_per_source = 1e10;
     c
 }
 
