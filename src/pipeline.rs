@@ -367,16 +367,17 @@ pub fn candidates(
         reversing: Vec::with_capacity(n),
         clamps: [0; Violations::LABELS.len()],
     };
+    let sigmas = kinematic::sigmas(dt, fut, &pl.kinematic);
     for (i, steps) in preds.iter().enumerate() {
         let hist = &job.inputs[i].ego;
         let state = kinematic::State::of(hist, dt, &pl.kinematic);
         let rev = plausible::reversing(hist, dt, pl.plausibility.reverse_threshold_m);
-        let cv = kinematic::predict(Kind::Cv, &state, dt, fut, &pl.kinematic);
+        let cv = kinematic::predict_on(Kind::Cv, &state, dt, &sigmas, &pl.kinematic);
         let leader = idm::leader(&job.inputs[i], iface);
         let mut t = [
             steps.iter().map(Pt::from).collect::<Vec<_>>(),
             cv.clone(),
-            kinematic::predict(Kind::Decay, &state, dt, fut, &pl.kinematic),
+            kinematic::predict_on(Kind::Decay, &state, dt, &sigmas, &pl.kinematic),
             idm::predict(cv, hist, leader, dt),
         ];
         let mut ok = true;

@@ -169,6 +169,31 @@ impl State {
 
 /// A kinematic trajectory of `fut_len` points at `dt` from a vehicle's [`State`].
 pub fn predict(kind: Kind, st: &State, dt: f64, fut_len: usize, cfg: &KinematicConfig) -> Vec<Pt> {
+    predict_on(kind, st, dt, &sigmas(dt, fut_len, cfg), cfg)
+}
+
+/// The kinematic experts' sigmas (across, along) at each step of `dt` up to `fut_len`: the same
+/// for every vehicle, so a tick works them out once ([`predict_on`]).
+pub fn sigmas(dt: f64, fut_len: usize, cfg: &KinematicConfig) -> Vec<(f64, f64)> {
+    (1..=fut_len)
+        .map(|k| {
+            let t = k as f64 * dt;
+            (
+                sigma_at(&cfg.sigma_lat_m, t, cfg.sigma_floor_m),
+                sigma_at(&cfg.sigma_lon_m, t, cfg.sigma_floor_m),
+            )
+        })
+        .collect()
+}
+
+/// [`predict`] with its [`sigmas`] given: one point a step of `sigmas`.
+pub fn predict_on(
+    kind: Kind,
+    st: &State,
+    dt: f64,
+    sigmas: &[(f64, f64)],
+    cfg: &KinematicConfig,
+) -> Vec<Pt> {
     let (vx, vy) = (st.vx, st.vy);
     let ay = if kind == Kind::Decay { st.ay } else { 0.0 };
     let tau = cfg.decay_tau_s.max(1e-3);
@@ -184,9 +209,9 @@ pub fn predict(kind: Kind, st: &State, dt: f64, fut_len: usize, cfg: &KinematicC
     let (step, step_lat) = ((-dt / tau).exp(), (-dt / tau_lat).exp());
     let at_stop = t_stop.map(|s| (s, (-s / tau).exp()));
     let (mut e, mut e_lat) = (1.0f64, 1.0f64);
-    (1..=fut_len)
-        .map(|k| {
-            let t = k as f64 * dt;
+    (sigmas.iter().enumerate())
+        .map(|(k, &(sx, sy))| {
+            let t = (k + 1) as f64 * dt;
             (e, e_lat) = (e * step, e_lat * step_lat);
             let (x, y) = match kind {
                 Kind::Decay => {
@@ -201,8 +226,8 @@ pub fn predict(kind: Kind, st: &State, dt: f64, fut_len: usize, cfg: &KinematicC
             Pt {
                 x,
                 y,
-                sx: sigma_at(&cfg.sigma_lat_m, t, cfg.sigma_floor_m),
-                sy: sigma_at(&cfg.sigma_lon_m, t, cfg.sigma_floor_m),
+                sx,
+                sy,
                 rho: 0.0,
             }
         })

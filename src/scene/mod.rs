@@ -391,22 +391,22 @@ impl Scene {
         let now = self.clock.now().unwrap_or(g as f64 * self.iface.dt_s);
         skipped.extend(self.unplaced.current(now - self.stale_timeout));
         let wrong_way = self.unplaced.wrong_way(now - unplaced::WRONG_WAY_S);
-        let vehicle = |p: &grid::Resampled| &self.vehicles[p.id];
+        // each part's vehicle, looked up by its id once
+        let vehicles: Vec<&Vehicle> = parts.iter().map(|p| &self.vehicles[p.id]).collect();
         TickJob {
             g,
             t0: g as f64 * self.iface.dt_s,
-            serials: parts.iter().map(|p| vehicle(p).serial).collect(),
+            serials: vehicles.iter().map(|v| v.serial).collect(),
             lanes: parts.iter().map(|p| p.lane).collect(),
             carriageways: parts.iter().map(|p| p.carriageway).collect(),
             coasted_s: parts.iter().map(|p| p.coasted_s).collect(),
-            trains: parts.iter().map(|p| vehicle(p).drives_clock).collect(),
-            sample_age_s: parts
-                .iter()
-                .map(|p| vehicle(p).track.last().map_or(0.0, |s| now - s.t))
+            trains: vehicles.iter().map(|v| v.drives_clock).collect(),
+            sample_age_s: (vehicles.iter())
+                .map(|v| v.track.last().map_or(0.0, |s| now - s.t))
                 .collect(),
             ids: parts.iter().map(|p| p.id.to_string()).collect(),
             origins: parts.iter().map(|p| p.origin()).collect(),
-            lengths: parts.iter().map(|p| vehicle(p).length).collect(),
+            lengths: vehicles.iter().map(|v| v.length).collect(),
             inputs,
             skipped,
             wrong_way,
