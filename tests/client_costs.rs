@@ -803,3 +803,35 @@ async fn the_oldest_reader_keeps_every_tick_while_a_flood_shares_the_rest() {
         f.abort();
     }
 }
+
+/// A replay whose stream is over its source's budget is told so: the ticks the budget skipped
+/// for it are counted in its report and named in its table, never silently missing from its
+/// coverage.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_over_the_stream_budget_reports_the_ticks_it_missed() {
+    let mut cfg = test_config();
+    cfg.server.stream_bytes_per_s_per_source = 2e6;
+    let d = start(cfg).await;
+    let r = deeptrack::replay::run(&replay_args(
+        &d.base,
+        root().join("tests/fixtures/parity_scene.csv"),
+    ))
+    .await
+    .unwrap();
+    let skips = metric(&metrics(&d).await, "deeptrack_stream_budget_skips_total");
+    assert!(r.n_ticks_missed > 0 && skips > 0.0, "{r:?}");
+    assert!(
+        r.n_ticks_missed as f64 <= skips,
+        "{} > {skips}",
+        r.n_ticks_missed
+    );
+    assert!(r.n_ticks + r.n_ticks_missed > 100, "{r:?}");
+    let table = deeptrack::replay::table(&r);
+    assert!(
+        table.contains(&format!(
+            "ticks missing from the stream: {}",
+            r.n_ticks_missed
+        )),
+        "{table}"
+    );
+}

@@ -72,6 +72,10 @@ pub struct Report {
     pub n_updates: usize,
     pub n_rejected: usize,
     pub n_ticks: usize,
+    /// Ticks between the first and the last that never reached the replay's stream: the daemon
+    /// skipped them for it (its stream budget, `deeptrack_stream_budget_skips_total`) or never ran
+    /// them. Their vehicles are not scored, and coverage falls by as much.
+    pub n_ticks_missed: usize,
     pub n_predictions: usize,
     pub n_scored: usize,
     pub n_eligible: usize,
@@ -166,18 +170,9 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let sent_at = stream::send(&mut tx, &frames, &how, &plan, &pace, &bar).await?;
     bar.finish_and_clear();
     let send_s = start.elapsed().as_secs_f64();
-    let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
-        Ok(r) => r?.map_err(|e| anyhow::anyhow!("prediction stream incomplete: {e}"))?,
-        Err(_) => bail!(
-            "the daemon did not publish tick {} within 120 s after the last update",
-            plan.last_tick
-        ),
-    };
+    let ticks = collected(collector, &plan).await?;
     let wall_s = start.elapsed().as_secs_f64();
-    let unmapped = |t: &(Instant, TickResult)| t.1.predictions.iter().all(|p| p.map0.is_none());
-    if plan.coords == recording::Coords::Site && ticks.iter().all(unmapped) {
-        bail!("no prediction came back on a map: a recording in site coordinates (SUMO FCD) needs a daemon with a [site] map of the same network");
-    }
+    let n_ticks_missed = missed(&ticks);
     let _ = tx.send(Message::Close(None)).await;
     let acks = tokio::time::timeout(Duration::from_secs(5), ack_reader)
         .await
@@ -210,6 +205,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         args,
         n_rejected: acks.rejected,
         n_ticks: ticks.len(),
+        n_ticks_missed,
         eligible: truth.eligible(&plan),
         live,
         observed,
@@ -217,6 +213,43 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         alerts: alert_score,
     };
     Ok(report(facts, &scores, &plan, timing))
+}
+
+/// The stream's ticks, once its last is in (at most 120 s after the last update); an error where
+/// a recording in site coordinates came back without a single map point.
+async fn collected(
+    collector: tokio::task::JoinHandle<Result<Vec<(Instant, TickResult)>, String>>,
+    plan: &Plan,
+) -> Result<Vec<(Instant, TickResult)>> {
+    let ticks = match tokio::time::timeout(Duration::from_secs(120), collector).await {
+        Ok(r) => r?.map_err(|e| anyhow::anyhow!("prediction stream incomplete: {e}"))?,
+        Err(_) => bail!(
+            "the daemon did not publish tick {} within 120 s after the last update",
+            plan.last_tick
+        ),
+    };
+    let unmapped = |t: &(Instant, TickResult)| t.1.predictions.iter().all(|p| p.map0.is_none());
+    if plan.coords == recording::Coords::Site && ticks.iter().all(unmapped) {
+        bail!("no prediction came back on a map: a recording in site coordinates (SUMO FCD) needs a daemon with a [site] map of the same network");
+    }
+    Ok(ticks)
+}
+
+/// Ticks absent between consecutive ones received (ascending), warned of: the daemon skipped them
+/// for this client or never ran them, and their vehicles go unscored.
+fn missed(ticks: &[(Instant, TickResult)]) -> usize {
+    let n: i64 = (ticks.windows(2))
+        .map(|w| (w[1].1.tick.saturating_sub(w[0].1.tick) - 1).max(0))
+        .fold(0, i64::saturating_add);
+    let n = usize::try_from(n).unwrap_or(usize::MAX);
+    if n > 0 {
+        tracing::warn!(
+            n_ticks_missed = n,
+            "ticks missing from the replay's stream: the daemon skipped them for this client (over \
+             server.stream_bytes_per_s_per_source?) or never ran them; replay slower (--speed)"
+        );
+    }
+    n
 }
 
 fn progress_bar(show: bool, n: usize) -> indicatif::ProgressBar {
@@ -265,6 +298,7 @@ struct Facts<'a> {
     args: &'a ReplayArgs,
     n_rejected: usize,
     n_ticks: usize,
+    n_ticks_missed: usize,
     eligible: usize,
     live: Option<Live>,
     observed: [crate::quality::Acc; 5],
@@ -283,6 +317,7 @@ fn report(f: Facts, s: &Scores, plan: &Plan, t: Timing) -> Report {
         n_updates: f.rec.rows.len(),
         n_rejected: f.n_rejected,
         n_ticks: f.n_ticks,
+        n_ticks_missed: f.n_ticks_missed,
         n_predictions: s.n_predictions,
         n_scored: s.n,
         n_eligible: f.eligible,
@@ -329,6 +364,12 @@ pub fn table(r: &Report) -> String {
         "  updates sent {} ({} rejected), ticks {}, predictions {}, scored {} of {} eligible (coverage {:.3})\n",
         r.n_updates, r.n_rejected, r.n_ticks, r.n_predictions, r.n_scored, r.n_eligible, r.coverage
     );
+    if r.n_ticks_missed > 0 {
+        s += &format!(
+            "  ticks missing from the stream: {} (skipped for this client by the daemon's stream budget, or not run); replay slower\n",
+            r.n_ticks_missed
+        );
+    }
     s += "  | RMSE 1 s | 2 s | 3 s | 4 s | 5 s | ADE | FDE | NLL |\n  |---|---|---|---|---|---|---|---|\n";
     s += &format!(
         "  | {} | {:.3} | {:.3} | {:.3} |\n",
