@@ -239,7 +239,13 @@ async fn collected(
 /// for this client or never ran them, and their vehicles go unscored.
 fn missed(ticks: &[(Instant, TickResult)]) -> usize {
     let n: i64 = (ticks.windows(2))
-        .map(|w| (w[1].1.tick.saturating_sub(w[0].1.tick) - 1).max(0))
+        .map(|w| {
+            w[1].1
+                .tick
+                .saturating_sub(w[0].1.tick)
+                .saturating_sub(1)
+                .max(0)
+        })
         .fold(0, i64::saturating_add);
     let n = usize::try_from(n).unwrap_or(usize::MAX);
     if n > 0 {
@@ -457,4 +463,36 @@ pub fn parse_speed(s: &str) -> Result<Option<f64>> {
         .with_context(|| format!("--speed {s:?}: a number or max"))?;
     ensure!(v > 0.0 && v.is_finite(), "--speed must be > 0");
     Ok(Some(v))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ticks(gs: &[i64]) -> Vec<(Instant, TickResult)> {
+        (gs.iter())
+            .map(|&g| {
+                let t = TickResult {
+                    tick: g,
+                    ..Default::default()
+                };
+                (Instant::now(), t)
+            })
+            .collect()
+    }
+
+    /// Gaps between the ticks received are counted; a daemon's absurd tick numbers (backwards,
+    /// at the ends of i64) count saturated, never overflow.
+    #[test]
+    fn missed_ticks_are_the_gaps_and_absurd_numbers_saturate() {
+        assert_eq!(missed(&ticks(&[])), 0);
+        assert_eq!(missed(&ticks(&[3, 4, 5])), 0);
+        assert_eq!(missed(&ticks(&[3, 5, 9])), 4);
+        assert_eq!(missed(&ticks(&[9, 3, 4])), 0);
+        assert_eq!(missed(&ticks(&[i64::MIN, i64::MAX])), i64::MAX as usize - 1);
+        assert_eq!(
+            missed(&ticks(&[i64::MIN, i64::MAX, i64::MIN, i64::MAX])),
+            i64::MAX as usize
+        );
+    }
 }
