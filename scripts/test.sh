@@ -16,5 +16,7 @@ echo "== python: ruff"
 training/.venv/bin/ruff check training
 echo "== python: pytest"
 (cd training && .venv/bin/python -m pytest -q -p no:cacheprovider)
-echo "== rust: tests"
-cargo test --locked
+echo "== rust: tests (disk before: $(df -h --output=avail . | tail -1 | tr -d ' ') free)"
+# Incremental caches help an edit-compile loop, not one full run; they were 2.3 GB of a CI target.
+CARGO_INCREMENTAL=${CARGO_INCREMENTAL:-0} cargo test --locked
+echo "== disk after: $(du -sh target 2>/dev/null | cut -f1) in target, $(df -h --output=avail . | tail -1 | tr -d ' ') free"
