@@ -206,6 +206,15 @@ pub struct Status {
     /// Stream messages lost by lagging clients since start (`deeptrack_ws_dropped_messages_total`).
     #[serde(default)]
     pub stream_dropped_messages: u64,
+    /// Bytes a second one source's prediction streams may be sent
+    /// (`server.stream_bytes_per_s_per_source`): a reader taking more is skipped ticks
+    /// (`deeptrack_stream_budget_skips_total`), and `deeptrack replay` paces itself under it.
+    /// None from a daemon older than this field.
+    #[serde(default)]
+    pub stream_bytes_per_s_per_source: Option<f64>,
+    /// Bytes a second all prediction streams together may be sent (`server.stream_bytes_per_s`).
+    #[serde(default)]
+    pub stream_bytes_per_s: Option<f64>,
 }
 
 /// `GET /v1/map`: what the live map page draws under the vehicles. Without a site map, the road

@@ -804,11 +804,11 @@ async fn the_oldest_reader_keeps_every_tick_while_a_flood_shares_the_rest() {
     }
 }
 
-/// A replay whose stream is over its source's budget is told so: the ticks the budget skipped
-/// for it are counted in its report and named in its table, never silently missing from its
-/// coverage.
+/// A replay paces itself under its source's stream budget (`/v1/status` says what it is): at
+/// `--speed max` against a 2 MB/s budget no tick is skipped for it and none is missing. Before the
+/// pacing, the same replay missed ticks in 6 runs of 6.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_replay_over_the_stream_budget_reports_the_ticks_it_missed() {
+async fn a_replay_paces_itself_under_its_stream_budget() {
     let mut cfg = test_config();
     cfg.server.stream_bytes_per_s_per_source = 2e6;
     let d = start(cfg).await;
@@ -818,6 +818,28 @@ async fn a_replay_over_the_stream_budget_reports_the_ticks_it_missed() {
     ))
     .await
     .unwrap();
+    let skips = metric(&metrics(&d).await, "deeptrack_stream_budget_skips_total");
+    assert_eq!((r.n_ticks_missed, skips), (0, 0.0), "{r:?}");
+    assert!(r.n_ticks > 100 && r.n_scored > 0, "{r:?}");
+}
+
+/// A replay whose stream shares its source's budget with an older reader (a browser on the same
+/// host) cannot pace for both, and is told so: the ticks the budget skipped for it are counted in
+/// its report and named in its table, never silently missing from its coverage.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_behind_an_older_reader_reports_the_ticks_it_missed() {
+    let mut cfg = test_config();
+    cfg.server.stream_bytes_per_s_per_source = 2e6;
+    let d = start(cfg).await;
+    let mut older = ws(&d, "/v1/predictions/stream", None).await.unwrap();
+    let reader = tokio::spawn(async move { while let Some(Ok(_)) = older.next().await {} });
+    let r = deeptrack::replay::run(&replay_args(
+        &d.base,
+        root().join("tests/fixtures/parity_scene.csv"),
+    ))
+    .await
+    .unwrap();
+    reader.abort();
     let skips = metric(&metrics(&d).await, "deeptrack_stream_budget_skips_total");
     assert!(r.n_ticks_missed > 0 && skips > 0.0, "{r:?}");
     assert!(

@@ -136,6 +136,8 @@ pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
         interface: i.clone(),
         last_tick_duration_s: lock(&state.latest).duration_s,
         stream_dropped_messages: state.metrics.ws_dropped.get(),
+        stream_bytes_per_s_per_source: Some(state.cfg.server.stream_bytes_per_s_per_source),
+        stream_bytes_per_s: Some(state.cfg.server.stream_bytes_per_s),
     })
     .into_response()
 }

@@ -73,7 +73,8 @@ pub struct Report {
     pub n_rejected: usize,
     pub n_ticks: usize,
     /// Ticks between the first and the last that never reached the replay's stream: the daemon
-    /// skipped them for it (its stream budget, `deeptrack_stream_budget_skips_total`) or never ran
+    /// skipped them for it (its stream budget, `deeptrack_stream_budget_skips_total`, which the
+    /// sender paces under, but shares with any other reader of the same source) or never ran
     /// them. Their vehicles are not scored, and coverage falls by as much.
     pub n_ticks_missed: usize,
     pub n_predictions: usize,
@@ -158,7 +159,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let stream = client.socket("/v1/predictions/stream").await?;
     let (mut tx, acks) = client.socket("/v1/ingest").await?.split();
     let (_stream_tx, stream_rx) = stream.split();
-    let pace = stream::Pace::new(plan.first_tick);
+    let pace = stream::Pace::new(plan.first_tick, &status);
     let collector = tokio::spawn(stream::collect(stream_rx, plan.clone(), pace.clone()));
     let ack_reader = tokio::spawn(stream::read_acks(acks, pace.clone()));
     let bar = progress_bar(args.progress, frames.len());
@@ -372,7 +373,7 @@ pub fn table(r: &Report) -> String {
     );
     if r.n_ticks_missed > 0 {
         s += &format!(
-            "  ticks missing from the stream: {} (skipped for this client by the daemon's stream budget, or not run); replay slower\n",
+            "  ticks missing from the stream: {} (skipped for this client by the daemon's stream budget, shared with another reader of this source, or not run); replay slower or alone\n",
             r.n_ticks_missed
         );
     }

@@ -1,6 +1,7 @@
 //! The replay's three concurrent parts on the daemon's two sockets: the sender (paced, and held
-//! back while the daemon's stream runs ahead of this client's reading of it), the reader of the
-//! ingest acks, and the collector of the prediction stream.
+//! back while the daemon's stream runs ahead of this client's reading of it, or while what the
+//! stream sent it nears the daemon's stream budget), the reader of the ingest acks, and the
+//! collector of the prediction stream.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicI64, Ordering};
@@ -14,7 +15,8 @@ use tokio_tungstenite::tungstenite::Message;
 
 use super::client::Socket;
 use super::plan::{Frame, Plan};
-use crate::api::{IngestResponse, TickResult};
+use crate::api::{IngestResponse, Status, TickResult};
+use crate::http::bucket::Bucket;
 use crate::sync::lock;
 
 /// Messages the sender may have unacknowledged.
@@ -24,18 +26,46 @@ const MAX_UNACKED: usize = 4;
 /// `server.stream_max_lag_ticks`, 16 by default).
 const MAX_IN_FLIGHT: i64 = 6;
 
+/// The share of the daemon's stream budget the replay reads at most, and the seconds of it it may
+/// read in a burst: under the daemon's own (its full rate, bursts of two seconds per source), so
+/// the ticks the sender makes due while the stream's bytes are still on the way stay inside it.
+const BUDGET_SHARE: f64 = 0.8;
+const BUDGET_BURST_S: f64 = 1.0;
+
 /// The sender's pacing state: the tick each sent message can make due (in order), the latest tick
-/// made due by an accepted message, and the latest tick the collector has read.
+/// made due by an accepted message, the latest tick the collector has read, and what the stream
+/// may still send this client before the daemon's budget skips a tick for it.
 pub struct Pace {
     inner: Mutex<(VecDeque<i64>, i64)>,
     read_tick: AtomicI64,
+    stream: Mutex<Option<StreamBytes>>,
+}
+
+/// A mirror of the daemon's stream budget for this client, and the size of the last tick read.
+struct StreamBytes {
+    bucket: Bucket,
+    last: f64,
 }
 
 impl Pace {
-    pub fn new(first_tick: i64) -> Arc<Pace> {
+    /// `status`: the daemon's stream budgets (a daemon without them is not paced by bytes).
+    pub fn new(first_tick: i64, status: &Status) -> Arc<Pace> {
+        let budget = [
+            status.stream_bytes_per_s_per_source,
+            status.stream_bytes_per_s,
+        ]
+        .into_iter()
+        .flatten()
+        .filter(|b| b.is_finite() && *b > 0.0)
+        .reduce(f64::min);
+        let stream = budget.map(|b| StreamBytes {
+            bucket: Bucket::full(BUDGET_SHARE * b, BUDGET_SHARE * b * BUDGET_BURST_S),
+            last: 0.0,
+        });
         Arc::new(Pace {
             inner: Mutex::new((VecDeque::new(), 0)),
             read_tick: AtomicI64::new(first_tick - 1),
+            stream: Mutex::new(stream),
         })
     }
     fn sent(&self, makes_due: i64) {
@@ -49,13 +79,23 @@ impl Pace {
             }
         }
     }
-    fn read(&self, tick: i64) {
+    fn read(&self, tick: i64, bytes: usize) {
         self.read_tick.fetch_max(tick, Ordering::SeqCst);
+        if let Some(s) = lock(&self.stream).as_mut() {
+            s.bucket.pay(bytes as f64);
+            s.last = bytes as f64;
+        }
     }
     fn too_far(&self) -> bool {
         let read = self.read_tick.load(Ordering::SeqCst);
         let g = lock(&self.inner);
         g.0.len() > MAX_UNACKED || (g.1 != 0 && g.1 - read > MAX_IN_FLIGHT)
+    }
+    /// Whether the next tick, as large as the last, would take the stream past its budget share.
+    fn over_budget(&self) -> bool {
+        lock(&self.stream)
+            .as_mut()
+            .is_some_and(|s| s.bucket.level() < s.last)
     }
 }
 
@@ -87,11 +127,11 @@ pub async fn collect(
         let Ok(tick) = serde_json::from_str::<TickResult>(&t) else {
             continue;
         };
+        pace.read(tick.tick, t.len());
         if tick.tick < plan.first_tick {
             continue; // the daemon catching up from earlier data
         }
         let done = tick.tick >= plan.last_tick;
-        pace.read(tick.tick);
         out.push((Instant::now(), tick));
         if done {
             return Ok(out);
@@ -135,15 +175,17 @@ pub async fn read_acks(mut rx: SplitStream<Socket>, pace: Arc<Pace>) -> Acks {
     acks
 }
 
-/// Sends the frames at `speed` (None: as fast as the daemon takes them), each held back (at most
-/// 2 s) while too many are unacknowledged or the stream reader is far behind what the daemon
-/// accepted. Returns the (shifted) time and the instant each frame went out.
 /// How frames go out: at what speed (None: as fast as the daemon takes them), in what form.
 pub struct How<'a> {
     pub speed: Option<f64>,
     pub sender: &'a super::standards::Sender,
 }
 
+/// Sends the frames at `speed`, each held back (at most 2 s) while too many are unacknowledged,
+/// the stream reader is far behind what the daemon accepted, or the stream's bytes near the
+/// daemon's stream budget (at `--speed max` a fast daemon makes ticks faster than one source may
+/// read them, and would skip some for this client). Returns the (shifted) time and the instant
+/// each frame went out.
 pub async fn send(
     tx: &mut SplitSink<Socket, Message>,
     frames: &[Frame],
@@ -161,7 +203,7 @@ pub async fn send(
             tokio::time::sleep_until(due.into()).await;
         }
         let wait_until = Instant::now() + Duration::from_secs(2);
-        while pace.too_far() && Instant::now() < wait_until {
+        while (pace.too_far() || pace.over_budget()) && Instant::now() < wait_until {
             tokio::time::sleep(Duration::from_micros(200)).await;
         }
         pace.sent(plan.makes_due(f.at));
