@@ -42,12 +42,16 @@ async fn main() -> anyhow::Result<()> {
     let sent2 = sent.clone();
     let deadline = tokio::time::Instant::from_std(start + Duration::from_secs_f64(seconds + 3.0));
     let reader = tokio::spawn(async move {
-        let (_, mut rx) = stream.split();
+        // the write half stays: the pongs to the daemon's pings go out through it
+        let (_tx, mut rx) = stream.split();
         let mut lat = Vec::new();
         let mut preds = 0usize;
-        while let Ok(Some(Ok(Message::Text(t)))) =
-            tokio::time::timeout_at(deadline, rx.next()).await
-        {
+        while let Ok(Some(Ok(m))) = tokio::time::timeout_at(deadline, rx.next()).await {
+            // the daemon pings every server.ws_ping_interval_s; the reader stopped at the first
+            // ping before, and timed only the ticks of the first 10 s
+            let Message::Text(t) = m else {
+                continue;
+            };
             let v: Value = serde_json::from_str(&t).unwrap();
             let t0 = v["t0"].as_f64().unwrap();
             let n_p = v["predictions"].as_array().map_or(0, |a| a.len());
