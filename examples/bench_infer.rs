@@ -5,7 +5,10 @@
 //!   cargo run --release --example bench_infer -- --inputs /tmp/bench_inputs.bin > /tmp/tract.jsonl
 //! It first measures the floor in the same run (examples/common/floor.rs: the graphs' multiply-adds
 //! per vehicle over this core's best single-thread product throughput) and gives every per-vehicle
-//! time also as a multiple of it (`x_floor`). `--beside OTHER.onnx` also times the split tick of
+//! time also as a multiple of it (`x_floor`). A batch of the jam brings neighbours from outside it,
+//! which the split path encodes too; its lines also give those rows (`nbr_rows_per_vehicle`) and
+//! the time as a multiple of the floor of the rows that batch runs (`x_floor_of_batch`: its egos, its
+//! neighbour rows and its head rows). `--beside OTHER.onnx` also times the split tick of
 //! another build's graphs alternately with this one's (`tick_beside`: the ratio of the two; with
 //! `--beside-only`, only that after the floor and the per-batch lines). `--beside-tract PARTS` does the
 //! same with these graphs run by tract where the daemon runs them in Rust, PARTS a comma list of
@@ -75,7 +78,8 @@ fn main() -> anyhow::Result<()> {
         path.display()
     );
     let dense = Model::load(&path, &batches)?.dense_only();
-    let floor_us = print_floor(&path, budget / 2.0)?;
+    let floor = print_floor(&path, budget / 2.0)?;
+    let floor_us = floor.per_vehicle_us();
     let (mut sc, g) = synth::loaded_scene(500, &split.iface);
     let job = sc.snapshot(g);
     let max_b = *batches.iter().max().unwrap();
@@ -93,7 +97,17 @@ fn main() -> anyhow::Result<()> {
                 m.predict(&inputs[..b]).unwrap();
             });
             let us = t * 1e6 / b as f64;
-            println!("{{\"kind\": \"infer\", \"engine\": \"{name}\", \"batch\": {b}, \"us_per_vehicle\": {us:.1}, \"x_floor\": {:.2}}}", us / floor_us);
+            let batch_floor = match m.neighbour_rows(&inputs[..b])? {
+                Some(rows) => {
+                    let per = rows as f64 / b as f64;
+                    format!(
+                        ", \"nbr_rows_per_vehicle\": {per:.2}, \"x_floor_of_batch\": {:.2}",
+                        us / floor.batch_us(per)
+                    )
+                }
+                None => String::new(),
+            };
+            println!("{{\"kind\": \"infer\", \"engine\": \"{name}\", \"batch\": {b}, \"us_per_vehicle\": {us:.1}, \"x_floor\": {:.2}{batch_floor}}}", us / floor_us);
         }
     }
     let beside = arg("--beside", "");
@@ -313,17 +327,37 @@ fn tick_beside(
 
 /// Prints the floor line (multiply-adds per vehicle by graph and stage, the products measured on
 /// this core) and returns the floor: microseconds a vehicle at the best throughput measured.
-fn print_floor(model: &std::path::Path, budget: f64) -> anyhow::Result<f64> {
+/// The multiply-adds of one row of each split graph, and the best rate measured (G/s).
+struct Floor {
+    rows: [f64; 3],
+    gmacs: f64,
+}
+
+impl Floor {
+    /// One vehicle: one row of each graph (its own history encoded twice, as ego and as a
+    /// neighbour: a scene-level model encodes each vehicle once as a neighbour) and one head row.
+    fn per_vehicle_us(&self) -> f64 {
+        self.batch_us(1.0)
+    }
+
+    /// One vehicle of a batch that runs `nbr_rows` neighbour rows a vehicle.
+    fn batch_us(&self, nbr_rows: f64) -> f64 {
+        let [ego, nbr, head] = self.rows;
+        (ego + nbr_rows * nbr + head) / (self.gmacs * 1e9) * 1e6
+    }
+}
+
+fn print_floor(model: &std::path::Path, budget: f64) -> anyhow::Result<Floor> {
     let stem = model.with_extension("");
     let mut graphs = Vec::new();
-    let mut total = 0.0;
-    for part in ["ego_encoder", "nbr_encoder", "head"] {
+    let mut rows = [0.0; 3];
+    for (part, row) in ["ego_encoder", "nbr_encoder", "head"].iter().zip(&mut rows) {
         let stages = floor::macs_per_row(&std::path::PathBuf::from(format!(
             "{}.{part}.onnx",
             stem.display()
         )))?;
         let sum: f64 = stages.values().sum();
-        total += sum;
+        *row = sum;
         let list: Vec<String> = stages
             .iter()
             .map(|(k, v)| format!("\"{k}\": {v:.0}"))
@@ -344,13 +378,12 @@ fn print_floor(model: &std::path::Path, budget: f64) -> anyhow::Result<f64> {
             )
         })
         .collect();
-    // one vehicle is one row of each graph: its own history encoded twice (ego and neighbour
-    // encoder; the scene-level model encodes each vehicle once as a neighbour) and one head row
-    let floor_us = total / (best * 1e9) * 1e6;
+    let floor = Floor { rows, gmacs: best };
+    let (total, floor_us) = (rows.iter().sum::<f64>(), floor.per_vehicle_us());
     println!(
         "{{\"kind\": \"floor\", \"macs_per_vehicle\": {total:.0}, \"graphs\": {{{}}}, \"products\": [{}], \"best_gmacs\": {best:.2}, \"floor_us_per_vehicle\": {floor_us:.2}}}",
         graphs.join(", "),
         list.join(", ")
     );
-    Ok(floor_us)
+    Ok(floor)
 }

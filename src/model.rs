@@ -627,6 +627,18 @@ impl Model {
         })
     }
 
+    /// The neighbour-encoder rows the split path runs for `inputs`: each occupied slot, or with a
+    /// scene-level model each distinct neighbour track once (None: the dense graph, which encodes
+    /// every slot). A batch whose neighbours lie outside it encodes them too, so the floor of that
+    /// batch counts these rows (`examples/bench_infer`).
+    pub fn neighbour_rows(&self, inputs: &[ModelInput]) -> Result<Option<usize>> {
+        let Some(p) = &self.parts else {
+            return Ok(None);
+        };
+        let er = encoder_rows(inputs, self.iface.n_slots(), p.own_frame)?;
+        Ok(Some(er.rows.len()))
+    }
+
     /// Drops the split graphs: every tick then runs the dense graph (for comparisons).
     pub fn dense_only(mut self) -> Model {
         self.parts = None;

@@ -228,6 +228,34 @@ fn whole_tick_split_equals_dense(path: &std::path::Path) {
     }
 }
 
+/// The rows the floor of a batch counts (`Model::neighbour_rows`) are the split path's own plan: a
+/// whole tick of the scene-level model encodes each vehicle at most once as a neighbour, the same
+/// inputs without sources one row per occupied slot, and the dense graph has no such plan.
+#[test]
+fn neighbour_rows_count_what_the_split_path_encodes() {
+    let split = Model::load(&model_path(), &[1, 8]).unwrap();
+    assert!(split.is_scene_level());
+    let (mut sc, g) = deeptrack::synth::loaded_scene(70, &split.iface);
+    let job = sc.snapshot(g);
+    let occupied: usize = job
+        .inputs
+        .iter()
+        .map(|i| i.mask.iter().filter(|m| **m != 0.0).count())
+        .sum();
+    let rows = split.neighbour_rows(&job.inputs).unwrap().unwrap();
+    assert!(
+        rows > 0 && rows <= 70 && rows < occupied,
+        "{rows} rows, {occupied} occupied slots"
+    );
+    let mut bare = job.inputs.clone();
+    for i in &mut bare {
+        i.nbr_src.iter_mut().for_each(|x| *x = None);
+    }
+    assert_eq!(split.neighbour_rows(&bare).unwrap(), Some(occupied));
+    let dense = Model::load(&model_path(), &[1]).unwrap().dense_only();
+    assert_eq!(dense.neighbour_rows(&job.inputs).unwrap(), None);
+}
+
 /// The floor bench counts what the shipped head asks, product by product: the same numbers worked
 /// out by hand from its architecture (LSTM of 64 units over 25 steps, encodings of 66 channels, a
 /// 32-unit ego projection, the VIAC convolutions over the 3 x 13 grid, the neighbour-offset term
