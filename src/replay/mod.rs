@@ -72,8 +72,9 @@ pub struct Report {
     pub n_updates: usize,
     pub n_rejected: usize,
     pub n_ticks: usize,
-    /// Ticks between the first and the last that never reached the replay's stream: the daemon
-    /// skipped them for it (its stream budget, `deeptrack_stream_budget_skips_total`, which the
+    /// Ticks made due by the replay's accepted updates, between the first and the last received,
+    /// that never reached its stream (a gap in the recording makes none due): the daemon skipped
+    /// them for it (its stream budget, `deeptrack_stream_budget_skips_total`, which the
     /// sender paces under, but shares with any other reader of the same source) or never ran
     /// them. Their vehicles are not scored, and coverage falls by as much.
     pub n_ticks_missed: usize,
@@ -173,14 +174,12 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let send_s = start.elapsed().as_secs_f64();
     let ticks = collected(collector, &plan).await?;
     let wall_s = start.elapsed().as_secs_f64();
-    let n_ticks_missed = missed(&ticks);
     let _ = tx.send(Message::Close(None)).await;
     let acks = tokio::time::timeout(Duration::from_secs(5), ack_reader)
         .await
         .unwrap_or(Ok(stream::Acks::default()))?;
-    if let Some(e) = &acks.first_error {
-        tracing::warn!(first = %e, n_rejected = acks.rejected, "the daemon rejected updates");
-    }
+    let n_ticks_missed = missed(&ticks, &pace.due());
+    warn_rejected(&acks, &frames, status.max_lead_s);
     let live = match (&quality_before, client.quality().await) {
         (b, Some(a)) => live_delta(b.as_ref(), &a),
         _ => None,
@@ -236,24 +235,43 @@ async fn collected(
     Ok(ticks)
 }
 
-/// Ticks absent between consecutive ones received (ascending), warned of: the daemon skipped them
-/// for this client or never ran them, and their vehicles go unscored.
-fn missed(ticks: &[(Instant, TickResult)]) -> usize {
-    let n: i64 = (ticks.windows(2))
-        .map(|w| {
-            w[1].1
-                .tick
-                .saturating_sub(w[0].1.tick)
-                .saturating_sub(1)
-                .max(0)
-        })
-        .fold(0, i64::saturating_add);
-    let n = usize::try_from(n).unwrap_or(usize::MAX);
+/// Warns of the updates the daemon rejected and, where the recording pauses for longer than the
+/// daemon's lead window, why: it refuses what follows a pause until its clock re-anchors.
+fn warn_rejected(acks: &stream::Acks, frames: &[plan::Frame], lead: f64) {
+    let Some(e) = &acks.first_error else {
+        return;
+    };
+    tracing::warn!(first = %e, n_rejected = acks.rejected, "the daemon rejected updates");
+    let pauses = frames
+        .windows(2)
+        .filter(|w| w[1].at - w[0].at > lead)
+        .count();
+    if pauses > 0 {
+        tracing::warn!(
+            n_pauses = pauses,
+            "the recording pauses longer than the daemon's scene.max_lead_s ({lead} s): after each \
+             pause the daemon refuses updates (time_ahead) until a majority of vehicles re-anchors \
+             its clock to the new time; at --speed max no wall time passes for its quiet fallback \
+             to move the clock"
+        );
+    }
+}
+
+/// The ticks accepted updates made due (`due`) that never reached the stream, between the first
+/// and the last tick received, warned of: the daemon skipped them for this client or did not run
+/// them, and their vehicles go unscored. Ticks no accepted update made due (a gap in the
+/// recording, updates refused until the daemon's clock re-anchored) are not owed.
+fn missed(ticks: &[(Instant, TickResult)], due: &std::collections::BTreeSet<i64>) -> usize {
+    let got: std::collections::BTreeSet<i64> = ticks.iter().map(|(_, t)| t.tick).collect();
+    let (Some(&first), Some(&last)) = (got.first(), got.last()) else {
+        return 0;
+    };
+    let n = due.range(first..=last).filter(|g| !got.contains(g)).count();
     if n > 0 {
         tracing::warn!(
             n_ticks_missed = n,
-            "ticks missing from the replay's stream: the daemon skipped them for this client (over \
-             server.stream_bytes_per_s_per_source?) or never ran them; replay slower (--speed)"
+            "ticks missing from the replay's stream: the daemon skipped them for this client (its \
+             stream budget, shared with another reader of this source?) or did not run them"
         );
     }
     n
@@ -482,18 +500,30 @@ mod tests {
             .collect()
     }
 
-    /// Gaps between the ticks received are counted; a daemon's absurd tick numbers (backwards,
-    /// at the ends of i64) count saturated, never overflow.
+    /// Only the ticks the replay's accepted updates made due are owed, between the first and the
+    /// last received: a gap in the recording owes none, and a daemon's absurd tick numbers cost no
+    /// arithmetic.
     #[test]
-    fn missed_ticks_are_the_gaps_and_absurd_numbers_saturate() {
-        assert_eq!(missed(&ticks(&[])), 0);
-        assert_eq!(missed(&ticks(&[3, 4, 5])), 0);
-        assert_eq!(missed(&ticks(&[3, 5, 9])), 4);
-        assert_eq!(missed(&ticks(&[9, 3, 4])), 0);
-        assert_eq!(missed(&ticks(&[i64::MIN, i64::MAX])), i64::MAX as usize - 1);
+    fn missed_ticks_are_the_due_ones_that_never_came() {
+        let due = |g: &[i64]| {
+            g.iter()
+                .copied()
+                .collect::<std::collections::BTreeSet<i64>>()
+        };
+        assert_eq!(missed(&ticks(&[]), &due(&[1, 2])), 0);
+        assert_eq!(missed(&ticks(&[3, 4, 5]), &due(&[3, 4, 5])), 0);
+        assert_eq!(missed(&ticks(&[3, 5, 9]), &due(&[3, 4, 5, 6, 7, 8, 9])), 4);
+        // a recording gap between 5 and 9: nothing due there, nothing owed
+        assert_eq!(missed(&ticks(&[3, 4, 5, 9]), &due(&[3, 4, 5, 9])), 0);
+        // due before the first or after the last tick received: the stream's ends, not gaps
+        assert_eq!(missed(&ticks(&[4, 5]), &due(&[2, 3, 4, 5, 6])), 0);
+        assert_eq!(missed(&ticks(&[9, 3, 4]), &due(&[3, 4, 9])), 0);
         assert_eq!(
-            missed(&ticks(&[i64::MIN, i64::MAX, i64::MIN, i64::MAX])),
-            i64::MAX as usize
+            missed(
+                &ticks(&[i64::MIN, i64::MAX]),
+                &due(&[i64::MIN, 0, i64::MAX])
+            ),
+            1
         );
     }
 }

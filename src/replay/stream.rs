@@ -3,7 +3,7 @@
 //! stream sent it nears the daemon's stream budget), the reader of the ingest acks, and the
 //! collector of the prediction stream.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeSet, VecDeque};
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -34,11 +34,14 @@ const BUDGET_BURST_S: f64 = 1.0;
 
 /// The sender's pacing state: the tick each sent message can make due (in order), the latest tick
 /// made due by an accepted message, the latest tick the collector has read, and what the stream
-/// may still send this client before the daemon's budget skips a tick for it.
+/// may still send this client before the daemon's budget skips a tick for it. Also every tick an
+/// accepted message made due: the ticks the stream owes the replay (a gap in the recording, or
+/// updates the daemon refused, make none).
 pub struct Pace {
     inner: Mutex<(VecDeque<i64>, i64)>,
     read_tick: AtomicI64,
     stream: Mutex<Option<StreamBytes>>,
+    due: Mutex<BTreeSet<i64>>,
 }
 
 /// A mirror of the daemon's stream budget for this client, and the size of the last tick read.
@@ -66,7 +69,12 @@ impl Pace {
             inner: Mutex::new((VecDeque::new(), 0)),
             read_tick: AtomicI64::new(first_tick - 1),
             stream: Mutex::new(stream),
+            due: Mutex::new(BTreeSet::new()),
         })
+    }
+    /// The ticks accepted messages made due (read once the acks are all in).
+    pub fn due(&self) -> BTreeSet<i64> {
+        lock(&self.due).clone()
     }
     fn sent(&self, makes_due: i64) {
         lock(&self.inner).0.push_back(makes_due);
@@ -76,6 +84,7 @@ impl Pace {
         if let Some(d) = g.0.pop_front() {
             if accepted {
                 g.1 = g.1.max(d);
+                lock(&self.due).insert(d);
             }
         }
     }
