@@ -158,16 +158,21 @@ async fn live_scores_equal_the_replay_of_the_same_stream() {
     assert_eq!(st.serving, "network");
     // the same figures in Prometheus, without per-vehicle labels
     let m = metrics(&d.base).await;
-    let n5: f64 = m
-        .lines()
-        .filter(|l| {
-            l.starts_with("deeptrack_prediction_error_meters_count{")
-                && l.contains("model=\"served\"")
-                && l.contains("horizon_s=\"5\"")
-        })
-        .map(|l| l.rsplit(' ').next().unwrap().parse::<f64>().unwrap())
-        .sum();
+    let served_5s = |series: &str| -> f64 {
+        m.lines()
+            .filter(|l| {
+                l.starts_with(series)
+                    && l.contains("model=\"served\"")
+                    && l.contains("horizon_s=\"5\"")
+            })
+            .map(|l| l.rsplit(' ').next().unwrap().parse::<f64>().unwrap())
+            .sum()
+    };
+    let n5 = served_5s("deeptrack_prediction_error_meters_count{");
     assert_eq!(n5 as usize, r.n_scored);
+    // the series are added up per tick and handed over at its end: nothing is left behind
+    let in95 = served_5s("deeptrack_prediction_inside_95_total{");
+    assert_eq!(in95, (live.inside_95[4] * live.n_scored as f64).round());
     assert!(!m
         .lines()
         .any(|l| l.starts_with("deeptrack_prediction") && l.contains("id=")));
