@@ -53,14 +53,15 @@ struct StreamBytes {
 impl Pace {
     /// `status`: the daemon's stream budgets (a daemon without them is not paced by bytes).
     pub fn new(first_tick: i64, status: &Status) -> Arc<Pace> {
-        let budget = [
+        let budgets = [
             status.stream_bytes_per_s_per_source,
             status.stream_bytes_per_s,
-        ]
-        .into_iter()
-        .flatten()
-        .filter(|b| b.is_finite() && *b > 0.0)
-        .reduce(f64::min);
+        ];
+        Pace::with_budget(first_tick, smaller_budget(budgets))
+    }
+
+    /// Paced under `budget` bytes a second of stream (None: not by bytes).
+    fn with_budget(first_tick: i64, budget: Option<f64>) -> Arc<Pace> {
         let stream = budget.map(|b| StreamBytes {
             bucket: Bucket::full(BUDGET_SHARE * b, BUDGET_SHARE * b * BUDGET_BURST_S),
             last: 0.0,
@@ -106,6 +107,14 @@ impl Pace {
             .as_mut()
             .is_some_and(|s| s.bucket.level() < s.last)
     }
+}
+
+/// The smaller of a daemon's stream budgets; one that is not a positive finite number (an absurd
+/// or hostile status) is ignored, so it can neither stall the sender nor switch the pacing off.
+fn smaller_budget(budgets: [Option<f64>; 2]) -> Option<f64> {
+    (budgets.into_iter().flatten())
+        .filter(|b| b.is_finite() && *b > 0.0)
+        .reduce(f64::min)
 }
 
 /// Collects ticks until the last one the replay makes due, with their arrival instants. Err: the
@@ -223,4 +232,28 @@ pub async fn send(
         bar.inc(1);
     }
     Ok(sent_at)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_smaller_sane_budget_paces_and_absurd_ones_are_ignored() {
+        assert_eq!(smaller_budget([Some(2e6), Some(48e6)]), Some(2e6));
+        assert_eq!(smaller_budget([None, Some(5.0)]), Some(5.0));
+        assert_eq!(smaller_budget([None, None]), None);
+        for absurd in [f64::NAN, f64::INFINITY, -1.0, 0.0] {
+            assert_eq!(smaller_budget([Some(absurd), None]), None, "{absurd}");
+            assert_eq!(smaller_budget([Some(absurd), Some(7.0)]), Some(7.0));
+        }
+        // a tick larger than what is left holds the sender; none when not paced by bytes
+        let paced = Pace::with_budget(0, Some(1000.0));
+        assert!(!paced.over_budget());
+        paced.read(1, 5000);
+        assert!(paced.over_budget());
+        let free = Pace::with_budget(0, None);
+        free.read(1, usize::MAX);
+        assert!(!free.over_budget());
+    }
 }
