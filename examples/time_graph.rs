@@ -8,9 +8,11 @@
 //! those declutter passes (named as their Debug form begins). `--profile` also prints, per batch, where a run's time goes:
 //! each operator kind's share (summed over its nodes, per row) and the costliest nodes, timed node
 //! by node through tract's own evaluation hook (what the `tract` CLI's profiler does).
-//! `--engine daemon` (a split graph) also times the graph as the daemon serves it, in Rust where
-//! the model loads the Rust parts (`Model::run_split_graph`), alternately with tract on the same
-//! inputs.
+//! `--engine daemon` also times the graph as the daemon serves it, alternately with tract on the
+//! same inputs: a split graph in Rust where the model loads the Rust parts
+//! (`Model::run_split_graph`); the dense graph copied alone into a temporary folder, so that the
+//! daemon reads its Rust parts from it, and predicted from the same inputs (each slot whose mask is
+//! not zero is occupied: nearly all 39 with these inputs, the work the dense graph does).
 
 use std::time::Instant;
 
@@ -66,13 +68,18 @@ fn main() -> anyhow::Result<()> {
                 .map(|t| Ok(t.try_as_plain_ram()?.as_slice::<f32>()?.to_vec()))
                 .collect::<anyhow::Result<_>>()?;
             let flat: Vec<&[f32]> = owned.iter().map(Vec::as_slice).collect();
+            let dense_inputs = match d.graph {
+                Some(_) => Vec::new(),
+                None => model_inputs(&d.model.iface, &flat, b)?,
+            };
             // tract and the daemon's engine alternately, so that both see the same machine: the
             // ratio comes from this pair, tract's printed time from its run alone above (two
             // models alternating share the caches, docs/benchmarks.md)
             let (t_tract, t_daemon) = measure::median_pair(1.5, |which| {
-                match which {
-                    0 => drop(plan.run(inputs.clone()).unwrap()),
-                    _ => drop(d.model.run_split_graph(d.graph, &flat, b).unwrap()),
+                match (which, &d.graph) {
+                    (0, _) => drop(plan.run(inputs.clone()).unwrap()),
+                    (_, Some(g)) => drop(d.model.run_split_graph(*g, &flat, b).unwrap()),
+                    (_, None) => drop(d.model.predict(&dense_inputs).unwrap()),
                 };
             });
             print_time(json, path, d.engine, b, t_daemon * 1e6);
@@ -100,19 +107,35 @@ fn print_time(json: bool, path: &str, engine: &str, b: usize, us: f64) {
     }
 }
 
-/// `--engine daemon`: the graph run as the daemon serves it (`Model::run_split_graph`: the Rust
-/// encoders, interaction and decoder where the model loaded them, else tract), on the same inputs.
+/// `--engine daemon`: the graph run as the daemon serves it (the Rust encoders, interaction and
+/// decoder where the model loaded them, else tract), on the same inputs.
 struct Daemon {
     model: deeptrack::model::Model,
-    graph: SplitGraph,
+    /// The split graph timed, or `None`: the dense graph.
+    graph: Option<SplitGraph>,
     engine: &'static str,
 }
 
 impl Daemon {
     fn load(path: &str, batches: &[usize]) -> anyhow::Result<Daemon> {
         let file = std::path::Path::new(path);
-        let (graph, dense) = SplitGraph::of_file(file)
-            .context("--engine daemon times a split graph (<stem>.ego_encoder.onnx, ...)")?;
+        let Some((graph, dense)) = SplitGraph::of_file(file) else {
+            // the dense graph without its split graphs, as a model shipped alone is served
+            let dir = tempfile::tempdir()?;
+            let alone = dir.path().join("deeptrack.onnx");
+            std::fs::copy(file, &alone)?;
+            let model = deeptrack::model::Model::load(&alone, batches)?;
+            let engine =
+                match model.is_split() && model.encoders_in_rust() && model.interaction_in_rust() {
+                    true => "daemon (rust)",
+                    false => "daemon (tract)",
+                };
+            return Ok(Daemon {
+                model,
+                graph: None,
+                engine,
+            });
+        };
         let model = deeptrack::model::Model::load(&dense, batches)?;
         let engine = match graph {
             SplitGraph::Head if model.interaction_in_rust() => "daemon (rust)",
@@ -123,10 +146,43 @@ impl Daemon {
         };
         Ok(Daemon {
             model,
-            graph,
+            graph: Some(graph),
             engine,
         })
     }
+}
+
+/// The dense graph's inputs (`ego_hist`, `nbr_hist`, `nbr_mask`, flat) as the daemon's model inputs:
+/// a slot is occupied where its mask is not zero.
+fn model_inputs(
+    iface: &deeptrack::model::Interface,
+    flat: &[&[f32]],
+    rows: usize,
+) -> anyhow::Result<Vec<deeptrack::model::ModelInput>> {
+    let (h, s) = (iface.hist_len, iface.n_slots());
+    anyhow::ensure!(
+        flat.len() == 3
+            && flat[0].len() == rows * h * 2
+            && flat[1].len() == rows * s * h * 2
+            && flat[2].len() == rows * s,
+        "the dense graph's inputs for {rows} rows"
+    );
+    let hist = |v: &[f32]| -> Vec<[f32; 2]> { v.chunks(2).map(|p| [p[0], p[1]]).collect() };
+    Ok((0..rows)
+        .map(|r| {
+            let mut m = deeptrack::model::ModelInput::empty(iface);
+            m.ego = hist(&flat[0][r * h * 2..(r + 1) * h * 2]);
+            for k in 0..s {
+                let mask = flat[2][r * s + k];
+                if mask != 0.0 {
+                    let at = (r * s + k) * h * 2;
+                    m.nbr[k] = hist(&flat[1][at..at + h * 2]);
+                    m.mask[k] = mask;
+                }
+            }
+            m
+        })
+        .collect())
 }
 
 /// Per-node time of `plan` on `inputs`: the median of repeated runs for each node, summed by

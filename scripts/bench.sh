@@ -28,8 +28,8 @@ if [ "${REFERENCE:-0}" = 1 ]; then
   GRAPHS="$GRAPHS $OUT/reference/deeptrack.ego_encoder.onnx $OUT/reference/deeptrack.nbr_encoder.onnx $OUT/reference/deeptrack.head.onnx"
 fi
 for g in $GRAPHS; do
-  # the shipped split graphs also as the daemon serves them (in Rust), alternately with tract
-  case "$g" in models/deeptrack.*.onnx) ENGINE="--engine daemon" ;; *) ENGINE="" ;; esac
+  # the shipped graphs also as the daemon serves them (in Rust), alternately with tract
+  case "$g" in models/deeptrack*.onnx) ENGINE="--engine daemon" ;; *) ENGINE="" ;; esac
   taskset -c "$CORE" "$TARGET/release/examples/time_graph" "$g" 1,64,256 --json $ENGINE >> "$OUT/tract.jsonl"
 done
 taskset -c "$CORE" $PY -m deeptrack_train.bench --inputs "$OUT/inputs.bin" --tract "$OUT/tract.jsonl" --ckpt "$CKPT"

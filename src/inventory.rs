@@ -76,7 +76,8 @@ pub struct SiteInfo {
 
 #[derive(Debug, Serialize)]
 pub struct Serving {
-    /// `split` (encoders and head, occupied slots only) or `dense` (the whole graph).
+    /// `split` (encoders and head, occupied slots only: the split graphs, or when they are not
+    /// shipped the same parts read from the dense graph) or `dense` (tract runs the whole graph).
     pub graphs: &'static str,
     pub batch_buckets: Vec<usize>,
     pub scene_level: bool,

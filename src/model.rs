@@ -18,6 +18,7 @@ mod weights;
 use decoder::Decoder;
 use encoder::Encoder;
 use interaction::Interaction;
+use weights::Scope;
 
 /// The interface version this daemon implements.
 pub const INTERFACE_VERSION: &str = "deeptrack-interface/1";
@@ -169,9 +170,10 @@ type Plan = Arc<TypedRunnableModel>;
 /// Plans of one graph, one per batch size, ascending.
 type Plans = Vec<(usize, Plan)>;
 
-/// The loaded model: one optimized fixed-batch plan per bucket size, and — when the split graphs
-/// exported beside the model are present — plans for them, so that only occupied neighbour slots are
-/// encoded (about 5 of 39 in dense traffic). Both paths compute the same function (`tests/model.rs`).
+/// The loaded model: one optimized fixed-batch plan per bucket size, and the split path, which
+/// encodes only occupied neighbour slots (about 5 of 39 in dense traffic): from the split graphs
+/// exported beside the model, or, when they are missing, the same parts read from the dense
+/// graph's own initializers. Both paths compute the same function (`tests/model.rs`).
 pub struct Model {
     pub iface: Interface,
     pub metadata: HashMap<String, String>,
@@ -342,18 +344,23 @@ fn load_part(path: &Path, dense_md: &HashMap<String, String>, part: &str) -> Res
         .get("encoding_dim")
         .context("part lacks encoding_dim")?
         .parse()?;
-    let own = match md.get("nbr_frame").map(String::as_str) {
-        None | Some("ego") => false,
-        Some("own") => true,
-        Some(other) => bail!("{}: unknown nbr_frame {other:?}", path.display()),
-    };
     Ok(Part {
+        own_frame: own_frame(&md, path)?,
         graph: onnx.model_for_proto_model(&proto)?,
         proto,
         md,
         enc_dim: c,
-        own_frame: own,
     })
+}
+
+/// Whether a graph's neighbour encoder takes histories in their own frame (`nbr_frame = own`: the
+/// scene-level variant) rather than the ego's.
+fn own_frame(md: &HashMap<String, String>, path: &Path) -> Result<bool> {
+    match md.get("nbr_frame").map(String::as_str) {
+        None | Some("ego") => Ok(false),
+        Some("own") => Ok(true),
+        Some(other) => bail!("{}: unknown nbr_frame {other:?}", path.display()),
+    }
 }
 
 fn plans_for(
@@ -454,12 +461,82 @@ impl Model {
             plans.push((b, m.into_runnable()?));
         }
         let parts = Self::load_parts(path, &metadata, &iface, &buckets, rust)?;
-        Ok(Model {
+        let mut model = Model {
             iface,
             metadata,
             plans,
             parts,
-        })
+        };
+        if model.parts.is_none() && rust == RustParts::ALL {
+            model.parts = model.parts_from_dense(&proto, path)?;
+        }
+        Ok(model)
+    }
+
+    /// The split path read from the dense graph itself, for a model shipped without its split
+    /// graphs: the dense graph's initializers are the three parts' under the export's module names
+    /// (`ego.`, `nbr.`, `head.`). Served only when every part has the form the Rust code knows and the
+    /// whole path agrees with tract running the dense graph on probe inputs (`probe_inputs`); else
+    /// tract runs the dense graph, as before.
+    fn parts_from_dense(
+        &self,
+        proto: &tract_onnx::pb::ModelProto,
+        path: &Path,
+    ) -> Result<Option<Parts>> {
+        let (iface, md) = (&self.iface, &self.metadata);
+        let scope = |prefix, shared| Scope {
+            proto,
+            prefix,
+            shared,
+        };
+        let (h, own) = (iface.hist_len, own_frame(md, path)?);
+        let (Some(ego), Some(nbr)) = (
+            or_tract(Encoder::from_graph(scope("ego.", None), md, h), "encoder"),
+            or_tract(
+                Encoder::from_graph(scope("nbr.", Some("ego.")), md, h),
+                "encoder",
+            ),
+        ) else {
+            return Ok(None);
+        };
+        let c = ego.out_dim();
+        let form = md.get("graph_form").map(String::as_str);
+        let Some((dec, _)) = or_tract(
+            Decoder::from_head(scope("head.", None), form, iface.fut_len),
+            "decoder",
+        ) else {
+            return Ok(None);
+        };
+        let grid = (iface.grid_lanes, iface.grid_cells);
+        let inter = Interaction::from_head(scope("head.", None), grid, c, own, dec.gx_width());
+        let Some(inter) = or_tract(inter, "interaction").filter(|_| nbr.out_dim() == c) else {
+            return Ok(None);
+        };
+        let parts = Parts {
+            ego: EncoderRun::Rust(Box::new(ego)),
+            nbr: EncoderRun::Rust(Box::new(nbr)),
+            head: HeadRun::Rust(Box::new(inter), dec),
+            enc_dim: c,
+            own_frame: own,
+        };
+        let probe = probe_inputs(iface);
+        let flat = |g: Vec<Vec<Gaussian>>| -> Vec<f32> {
+            g.iter()
+                .flatten()
+                .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+                .collect()
+        };
+        let want = flat(self.predict_dense(&probe)?);
+        let got = flat(self.predict_split(&parts, &probe)?);
+        let worst = worst_difference(&want, &got);
+        if worst.is_finite() && worst <= 1e-4 {
+            return Ok(Some(parts));
+        }
+        tracing::warn!(
+            worst,
+            "the Rust parts read from the dense graph disagree with it on the probe; tract runs it"
+        );
+        Ok(None)
     }
 
     /// Loads `<stem>.{ego_encoder,nbr_encoder,head}.onnx` when all three are beside the model.
@@ -493,7 +570,10 @@ impl Model {
         let h = iface.hist_len;
         let facts = |b: usize| vec![vec![b, h, 2]];
         let rust = match rust {
-            true => or_tract(Encoder::from_graph(&part.proto, &part.md, h), "encoder"),
+            true => or_tract(
+                Encoder::from_graph(Scope::whole(&part.proto), &part.md, h),
+                "encoder",
+            ),
             false => None,
         };
         let Some(enc) = rust.filter(|e| e.out_dim() == part.enc_dim) else {
@@ -547,7 +627,7 @@ impl Model {
             .map(String::as_str)
             .filter(|_| rust.decoder);
         let Some((dec, gx)) = or_tract(
-            Decoder::from_head(&head.proto, form, iface.fut_len),
+            Decoder::from_head(Scope::whole(&head.proto), form, iface.fut_len),
             "decoder",
         ) else {
             return Ok(HeadRun::Tract(plans_for(&head.graph, buckets, facts)?));
@@ -560,7 +640,7 @@ impl Model {
         let grid = (iface.grid_lanes, iface.grid_cells);
         let inter = match rust.interaction {
             true => or_tract(
-                Interaction::from_head(&head.proto, grid, c, own, dec.gx_width()),
+                Interaction::from_head(Scope::whole(&head.proto), grid, c, own, dec.gx_width()),
                 "interaction",
             ),
             false => None,
@@ -948,6 +1028,30 @@ fn probe_histories(h: usize, dt: f32, rows: usize) -> Vec<Vec<[f32; 2]>> {
                     ]
                 })
                 .collect()
+        })
+        .collect()
+}
+
+/// Whole inputs for the dense graph's load-time probe: four egos (`probe_histories`' rows without
+/// an offset, which end at the origin as an ego's must) with 2, 5, 8 and 11 occupied slots, each
+/// holding one of the offset rows; the ego's own slot stays empty.
+fn probe_inputs(iface: &Interface) -> Vec<ModelInput> {
+    let (s, rows) = (
+        iface.n_slots(),
+        probe_histories(iface.hist_len, iface.dt_s as f32, 12),
+    );
+    (0..4)
+        .map(|i| {
+            let mut m = ModelInput::empty(iface);
+            m.ego = rows[3 * i].clone();
+            for k in 0..2 + 3 * i {
+                let slot = (7 * k + i) % s;
+                if slot != iface.ego_slot() {
+                    m.nbr[slot] = rows[(3 * k + 2) % rows.len()].clone();
+                    m.mask[slot] = 1.0;
+                }
+            }
+            m
         })
         .collect()
 }

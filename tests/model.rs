@@ -79,6 +79,38 @@ fn faithful_model_is_shipped_too_and_matches_its_test_vectors() {
     assert!(m.is_split() && !m.is_scene_level());
 }
 
+/// The dense graph alone in a folder: the daemon reads the Rust parts from its own initializers
+/// and serves the same numbers as with the split graphs beside it (the same weights, the same code).
+#[test]
+fn a_dense_graph_shipped_alone_is_served_in_rust_with_the_same_numbers() {
+    for (shipped, scene_level) in [(model_path(), true), (faithful_model_path(), false)] {
+        let dir = tempfile::tempdir().unwrap();
+        let alone = dir.path().join("deeptrack.onnx");
+        std::fs::copy(&shipped, &alone).unwrap();
+        std::fs::copy(
+            shipped.with_file_name("test_vectors.json"),
+            dir.path().join("test_vectors.json"),
+        )
+        .unwrap();
+        let m = matches_its_test_vectors(&alone);
+        assert!(
+            m.is_split() && m.encoders_in_rust() && m.interaction_in_rust(),
+            "{}: the Rust parts are read from the dense graph",
+            shipped.display()
+        );
+        assert_eq!(m.is_scene_level(), scene_level);
+        let split = Model::load(&shipped, &[1, 8]).unwrap();
+        let fx = fixture();
+        let inputs: Vec<_> = fx["pairs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| input_from_json(&m.iface, &p["ego_hist"], &p["nbr"]))
+            .collect();
+        assert_eq!(m.predict(&inputs).unwrap(), split.predict(&inputs).unwrap());
+    }
+}
+
 #[test]
 fn split_graphs_compute_the_dense_function() {
     let split = Model::load(&model_path(), &[1, 8, 32]).unwrap();

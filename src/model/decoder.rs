@@ -14,11 +14,10 @@
 //! then checks this decoder against the whole head graph on a probe batch before serving with it,
 //! so a graph of another form falls back to tract for the whole head instead of serving wrong.
 use anyhow::{bail, ensure, Context, Result};
-use tract_onnx::pb::ModelProto;
 use tract_onnx::tract_core::tract_linalg::element_wise::ElementWise;
 use tract_onnx::tract_core::tract_linalg::routines::Func;
 
-use super::weights::{initializer, sgemm_acc, weight};
+use super::weights::{sgemm_acc, Scope};
 
 /// Rows decoded together, which bounds the scratch of a call (a chunk's gates are 64 KiB).
 const CHUNK: usize = 64;
@@ -45,12 +44,12 @@ pub struct Decoder {
 }
 
 /// The name of the tensor written by the only `Add` that takes `b_x`: the input projection `gx`.
-fn gx_tensor(proto: &ModelProto) -> Result<String> {
-    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
-    let adds: Vec<_> = graph
-        .node
+fn gx_tensor(g: Scope) -> Result<String> {
+    let b_x = g.name("b_x");
+    let adds: Vec<_> = g
+        .nodes()?
         .iter()
-        .filter(|n| n.op_type == "Add" && n.input.iter().any(|i| i == "b_x"))
+        .filter(|n| n.op_type == "Add" && n.input.contains(&b_x))
         .collect();
     ensure!(
         adds.len() == 1,
@@ -68,14 +67,14 @@ impl Decoder {
     /// The decoder of a head graph and the name of its `gx` tensor, or `None` when the graph is not
     /// of the form this code knows (`graph_form` other than `fast`: tract then runs the whole head).
     pub fn from_head(
-        proto: &ModelProto,
+        g: Scope,
         graph_form: Option<&str>,
         steps: usize,
     ) -> Result<Option<(Decoder, String)>> {
         if graph_form != Some("fast") {
             return Ok(None);
         }
-        let Some((dims, mut w_hh)) = initializer(proto, "w_hh")? else {
+        let Some((dims, mut w_hh)) = g.initializer("w_hh")? else {
             return Ok(None);
         };
         ensure!(
@@ -86,25 +85,25 @@ impl Decoder {
         for row in w_hh.chunks_mut(4 * hidden) {
             row[3 * hidden..].iter_mut().for_each(|w| *w *= 2.0);
         }
-        let per_step = |name: &str| weight(proto, name, &[1, steps, 1]);
+        let per_step = |name: &str| g.weight(name, &[1, steps, 1]);
         let decoder = Decoder {
             hidden,
             steps,
             w_hh,
-            op_w: weight(proto, "op_w", &[hidden, 5])?,
-            op_b: weight(proto, "op_b", &[5])?,
+            op_w: g.weight("op_w", &[hidden, 5])?,
+            op_b: g.weight("op_b", &[5])?,
             sig_scale: per_step("sig_scale")?,
             sig_floor2: per_step("sig_floor2")?,
             // present exactly when the model adds the constant-velocity prior
-            kin_t: match initializer(proto, "kin_t")? {
+            kin_t: match g.initializer("kin_t")? {
                 Some((d, v)) if d == [1, steps, 1] && v.len() == steps => Some(v),
-                Some((d, _)) => bail!("head initializer kin_t has dims {d:?}"),
+                Some((d, _)) => bail!("head initializer {} has dims {d:?}", g.name("kin_t")),
                 None => None,
             },
             sigmoid: Func::Sigmoid.ew_f32()?,
             tanh: Func::Tanh.ew_f32()?,
         };
-        Ok(Some((decoder, gx_tensor(proto)?)))
+        Ok(Some((decoder, gx_tensor(g)?)))
     }
 
     /// Width of a `gx` row (4H).

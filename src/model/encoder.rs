@@ -15,11 +15,10 @@
 //! with it. A graph of another form (no `graph_form = fast`, an activation other than ReLU, standard
 //! convolutions in the blocks) is left to tract.
 use anyhow::{ensure, Result};
-use tract_onnx::pb::ModelProto;
 use tract_onnx::tract_core::tract_linalg::element_wise::ElementWise;
 use tract_onnx::tract_core::tract_linalg::routines::Func;
 
-use super::weights::{initializer, node_int_attr, sgemm_acc, weight};
+use super::weights::{sgemm_acc, Scope};
 
 /// Histories encoded together: 16 rows are 256 time steps, whose activations (the widest is
 /// [256, 128] floats, 128 KiB) stay within the core's L2 cache. Chunks of 8, 16, 32 and 64 rows
@@ -93,26 +92,27 @@ fn activation(md: &std::collections::HashMap<String, String>) -> String {
 
 impl Block {
     /// Block `name` (`h1`, `h2`) of the graph, or `None` when it has no separable form.
-    fn from_graph(proto: &ModelProto, name: &str) -> Result<Option<Block>> {
-        let Some((pw1_dims, pw1_w)) = initializer(proto, &format!("{name}.pw1.w"))? else {
+    fn from_graph(g: Scope, name: &str) -> Result<Option<Block>> {
+        let Some((pw1_dims, pw1_w)) = g.initializer(&format!("{name}.pw1.w"))? else {
             return Ok(None);
         };
         ensure!(pw1_dims.len() == 2, "{name}.pw1.w dims {pw1_dims:?}");
         let (cin, c) = (pw1_dims[0], pw1_dims[1]);
-        let w = |p: &str, dims: &[usize]| weight(proto, &format!("{name}.{p}"), dims);
-        let (dw_dims, dw) = initializer(proto, &format!("{name}.dw.w"))?
+        let w = |p: &str, dims: &[usize]| g.weight(&format!("{name}.{p}"), dims);
+        let (dw_dims, dw) = g
+            .initializer(&format!("{name}.dw.w"))?
             .ok_or_else(|| anyhow::anyhow!("{name} lacks its depthwise weights"))?;
         ensure!(
             dw_dims.len() == 3 && dw_dims[0] == c && dw_dims[1] == 1,
             "{name}.dw.w dims {dw_dims:?}"
         );
         let k = dw_dims[2];
-        let dil = node_int_attr(proto, "Conv", &format!("{name}.dw.w"), "dilations", 1)?;
+        let dil = g.node_int_attr("Conv", &format!("{name}.dw.w"), "dilations", 1)?;
         ensure!(
             dil.len() == 1 && (1..=64).contains(&dil[0]),
             "{name} dilation {dil:?}"
         );
-        let res = match initializer(proto, &format!("{name}.res.w"))? {
+        let res = match g.initializer(&format!("{name}.res.w"))? {
             Some(_) => Some((w("res.w", &[cin, c])?, w("res.b", &[c])?)),
             None => {
                 ensure!(
@@ -203,15 +203,15 @@ fn relu(x: &mut [f32]) {
 }
 
 impl Attention {
-    fn from_graph(proto: &ModelProto, c: usize) -> Result<Option<Attention>> {
-        if initializer(proto, "att_w.w")?.is_none() {
+    fn from_graph(g: Scope, c: usize) -> Result<Option<Attention>> {
+        if g.initializer("att_w.w")?.is_none() {
             return Ok(None);
         }
         Ok(Some(Attention {
-            w: weight(proto, "att_w.w", &[c, c])?,
-            b: weight(proto, "att_w.b", &[c])?,
-            u: weight(proto, "att_u", &[c, c])?,
-            v: weight(proto, "att_v", &[c, 1])?,
+            w: g.weight("att_w.w", &[c, c])?,
+            b: g.weight("att_w.b", &[c])?,
+            u: g.weight("att_u", &[c, c])?,
+            v: g.weight("att_v", &[c, 1])?,
         }))
     }
 }
@@ -219,14 +219,14 @@ impl Attention {
 impl Encoder {
     /// The encoder of a graph, or `None` when the graph is not of the form this code knows.
     pub fn from_graph(
-        proto: &ModelProto,
+        g: Scope,
         md: &std::collections::HashMap<String, String>,
         steps: usize,
     ) -> Result<Option<Encoder>> {
         if md.get("graph_form").map(String::as_str) != Some("fast") || activation(md) != "relu" {
             return Ok(None);
         }
-        let Some((m_dims, h0_m)) = initializer(proto, "h0.m")? else {
+        let Some((m_dims, h0_m)) = g.initializer("h0.m")? else {
             return Ok(None);
         };
         ensure!(
@@ -234,24 +234,22 @@ impl Encoder {
             "h0.m dims {m_dims:?}"
         );
         let c0 = m_dims[1] / steps;
-        let (Some(h1), Some(h2)) = (
-            Block::from_graph(proto, "h1")?,
-            Block::from_graph(proto, "h2")?,
-        ) else {
+        let (Some(h1), Some(h2)) = (Block::from_graph(g, "h1")?, Block::from_graph(g, "h2")?)
+        else {
             return Ok(None);
         };
         ensure!(h1.cin == c0 && h2.cin == h1.c, "block widths do not chain");
-        let kin_w = match initializer(proto, "kin_w")? {
+        let kin_w = match g.initializer("kin_w")? {
             Some((d, v)) if d.len() == 3 && d[0] == 1 && d[2] == 1 && d[1] <= steps => Some(v),
             Some((d, _)) => anyhow::bail!("kin_w dims {d:?}"),
             None => None,
         };
         Ok(Some(Encoder {
             steps,
-            h0_b: weight(proto, "h0.b", &[steps * c0])?,
+            h0_b: g.weight("h0.b", &[steps * c0])?,
             h0_m,
             c0,
-            attention: Attention::from_graph(proto, h2.c)?,
+            attention: Attention::from_graph(g, h2.c)?,
             blocks: [h1, h2],
             kin_w,
             tanh: Func::Tanh.ew_f32()?,

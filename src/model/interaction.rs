@@ -13,9 +13,8 @@
 //! The weights are the head graph's initializers, read by name (`FastVIAC` and `FastHead` in
 //! `training/deeptrack_train/fast.py`), and the leaky ReLU's slope is read from its nodes.
 use anyhow::{ensure, Context, Result};
-use tract_onnx::pb::ModelProto;
 
-use super::weights::{sgemm_acc, weight};
+use super::weights::{sgemm_acc, Scope};
 
 /// The interaction and input projection of one head graph, laid out for sparse grids.
 pub struct Interaction {
@@ -55,11 +54,10 @@ pub struct Batch<'a> {
     pub offset: Option<&'a [f32]>,
 }
 
-/// The negative slope shared by every `LeakyRelu` node of the graph.
-fn leaky_alpha(proto: &ModelProto) -> Result<Option<f32>> {
-    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
-    let alphas: Vec<f32> = graph
-        .node
+/// The negative slope shared by every `LeakyRelu` node of the graph (only the head has them).
+fn leaky_alpha(g: Scope) -> Result<Option<f32>> {
+    let alphas: Vec<f32> = g
+        .nodes()?
         .iter()
         .filter(|n| n.op_type == "LeakyRelu")
         .map(|n| {
@@ -84,16 +82,16 @@ impl Interaction {
     /// The interaction of a head graph of `graph_form = fast` (`None` when it lacks the known
     /// initializers), for a grid of `lanes` x `cells` slots of `c`-wide encodings.
     pub fn from_head(
-        proto: &ModelProto,
+        g: Scope,
         (lanes, cells): (usize, usize),
         c: usize,
         own: bool,
         gx_width: usize,
     ) -> Result<Option<Interaction>> {
-        let Some((d1, w1_all)) = super::weights::initializer(proto, "inter.w1")? else {
+        let Some((d1, w1_all)) = g.initializer("inter.w1")? else {
             return Ok(None);
         };
-        let Some(alpha) = leaky_alpha(proto)? else {
+        let Some(alpha) = leaky_alpha(g)? else {
             return Ok(None);
         };
         let cin = c + if own { 3 } else { 0 };
@@ -116,11 +114,13 @@ impl Interaction {
                 m
             })
             .collect();
-        let (d2, w2) =
-            super::weights::initializer(proto, "inter.w2")?.context("the head lacks inter.w2")?;
+        let (d2, w2) = g
+            .initializer("inter.w2")?
+            .context("the head lacks inter.w2")?;
         ensure!(d2.len() == 2 && d2[0] == 3 * o1, "inter.w2 dims {d2:?}");
         let o2 = d2[1];
-        let (de, ego_w) = super::weights::initializer(proto, "inter.ego.w")?
+        let (de, ego_w) = g
+            .initializer("inter.ego.w")?
             .context("the head lacks inter.ego.w")?;
         ensure!(de.len() == 2 && de[0] == c, "inter.ego.w dims {de:?}");
         let e = de[1];
@@ -131,17 +131,17 @@ impl Interaction {
             c,
             cin,
             w1,
-            b1: weight(proto, "inter.b1", &[o1])?,
+            b1: g.weight("inter.b1", &[o1])?,
             o1,
             w2,
-            b2: weight(proto, "inter.b2", &[o2])?,
+            b2: g.weight("inter.b2", &[o2])?,
             o2,
-            ego_b: weight(proto, "inter.ego.b", &[e])?,
+            ego_b: g.weight("inter.ego.b", &[e])?,
             ego_w,
             e,
-            w_ego: weight(proto, "w_ego", &[e, gx_width])?,
-            w_soc: weight(proto, "w_soc", &[pooled * o2, gx_width])?,
-            b_x: weight(proto, "b_x", &[gx_width])?,
+            w_ego: g.weight("w_ego", &[e, gx_width])?,
+            w_soc: g.weight("w_soc", &[pooled * o2, gx_width])?,
+            b_x: g.weight("b_x", &[gx_width])?,
             gx_width,
             alpha,
         }))

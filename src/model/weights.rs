@@ -2,21 +2,109 @@
 //!
 //! The decoder (`decoder.rs`) and the encoders (`encoder.rs`) run a split graph's function outside
 //! tract from the graph's own initializers, read here by name; their numbers never come from
-//! anywhere but the shipped file. `sgemm_acc` is the checked wrapper of `matrixmultiply`'s sgemm
+//! anywhere but the shipped file: a split graph or, when only it is shipped, the dense graph
+//! ([`Scope`]). `sgemm_acc` is the checked wrapper of `matrixmultiply`'s sgemm
 //! (the reference the floor bench measures) that both use.
 use anyhow::{bail, ensure, Context, Result};
-use tract_onnx::pb::{ModelProto, TensorProto};
+use tract_onnx::pb::{ModelProto, NodeProto, TensorProto};
 
-/// A float initializer of the graph by name, with its dims.
-pub fn initializer(proto: &ModelProto, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
-    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
-    let Some(t) = graph.initializer.iter().find(|t| t.name == name) else {
-        return Ok(None);
-    };
-    Ok(Some((
-        t.dims.iter().map(|&d| d as usize).collect(),
-        floats(t)?,
-    )))
+/// One part's names in a graph. A split graph's initializers are its own (`prefix` ""); the dense
+/// graph holds all three parts' under the export's module names (`ego.`, `nbr.`, `head.`), so the
+/// Rust parts can be read from either file.
+/// The exporter stores a constant that two parts share (the encoders' velocity kernel `kin_w`)
+/// once, under the first part's name: `shared` is where to look for a name this part lacks.
+#[derive(Clone, Copy)]
+pub struct Scope<'a> {
+    pub proto: &'a ModelProto,
+    pub prefix: &'a str,
+    pub shared: Option<&'a str>,
+}
+
+impl<'a> Scope<'a> {
+    /// A split graph's own initializers.
+    pub fn whole(proto: &'a ModelProto) -> Scope<'a> {
+        Scope {
+            proto,
+            prefix: "",
+            shared: None,
+        }
+    }
+
+    /// The full name of this part's `name`.
+    pub fn name(&self, name: &str) -> String {
+        format!("{}{name}", self.prefix)
+    }
+
+    /// The graph's nodes (of every part).
+    pub fn nodes(&self) -> Result<&'a [NodeProto]> {
+        let graph = self
+            .proto
+            .graph
+            .as_ref()
+            .context("ONNX model without a graph")?;
+        Ok(&graph.node)
+    }
+
+    /// A float initializer of this part by name, with its dims.
+    pub fn initializer(&self, name: &str) -> Result<Option<(Vec<usize>, Vec<f32>)>> {
+        let graph = self
+            .proto
+            .graph
+            .as_ref()
+            .context("ONNX model without a graph")?;
+        let find = |prefix: &str| {
+            let full = format!("{prefix}{name}");
+            graph.initializer.iter().find(|t| t.name == full)
+        };
+        let Some(t) = find(self.prefix).or_else(|| self.shared.and_then(find)) else {
+            return Ok(None);
+        };
+        Ok(Some((
+            t.dims.iter().map(|&d| d as usize).collect(),
+            floats(t)?,
+        )))
+    }
+
+    /// The initializer `name` with exactly the dims `dims`.
+    pub fn weight(&self, name: &str, dims: &[usize]) -> Result<Vec<f32>> {
+        match self.initializer(name)? {
+            Some((d, v)) if d == dims && v.len() == dims.iter().product::<usize>() => Ok(v),
+            Some((d, _)) => bail!(
+                "initializer {} has dims {d:?}, expected {dims:?}",
+                self.name(name)
+            ),
+            None => bail!("the graph lacks the initializer {}", self.name(name)),
+        }
+    }
+
+    /// The integer attribute `attr` of the only node of type `op` that takes this part's input
+    /// `input`, or `default` when that node does not set it (ONNX defaults, e.g. a convolution's
+    /// dilation 1).
+    pub fn node_int_attr(
+        &self,
+        op: &str,
+        input: &str,
+        attr: &str,
+        default: i64,
+    ) -> Result<Vec<i64>> {
+        let full = self.name(input);
+        let nodes: Vec<_> = self
+            .nodes()?
+            .iter()
+            .filter(|n| n.op_type == op && n.input.contains(&full))
+            .collect();
+        ensure!(
+            nodes.len() == 1,
+            "{} {op} nodes take {full}, expected one",
+            nodes.len()
+        );
+        Ok(nodes[0]
+            .attribute
+            .iter()
+            .find(|a| a.name == attr)
+            .map(|a| a.ints.clone())
+            .unwrap_or_else(|| vec![default]))
+    }
 }
 
 fn floats(t: &TensorProto) -> Result<Vec<f32>> {
@@ -33,43 +121,6 @@ fn floats(t: &TensorProto) -> Result<Vec<f32>> {
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
         .collect())
-}
-
-/// The initializer `name` with exactly the dims `dims`.
-pub fn weight(proto: &ModelProto, name: &str, dims: &[usize]) -> Result<Vec<f32>> {
-    match initializer(proto, name)? {
-        Some((d, v)) if d == dims && v.len() == dims.iter().product::<usize>() => Ok(v),
-        Some((d, _)) => bail!("initializer {name} has dims {d:?}, expected {dims:?}"),
-        None => bail!("the graph lacks the initializer {name}"),
-    }
-}
-
-/// The integer attribute `attr` of the only node of type `op` that takes the input `input`, or
-/// `default` when that node does not set it (ONNX defaults, e.g. a convolution's dilation 1).
-pub fn node_int_attr(
-    proto: &ModelProto,
-    op: &str,
-    input: &str,
-    attr: &str,
-    default: i64,
-) -> Result<Vec<i64>> {
-    let graph = proto.graph.as_ref().context("ONNX model without a graph")?;
-    let nodes: Vec<_> = graph
-        .node
-        .iter()
-        .filter(|n| n.op_type == op && n.input.iter().any(|i| i == input))
-        .collect();
-    ensure!(
-        nodes.len() == 1,
-        "{} {op} nodes take {input}, expected one",
-        nodes.len()
-    );
-    Ok(nodes[0]
-        .attribute
-        .iter()
-        .find(|a| a.name == attr)
-        .map(|a| a.ints.clone())
-        .unwrap_or_else(|| vec![default]))
 }
 
 /// `c += a b` for row-major `a` [m, k] (row stride `rsa`; rows may overlap, `a` is only read), `b`
