@@ -23,7 +23,10 @@
 //! `log scale += rate / 10 * (outside - 0.05 * observed)`, at most `±rate` a tick, within
 //! `[min_scale, max_scale]` (a stochastic-approximation quantile tracker: the scale settles where
 //! 95 % of the live points fall inside, at a pace set per point, so that a few vehicles calibrate
-//! as surely as many, only slower).
+//! as surely as many, only slower). Where fewer than 10 points a tick are scored (a sparse stream,
+//! such as US-101's shared tracks, about one a tick and horizon), each point moves the scale
+//! `10 / points a tick` times as far, at most 4x: that stream's scale then settles in tens of
+//! seconds instead of minutes, and a tick still moves it by at most `rate`.
 //!
 //! **What can move it.** Only vehicles of `clock`-role sources train the weights and the scale
 //! (the caller's `trains`). One tick moves a log-weight by at most `eta * max_gradient` and a
@@ -51,6 +54,9 @@ const STATE_VERSION: u32 = 2;
 
 /// The number of points a tick that move the calibration by its whole rate.
 const CALIBRATION_POINTS: f64 = 10.0;
+
+/// The most a point of a sparse stream's calibration counts, in points (see the module doc).
+const SPARSE_BOOST: f64 = 4.0;
 
 /// One regime's weights: per horizon, per expert.
 pub type Weights = [[f64; EXPERTS]; HORIZONS];
@@ -109,6 +115,8 @@ pub struct Mixture {
     err2: [(f64, u32); HORIZONS],
     /// Per horizon this tick: served points outside the 95 % ellipse, and observed.
     outside: [(u32, u32); HORIZONS],
+    /// Per horizon: the points observed a tick, averaged over the last some 20 ticks.
+    points_a_tick: [f64; HORIZONS],
     /// What the saved state must match: the model's sha-256 and this config.
     pub model_sha256: String,
     last_save_s: f64,
@@ -129,6 +137,7 @@ impl Mixture {
             pending: vec![[Pending::default(); HORIZONS]; regimes],
             err2: [(0.0, 0); HORIZONS],
             outside: [(0, 0); HORIZONS],
+            points_a_tick: [CALIBRATION_POINTS; HORIZONS],
             model_sha256: model_sha256.into(),
             last_save_s: f64::NAN,
         }
@@ -247,11 +256,14 @@ impl Mixture {
                 };
             }
             let (out, n) = std::mem::take(&mut self.outside[h]);
+            let pace = &mut self.points_a_tick[h];
+            *pace = 0.95 * *pace + 0.05 * n as f64;
             if n > 0 && self.cfg.calibrate {
                 // each point moves log(scale) by rate / 10 (up if outside, a twentieth of that
-                // down if inside), a tick by at most the rate
+                // down if inside), up to 4x that on a sparse stream; a tick by at most the rate
                 let rate = self.cfg.calibration_rate;
-                let push = (out as f64 - 0.05 * n as f64) * rate / CALIBRATION_POINTS;
+                let boost = (CALIBRATION_POINTS / pace.max(1e-3)).clamp(1.0, SPARSE_BOOST);
+                let push = (out as f64 - 0.05 * n as f64) * boost * rate / CALIBRATION_POINTS;
                 let s = &mut self.learned.sigma_scale[h];
                 *s = (*s * push.clamp(-rate, rate).exp())
                     .clamp(self.cfg.min_scale, self.cfg.max_scale);
@@ -340,6 +352,7 @@ impl Mixture {
             .for_each(|p| *p = [Pending::default(); HORIZONS]);
         self.err2 = [(0.0, 0); HORIZONS];
         self.outside = [(0, 0); HORIZONS];
+        self.points_a_tick = [CALIBRATION_POINTS; HORIZONS];
     }
 }
 
@@ -524,6 +537,60 @@ mod tests {
             );
         }
         assert!(m.learned.sigma_scale.iter().all(|&s| s < 1.0));
+    }
+
+    /// `ticks` ticks of `per_tick` vehicles whose experts all say (0, 100) with sigma 1 m and whose
+    /// truth scatters uniformly with standard deviation `spread` a side. Returns the served points'
+    /// share inside the 95 % ellipse at 5 s.
+    fn scatter(m: &mut Mixture, ticks: usize, per_tick: usize, spread: f64) -> f64 {
+        let mut seed = 11u64;
+        let mut noise = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 2.0 * 3f64.sqrt() * spread
+        };
+        let pts = [pt(0.0, 100.0, 1.0); EXPERTS];
+        let (h, mut inside) = (HORIZONS - 1, 0);
+        for _ in 0..ticks {
+            for _ in 0..per_tick {
+                let truth = (noise(), 100.0 + noise());
+                let served = mix(&pts, &m.learned.weights[0][h], m.scale_at(5.0));
+                let m2 =
+                    PointError::of((served.x, served.y), (served.sx, served.sy), 0.0, truth).m2;
+                inside += usize::from(m2 <= CHI2_95);
+                m.observe(0, h, &pts, &served, truth, true);
+            }
+            m.step();
+        }
+        inside as f64 / (ticks * per_tick).max(1) as f64
+    }
+
+    #[test]
+    fn a_sparse_stream_follows_a_change_in_tens_of_seconds_and_holds_95_percent() {
+        // one scored point a tick (a sparse real stream): a clean road first, then one whose
+        // errors are three times as wide
+        let mut m = mixture();
+        scatter(&mut m, 1500, 1, 0.3);
+        let clean = m.learned.sigma_scale[HORIZONS - 1];
+        assert!(
+            (0.93..=0.97).contains(&scatter(&mut m, 3000, 1, 0.3)),
+            "{clean}"
+        );
+        // 60 s at 5 Hz after the change, the scale has come most of the way (threefold)
+        scatter(&mut m, 300, 1, 0.9);
+        let wide = m.learned.sigma_scale[HORIZONS - 1];
+        assert!(wide > 2.5 * clean, "{clean} -> {wide}");
+        let share = scatter(&mut m, 3000, 1, 0.9);
+        assert!((0.93..=0.97).contains(&share), "{share}, scale {wide}");
+        // one tick moves the scale by at most the rate, however many points and wherever they are
+        let before = m.learned.sigma_scale[HORIZONS - 1];
+        scatter(&mut m, 1, 1000, 30.0);
+        let moved = (m.learned.sigma_scale[HORIZONS - 1] / before).ln();
+        assert!(
+            moved > 0.0 && moved <= m.cfg.calibration_rate + 1e-12,
+            "{moved}"
+        );
     }
 
     #[test]
