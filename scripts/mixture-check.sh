@@ -8,7 +8,9 @@
 #   fresh then the next 300 s warm;
 # - the SUMO window again in 30 s pieces from a fresh mixture: the warm-up curve;
 # - one daemon that replays the SUMO window and then the US-101 second half, against the second
-#   half after its own first half (does a change of road cost the second recording anything?).
+#   half after its own first half (does a change of road cost the second recording anything?);
+# - the SUMO windows again with tracker noise (`--faults $NOISE`: a drifting track error and white
+#   noise on every position; the live scores compare with the noisy positions the daemon sees).
 # Each line: RMSE at 1/2/3/4/5 s of what was served and, from the daemon's live scores of the same
 # predictions, of each expert; the served share inside the 95 % ellipse.
 set -euo pipefail
@@ -55,6 +57,11 @@ start sequence
 run seq_sumo "$HOLDOUT" --fresh --from-s 300 --duration-s 300
 run seq_us101_p2 $US --from-s 900
 stop
+NOISE=${NOISE:-drift_m=0.2,noise_m=0.05}
+start noisy
+run sumo_noisy_a "$HOLDOUT" --fresh --from-s 300 --duration-s 300 --faults "$NOISE"
+run sumo_noisy_b "$HOLDOUT" --from-s 600 --duration-s 300 --faults "$NOISE"
+stop
 $PY - "$OUT" <<'PYEOF'
 import json, sys
 o = sys.argv[1]
@@ -71,7 +78,7 @@ print("|---|---|---|---|---|---|---|---|---|---|")
 for mode in ("mixture", "fallback"):
     for run in ("us101_p1", "us101_p2", "sumo_a", "sumo_b"):
         line(f"{run}_{mode}")
-line("seq_sumo"); line("seq_us101_p2")
+line("seq_sumo"); line("seq_us101_p2"); line("sumo_noisy_a"); line("sumo_noisy_b")
 print("\nwarm-up on the SUMO scene, 30 s windows from a fresh mixture: served vs the best expert (%)")
 for k in range(10):
     l = json.load(open(f"{o}/warmup_{k}.json"))["live"]

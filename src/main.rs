@@ -73,7 +73,8 @@ struct ReplayCli {
     #[arg(long)]
     site_config: Option<PathBuf>,
     /// Inject tracker faults, e.g. drop=0.1,swap=0.01,jitter_ms=50,delay_ms=300 (keys: drop, burst,
-    /// swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed); scored against the clean recording.
+    /// swap, swap_radius_m, jitter_ms, delay_ms, delay_share, noise_m, drift_m, drift_tau_s, seed);
+    /// scored against the clean recording.
     #[arg(long)]
     faults: Option<String>,
     /// Reset the daemon's mixture first (weights and calibration start over; needs the clock role).

@@ -7,7 +7,12 @@
 //! - `jitter_ms`: each sample reaches the daemon 0..jitter_ms late (uniform; timestamps are right,
 //!   the delivery order is not);
 //! - `delay_ms`: a share `delay_share` (default 0.05) of samples is held back this long on top;
-//! - `seed` (default 1): the same seed gives the same faults (a ChaCha8 stream).
+//! - `noise_m`: white position noise, this standard deviation in metres on each axis, every sample;
+//! - `drift_m`: position error that wanders as a tracker's does (a first-order Gauss-Markov process
+//!   per vehicle, stationary standard deviation `drift_m` on each axis, time constant
+//!   `drift_tau_s`, default 1.5 s): what a Kalman-filtered track does, which white noise does not;
+//! - `seed` (default 1): the same seed gives the same faults (a ChaCha8 stream; the position noise
+//!   draws from a stream of its own, so adding it leaves the other faults as they were).
 //!
 //! The replay scores the predictions against the clean recording: a prediction published under a
 //! tracker id at `t0` is the vehicle that held that id at `t0` ([`Injected::owner`]).
@@ -31,6 +36,9 @@ pub struct Faults {
     pub jitter_ms: f64,
     pub delay_ms: f64,
     pub delay_share: f64,
+    pub noise_m: f64,
+    pub drift_m: f64,
+    pub drift_tau_s: f64,
     pub seed: u64,
 }
 
@@ -44,6 +52,9 @@ impl Default for Faults {
             jitter_ms: 0.0,
             delay_ms: 0.0,
             delay_share: 0.05,
+            noise_m: 0.0,
+            drift_m: 0.0,
+            drift_tau_s: 1.5,
             seed: 1,
         }
     }
@@ -72,12 +83,16 @@ impl std::str::FromStr for Faults {
                 "jitter_ms" if x <= 60_000.0 => f.jitter_ms = x,
                 "delay_ms" if x <= 60_000.0 => f.delay_ms = x,
                 "delay_share" if x <= 1.0 => f.delay_share = x,
+                "noise_m" if x <= 100.0 => f.noise_m = x,
+                "drift_m" if x <= 100.0 => f.drift_m = x,
+                "drift_tau_s" if (0.01..=3600.0).contains(&x) => f.drift_tau_s = x,
                 "seed" => f.seed = x as u64,
-                "drop" | "burst" | "swap" | "jitter_ms" | "delay_ms" | "delay_share" => {
-                    bail!("--faults {k} = {x} is out of range (drop < 1, burst >= 1, swap and delay_share <= 1, *_ms <= 60000)")
+                "drop" | "burst" | "swap" | "jitter_ms" | "delay_ms" | "delay_share" | "noise_m"
+                | "drift_m" | "drift_tau_s" => {
+                    bail!("--faults {k} = {x} is out of range (drop < 1, burst >= 1, swap and delay_share <= 1, *_ms <= 60000, noise_m and drift_m <= 100, drift_tau_s 0.01..3600)")
                 }
                 other => bail!(
-                    "--faults: unknown key {other:?} (drop, burst, swap, swap_radius_m, jitter_ms, delay_ms, delay_share, seed)"
+                    "--faults: unknown key {other:?} (drop, burst, swap, swap_radius_m, jitter_ms, delay_ms, delay_share, noise_m, drift_m, drift_tau_s, seed)"
                 ),
             }
         }
@@ -92,6 +107,8 @@ pub struct FaultStats {
     pub dropped: usize,
     pub swaps: usize,
     pub delayed: usize,
+    /// Samples sent with a position error.
+    pub displaced: usize,
 }
 
 /// A recording with faults: what is sent (in delivery order) and who held each tracker id when.
@@ -166,6 +183,9 @@ struct Injector<'a> {
     dropping: HashMap<i64, bool>,
     stats: FaultStats,
     sends: Vec<(f64, Row)>,
+    /// The position noise's own stream, and each true vehicle's drift (x, y) and its time.
+    noise_rng: ChaCha8Rng,
+    drift: HashMap<i64, (f64, f64, f64)>,
     /// A burst of mean length B frames starts with p / (B (1 - p)), so that a share p is dropped.
     p_start: f64,
     p_stay: f64,
@@ -186,6 +206,8 @@ impl<'a> Injector<'a> {
             dropping: HashMap::new(),
             stats: FaultStats::default(),
             sends: Vec::with_capacity(n),
+            noise_rng: ChaCha8Rng::seed_from_u64(f.seed ^ 0x6e6f_6973_655f_6d00),
+            drift: HashMap::new(),
             p_start,
             p_stay: 1.0 - 1.0 / f.burst,
         }
@@ -245,8 +267,47 @@ impl<'a> Injector<'a> {
             }
             let mut row = r.clone();
             row.id = self.ext(r.id);
+            self.displace(&mut row, r.id);
             self.sends.push((arrival, row));
         }
+    }
+
+    /// The position error of true vehicle `id`'s sample `row`: its drift, stepped from its last
+    /// sample (`phi = exp(-dt / tau)`, the innovation keeping the stationary deviation), plus white
+    /// noise; the same offset on the world position, where there is one (the error is isotropic).
+    fn displace(&mut self, row: &mut Row, id: i64) {
+        let (white, drift) = (self.f.noise_m, self.f.drift_m);
+        if white <= 0.0 && drift <= 0.0 {
+            return;
+        }
+        let gauss = |rng: &mut ChaCha8Rng| {
+            // Box-Muller from two uniforms in (0, 1]
+            let (u, v) = (1.0 - rng.random::<f64>(), rng.random::<f64>());
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let (mut dx, mut dy) = (0.0, 0.0);
+        if drift > 0.0 {
+            let rng = &mut self.noise_rng;
+            let d = match self.drift.get(&id) {
+                Some(&(x, y, t)) => {
+                    let phi = (-(row.t - t).abs() / self.f.drift_tau_s).exp();
+                    let k = drift * (1.0 - phi * phi).sqrt();
+                    (phi * x + k * gauss(rng), phi * y + k * gauss(rng), row.t)
+                }
+                None => (drift * gauss(rng), drift * gauss(rng), row.t),
+            };
+            self.drift.insert(id, d);
+            (dx, dy) = (d.0, d.1);
+        }
+        if white > 0.0 {
+            dx += white * gauss(&mut self.noise_rng);
+            dy += white * gauss(&mut self.noise_rng);
+        }
+        (row.x, row.y) = (row.x + dx, row.y + dy);
+        if let Some((wx, wy)) = &mut row.world {
+            (*wx, *wy) = (*wx + dx, *wy + dy);
+        }
+        self.stats.displaced += 1;
     }
 }
 
@@ -317,6 +378,49 @@ mod tests {
         let mut seen = std::collections::HashSet::new();
         for (_, row) in &inj.sends {
             assert!(seen.insert((row.id, (row.t * 10.0).round() as i64)));
+        }
+    }
+
+    #[test]
+    fn position_noise_has_the_asked_spread_and_drift_wanders_slowly() {
+        let r = rows(20, 3000);
+        let clean = inject(&r, &Faults::default());
+        let f: Faults = "noise_m=0.2,drift_m=0.5,drift_tau_s=1.5,seed=5"
+            .parse()
+            .unwrap();
+        let inj = inject(&r, &f);
+        assert_eq!(inj.stats.displaced, r.len());
+        // sends are in the recording's order here (no jitter): the errors, per vehicle
+        let mut errs: HashMap<i64, Vec<(f64, f64)>> = HashMap::new();
+        for ((_, a), (_, b)) in inj.sends.iter().zip(&clean.sends) {
+            assert_eq!((a.id, a.t), (b.id, b.t));
+            errs.entry(a.id).or_default().push((a.x - b.x, a.y - b.y));
+        }
+        let all: Vec<f64> = errs.values().flatten().flat_map(|e| [e.0, e.1]).collect();
+        let sd = (all.iter().map(|e| e * e).sum::<f64>() / all.len() as f64).sqrt();
+        // white 0.2 and drift 0.5 add in variance: 0.539
+        assert!((sd - 0.539).abs() < 0.03, "{sd}");
+        // 0.1 s apart the drift has barely moved (phi = 0.936), the white noise has not: the
+        // error of consecutive samples correlates with 0.936 * 0.25 / 0.29 = 0.81
+        let (mut num, mut den) = (0.0, 0.0);
+        for e in errs.values() {
+            for w in e.windows(2) {
+                num += w[0].0 * w[1].0;
+                den += w[0].0 * w[0].0;
+            }
+        }
+        assert!((num / den - 0.81).abs() < 0.04, "{}", num / den);
+        // the other faults draw from their own stream: adding noise leaves the drops as they were
+        let a = inject(&r, &"drop=0.1,seed=5".parse().unwrap());
+        let b = inject(&r, &"drop=0.1,noise_m=0.2,seed=5".parse().unwrap());
+        assert_eq!(a.stats.dropped, b.stats.dropped);
+        assert!(a
+            .sends
+            .iter()
+            .zip(&b.sends)
+            .all(|(x, y)| (x.1.id, x.1.t) == (y.1.id, y.1.t)));
+        for bad in ["noise_m=-1", "drift_m=1000", "drift_tau_s=0"] {
+            assert!(bad.parse::<Faults>().is_err(), "{bad}");
         }
     }
 

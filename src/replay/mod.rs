@@ -14,7 +14,7 @@
 //! send, through the daemon's site map, and are scored as the same frames sent as JSON.
 //!
 //! With `--faults` ([`faults`]) the recording is sent with tracker faults (drops, id swaps, delivery
-//! jitter and delay) and still scored against the clean recording. The daemon's own live scores
+//! jitter and delay, position noise) and still scored against the clean recording. The daemon's own live scores
 //! (`GET /v1/quality`, read before and after) are reported beside the replay's.
 
 pub mod alerts;
@@ -445,8 +445,9 @@ pub fn table(r: &Report) -> String {
     }
     if let (Some(f), Some(st)) = (&r.faults, &r.fault_stats) {
         s += &format!(
-            "  faults: drop {} (burst {}), swap {}, jitter {} ms, delay {} ms for {}: {} of {} samples dropped, {} swaps, {} delayed\n",
-            f.drop, f.burst, f.swap, f.jitter_ms, f.delay_ms, f.delay_share, st.dropped, st.samples, st.swaps, st.delayed
+            "  faults: drop {} (burst {}), swap {}, jitter {} ms, delay {} ms for {}, position noise {} m white + {} m drift ({} s): {} of {} samples dropped, {} swaps, {} delayed, {} displaced\n",
+            f.drop, f.burst, f.swap, f.jitter_ms, f.delay_ms, f.delay_share, f.noise_m, f.drift_m, f.drift_tau_s,
+            st.dropped, st.samples, st.swaps, st.delayed, st.displaced
         );
     }
     if let Some(a) = &r.alerts {
