@@ -521,10 +521,7 @@ impl Model {
         };
         let probe = probe_inputs(iface);
         let flat = |g: Vec<Vec<Gaussian>>| -> Vec<f32> {
-            g.iter()
-                .flatten()
-                .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
-                .collect()
+            g.iter().flatten().flat_map(Gaussian::fields).collect()
         };
         let want = flat(self.predict_dense(&probe)?);
         let got = flat(self.predict_split(&parts, &probe)?);
@@ -1152,6 +1149,14 @@ fn gaussian(o: &[f32]) -> Gaussian {
         sigma_x: o[2],
         sigma_y: o[3],
         rho: o[4],
+    }
+}
+
+impl Gaussian {
+    /// The five numbers in the graphs' order (`pred_fields`: mu_x, mu_y, sigma_x, sigma_y, rho),
+    /// the inverse of reading a `pred` row.
+    pub fn fields(&self) -> [f32; 5] {
+        [self.mu_x, self.mu_y, self.sigma_x, self.sigma_y, self.rho]
     }
 }
 

@@ -10,7 +10,7 @@ mod measure;
 use std::collections::HashMap;
 
 use common::*;
-use deeptrack::model::{read_metadata, Interface, Model};
+use deeptrack::model::{read_metadata, Gaussian, Interface, Model};
 use serde_json::Value;
 
 /// Loads `path` and checks it against the test vectors exported beside it, one by one and batched.
@@ -42,11 +42,7 @@ fn matches_its_test_vectors(path: &std::path::Path) -> Model {
             let mut got = Vec::new();
             for part in inputs.chunks(chunk) {
                 for steps in m.predict(part).unwrap() {
-                    got.extend(
-                        steps
-                            .iter()
-                            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho]),
-                    );
+                    got.extend(steps.iter().flat_map(Gaussian::fields));
                 }
             }
             // the vectors hold torch's float64 result. A float32 evaluation cannot be closer to it
@@ -79,6 +75,17 @@ fn faithful_model_is_shipped_too_and_matches_its_test_vectors() {
     assert!(m.is_split() && !m.is_scene_level());
 }
 
+/// Every pair of the parity fixture as a model input.
+fn fixture_inputs(iface: &Interface) -> Vec<deeptrack::model::ModelInput> {
+    let fx = fixture();
+    fx["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| input_from_json(iface, &p["ego_hist"], &p["nbr"]))
+        .collect()
+}
+
 /// The dense graph alone in a folder: the daemon reads the Rust parts from its own initializers
 /// and serves the same numbers as with the split graphs beside it (the same weights, the same code).
 #[test]
@@ -100,13 +107,7 @@ fn a_dense_graph_shipped_alone_is_served_in_rust_with_the_same_numbers() {
         );
         assert_eq!(m.is_scene_level(), scene_level);
         let split = Model::load(&shipped, &[1, 8]).unwrap();
-        let fx = fixture();
-        let inputs: Vec<_> = fx["pairs"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| input_from_json(&m.iface, &p["ego_hist"], &p["nbr"]))
-            .collect();
+        let inputs = fixture_inputs(&m.iface);
         assert_eq!(m.predict(&inputs).unwrap(), split.predict(&inputs).unwrap());
     }
 }
@@ -122,19 +123,13 @@ fn split_graphs_compute_the_dense_function() {
         .unwrap()
         .dense_only();
     // every pair of the parity fixture, in one batch (mixed neighbour counts, padding)
-    let fx = fixture();
-    let inputs: Vec<_> = fx["pairs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|p| input_from_json(&split.iface, &p["ego_hist"], &p["nbr"]))
-        .collect();
+    let inputs = fixture_inputs(&split.iface);
     let flat = |m: &Model| -> Vec<f32> {
         m.predict(&inputs)
             .unwrap()
             .iter()
             .flatten()
-            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+            .flat_map(Gaussian::fields)
             .collect()
     };
     let d = max_abs_diff(&flat(&split), &flat(&dense));
@@ -235,7 +230,7 @@ fn whole_tick_split_equals_dense(path: &std::path::Path) {
             .unwrap()
             .iter()
             .flatten()
-            .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
+            .flat_map(Gaussian::fields)
             .collect()
     };
     let want = flat(&dense, &job.inputs);

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use common::*;
 use deeptrack::ingest::{self, Update};
-use deeptrack::model::Model;
+use deeptrack::model::{Gaussian, Model};
 use deeptrack::scene::{Scene, TickJob};
 
 fn run_scene(model: &Model) -> BTreeMap<i64, TickJob> {
@@ -162,11 +162,7 @@ fn tract_outputs_equal_the_fixture() {
         want.extend(as_f32s(&p["pred"]));
     }
     let out = model.predict(&inputs).unwrap();
-    let got: Vec<f32> = out
-        .iter()
-        .flatten()
-        .flat_map(|g| [g.mu_x, g.mu_y, g.sigma_x, g.sigma_y, g.rho])
-        .collect();
+    let got: Vec<f32> = out.iter().flatten().flat_map(Gaussian::fields).collect();
     let d = max_abs_diff(&got, &want);
     assert!(d < 1e-4, "tract vs fixture: max |diff| {d}");
 }
