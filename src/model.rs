@@ -1327,6 +1327,32 @@ mod tests {
         }
     }
 
+    /// The dense graph's Rust parts are served only as the graph tract runs: read from a graph
+    /// whose weight differs from the plans' (a decoder bias moved by 0.01), that lacks a weight the
+    /// Rust code reads, or without the encoders' shared velocity kernel, they are refused (tract
+    /// then runs the dense graph), not served and not an error.
+    #[test]
+    fn the_dense_graphs_rust_parts_serve_only_what_agrees_with_it() {
+        let dense = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/deeptrack.onnx");
+        let model = Model::load(&dense, &[1, 8]).unwrap().dense_only();
+        let (proto, _) = read_proto(&dense).unwrap();
+        let served =
+            |p: &tract_onnx::pb::ModelProto| model.parts_from_dense(p, &dense).unwrap().is_some();
+        assert!(served(&proto), "the shipped dense graph has the known form");
+        let mut moved = proto.clone();
+        let t = (moved.graph.as_mut().unwrap().initializer.iter_mut())
+            .find(|t| t.name == "head.op_b")
+            .unwrap();
+        let x = f32::from_le_bytes(t.raw_data[..4].try_into().unwrap()) + 0.01;
+        t.raw_data[..4].copy_from_slice(&x.to_le_bytes());
+        assert!(!served(&moved), "parts that disagree with the graph");
+        for gone in ["nbr.h1.dw.b", "ego.kin_w", "head.w_hh", "head.inter.w1"] {
+            let mut lacking = proto.clone();
+            (lacking.graph.as_mut().unwrap().initializer).retain(|t| t.name != gone);
+            assert!(!served(&lacking), "a dense graph without {gone}");
+        }
+    }
+
     /// A split graph's file names its part and the model beside it: the inverse of `part_path`.
     #[test]
     fn a_split_graph_file_names_its_part_and_model() {
