@@ -55,6 +55,7 @@ done
 stop
 start sequence
 run seq_sumo "$HOLDOUT" --fresh --from-s 300 --duration-s 300
+curl -s $URL/v1/quality > "$OUT/seq_sumo_quality.json"
 run seq_us101_p2 $US --from-s 900
 stop
 NOISE=${NOISE:-drift_m=0.2,noise_m=0.05}
@@ -86,6 +87,8 @@ for k in range(10):
     print(f"  {30 * k:>3}-{30 * k + 30} s: {f([100 * (s / b - 1) for s, b in zip(l['rmse_m'], best)])}, inside 95 % {f(l['inside_95'])}")
 a, b = (json.load(open(f"{o}/{n}.json"))["live"]["rmse_m"] for n in ("us101_p2_mixture", "seq_us101_p2"))
 print("US-101 second half after the SUMO window vs after its own first half (%):", f([100 * (y / x - 1) for x, y in zip(a, b)]))
+print("sigma scale after the SUMO window (what the US-101 half then starts from):",
+      json.load(open(f"{o}/seq_sumo_quality.json"))["mixture"]["sigma_scale"])
 m = json.load(open(f"{o}/us101_quality_mixture.json"))["mixture"]
 print("US-101 after both halves: sigma scale", m["sigma_scale"], "steps", m["steps"])
 for r in m["regimes"]:

@@ -23,8 +23,8 @@
 //! `log scale += rate / 10 * (outside - 0.05 * observed)`, at most `±rate` a tick, within
 //! `[min_scale, max_scale]` (a stochastic-approximation quantile tracker: the scale settles where
 //! 95 % of the live points fall inside, at a pace set per point, so that a few vehicles calibrate
-//! as surely as many, only slower). Where fewer than 10 points a tick are scored (a sparse stream,
-//! such as US-101's shared tracks, about one a tick and horizon), each point moves the scale
+//! as surely as many, only slower). Where fewer than 10 points a tick are scored (a sparse stream:
+//! US-101's shared tracks give 1-4 a tick and horizon), each point moves the scale
 //! `10 / points a tick` times as far, at most 4x: that stream's scale then settles in tens of
 //! seconds instead of minutes, and a tick still moves it by at most `rate`.
 //!
