@@ -340,7 +340,8 @@ pub struct FallbackInfo {
     pub states: Vec<ScopeState>,
 }
 
-/// One regime's mixture weights at 1..5 s, per expert.
+/// One regime's mixture weights at 1..5 s, per expert: those it serves, its own blended with the
+/// pooled weights of every regime by its evidence (`points`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct RegimeWeights {
     /// The carriageway on the site map (absent without a map).
@@ -353,6 +354,10 @@ pub struct RegimeWeights {
     pub decay: Vec<f64>,
     #[serde(default)]
     pub idm: Vec<f64>,
+    /// Per horizon: its scored points of the last some 3,000 ticks (discounted); it serves
+    /// `points / (points + prior_points)` of its own weights.
+    #[serde(default)]
+    pub points: Vec<f64>,
 }
 
 /// The served mixture's settings and learned state (`quality::mixture`).
@@ -361,6 +366,8 @@ pub struct MixtureInfo {
     pub enabled: bool,
     pub eta: f64,
     pub share: f64,
+    #[serde(default)]
+    pub prior_points: f64,
     pub calibrate: bool,
     /// Per horizon: the scale on the served sigmas that holds the live 95 % coverage at 0.95.
     pub sigma_scale: Vec<f64>,

@@ -48,6 +48,7 @@ impl MixtureConfig {
     fn check(&self) -> Result<()> {
         range("mixture.eta", self.eta, 0.0, 1.0)?;
         range("mixture.share", self.share, 0.0, 0.5)?;
+        range("mixture.prior_points", self.prior_points, 0.0, 1e6)?;
         range("mixture.max_gradient", self.max_gradient, 0.01, 100.0)?;
         range("mixture.calibration_rate", self.calibration_rate, 0.0, 1.0)?;
         range("mixture.min_scale", self.min_scale, 0.01, 1.0)?;

@@ -208,6 +208,9 @@ pub struct MixtureConfig {
     pub eta: f64,
     /// Fixed share: each tick this share of the weight is spread evenly (no weight dies).
     pub share: f64,
+    /// A regime serves `n / (n + prior_points)` of its own weights, `n` its recent scored points,
+    /// and the rest of the weights pooled over all regimes (0: its own alone).
+    pub prior_points: f64,
     /// The largest normalized gradient one scored point contributes (the poisoning bound).
     pub max_gradient: f64,
     /// Scale the served covariance per horizon so that 95 % of the live points fall inside.
@@ -227,6 +230,7 @@ impl Default for MixtureConfig {
             enabled: true,
             eta: 0.05,
             share: 0.002,
+            prior_points: 200.0,
             max_gradient: 4.0,
             calibrate: true,
             calibration_rate: 0.05,

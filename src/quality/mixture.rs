@@ -15,6 +15,15 @@
 //! Exponentiated gradient has a regret bound against the best fixed convex combination (Kivinen
 //! & Warmuth 1997), which is at least as good as the best single expert.
 //!
+//! **Thin regimes lean on the pooled weights.** One more weight vector per carriageway and horizon
+//! learns the same way from the points of all its regimes (its own mean's gradients). A regime serves
+//! `n / (n + prior_points)` of its own weights and the rest of the pooled ones, `n` its scored
+//! points of the last some 3,000 ticks (a discounted count): a regime of a dense stream stands
+//! on its own within seconds, while one of a sparse stream (US-101's shared tracks give each of
+//! the 12 regimes well under a point a tick) serves mostly what the whole road has learned
+//! until its own evidence counts. Each carriageway pools its own regimes: one direction's traffic
+//! moves nothing the other serves.
+//!
 //! **The served Gaussian.** Mean = the weighted mean of the experts' means; covariance = the
 //! mixture's moment-matched covariance (each expert's covariance plus the spread of its mean
 //! around the mixture's, weighted), its sigmas times the horizon's calibration scale.
@@ -49,8 +58,11 @@ use crate::kinematic::{Kind, Pt};
 /// The experts, in [`Kind`] order.
 pub const EXPERTS: usize = Kind::ALL.len();
 
-/// The state file's format: 2 since idm joined the experts (a file of three experts starts fresh).
-const STATE_VERSION: u32 = 2;
+/// The state file's format: 3 since the pooled weights (a file of version 2 starts fresh).
+const STATE_VERSION: u32 = 3;
+
+/// Per tick, a regime's count of scored points keeps this share of itself (about 3,000 ticks).
+const EVIDENCE_KEEP: f64 = 1.0 - 1.0 / 3000.0;
 
 /// The number of points a tick that move the calibration by its whole rate.
 const CALIBRATION_POINTS: f64 = 10.0;
@@ -64,7 +76,12 @@ pub type Weights = [[f64; EXPERTS]; HORIZONS];
 /// The learned state, as kept across restarts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Learned {
+    /// Per regime: its own weights.
     pub weights: Vec<Weights>,
+    /// Per carriageway: the weights learned from the points of all its regimes.
+    pub pooled: Vec<Weights>,
+    /// Per regime and horizon: its scored points, discounted by `EVIDENCE_KEEP` a tick.
+    pub evidence: Vec<[f64; HORIZONS]>,
     pub sigma_scale: [f64; HORIZONS],
     /// Per horizon: the running mean squared error of the mixture's mean (the gradients' unit).
     pub error_scale_m2: [f64; HORIZONS],
@@ -73,9 +90,12 @@ pub struct Learned {
 }
 
 impl Learned {
-    fn fresh(regimes: usize) -> Learned {
+    fn fresh(pools: usize, regimes: usize) -> Learned {
+        let even = [[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS];
         Learned {
-            weights: vec![[[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS]; regimes],
+            weights: vec![even; regimes],
+            pooled: vec![even; pools],
+            evidence: vec![[0.0; HORIZONS]; regimes],
             sigma_scale: [1.0; HORIZONS],
             error_scale_m2: [0.0; HORIZONS],
             steps: 0,
@@ -111,6 +131,10 @@ pub struct Mixture {
     pub cfg: MixtureConfig,
     pub learned: Learned,
     pending: Vec<[Pending; HORIZONS]>,
+    /// This tick's sums for the pooled weights, per carriageway.
+    pooled_pending: Vec<[Pending; HORIZONS]>,
+    /// Regimes a carriageway (they are numbered carriageway first).
+    per_pool: usize,
     /// Per horizon this tick: the mixture's summed squared error and its count.
     err2: [(f64, u32); HORIZONS],
     /// Per horizon this tick: served points outside the 95 % ellipse, and observed.
@@ -130,11 +154,16 @@ fn blend(t: f64) -> (usize, usize, f64) {
 }
 
 impl Mixture {
-    pub fn new(cfg: &MixtureConfig, regimes: usize, model_sha256: &str) -> Mixture {
+    /// A fresh mixture of `pools` carriageways of `per_pool` regimes each.
+    pub fn new(cfg: &MixtureConfig, pools: usize, per_pool: usize, model_sha256: &str) -> Mixture {
+        let (pools, per_pool) = (pools.max(1), per_pool.max(1));
+        let regimes = pools * per_pool;
         Mixture {
             cfg: cfg.clone(),
-            learned: Learned::fresh(regimes),
+            learned: Learned::fresh(pools, regimes),
             pending: vec![[Pending::default(); HORIZONS]; regimes],
+            pooled_pending: vec![[Pending::default(); HORIZONS]; pools],
+            per_pool,
             err2: [(0.0, 0); HORIZONS],
             outside: [(0, 0); HORIZONS],
             points_a_tick: [CALIBRATION_POINTS; HORIZONS],
@@ -143,11 +172,24 @@ impl Mixture {
         }
     }
 
+    /// The weights `regime` serves at horizon `h`: its own and the pooled ones, by its evidence.
+    pub fn served(&self, regime: usize, h: usize) -> [f64; EXPERTS] {
+        let l = &self.learned;
+        let n = l.evidence[regime][h];
+        let own = if self.cfg.prior_points > 0.0 {
+            n / (n + self.cfg.prior_points)
+        } else {
+            1.0
+        };
+        let (w, p) = (&l.weights[regime][h], &l.pooled[regime / self.per_pool][h]);
+        std::array::from_fn(|e| own * w[e] + (1.0 - own) * p[e])
+    }
+
     /// The weights of `regime` for a point `t` seconds ahead.
     pub fn weights_at(&self, regime: usize, t: f64) -> [f64; EXPERTS] {
         let (a, b, f) = blend(t);
-        let w = &self.learned.weights[regime];
-        std::array::from_fn(|e| w[a][e] * (1.0 - f) + w[b][e] * f)
+        let (wa, wb) = (self.served(regime, a), self.served(regime, b));
+        std::array::from_fn(|e| wa[e] * (1.0 - f) + wb[e] * f)
     }
 
     fn scale_at(&self, t: f64) -> f64 {
@@ -161,7 +203,7 @@ impl Mixture {
 
     /// The expert with the most weight at 5 s in `regime`.
     pub fn dominant(&self, regime: usize) -> Kind {
-        let w = self.learned.weights[regime][HORIZONS - 1];
+        let w = self.served(regime, HORIZONS - 1);
         let k = (0..EXPERTS)
             .max_by(|&a, &b| w[a].total_cmp(&w[b]))
             .unwrap_or(0);
@@ -193,24 +235,27 @@ impl Mixture {
         if !trains {
             return;
         }
-        let w = self.learned.weights[regime][h];
-        let mean = (
-            (0..EXPERTS).map(|e| w[e] * pts[e].x).sum::<f64>(),
-            (0..EXPERTS).map(|e| w[e] * pts[e].y).sum::<f64>(),
-        );
-        let r = (mean.0 - truth.0, mean.1 - truth.1);
-        let r2 = r.0 * r.0 + r.1 * r.1;
-        if !r2.is_finite() {
-            return;
-        }
         let unit = self.learned.error_scale_m2[h].max(1e-2);
-        let p = &mut self.pending[regime][h];
         let g = self.cfg.max_gradient;
-        for (acc, q) in p.grad.iter_mut().zip(pts) {
-            let d = 2.0 * (r.0 * (q.x - mean.0) + r.1 * (q.y - mean.1)) / unit;
-            *acc += d.clamp(-g, g);
-        }
-        p.n += 1;
+        let Some(r2) = gradient(
+            &self.learned.weights[regime][h],
+            pts,
+            truth,
+            unit,
+            g,
+            &mut self.pending[regime][h],
+        ) else {
+            return;
+        };
+        let pool = regime / self.per_pool;
+        gradient(
+            &self.learned.pooled[pool][h],
+            pts,
+            truth,
+            unit,
+            g,
+            &mut self.pooled_pending[pool][h],
+        );
         self.err2[h].0 += r2.min(1e4);
         self.err2[h].1 += 1;
         let m2 = PointError::of(
@@ -227,21 +272,19 @@ impl Mixture {
     /// Takes this tick's steps (see the module doc) and clears its sums.
     pub fn step(&mut self) {
         let (eta, share) = (self.cfg.eta, self.cfg.share);
-        for (w, p) in self.learned.weights.iter_mut().zip(self.pending.iter_mut()) {
+        let l = &mut self.learned;
+        let regimes = l.weights.iter_mut().zip(l.evidence.iter_mut());
+        for ((w, n), p) in regimes.zip(self.pending.iter_mut()) {
             for h in 0..HORIZONS {
-                if p[h].n == 0 {
-                    continue;
+                n[h] = n[h] * EVIDENCE_KEEP + p[h].n as f64;
+                if eg_step(&mut w[h], &mut p[h], eta, share) {
+                    l.steps += 1;
                 }
-                let n = p[h].n as f64;
-                let mut v: [f64; EXPERTS] =
-                    std::array::from_fn(|e| w[h][e] * (-eta * p[h].grad[e] / n).exp());
-                let sum: f64 = v.iter().sum();
-                for x in v.iter_mut() {
-                    *x = (1.0 - share) * *x / sum + share / EXPERTS as f64;
-                }
-                w[h] = v;
-                p[h] = Pending::default();
-                self.learned.steps += 1;
+            }
+        }
+        for (w, p) in l.pooled.iter_mut().zip(self.pooled_pending.iter_mut()) {
+            for h in 0..HORIZONS {
+                eg_step(&mut w[h], &mut p[h], eta, share);
             }
         }
         for h in 0..HORIZONS {
@@ -275,10 +318,12 @@ impl Mixture {
     fn fingerprint(&self) -> String {
         let c = &self.cfg;
         format!(
-            "regimes={} eta={} share={} max_gradient={} calibrate={} rate={} scale={}..{}",
-            self.learned.weights.len(),
+            "regimes={}x{} eta={} share={} prior_points={} max_gradient={} calibrate={} rate={} scale={}..{}",
+            self.learned.pooled.len(),
+            self.per_pool,
             c.eta,
             c.share,
+            c.prior_points,
             c.max_gradient,
             c.calibrate,
             c.calibration_rate,
@@ -309,7 +354,9 @@ impl Mixture {
             .with_context(|| format!("{}: not a mixture state", path.display()))?;
         let l = saved.learned;
         ensure!(
-            l.weights.len() == self.learned.weights.len() && valid(&l, &self.cfg),
+            l.weights.len() == self.learned.weights.len()
+                && l.pooled.len() == self.learned.pooled.len()
+                && valid(&l, &self.cfg),
             "{}: weights or scales out of range",
             path.display()
         );
@@ -346,8 +393,11 @@ impl Mixture {
 
     /// Forgets what was learned (`deeptrack replay --fresh`, experiments).
     pub fn reset(&mut self) {
-        self.learned = Learned::fresh(self.learned.weights.len());
+        self.learned = Learned::fresh(self.learned.pooled.len(), self.learned.weights.len());
         self.pending
+            .iter_mut()
+            .for_each(|p| *p = [Pending::default(); HORIZONS]);
+        self.pooled_pending
             .iter_mut()
             .for_each(|p| *p = [Pending::default(); HORIZONS]);
         self.err2 = [(0.0, 0); HORIZONS];
@@ -356,12 +406,61 @@ impl Mixture {
     }
 }
 
+/// One scored point's clipped gradients for the weights `w` (normalized by `unit`), added to `p`;
+/// its squared error, None when not finite (nothing added).
+fn gradient(
+    w: &[f64; EXPERTS],
+    pts: &[Pt; EXPERTS],
+    truth: (f64, f64),
+    unit: f64,
+    clip: f64,
+    p: &mut Pending,
+) -> Option<f64> {
+    let mean = (
+        (0..EXPERTS).map(|e| w[e] * pts[e].x).sum::<f64>(),
+        (0..EXPERTS).map(|e| w[e] * pts[e].y).sum::<f64>(),
+    );
+    let r = (mean.0 - truth.0, mean.1 - truth.1);
+    let r2 = r.0 * r.0 + r.1 * r.1;
+    if !r2.is_finite() {
+        return None;
+    }
+    for (acc, q) in p.grad.iter_mut().zip(pts) {
+        let d = 2.0 * (r.0 * (q.x - mean.0) + r.1 * (q.y - mean.1)) / unit;
+        *acc += d.clamp(-clip, clip);
+    }
+    p.n += 1;
+    Some(r2)
+}
+
+/// One exponentiated-gradient step of `w` with the mean of `p`'s gradients, then the fixed share;
+/// clears `p`. False when `p` holds nothing (no step).
+fn eg_step(w: &mut [f64; EXPERTS], p: &mut Pending, eta: f64, share: f64) -> bool {
+    if p.n == 0 {
+        return false;
+    }
+    let n = p.n as f64;
+    let mut v: [f64; EXPERTS] = std::array::from_fn(|e| w[e] * (-eta * p.grad[e] / n).exp());
+    let sum: f64 = v.iter().sum();
+    for x in v.iter_mut() {
+        *x = (1.0 - share) * *x / sum + share / EXPERTS as f64;
+    }
+    *w = v;
+    *p = Pending::default();
+    true
+}
+
 /// Every weight a distribution, every scale within its bounds.
 fn valid(l: &Learned, cfg: &MixtureConfig) -> bool {
     let dist = |w: &[f64; EXPERTS]| {
         w.iter().all(|x| x.is_finite() && *x >= 0.0) && (w.iter().sum::<f64>() - 1.0).abs() < 1e-6
     };
-    l.weights.iter().flatten().all(dist)
+    l.weights.iter().chain(&l.pooled).flatten().all(dist)
+        && l.evidence.len() == l.weights.len()
+        && l.evidence
+            .iter()
+            .flatten()
+            .all(|n| n.is_finite() && *n >= 0.0)
         && l.sigma_scale
             .iter()
             .all(|s| (cfg.min_scale..=cfg.max_scale).contains(s))
@@ -424,13 +523,25 @@ mod tests {
     }
 
     fn mixture() -> Mixture {
-        Mixture::new(&MixtureConfig::default(), 2, "sha")
+        Mixture::new(&MixtureConfig::default(), 1, 2, "sha")
     }
 
     /// `ticks` ticks of 50 vehicles in regime 0 whose truth is expert `best`'s point plus noise
     /// of 1 m a side; the others are 3 m off. Returns the served points' share inside the 95 %
     /// ellipse per horizon.
     fn train(m: &mut Mixture, ticks: usize, best: usize, trains: bool) -> [f64; HORIZONS] {
+        train_in(m, 0, ticks, 50, best, trains)
+    }
+
+    /// As [`train`], in `regime` with `per_tick` vehicles a tick.
+    fn train_in(
+        m: &mut Mixture,
+        regime: usize,
+        ticks: usize,
+        per_tick: usize,
+        best: usize,
+        trains: bool,
+    ) -> [f64; HORIZONS] {
         let mut seed = 7u64;
         let mut noise = || {
             seed = seed
@@ -440,7 +551,7 @@ mod tests {
         };
         let mut inside = [0usize; HORIZONS];
         for _ in 0..ticks {
-            for _ in 0..50 {
+            for _ in 0..per_tick {
                 let truth = (noise(), 100.0 + noise());
                 let pts: [Pt; EXPERTS] = std::array::from_fn(|e| {
                     if e == best {
@@ -450,16 +561,17 @@ mod tests {
                     }
                 });
                 for (h, count) in inside.iter_mut().enumerate() {
-                    let served = mix(&pts, &m.learned.weights[0][h], m.scale_at(h as f64 + 1.0));
+                    let w = m.served(regime, h);
+                    let served = mix(&pts, &w, m.scale_at(h as f64 + 1.0));
                     let m2 =
                         PointError::of((served.x, served.y), (served.sx, served.sy), 0.0, truth).m2;
                     *count += usize::from(m2 <= CHI2_95);
-                    m.observe(0, h, &pts, &served, truth, trains);
+                    m.observe(regime, h, &pts, &served, truth, trains);
                 }
             }
             m.step();
         }
-        inside.map(|k| k as f64 / (50 * ticks.max(1)) as f64)
+        inside.map(|k| k as f64 / (per_tick * ticks.max(1)).max(1) as f64)
     }
 
     #[test]
@@ -496,10 +608,64 @@ mod tests {
     }
 
     #[test]
+    fn a_thin_regime_serves_the_pooled_weights_until_its_own_evidence_counts() {
+        let mut m = mixture();
+        // a dense regime 0 where decay is best: 24 s of 50 vehicles a tick
+        train_in(&mut m, 0, 120, 50, 2, true);
+        assert!(
+            m.learned.pooled[0][4][2] > 0.9,
+            "{:?}",
+            m.learned.pooled[0][4]
+        );
+        assert!(m.served(0, 4)[2] > 0.9);
+        // regime 1 has seen nothing: it serves the pooled weights, not the even start
+        assert_eq!(m.learned.weights[1][4], [1.0 / EXPERTS as f64; EXPERTS]);
+        assert!(m.served(1, 4)[2] > 0.9, "{:?}", m.served(1, 4));
+        assert_eq!(m.dominant(1), Kind::Decay);
+        // regime 1 is thin (one vehicle a tick) and there the network is best: after 60 s its
+        // own evidence (300 points) serves more than half, and the network leads there
+        train_in(&mut m, 1, 300, 1, 0, true);
+        let n = m.learned.evidence[1][4];
+        assert!((250.0..300.0).contains(&n), "{n}");
+        let own = n / (n + m.cfg.prior_points);
+        let (w, p, s) = (
+            m.learned.weights[1][4],
+            m.learned.pooled[0][4],
+            m.served(1, 4),
+        );
+        for e in 0..EXPERTS {
+            assert!((s[e] - (own * w[e] + (1.0 - own) * p[e])).abs() < 1e-12);
+        }
+        assert!(w[0] > 0.9 && s[0] > 0.5, "own {w:?}, served {s:?}");
+        assert_eq!(m.dominant(1), Kind::Network);
+        // regime 0, dense, stands on its own (its 6,000 points, 5,400 after the discount, serve
+        // 96 % of its own weights), though the pooled weights now lean to the network
+        assert!(m.served(0, 4)[2] > 0.85, "{:?}", m.served(0, 4));
+        assert!(m.learned.evidence[0][4] / (m.learned.evidence[0][4] + 200.0) > 0.96);
+        // without the prior each regime serves its own weights alone
+        let mut alone = Mixture::new(
+            &MixtureConfig {
+                prior_points: 0.0,
+                ..MixtureConfig::default()
+            },
+            1,
+            2,
+            "",
+        );
+        train_in(&mut alone, 0, 120, 50, 2, true);
+        assert_eq!(alone.served(1, 4), [1.0 / EXPERTS as f64; EXPERTS]);
+        // nor does one carriageway's traffic move what another serves
+        let mut roads = Mixture::new(&MixtureConfig::default(), 2, 1, "");
+        train_in(&mut roads, 0, 120, 50, 2, true);
+        assert!(roads.served(0, 4)[2] > 0.9);
+        assert_eq!(roads.served(1, 4), [1.0 / EXPERTS as f64; EXPERTS]);
+    }
+
+    #[test]
     fn vehicles_that_do_not_train_move_nothing_and_one_tick_moves_a_bounded_step() {
         let mut m = mixture();
         train(&mut m, 50, 1, false);
-        assert_eq!(m.learned, Learned::fresh(2));
+        assert_eq!(m.learned, Learned::fresh(1, 2));
         let before = m.learned.weights[0];
         train(&mut m, 1, 1, true);
         let bound = m.cfg.eta * m.cfg.max_gradient;
@@ -520,6 +686,7 @@ mod tests {
                 calibrate: false,
                 ..MixtureConfig::default()
             },
+            1,
             2,
             "",
         );
@@ -601,20 +768,20 @@ mod tests {
             state_file: file.clone(),
             ..MixtureConfig::default()
         };
-        let mut m = Mixture::new(&cfg, 2, "sha-a");
+        let mut m = Mixture::new(&cfg, 1, 2, "sha-a");
         train(&mut m, 30, 2, true);
         m.save().unwrap();
-        let mut same = Mixture::new(&cfg, 2, "sha-a");
+        let mut same = Mixture::new(&cfg, 1, 2, "sha-a");
         assert!(same.restore().unwrap());
         assert_eq!(same.learned, m.learned);
-        let mut other_model = Mixture::new(&cfg, 2, "sha-b");
+        let mut other_model = Mixture::new(&cfg, 1, 2, "sha-b");
         assert!(!other_model.restore().unwrap());
-        assert_eq!(other_model.learned, Learned::fresh(2));
+        assert_eq!(other_model.learned, Learned::fresh(1, 2));
         let faster = MixtureConfig {
             eta: 0.5,
             ..cfg.clone()
         };
-        assert!(!Mixture::new(&faster, 2, "sha-a").restore().unwrap());
+        assert!(!Mixture::new(&faster, 1, 2, "sha-a").restore().unwrap());
         // a file of the three-expert format (version 1) starts fresh, without an error
         let mut old: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
@@ -622,10 +789,10 @@ mod tests {
         old["learned"]["weights"] =
             serde_json::to_value([[[0.5, 0.25, 0.25]; HORIZONS]; 2]).unwrap();
         std::fs::write(&file, old.to_string()).unwrap();
-        let mut v1 = Mixture::new(&cfg, 2, "sha-a");
+        let mut v1 = Mixture::new(&cfg, 1, 2, "sha-a");
         assert!(!v1.restore().unwrap());
-        assert_eq!(v1.learned, Learned::fresh(2));
+        assert_eq!(v1.learned, Learned::fresh(1, 2));
         std::fs::write(&file, b"{\"version\": 1").unwrap();
-        assert!(Mixture::new(&cfg, 2, "sha-a").restore().is_err());
+        assert!(Mixture::new(&cfg, 1, 2, "sha-a").restore().is_err());
     }
 }

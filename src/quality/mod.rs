@@ -271,7 +271,8 @@ impl Quality {
             dt,
             mixture: mixture::Mixture::new(
                 &cfg.mixture,
-                roads.len() * LANE_BANDS.len() * n_speed,
+                roads.len(),
+                LANE_BANDS.len() * n_speed,
                 "",
             ),
             roads,

@@ -85,8 +85,10 @@ impl Quality {
         }
         let regimes = cells
             .into_iter()
-            .zip(&m.learned.weights)
-            .map(|((road, lane, speed), w)| {
+            .zip(&m.learned.evidence)
+            .enumerate()
+            .map(|(r, ((road, lane, speed), points))| {
+                let w: [_; HORIZONS] = std::array::from_fn(|h| m.served(r, h));
                 let of = |e: usize| w.iter().map(|h| (h[e] * 1e4).round() / 1e4).collect();
                 api::RegimeWeights {
                     carriageway: road.name.clone(),
@@ -96,6 +98,7 @@ impl Quality {
                     cv: of(Kind::Cv as usize),
                     decay: of(Kind::Decay as usize),
                     idm: of(Kind::Idm as usize),
+                    points: points.iter().map(|n| (n * 10.0).round() / 10.0).collect(),
                 }
             })
             .collect();
@@ -103,6 +106,7 @@ impl Quality {
             enabled: m.cfg.enabled,
             eta: m.cfg.eta,
             share: m.cfg.share,
+            prior_points: m.cfg.prior_points,
             calibrate: m.cfg.calibrate,
             sigma_scale: m
                 .learned
