@@ -54,7 +54,7 @@ pub struct Prediction {
     /// (`network`, or the kinematic fallback: `cv`, `decay`).
     #[serde(default = "network")]
     pub model: String,
-    /// For the mixture: the expert with the most weight at 5 s in the vehicle's regime.
+    /// For the mixture: the expert with the most weight along the road at 5 s in the vehicle's regime.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expert: Option<String>,
     /// Seconds the vehicle has been coasted through a tracker dropout (absent: observed at t0).
@@ -340,8 +340,9 @@ pub struct FallbackInfo {
     pub states: Vec<ScopeState>,
 }
 
-/// One regime's mixture weights at 1..5 s, per expert: those it serves, its own blended with the
-/// pooled weights of every regime by its evidence (`points`).
+/// One regime's mixture weights at 1..5 s, per expert, along the road (`network` .. `idm`) and
+/// across it (`lateral`): those it serves, its own blended with the pooled weights of its
+/// carriageway by its evidence (`points`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct RegimeWeights {
     /// The carriageway on the site map (absent without a map).
@@ -354,10 +355,22 @@ pub struct RegimeWeights {
     pub decay: Vec<f64>,
     #[serde(default)]
     pub idm: Vec<f64>,
+    /// The weights across the road.
+    #[serde(default)]
+    pub lateral: ExpertWeights,
     /// Per horizon: its scored points of the last some 3,000 ticks (discounted); it serves
     /// `points / (points + prior_points)` of its own weights.
     #[serde(default)]
     pub points: Vec<f64>,
+}
+
+/// Mixture weights at 1..5 s, per expert.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
+pub struct ExpertWeights {
+    pub network: Vec<f64>,
+    pub cv: Vec<f64>,
+    pub decay: Vec<f64>,
+    pub idm: Vec<f64>,
 }
 
 /// The served mixture's settings and learned state (`quality::mixture`).

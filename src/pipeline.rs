@@ -91,7 +91,7 @@ pub struct Served {
     pub traj: Vec<Pt>,
     /// `mixture`, or the one predictor the fallback serves (`network`, `cv`, `decay`).
     pub model: &'static str,
-    /// The mixture's expert with the most weight at 5 s.
+    /// The mixture's expert with the most weight along the road at 5 s.
     pub expert: Option<Kind>,
 }
 

@@ -381,7 +381,7 @@ async fn the_served_mixture_learns_the_road_and_keeps_what_it_learned() {
     );
     let saved: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cfg.mixture.state_file).unwrap()).unwrap();
-    assert_eq!(saved["version"], 3, "the format with the pooled weights");
+    assert_eq!(saved["version"], 4, "the format of weights per axis");
     // a restart on the same model and config takes the saved state back
     let again = start(cfg.clone()).await;
     let restored = quality(&again.base).await.mixture.unwrap();

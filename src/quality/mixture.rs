@@ -3,17 +3,19 @@
 //! covariance that holds the live 95 % ellipse coverage at 0.95.
 //!
 //! **Weights.** One weight vector per regime (lane band x speed band, the bands of the live
-//! figures) and horizon (1..5 s; a point between two horizons takes the linear blend of their
-//! weights, so a trajectory has no step). As each horizon of a prediction is observed, the
-//! gradient of the mixture mean's squared error with respect to each weight,
-//! `2 (mean - truth) . (expert - mean)`, normalized by the running mean squared error at that
+//! figures), horizon (1..5 s; a point between two horizons takes the linear blend of their
+//! weights, so a trajectory has no step) and axis (across the road and along it: the best expert
+//! across is often not the best along). As each horizon of a prediction is observed, per axis, the
+//! gradient of the mixture mean's squared error on that axis with respect to each weight,
+//! `2 (mean - truth) (expert - mean)`, normalized by that axis's running mean squared error at that
 //! horizon and clipped to `±mixture.max_gradient`, is summed per regime and horizon; once a tick,
 //! each regime-horizon with scores takes one exponentiated-gradient step with the mean of its
 //! gradients, `w_e <- w_e exp(-eta g_e)`, renormalized, then a fixed share `mixture.share` of
 //! the weight is spread evenly (Herbster & Warmuth's fixed share: the weights follow a change of
 //! regime within the horizon's delay plus a few seconds, and no expert's weight dies for good).
 //! Exponentiated gradient has a regret bound against the best fixed convex combination (Kivinen
-//! & Warmuth 1997), which is at least as good as the best single expert.
+//! & Warmuth 1997), which is at least as good as the best single expert. The squared error is the
+//! sum of the axes' and each axis's mean depends on its own weights only: two separate problems.
 //!
 //! **Thin regimes lean on the pooled weights.** One more weight vector per carriageway and horizon
 //! learns the same way from the points of all its regimes (its own mean's gradients). A regime serves
@@ -24,9 +26,9 @@
 //! until its own evidence counts. Each carriageway pools its own regimes: one direction's traffic
 //! moves nothing the other serves.
 //!
-//! **The served Gaussian.** Mean = the weighted mean of the experts' means; covariance = the
-//! mixture's moment-matched covariance (each expert's covariance plus the spread of its mean
-//! around the mixture's, weighted), its sigmas times the horizon's calibration scale.
+//! **The served Gaussian.** Mean = the weighted mean of the experts' means, each axis with its
+//! weights; covariance moment-matched per axis (see [`mix`]), its sigmas times the horizon's
+//! calibration scale.
 //!
 //! **Calibration.** Per horizon, once a tick, over the served points observed that tick:
 //! `log scale += rate / 10 * (outside - 0.05 * observed)`, at most `±rate` a tick, within
@@ -58,8 +60,16 @@ use crate::kinematic::{Kind, Pt};
 /// The experts, in [`Kind`] order.
 pub const EXPERTS: usize = Kind::ALL.len();
 
-/// The state file's format: 3 since the pooled weights (a file of version 2 starts fresh).
-const STATE_VERSION: u32 = 3;
+/// The state file's format: 4 since the weights are per axis (a file of version 3 starts fresh).
+const STATE_VERSION: u32 = 4;
+
+/// The axes a weight is learned for: across the road (x) and along it (y).
+pub const AXES: usize = 2;
+pub const ACROSS: usize = 0;
+pub const ALONG: usize = 1;
+
+/// The least running mean squared error an axis's gradients are divided by (1 cm squared).
+const UNIT_FLOOR_M2: f64 = 1e-4;
 
 /// Per tick, a regime's count of scored points keeps this share of itself (about 3,000 ticks).
 const EVIDENCE_KEEP: f64 = 1.0 - 1.0 / 3000.0;
@@ -70,8 +80,11 @@ const CALIBRATION_POINTS: f64 = 10.0;
 /// The most a point of a sparse stream's calibration counts, in points (see the module doc).
 const SPARSE_BOOST: f64 = 4.0;
 
-/// One regime's weights: per horizon, per expert.
-pub type Weights = [[f64; EXPERTS]; HORIZONS];
+/// One horizon's weights: per axis, per expert.
+pub type Blend = [[f64; EXPERTS]; AXES];
+
+/// One regime's weights: per horizon.
+pub type Weights = [Blend; HORIZONS];
 
 /// The learned state, as kept across restarts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -83,21 +96,22 @@ pub struct Learned {
     /// Per regime and horizon: its scored points, discounted by `EVIDENCE_KEEP` a tick.
     pub evidence: Vec<[f64; HORIZONS]>,
     pub sigma_scale: [f64; HORIZONS],
-    /// Per horizon: the running mean squared error of the mixture's mean (the gradients' unit).
-    pub error_scale_m2: [f64; HORIZONS],
+    /// Per horizon and axis: the running mean squared error of the mixture's mean (the
+    /// gradients' unit).
+    pub error_scale_m2: [[f64; AXES]; HORIZONS],
     /// Steps taken (regime-horizon updates).
     pub steps: u64,
 }
 
 impl Learned {
     fn fresh(pools: usize, regimes: usize) -> Learned {
-        let even = [[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS];
+        let even = [[[1.0 / EXPERTS as f64; EXPERTS]; AXES]; HORIZONS];
         Learned {
             weights: vec![even; regimes],
             pooled: vec![even; pools],
             evidence: vec![[0.0; HORIZONS]; regimes],
             sigma_scale: [1.0; HORIZONS],
-            error_scale_m2: [0.0; HORIZONS],
+            error_scale_m2: [[0.0; AXES]; HORIZONS],
             steps: 0,
         }
     }
@@ -123,7 +137,7 @@ struct Header {
 /// This tick's sums, per regime and horizon.
 #[derive(Clone, Copy, Default)]
 struct Pending {
-    grad: [f64; EXPERTS],
+    grad: Blend,
     n: u32,
 }
 
@@ -135,8 +149,8 @@ pub struct Mixture {
     pooled_pending: Vec<[Pending; HORIZONS]>,
     /// Regimes a carriageway (they are numbered carriageway first).
     per_pool: usize,
-    /// Per horizon this tick: the mixture's summed squared error and its count.
-    err2: [(f64, u32); HORIZONS],
+    /// Per horizon this tick: the mixture's summed squared error per axis and its count.
+    err2: [([f64; AXES], u32); HORIZONS],
     /// Per horizon this tick: served points outside the 95 % ellipse, and observed.
     outside: [(u32, u32); HORIZONS],
     /// Per horizon: the points observed a tick, averaged over the last some 20 ticks.
@@ -164,7 +178,7 @@ impl Mixture {
             pending: vec![[Pending::default(); HORIZONS]; regimes],
             pooled_pending: vec![[Pending::default(); HORIZONS]; pools],
             per_pool,
-            err2: [(0.0, 0); HORIZONS],
+            err2: [([0.0; AXES], 0); HORIZONS],
             outside: [(0, 0); HORIZONS],
             points_a_tick: [CALIBRATION_POINTS; HORIZONS],
             model_sha256: model_sha256.into(),
@@ -173,7 +187,7 @@ impl Mixture {
     }
 
     /// The weights `regime` serves at horizon `h`: its own and the pooled ones, by its evidence.
-    pub fn served(&self, regime: usize, h: usize) -> [f64; EXPERTS] {
+    pub fn served(&self, regime: usize, h: usize) -> Blend {
         let l = &self.learned;
         let n = l.evidence[regime][h];
         let own = if self.cfg.prior_points > 0.0 {
@@ -182,14 +196,14 @@ impl Mixture {
             1.0
         };
         let (w, p) = (&l.weights[regime][h], &l.pooled[regime / self.per_pool][h]);
-        std::array::from_fn(|e| own * w[e] + (1.0 - own) * p[e])
+        std::array::from_fn(|a| std::array::from_fn(|e| own * w[a][e] + (1.0 - own) * p[a][e]))
     }
 
     /// The weights of `regime` for a point `t` seconds ahead.
-    pub fn weights_at(&self, regime: usize, t: f64) -> [f64; EXPERTS] {
+    pub fn weights_at(&self, regime: usize, t: f64) -> Blend {
         let (a, b, f) = blend(t);
         let (wa, wb) = (self.served(regime, a), self.served(regime, b));
-        std::array::from_fn(|e| wa[e] * (1.0 - f) + wb[e] * f)
+        std::array::from_fn(|x| std::array::from_fn(|e| wa[x][e] * (1.0 - f) + wb[x][e] * f))
     }
 
     fn scale_at(&self, t: f64) -> f64 {
@@ -201,9 +215,10 @@ impl Mixture {
         s[a] * (1.0 - f) + s[b] * f
     }
 
-    /// The expert with the most weight at 5 s in `regime`.
+    /// The expert with the most weight along the road at 5 s in `regime` (the axis of most of
+    /// the error).
     pub fn dominant(&self, regime: usize) -> Kind {
-        let w = self.served(regime, HORIZONS - 1);
+        let w = self.served(regime, HORIZONS - 1)[ALONG];
         let k = (0..EXPERTS)
             .max_by(|&a, &b| w[a].total_cmp(&w[b]))
             .unwrap_or(0);
@@ -235,13 +250,14 @@ impl Mixture {
         if !trains {
             return;
         }
-        let unit = self.learned.error_scale_m2[h].max(1e-2);
+        let unit = self.learned.error_scale_m2[h].map(|u| u.max(UNIT_FLOOR_M2));
+        let truth = [truth.0, truth.1];
         let g = self.cfg.max_gradient;
         let Some(r2) = gradient(
             &self.learned.weights[regime][h],
             pts,
             truth,
-            unit,
+            &unit,
             g,
             &mut self.pending[regime][h],
         ) else {
@@ -252,17 +268,19 @@ impl Mixture {
             &self.learned.pooled[pool][h],
             pts,
             truth,
-            unit,
+            &unit,
             g,
             &mut self.pooled_pending[pool][h],
         );
-        self.err2[h].0 += r2.min(1e4);
+        for (acc, r2) in self.err2[h].0.iter_mut().zip(r2) {
+            *acc += r2.min(1e4);
+        }
         self.err2[h].1 += 1;
         let m2 = PointError::of(
             (served.x, served.y),
             (served.sx, served.sy),
             served.rho,
-            truth,
+            (truth[0], truth[1]),
         )
         .m2;
         self.outside[h].0 += u32::from(!(m2 <= CHI2_95));
@@ -289,14 +307,15 @@ impl Mixture {
         }
         for h in 0..HORIZONS {
             let (se, n) = std::mem::take(&mut self.err2[h]);
-            if n > 0 {
-                let mse = se / n as f64;
-                let s = &mut self.learned.error_scale_m2[h];
-                *s = if *s > 0.0 {
-                    0.98 * *s + 0.02 * mse
-                } else {
-                    mse
-                };
+            for (s, se) in self.learned.error_scale_m2[h].iter_mut().zip(se) {
+                if n > 0 {
+                    let mse = se / n as f64;
+                    *s = if *s > 0.0 {
+                        0.98 * *s + 0.02 * mse
+                    } else {
+                        mse
+                    };
+                }
             }
             let (out, n) = std::mem::take(&mut self.outside[h]);
             let pace = &mut self.points_a_tick[h];
@@ -400,52 +419,66 @@ impl Mixture {
         self.pooled_pending
             .iter_mut()
             .for_each(|p| *p = [Pending::default(); HORIZONS]);
-        self.err2 = [(0.0, 0); HORIZONS];
+        self.err2 = [([0.0; AXES], 0); HORIZONS];
         self.outside = [(0, 0); HORIZONS];
         self.points_a_tick = [CALIBRATION_POINTS; HORIZONS];
     }
 }
 
-/// One scored point's clipped gradients for the weights `w` (normalized by `unit`), added to `p`;
-/// its squared error, None when not finite (nothing added).
+/// A point's coordinate on axis `a`.
+fn coord(p: &Pt, a: usize) -> f64 {
+    if a == ACROSS {
+        p.x
+    } else {
+        p.y
+    }
+}
+
+/// One scored point's clipped gradients for the weights `w`, per axis (normalized by that axis's
+/// `unit`), added to `p`; its squared error per axis, None when not finite (nothing added).
 fn gradient(
-    w: &[f64; EXPERTS],
+    w: &Blend,
     pts: &[Pt; EXPERTS],
-    truth: (f64, f64),
-    unit: f64,
+    truth: [f64; AXES],
+    unit: &[f64; AXES],
     clip: f64,
     p: &mut Pending,
-) -> Option<f64> {
-    let mean = (
-        (0..EXPERTS).map(|e| w[e] * pts[e].x).sum::<f64>(),
-        (0..EXPERTS).map(|e| w[e] * pts[e].y).sum::<f64>(),
-    );
-    let r = (mean.0 - truth.0, mean.1 - truth.1);
-    let r2 = r.0 * r.0 + r.1 * r.1;
-    if !r2.is_finite() {
+) -> Option<[f64; AXES]> {
+    let mut r2 = [0.0; AXES];
+    let mut d = [[0.0; EXPERTS]; AXES];
+    for a in 0..AXES {
+        let mean: f64 = (0..EXPERTS).map(|e| w[a][e] * coord(&pts[e], a)).sum();
+        let r = mean - truth[a];
+        r2[a] = r * r;
+        for (e, q) in pts.iter().enumerate() {
+            d[a][e] = (2.0 * r * (coord(q, a) - mean) / unit[a]).clamp(-clip, clip);
+        }
+    }
+    if !r2.iter().all(|x| x.is_finite()) {
         return None;
     }
-    for (acc, q) in p.grad.iter_mut().zip(pts) {
-        let d = 2.0 * (r.0 * (q.x - mean.0) + r.1 * (q.y - mean.1)) / unit;
-        *acc += d.clamp(-clip, clip);
+    for (acc, d) in p.grad.iter_mut().zip(&d) {
+        acc.iter_mut().zip(d).for_each(|(g, d)| *g += d);
     }
     p.n += 1;
     Some(r2)
 }
 
-/// One exponentiated-gradient step of `w` with the mean of `p`'s gradients, then the fixed share;
-/// clears `p`. False when `p` holds nothing (no step).
-fn eg_step(w: &mut [f64; EXPERTS], p: &mut Pending, eta: f64, share: f64) -> bool {
+/// One exponentiated-gradient step of each axis of `w` with the mean of `p`'s gradients, then the
+/// fixed share; clears `p`. False when `p` holds nothing (no step).
+fn eg_step(w: &mut Blend, p: &mut Pending, eta: f64, share: f64) -> bool {
     if p.n == 0 {
         return false;
     }
     let n = p.n as f64;
-    let mut v: [f64; EXPERTS] = std::array::from_fn(|e| w[e] * (-eta * p.grad[e] / n).exp());
-    let sum: f64 = v.iter().sum();
-    for x in v.iter_mut() {
-        *x = (1.0 - share) * *x / sum + share / EXPERTS as f64;
+    for (w, g) in w.iter_mut().zip(&p.grad) {
+        let mut v: [f64; EXPERTS] = std::array::from_fn(|e| w[e] * (-eta * g[e] / n).exp());
+        let sum: f64 = v.iter().sum();
+        for x in v.iter_mut() {
+            *x = (1.0 - share) * *x / sum + share / EXPERTS as f64;
+        }
+        *w = v;
     }
-    *w = v;
     *p = Pending::default();
     true
 }
@@ -455,7 +488,12 @@ fn valid(l: &Learned, cfg: &MixtureConfig) -> bool {
     let dist = |w: &[f64; EXPERTS]| {
         w.iter().all(|x| x.is_finite() && *x >= 0.0) && (w.iter().sum::<f64>() - 1.0).abs() < 1e-6
     };
-    l.weights.iter().chain(&l.pooled).flatten().all(dist)
+    l.weights
+        .iter()
+        .chain(&l.pooled)
+        .flatten()
+        .flatten()
+        .all(dist)
         && l.evidence.len() == l.weights.len()
         && l.evidence
             .iter()
@@ -464,20 +502,26 @@ fn valid(l: &Learned, cfg: &MixtureConfig) -> bool {
         && l.sigma_scale
             .iter()
             .all(|s| (cfg.min_scale..=cfg.max_scale).contains(s))
-        && l.error_scale_m2.iter().all(|s| s.is_finite() && *s >= 0.0)
+        && l.error_scale_m2
+            .iter()
+            .flatten()
+            .all(|s| s.is_finite() && *s >= 0.0)
 }
 
-/// The weighted mixture of Gaussians `pts`, moment-matched, its sigmas scaled by `scale`.
-pub fn mix(pts: &[Pt; EXPERTS], w: &[f64; EXPERTS], scale: f64) -> Pt {
-    let x: f64 = (0..EXPERTS).map(|e| w[e] * pts[e].x).sum();
-    let y: f64 = (0..EXPERTS).map(|e| w[e] * pts[e].y).sum();
+/// The weighted mixture of Gaussians `pts`, moment-matched per axis (each axis's mean and
+/// variance from its own weights, the covariance from their average), its sigmas scaled by
+/// `scale`. With the same weights on both axes it is the mixture distribution's moments.
+pub fn mix(pts: &[Pt; EXPERTS], w: &Blend, scale: f64) -> Pt {
+    let (wx, wy) = (&w[ACROSS], &w[ALONG]);
+    let x: f64 = (0..EXPERTS).map(|e| wx[e] * pts[e].x).sum();
+    let y: f64 = (0..EXPERTS).map(|e| wy[e] * pts[e].y).sum();
     let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
     for e in 0..EXPERTS {
         let p = &pts[e];
         let (dx, dy) = (p.x - x, p.y - y);
-        cxx += w[e] * (p.sx * p.sx + dx * dx);
-        cyy += w[e] * (p.sy * p.sy + dy * dy);
-        cxy += w[e] * (p.rho * p.sx * p.sy + dx * dy);
+        cxx += wx[e] * (p.sx * p.sx + dx * dx);
+        cyy += wy[e] * (p.sy * p.sy + dy * dy);
+        cxy += 0.5 * (wx[e] + wy[e]) * (p.rho * p.sx * p.sy + dx * dy);
     }
     let (sx, sy) = (cxx.max(1e-12).sqrt(), cyy.max(1e-12).sqrt());
     Pt {
@@ -511,15 +555,20 @@ mod tests {
             pt(2.0, 0.0, 1.0),
             pt(9.0, 9.0, 1.0),
         ];
-        let m = mix(&p, &[0.5, 0.5, 0.0, 0.0], 1.0);
+        let m = mix(&p, &[[0.5, 0.5, 0.0, 0.0]; AXES], 1.0);
         assert!((m.x, m.y) == (0.0, 2.0));
         // each 1 m^2 plus the means' spread, 4 m^2 along
         assert!((m.sx - 1.0).abs() < 1e-12 && (m.sy - 5f64.sqrt()).abs() < 1e-12);
-        let m = mix(&p, &[0.5, 0.0, 0.5, 0.0], 2.0);
+        let m = mix(&p, &[[0.5, 0.0, 0.5, 0.0]; AXES], 2.0);
         assert!((m.x - 1.0).abs() < 1e-12 && (m.sx - 2.0 * 2f64.sqrt()).abs() < 1e-12);
         assert!((m.rho).abs() < 1e-12);
-        let one = mix(&p, &[0.0, 1.0, 0.0, 0.0], 1.0);
+        let one = mix(&p, &[[0.0, 1.0, 0.0, 0.0]; AXES], 1.0);
         assert_eq!((one.x, one.y, one.sx), (0.0, 4.0, 1.0));
+        // across the road from the third expert, along it from the second: each axis its own
+        // mean and spread, and a covariance that stays positive-definite
+        let split = mix(&p, &[[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0]], 1.0);
+        assert_eq!((split.x, split.y, split.sx, split.sy), (2.0, 4.0, 1.0, 1.0));
+        assert!(split.rho.abs() < 0.999);
     }
 
     fn mixture() -> Mixture {
@@ -527,7 +576,8 @@ mod tests {
     }
 
     /// `ticks` ticks of 50 vehicles in regime 0 whose truth is expert `best`'s point plus noise
-    /// of 1 m a side; the others are 3 m off. Returns the served points' share inside the 95 %
+    /// of 1 m a side; the others are 3 m off along the road and 3-6 m across it, all on one side
+    /// (so that no blend of them is as good). Returns the served points' share inside the 95 %
     /// ellipse per horizon.
     fn train(m: &mut Mixture, ticks: usize, best: usize, trains: bool) -> [f64; HORIZONS] {
         train_in(m, 0, ticks, 50, best, trains)
@@ -557,14 +607,14 @@ mod tests {
                     if e == best {
                         pt(0.0, 100.0, 1.0)
                     } else {
-                        pt(3.0 * (e as f64 - 1.0), 103.0, 1.0)
+                        pt(3.0 + e as f64, 103.0, 1.0)
                     }
                 });
                 for (h, count) in inside.iter_mut().enumerate() {
                     let w = m.served(regime, h);
                     let served = mix(&pts, &w, m.scale_at(h as f64 + 1.0));
-                    let m2 =
-                        PointError::of((served.x, served.y), (served.sx, served.sy), 0.0, truth).m2;
+                    let (mu, sigma) = ((served.x, served.y), (served.sx, served.sy));
+                    let m2 = PointError::of(mu, sigma, served.rho, truth).m2;
                     *count += usize::from(m2 <= CHI2_95);
                     m.observe(regime, h, &pts, &served, truth, trains);
                 }
@@ -581,7 +631,7 @@ mod tests {
         train(&mut m, 120, 2, true);
         for h in 0..HORIZONS {
             assert!(
-                m.learned.weights[0][h][2] > 0.9,
+                m.learned.weights[0][h].iter().all(|w| w[2] > 0.9),
                 "{h}: {:?}",
                 m.learned.weights[0][h]
             );
@@ -590,12 +640,12 @@ mod tests {
         // the other regime learned nothing
         assert_eq!(
             m.learned.weights[1],
-            [[1.0 / EXPERTS as f64; EXPERTS]; HORIZONS]
+            [[[1.0 / EXPERTS as f64; EXPERTS]; AXES]; HORIZONS]
         );
         // then the network is right: within 20 s (100 ticks at 5 Hz) it holds most of the weight
         train(&mut m, 100, 0, true);
         assert!(
-            m.learned.weights[0][4][0] > 0.9,
+            m.learned.weights[0][4].iter().all(|w| w[0] > 0.9),
             "{:?}",
             m.learned.weights[0][4]
         );
@@ -604,7 +654,44 @@ mod tests {
         assert!(m.learned.weights[0]
             .iter()
             .flatten()
+            .flatten()
             .all(|&w| w >= floor * 0.999));
+    }
+
+    #[test]
+    fn each_axis_learns_its_own_best_expert() {
+        // along the road the network is right and 2 m off across it; decay the other way round;
+        // the others are off on the same side on both axes (so no blend of them is right)
+        let pts = [
+            pt(2.0, 100.0, 1.0),
+            pt(3.0, 103.0, 1.0),
+            pt(0.0, 104.0, 1.0),
+            pt(4.0, 105.0, 1.0),
+        ];
+        let mut m = mixture();
+        let mut k = 0u32;
+        for _ in 0..120 {
+            for _ in 0..50 {
+                // the truth scatters by up to 0.5 m a side around (0, 100)
+                k += 1;
+                let d = |j: u32| ((k * j) % 101) as f64 / 100.0 - 0.5;
+                let truth = (d(37), 100.0 + d(61));
+                for h in 0..HORIZONS {
+                    let served = mix(&pts, &m.served(0, h), 1.0);
+                    m.observe(0, h, &pts, &served, truth, true);
+                }
+            }
+            m.step();
+        }
+        let w = m.learned.weights[0][4];
+        assert!(w[ALONG][0] > 0.9 && w[ACROSS][2] > 0.9, "{w:?}");
+        assert_eq!(m.dominant(0), Kind::Network);
+        // what is served lies nearer the truth than any expert
+        let served = mix(&pts, &m.served(0, 4), 1.0);
+        assert!(
+            served.x.abs() < 0.3 && (served.y - 100.0).abs() < 0.3,
+            "{served:?}"
+        );
     }
 
     #[test]
@@ -613,14 +700,15 @@ mod tests {
         // a dense regime 0 where decay is best: 24 s of 50 vehicles a tick
         train_in(&mut m, 0, 120, 50, 2, true);
         assert!(
-            m.learned.pooled[0][4][2] > 0.9,
+            m.learned.pooled[0][4][ALONG][2] > 0.9,
             "{:?}",
             m.learned.pooled[0][4]
         );
-        assert!(m.served(0, 4)[2] > 0.9);
+        assert!(m.served(0, 4)[ALONG][2] > 0.9);
         // regime 1 has seen nothing: it serves the pooled weights, not the even start
-        assert_eq!(m.learned.weights[1][4], [1.0 / EXPERTS as f64; EXPERTS]);
-        assert!(m.served(1, 4)[2] > 0.9, "{:?}", m.served(1, 4));
+        let even = [[1.0 / EXPERTS as f64; EXPERTS]; AXES];
+        assert_eq!(m.learned.weights[1][4], even);
+        assert!(m.served(1, 4)[ALONG][2] > 0.9, "{:?}", m.served(1, 4));
         assert_eq!(m.dominant(1), Kind::Decay);
         // regime 1 is thin (one vehicle a tick) and there the network is best: after 60 s its
         // own evidence (300 points) serves more than half, and the network leads there
@@ -629,9 +717,9 @@ mod tests {
         assert!((250.0..300.0).contains(&n), "{n}");
         let own = n / (n + m.cfg.prior_points);
         let (w, p, s) = (
-            m.learned.weights[1][4],
-            m.learned.pooled[0][4],
-            m.served(1, 4),
+            m.learned.weights[1][4][ALONG],
+            m.learned.pooled[0][4][ALONG],
+            m.served(1, 4)[ALONG],
         );
         for e in 0..EXPERTS {
             assert!((s[e] - (own * w[e] + (1.0 - own) * p[e])).abs() < 1e-12);
@@ -640,7 +728,7 @@ mod tests {
         assert_eq!(m.dominant(1), Kind::Network);
         // regime 0, dense, stands on its own (its 6,000 points, 5,400 after the discount, serve
         // 96 % of its own weights), though the pooled weights now lean to the network
-        assert!(m.served(0, 4)[2] > 0.85, "{:?}", m.served(0, 4));
+        assert!(m.served(0, 4)[ALONG][2] > 0.85, "{:?}", m.served(0, 4));
         assert!(m.learned.evidence[0][4] / (m.learned.evidence[0][4] + 200.0) > 0.96);
         // without the prior each regime serves its own weights alone
         let mut alone = Mixture::new(
@@ -653,12 +741,12 @@ mod tests {
             "",
         );
         train_in(&mut alone, 0, 120, 50, 2, true);
-        assert_eq!(alone.served(1, 4), [1.0 / EXPERTS as f64; EXPERTS]);
+        assert_eq!(alone.served(1, 4), even);
         // nor does one carriageway's traffic move what another serves
         let mut roads = Mixture::new(&MixtureConfig::default(), 2, 1, "");
         train_in(&mut roads, 0, 120, 50, 2, true);
-        assert!(roads.served(0, 4)[2] > 0.9);
-        assert_eq!(roads.served(1, 4), [1.0 / EXPERTS as f64; EXPERTS]);
+        assert!(roads.served(0, 4)[ALONG][2] > 0.9);
+        assert_eq!(roads.served(1, 4), even);
     }
 
     #[test]
@@ -670,7 +758,7 @@ mod tests {
         train(&mut m, 1, 1, true);
         let bound = m.cfg.eta * m.cfg.max_gradient;
         for (after, before) in m.learned.weights[0].iter().zip(&before) {
-            for (a, b) in after.iter().zip(before) {
+            for (a, b) in after.iter().flatten().zip(before.iter().flatten()) {
                 let moved = (a / b).ln().abs();
                 assert!(moved <= 2.0 * bound + 1e-9, "{moved}");
             }

@@ -2,7 +2,7 @@
 //! the window with its lane and speed breakdowns, the totals since start with their raw sums, and
 //! the fallback's settings and state.
 
-use super::{fallback, score, Acc, Quality, Table, HORIZONS, LANE_BANDS, SERVED};
+use super::{fallback, mixture, score, Acc, Quality, Table, HORIZONS, LANE_BANDS, SERVED};
 use crate::api;
 use crate::config::Config;
 use crate::kinematic::Kind;
@@ -89,15 +89,28 @@ impl Quality {
             .enumerate()
             .map(|(r, ((road, lane, speed), points))| {
                 let w: [_; HORIZONS] = std::array::from_fn(|h| m.served(r, h));
-                let of = |e: usize| w.iter().map(|h| (h[e] * 1e4).round() / 1e4).collect();
+                let axis = |a: usize| {
+                    let of = |e: Kind| -> Vec<f64> {
+                        let e = e as usize;
+                        w.iter().map(|h| (h[a][e] * 1e4).round() / 1e4).collect()
+                    };
+                    api::ExpertWeights {
+                        network: of(Kind::Network),
+                        cv: of(Kind::Cv),
+                        decay: of(Kind::Decay),
+                        idm: of(Kind::Idm),
+                    }
+                };
+                let (along, lateral) = (axis(mixture::ALONG), axis(mixture::ACROSS));
                 api::RegimeWeights {
                     carriageway: road.name.clone(),
                     lane_band: lane.to_string(),
                     speed_band: speed.clone(),
-                    network: of(Kind::Network as usize),
-                    cv: of(Kind::Cv as usize),
-                    decay: of(Kind::Decay as usize),
-                    idm: of(Kind::Idm as usize),
+                    network: along.network,
+                    cv: along.cv,
+                    decay: along.decay,
+                    idm: along.idm,
+                    lateral,
                     points: points.iter().map(|n| (n * 10.0).round() / 10.0).collect(),
                 }
             })
