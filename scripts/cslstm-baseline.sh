@@ -12,12 +12,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 PY=training/.venv/bin/python
 R=training/runs
-if [ ! -f training/data/cache/train.npz ]; then
-  for plan in test val train; do
-    $PY -m deeptrack_train.sumo_scenes --plan $plan --out training/data/sumo/$plan --jobs 2
-  done
-  $PY -m deeptrack_train.data --plans training/data/sumo --out training/data/cache --jobs 2
-fi
+bash scripts/sumo-cache.sh
 mkdir -p $R
 [ -f $R/recovered.pt ] || $PY -m deeptrack_train.recover models/deeptrack.onnx $R/recovered.pt
 $PY -m deeptrack_train.train --model cslstm --data training/data/cache --threads 2 --epochs-mse 7 \

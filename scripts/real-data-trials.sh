@@ -15,12 +15,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 PY=training/.venv/bin/python
 R=training/runs/trials
-if [ ! -f training/data/cache/train.npz ]; then
-  for plan in test val train; do
-    $PY -m deeptrack_train.sumo_scenes --plan $plan --out training/data/sumo/$plan --jobs 2
-  done
-  $PY -m deeptrack_train.data --plans training/data/sumo --out training/data/cache --jobs 2
-fi
+bash scripts/sumo-cache.sh
 mkdir -p $R
 [ -f $R/shipped.pt ] || $PY -m deeptrack_train.recover models/deeptrack.onnx $R/shipped.pt
 FT="$PY -m deeptrack_train.finetune --base $R/shipped.pt --i80-pairs true --lr 1e-4 --eval-every 250"
