@@ -199,10 +199,10 @@ impl Mixture {
         std::array::from_fn(|a| std::array::from_fn(|e| own * w[a][e] + (1.0 - own) * p[a][e]))
     }
 
-    /// The weights of `regime` for a point `t` seconds ahead.
-    pub fn weights_at(&self, regime: usize, t: f64) -> Blend {
+    /// The weights for a point `t` seconds ahead, from a regime's served weights per horizon.
+    fn weights_at(served: &[Blend; HORIZONS], t: f64) -> Blend {
         let (a, b, f) = blend(t);
-        let (wa, wb) = (self.served(regime, a), self.served(regime, b));
+        let (wa, wb) = (&served[a], &served[b]);
         std::array::from_fn(|x| std::array::from_fn(|e| wa[x][e] * (1.0 - f) + wb[x][e] * f))
     }
 
@@ -227,11 +227,13 @@ impl Mixture {
 
     /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
     pub fn combine(&self, regime: usize, trajs: &[Vec<Pt>; EXPERTS], dt: f64) -> Vec<Pt> {
+        // each horizon's blend of own and pooled weights once, not at every point
+        let served: [Blend; HORIZONS] = std::array::from_fn(|h| self.served(regime, h));
         (0..trajs[0].len())
             .map(|k| {
                 let t = (k + 1) as f64 * dt;
                 let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
-                mix(&pts, &self.weights_at(regime, t), self.scale_at(t))
+                mix(&pts, &Self::weights_at(&served, t), self.scale_at(t))
             })
             .collect()
     }
