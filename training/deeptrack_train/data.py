@@ -21,7 +21,7 @@ not baked into the cached samples, so every epoch sees fresh noise and evaluatio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -297,6 +297,12 @@ class NoiseModel:
     @staticmethod
     def white(sigma_x: float = 0.15, sigma_y: float = 0.30) -> NoiseModel:
         return NoiseModel(sigma_x, sigma_y, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0)
+
+    def scaled(self, k: float) -> NoiseModel:
+        """The same tracker with its position errors (white and drift) times k; k = 0 is a clean
+        (lidar-grade) tracker that still drops samples and misses objects."""
+        return replace(self, sigma_x=self.sigma_x * k, sigma_y=self.sigma_y * k,
+                       drift_x=self.drift_x * k, drift_y=self.drift_y * k)  # fmt: skip
 
     def perturb(self, h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """[M, T, 2] true histories -> noisy ones (same frame)."""

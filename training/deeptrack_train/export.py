@@ -295,7 +295,8 @@ def test_vectors(model, path: Path, real: Samples | None, n_random: int = 4, n_r
         })  # fmt: skip
     return {"max_abs_diff_ort_torch": float(np.abs(want - got).max()),
             "max_abs_diff_torch32_torch64": float(np.abs(want - ref).max()),
-            "max_abs_diff_ort_torch64": ort_err, "cases": cases}  # fmt: skip
+            "max_abs_diff_ort_torch64": ort_err, "max_abs_output": float(np.abs(ref).max()),
+            "cases": cases}  # fmt: skip
 
 
 def main(argv=None) -> None:
@@ -327,8 +328,10 @@ def main(argv=None) -> None:
           f"ORT vs torch {tv['max_abs_diff_ort_torch']:.2e}; against torch float64: ORT "
           f"{tv['max_abs_diff_ort_torch64']:.2e}, torch float32 {tv['max_abs_diff_torch32_torch64']:.2e}")  # fmt: skip
     # The export must be as exact as torch's own float32 run: within 2x torch's float32 error of the
-    # float64 result (or 1e-5 m where that is larger; outputs reach ~150 m, where one ulp is 1.5e-5 m)
-    tol = max(1e-5, 2 * tv["max_abs_diff_torch32_torch64"])
+    # float64 result, or two float32 ulps of the largest output where that is larger (outputs reach
+    # ~150 m, where one ulp is 1.5e-5 m: no float32 graph is exacter than its rounding there)
+    ulps = 2 * float(np.spacing(np.float32(tv["max_abs_output"])))
+    tol = max(1e-5, ulps, 2 * tv["max_abs_diff_torch32_torch64"])
     if tv["max_abs_diff_ort_torch64"] > tol:
         raise SystemExit(f"ONNX export does not match torch float64 within {tol:.1e}")
     ego, nbr, mask = random_inputs(16, seed=3)

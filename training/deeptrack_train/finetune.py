@@ -52,6 +52,12 @@ class FinetuneConfig:
     threads: int = 1
     i80_pairs: bool = False
     pairs_noise: bool = False
+    # a range of tracker noise levels on the SUMO batches (issue 22: "including none"): a batch is clean
+    # with `clean_share`, else its position errors are the noise model's times k, log(k) uniform in
+    # +-log(noise_spread); the defaults are the one fixed noise model. The network is not told the
+    # level: it reads how clean its inputs are from the histories themselves.
+    clean_share: float = 0.0
+    noise_spread: float = 1.0
     # "mse": the means (all weights); "nll_head": only the output layer, through sigma and rho (the
     # means detached), so the uncertainty learns real data's spread without moving the predictions
     loss: str = "mse"
@@ -75,11 +81,27 @@ def i80_pairs_split(shared: Path = SHARED, seed: int = 0) -> dict[str, Samples]:
 
 
 @dataclass
+class NoiseRange:
+    """A noise model drawn per batch: clean (`base.scaled(0)`) with `clean_share`, else `base` scaled
+    by k, log k uniform in +-log(spread). BatchNorm is frozen while fine-tuning, so a batch of one
+    level trains as well as a mixed one."""
+
+    base: NoiseModel
+    clean_share: float = 0.0
+    spread: float = 1.0
+
+    def draw(self, rng: np.random.Generator) -> NoiseModel:
+        if rng.random() < self.clean_share:
+            return self.base.scaled(0.0)
+        return self.base.scaled(float(np.exp(rng.uniform(-1.0, 1.0) * np.log(self.spread))))
+
+
+@dataclass
 class Source:
-    """Training samples of one kind, the noise model put on their histories, and the share of batches."""
+    """Training samples of one kind, the noise put on their histories, and the share of batches."""
 
     samples: Samples
-    noise: NoiseModel | None
+    noise: NoiseModel | NoiseRange | None
     share: float
 
 
@@ -100,7 +122,8 @@ def draw_batch(sources: list[Source], batch: int, rng: np.random.Generator) -> d
     """One batch from one source, the source drawn by its share."""
     src = sources[rng.choice(len(sources), p=np.array([x.share for x in sources]) / sum(x.share for x in sources))]
     idx = np.sort(rng.choice(len(src.samples), batch, replace=False))
-    return to_batch(src.samples.take(idx), src.noise, rng)
+    noise = src.noise.draw(rng) if isinstance(src.noise, NoiseRange) else src.noise
+    return to_batch(src.samples.take(idx), noise, rng)
 
 
 def sumo_split(cfg: FinetuneConfig) -> tuple[Samples, Samples]:
@@ -118,7 +141,7 @@ def finetune(cfg: FinetuneConfig) -> dict:
     sources, val = real_split(cfg)
     if cfg.sumo_share > 0:
         sumo_tr, sumo_va = sumo_split(cfg)
-        sources.append(Source(sumo_tr, NoiseModel(), cfg.sumo_share))
+        sources.append(Source(sumo_tr, NoiseRange(NoiseModel(), cfg.clean_share, cfg.noise_spread), cfg.sumo_share))
     model, ck = load_ckpt(cfg.base)
     head = cfg.loss == "nll_head"
     if head:
@@ -135,6 +158,8 @@ def finetune(cfg: FinetuneConfig) -> dict:
         rec = {f"{k}_{key}": evaluate_loss(model, v, None)[key] for k, v in val.items()}
         if cfg.sumo_share > 0:
             rec[f"sumo_val_{key}"] = evaluate_loss(model, sumo_va, NoiseModel())[key]
+            if cfg.clean_share > 0:
+                rec[f"sumo_val_clean_{key}"] = evaluate_loss(model, sumo_va, NoiseModel().scaled(0.0))[key]
         model.eval()
         return {**rec, "score": sum(rec.values())}
 
