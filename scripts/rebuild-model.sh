@@ -3,9 +3,8 @@
 #   SUMO scenario plans (train / val / test, sumo_scenes.PLANS) -> sample cache (scenario split)
 #   -> DeepTrack, residual over constant velocity, scene-level frame (MSE) -> sigma/rho head (NLL)
 #   -> fine-tuning mixed with the real US-101 08:05-08:20 fragments -> per-horizon sigma calibration
-#   (0.3.1) -> the same with a range of tracker noise levels (0.4.0, scripts/noise-range-model.sh:
-#   ONNX export + test vectors + parity fixture) -> the faithful (ego-frame) form from the 0.3.1
-#   weights -> metrics, realism plots, variants.
+#   -> the faithful (ego-frame) form from the same weights -> ONNX export + test vectors -> metrics,
+#   realism plots, variants -> parity fixture.
 # About 2 h on 2 cores (113 min measured, docs/rebuild.md). Outputs: models/, tests/fixtures/parity.json;
 # intermediates: training/data, training/runs (ignored by git).
 set -euo pipefail
@@ -13,7 +12,7 @@ cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
 PY=training/.venv/bin/python
 EPOCHS=${EPOCHS:-7}
-VERSION=${VERSION:-deeptrack-sumo-0.4.0}
+VERSION=${VERSION:-deeptrack-sumo-0.3.0}
 R=training/runs
 start=$(date +%s)
 for plan in test val train; do
@@ -37,9 +36,10 @@ $T --init $R/ego/best.pt --out $R/ego_head $HEAD
 $FT --base $R/ego_head/best.pt --out $R/ego_ft --steps 1500 --eval-every 100 --lr 1e-4
 $FT --base $R/ego_ft/best.pt --out $R/ego_ft_head --steps 3000 --eval-every 500 --lr 1e-3 --loss nll_head
 $PY -m deeptrack_train.calibrate $R/ego_ft_head/best.pt $R/final_ego.pt
-BASE=$R/final.pt VERSION="$VERSION" bash scripts/noise-range-model.sh
-$PY -m deeptrack_train.export --ckpt $R/final_ego.pt --out models/faithful/deeptrack.onnx --version "${FAITHFUL_VERSION:-deeptrack-sumo-0.3.1-faithful}"
-$PY -m deeptrack_train.evaluate --deeptrack $R/noise_range/final.pt --extra v0.3.1=$R/final.pt \
-  sumo_only=$R/dt_head/best.pt faithful=$R/final_ego.pt --out models --max-sumo 100000
+$PY -m deeptrack_train.export --ckpt $R/final.pt --out models/deeptrack.onnx --version "$VERSION"
+$PY -m deeptrack_train.export --ckpt $R/final_ego.pt --out models/faithful/deeptrack.onnx --version "$VERSION-faithful"
+$PY -m deeptrack_train.evaluate --deeptrack $R/final.pt --extra sumo_only=$R/dt_head/best.pt \
+  faithful=$R/final_ego.pt --out models --max-sumo 100000
 $PY -m deeptrack_train.realism --scenes training/data/sumo/train --out models
+$PY -m deeptrack_train.fixture --onnx models/deeptrack.onnx --out tests/fixtures
 echo "rebuilt in $(( ($(date +%s) - start) / 60 )) min"

@@ -54,7 +54,7 @@ fn version_names_the_binary_its_build_and_the_model_by_sha256() {
         .map(|b| format!("{b:02x}"))
         .collect();
     assert_eq!(v["model"]["sha256"], sha.as_str());
-    assert_eq!(v["model"]["version"], "deeptrack-sumo-0.4.0");
+    assert_eq!(v["model"]["version"], "deeptrack-sumo-0.3.1");
     assert_eq!(v["model"]["interface"]["hist_len"], 16);
     assert_eq!(v["model"]["interface"]["fut_len"], 25);
     // a missing model is reported, not fatal: the binary's own facts still print

@@ -179,7 +179,7 @@ async fn the_map_page_in_headless_chromium_shows_every_vehicle_and_its_predicted
         "reasons are shown"
     );
     // the status strip read /v1/status
-    assert!(dom.contains("deeptrack-sumo-0.4.0"));
+    assert!(dom.contains("deeptrack-sumo-0.3.1"));
 
     // without the token the page says what is missing and draws nothing
     let dom = chromium(&format!("{}/", d.base), &["--dump-dom"]).await;
