@@ -248,6 +248,20 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
                 continue;
             }
             let f: Vec<&str> = line.split(',').collect();
+            // a raw NGSIM file (18 columns, feet) in a directory would read its feet as metres;
+            // the columns after local_y are not read, so a file may stop there
+            ensure!(
+                (6..=METRIC_COLUMNS).contains(&f.len()),
+                "{} line {}: {} columns; the per-vehicle metric format has 6 to {METRIC_COLUMNS}{}",
+                file.display(),
+                i + 1,
+                f.len(),
+                if f.len() == 18 {
+                    " (this looks like raw NGSIM in feet: pass the file itself)"
+                } else {
+                    ""
+                }
+            );
             let g = |k: usize, what: &str| {
                 num(f.get(k).copied(), what, i + 1).with_context(|| format!("{}", file.display()))
             };
@@ -295,6 +309,10 @@ fn read_metric_dir(path: &Path) -> Result<Vec<(Row, i64)>> {
     }
     Ok(out)
 }
+
+/// Columns of the per-vehicle metric format: Vehicle_ID, Frame_ID, Total_Frames, Global_Time,
+/// local_x, local_y, v_Vel, v_Acc, H_v_Vel, H_v_Acc, Space_Headway, Time_Headway.
+const METRIC_COLUMNS: usize = 12;
 
 /// The factor some published NGSIM metric files used for feet (the shared US-101 files: every
 /// length 1.18 % too large; `../shared/data/ngsim-real/README.md`).
@@ -349,6 +367,23 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_directory_of_raw_ngsim_files_is_refused_not_read_as_metres() {
+        let tmp = tempfile::tempdir().unwrap();
+        let raw = "1,17,884,1113433136600,17.22,54.37,6042841.5,2133123.8,14.3,6.4,2,12.5,1.8,2,0,0,0,0\n";
+        std::fs::write(tmp.path().join("i80.csv"), raw).unwrap();
+        let err = format!("{:#}", read_metric_dir(tmp.path()).unwrap_err());
+        assert!(
+            err.contains("18 columns") && err.contains("pass the file itself"),
+            "{err}"
+        );
+        // the same row as a file is raw NGSIM, in metres
+        let file = tmp.path().join("i80.csv");
+        assert_eq!(detect(&file).unwrap(), Format::Ngsim);
+        let rows = read_ngsim_file(&file).unwrap();
+        assert!((rows[0].0.y - 54.37 * M_PER_FT).abs() < 1e-9);
     }
 
     #[test]
