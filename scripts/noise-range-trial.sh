@@ -7,6 +7,11 @@
 # About 12 minutes on 2 cores once the SUMO sample cache exists (scripts/sumo-cache.sh builds it).
 # Everything under training/runs/noise_range (ignored by git): the graphs in onnx/ (serve them with
 # `deeptrack serve --model training/runs/noise_range/onnx/deeptrack.onnx`), the figures in eval/.
+#   NOISE_INPUT=1  the second trial: the same fine-tuning, the network also given its history's noise
+#                  level (`finetune --add-noise-input`, `model.noise_channels`); Python only (neither
+#                  the exporter nor the daemon reads that input), so it stops at the offline figures
+#                  of its MSE stage beside 0.3.1 and the first trial's (which must have run before),
+#                  under training/runs/noise_input; about 8 minutes
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -27,6 +32,12 @@ if [ -z "$BASE" ]; then
 fi
 NOISE="--sumo-share 0.5 --clean-share 0.35 --noise-spread 2.0"
 FT="$PY -m deeptrack_train.finetune --threads 2 $NOISE"
+if [ -n "${NOISE_INPUT:-}" ]; then
+  N=training/runs/noise_input
+  $FT --add-noise-input true --base "$BASE" --out $N/ft --steps 3000 --eval-every 250 --lr 1e-4
+  exec $PY -m deeptrack_train.evaluate --deeptrack $N/ft/best.pt --extra "v0.3.1=$BASE" "noise_range=$R/ft/best.pt" \
+    --out $N/eval --max-sumo 50000
+fi
 $FT --base "$BASE" --out $R/ft --steps 3000 --eval-every 250 --lr 1e-4
 $FT --base $R/ft/best.pt --out $R/ft_head --steps 3000 --eval-every 500 --lr 1e-3 --loss nll_head
 $FT --base $R/ft_head/best.pt --out $R/ft_head2 --steps 8000 --eval-every 1000 --lr 5e-4 --loss nll_head

@@ -27,7 +27,7 @@ import torch
 from .baselines import constant_acceleration, constant_velocity, constant_velocity_2pt, idm, leader_histories
 from .data import NoiseModel, Samples, build_samples, to_batch
 from .interface import IFACE
-from .model import count_macs, n_params
+from .model import count_macs, n_params, noise_channels
 from .ngsim import read_metric_dir, read_ngsim_raw
 
 HORIZON_IDX = [int(round(s / IFACE.dt_s)) - 1 for s in (1, 2, 3, 4, 5)]  # 4, 9, 14, 19, 24
@@ -118,11 +118,21 @@ def regimes(s: Samples, ego: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+def noise_level_percentiles(ego: np.ndarray) -> dict[str, list[float]]:
+    """The 10th, 50th and 90th percentiles of the histories' noise level (`model.noise_channels`), per
+    axis: how clean the inputs of a set look to the network."""
+    if not len(ego):
+        return {}
+    c = noise_channels(torch.as_tensor(ego, dtype=torch.float64)).numpy()
+    return {a: np.percentile(c[:, i], [10, 50, 90]).round(3).tolist() for i, a in enumerate(("across", "along"))}
+
+
 def evaluate_dataset(s: Samples, models: dict, noise: NoiseModel | None, regime_table: bool = True) -> dict:
     res: dict = {"n_samples": int(len(s)), "mean_neighbours": float(np.diff(s.ptr).mean()) if len(s) else 0.0,
                  "models": {}}  # fmt: skip
     preds = {}
     ego, fut, nbr, index, batches = noisy_inputs(s, noise)  # one noise draw for every model
+    res["noise_level_p10_p50_p90"] = noise_level_percentiles(ego)
     for name, m in models.items():
         pred = run_batches(m, batches)
         preds[name] = pred
@@ -252,6 +262,8 @@ def main(argv=None) -> None:
         res["datasets"][name] = evaluate_dataset(s, models, noise)
         print(f"[evaluate] {name}: " + ", ".join(f"{k} {v['rmse_m'][4]:.2f}" for k, v in
                                                  res["datasets"][name]["models"].items()), flush=True)  # fmt: skip
+        levels = res["datasets"][name]["noise_level_p10_p50_p90"]
+        print(f"[evaluate] {name}: noise level p10/p50/p90 {levels}", flush=True)
     res["deeptrack"] = {"params": n_params(dt), "macs": count_macs(dt), "paper_params": 109099,
                         "paper_macs": 2804419}  # fmt: skip
     onnx = a.out / "deeptrack.onnx"

@@ -56,8 +56,16 @@ def metadata(model_version: str, data_desc: dict, extra: dict | None = None) -> 
     return md
 
 
+def refuse_noise_input(model) -> None:
+    """The noise input (`DeepTrackConfig.noise_input`) is a trial in Python only: the daemon's Rust
+    encoders and the interface do not carry it, so its graphs are refused rather than exported."""
+    if getattr(model, "noise", False):
+        raise ValueError("a model with the noise input is a Python-only trial: not exportable (models/README.md)")
+
+
 def serving(model, form: str):
     """The module exported for `form`: "fast" (fast.py's serving forms) or "reference" (as trained)."""
+    refuse_noise_input(model)
     if form == "reference":
         return model
     if form == "fast":
@@ -136,6 +144,7 @@ def export_parts(model, dense_path: Path, md: dict[str, str], opset: int = 17, f
     its own position at t0 — so the daemon encodes each vehicle once per tick, whatever the number of
     egos it neighbours — and the head takes a fourth input, `nbr_offset` [B,39,2]: each neighbour's
     position at t0 relative to the ego."""
+    refuse_noise_input(model)
     model.eval()
     c = model.ego_enc.out_dim
     own = model.nbr_offset is not None

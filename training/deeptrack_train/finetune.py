@@ -31,7 +31,7 @@ import torch
 
 from .data import NoiseModel, Samples, build_samples, split_vids, to_batch
 from .evaluate import SHARED, us101_p1_vehicles
-from .model import mse_loss, nll_loss
+from .model import DeepTrackConfig, build_deeptrack, mse_loss, nll_loss
 from .ngsim import read_i80_pairs, read_metric_dir
 from .train import evaluate_loss, load_ckpt, save_ckpt
 
@@ -55,9 +55,12 @@ class FinetuneConfig:
     # a range of tracker noise levels on the SUMO batches (issue 22: "including none"): a batch is clean
     # with `clean_share`, else its position errors are the noise model's times k, log(k) uniform in
     # +-log(noise_spread); the defaults are the one fixed noise model. The network is not told the
-    # level: it reads how clean its inputs are from the histories themselves.
+    # level (unless `add_noise_input`): it reads how clean its inputs are from the histories themselves.
     clean_share: float = 0.0
     noise_spread: float = 1.0
+    # give the decoder the ego history's noise level (`model.noise_channels`): the base model gains the
+    # two inputs with zero weights, so it starts out predicting exactly what the base predicts
+    add_noise_input: bool = False
     # "mse": the means (all weights); "nll_head": only the output layer, through sigma and rho (the
     # means detached), so the uncertainty learns real data's spread without moving the predictions
     loss: str = "mse"
@@ -118,6 +121,19 @@ def real_split(cfg: FinetuneConfig) -> tuple[list[Source], dict[str, Samples]]:
     return sources, {f"val_{k}": p["val"] for k, p in parts.items()}
 
 
+def with_noise_input(model):
+    """The same network with the noise input (`DeepTrackConfig.noise_input`), its two decoder input
+    columns zero: it predicts what `model` does until trained."""
+    cfg = DeepTrackConfig(**{**model.config, "noise_input": True})
+    new = build_deeptrack(cfg)
+    sd = dict(model.state_dict())
+    w = sd["dec.lstm.weight_ih_l0"]
+    sd["dec.lstm.weight_ih_l0"] = torch.cat([w, torch.zeros(w.shape[0], 2, dtype=w.dtype)], 1)
+    new.load_state_dict(sd)
+    new.eval()
+    return new
+
+
 def draw_batch(sources: list[Source], batch: int, rng: np.random.Generator) -> dict:
     """One batch from one source, the source drawn by its share."""
     src = sources[rng.choice(len(sources), p=np.array([x.share for x in sources]) / sum(x.share for x in sources))]
@@ -143,6 +159,8 @@ def finetune(cfg: FinetuneConfig) -> dict:
         sumo_tr, sumo_va = sumo_split(cfg)
         sources.append(Source(sumo_tr, NoiseRange(NoiseModel(), cfg.clean_share, cfg.noise_spread), cfg.sumo_share))
     model, ck = load_ckpt(cfg.base)
+    if cfg.add_noise_input:
+        model = with_noise_input(model)
     head = cfg.loss == "nll_head"
     if head:
         # the head learns the raw sigma; calibrate.py scales it afterwards (as on a fresh head)

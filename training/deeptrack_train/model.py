@@ -43,6 +43,20 @@ def horizon_times(dtype=torch.float32) -> torch.Tensor:
     return torch.arange(1, IFACE.fut_len + 1, dtype=dtype) * IFACE.dt_s
 
 
+NOISE_UNIT_M = 0.01  # the tracker noise level's unit: a centimetre of third difference
+
+
+def noise_channels(hist: torch.Tensor) -> torch.Tensor:
+    """[N, T, 2] history -> [N, 2] its tracker noise level per axis, log(1 + rms / 1 cm) of the third
+    differences: white position error sigma gives sigma * sqrt(20), where smooth motion and a smooth
+    drift give almost none. Medians across / along the road (models/README.md, "The noise level told"):
+    clean SUMO 0 / 0.88, with the tracker noise model 1.66 / 2.02, real US-101 1.1-1.2 / 1.9, the I-80
+    minute 0.64 / 1.76. The network reads from it how far to trust the history's accelerations (issue
+    22: "give the network the noise level it can estimate from its own history")."""
+    d3 = hist[:, 3:, :] - 3 * hist[:, 2:-1, :] + 3 * hist[:, 1:-2, :] - hist[:, :-3, :]
+    return torch.log1p(torch.sqrt((d3 * d3).mean(1) + 1e-12) / NOISE_UNIT_M)
+
+
 def velocity_channels(hist: torch.Tensor) -> torch.Tensor:
     """[N, T, 2] positions -> [N, T, 2] finite-difference velocities (m/s); the first step repeats the
     second, so the channels are a fixed linear function of the history (fast.py folds them)."""
@@ -71,6 +85,9 @@ class DeepTrackConfig:
     # or out-of-distribution residual degrades towards constant velocity, not towards nonsense
     kinematic_prior: bool = False
     velocity_inputs: bool = False  # the TCN also sees finite-difference velocities (normalised)
+    # the decoder also reads the ego history's tracker noise level (`noise_channels`), which rides
+    # in the ego encoding just before the prior's velocity; the neighbour encodings do not carry it
+    noise_input: bool = False
     name: str = "deeptrack"
 
 
@@ -127,9 +144,10 @@ class TCNBlock(nn.Module):
 class TCNEncoder(nn.Module):
     """[N, T, 2] history -> [N, C] encoding (H0 standard conv, H1, H2, temporal attention)."""
 
-    def __init__(self, cfg: DeepTrackConfig):
+    def __init__(self, cfg: DeepTrackConfig, noise: bool = False):
         super().__init__()
         f, d, k = cfg.features, cfg.dilation, cfg.kernel
+        self.noise = noise
         self.velocity_inputs = cfg.velocity_inputs
         self.kinematic = cfg.kinematic_prior
         cin = 4 if cfg.velocity_inputs else 2
@@ -142,7 +160,7 @@ class TCNEncoder(nn.Module):
             self.att_w = nn.Linear(c, c)
             self.att_u = nn.Linear(c, c, bias=False)
             self.att_v = nn.Linear(c, 1, bias=False)
-        self.out_dim = c + (2 if cfg.kinematic_prior else 0)
+        self.out_dim = c + (2 if cfg.kinematic_prior else 0) + (2 if noise else 0)
 
     def forward(self, hist: torch.Tensor) -> torch.Tensor:
         x = hist / POS_SCALE
@@ -155,6 +173,8 @@ class TCNEncoder(nn.Module):
             e = self.att_v(torch.tanh(self.att_w(h) + self.att_u(last).unsqueeze(1)))  # [N, T, 1]
             a = torch.softmax(e, dim=1)
             last = (a * h).sum(1)
+        if self.noise:
+            last = torch.cat([last, noise_channels(hist)], 1)
         if self.kinematic:  # the prior's velocity rides along as the last two channels
             last = torch.cat([last, kinematic_velocity(hist) / VEL_SCALE], 1)
         return last
@@ -270,7 +290,8 @@ class TrajectoryModel(nn.Module):
         self.ego_enc = ego_enc
         self.nbr_enc = nbr_enc
         self.inter = inter
-        self.dec = Decoder(inter.out_dim, dec_hidden)
+        self.noise = bool(getattr(ego_enc, "noise", False))
+        self.dec = Decoder(inter.out_dim + (2 if self.noise else 0), dec_hidden)
         if nbr_frame not in ("ego", "own"):
             raise ValueError(f"unknown nbr_frame {nbr_frame!r}")
         self.nbr_frame = nbr_frame
@@ -285,8 +306,15 @@ class TrajectoryModel(nn.Module):
             nn.init.zeros_(self.dec.op.bias[:2])
 
     def head(self, e: torch.Tensor, grid: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Interaction + decoder; with the kinematic prior, mu = v * t + residual."""
-        pred = self.dec(self.inter(e, grid, mask))
+        """Interaction + decoder; with the kinematic prior, mu = v * t + residual. With the noise input,
+        the ego encoding's two noise channels (before the velocity's two) go to the decoder alone."""
+        if self.noise:
+            tail = 2 if self.kinematic else 0
+            noise = e[:, e.shape[1] - tail - 2:e.shape[1] - tail]
+            e_in = torch.cat([e[:, :e.shape[1] - tail - 2], e[:, e.shape[1] - tail:]], 1)
+            pred = self.dec(torch.cat([self.inter(e_in, grid, mask), noise], 1))
+        else:
+            pred = self.dec(self.inter(e, grid, mask))
         mu, sig = pred[..., :2], calibrated_sigma(pred[..., 2:4], self.sigma_scale, self.sigma_floor)
         if self.kinematic:
             mu = mu + e[:, -2:].unsqueeze(1) * VEL_SCALE * horizon_times(e.dtype).view(1, -1, 1)
@@ -302,7 +330,7 @@ class TrajectoryModel(nn.Module):
     def forward_sparse(self, ego: torch.Tensor, nbr: torch.Tensor, nbr_index: torch.Tensor) -> torch.Tensor:
         B = ego.shape[0]
         e = self.ego_enc(ego)
-        C = e.shape[1]
+        C = self.nbr_enc.out_dim
         grid = torch.zeros(B * IFACE.n_slots, C, dtype=e.dtype)
         mask = torch.zeros(B * IFACE.n_slots, dtype=e.dtype)
         if nbr.shape[0]:
@@ -331,11 +359,11 @@ class CSLSTMConfig:
 
 
 def build_deeptrack(cfg: DeepTrackConfig) -> TrajectoryModel:
-    ego, nbr = TCNEncoder(cfg), TCNEncoder(cfg)
+    ego, nbr = TCNEncoder(cfg, noise=cfg.noise_input), TCNEncoder(cfg)
     if cfg.interaction == "viac":
-        inter = VIAC(ego.out_dim, cfg.ego_dense, cfg.soc_conv)
+        inter = VIAC(nbr.out_dim, cfg.ego_dense, cfg.soc_conv)
     elif cfg.interaction == "attention":
-        inter = SlotAttention(ego.out_dim, cfg.ego_dense)
+        inter = SlotAttention(nbr.out_dim, cfg.ego_dense)
     else:
         raise ValueError(f"unknown interaction {cfg.interaction!r}")
     m = TrajectoryModel(ego, nbr, inter, cfg.decoder_hidden, cfg.nbr_frame)

@@ -89,3 +89,53 @@ def test_sigma_floor_adds_in_quadrature_and_only_to_sigma():
     assert torch.equal(a[..., :2], b[..., :2]) and torch.equal(a[..., 4], b[..., 4])
     torch.testing.assert_close(b[..., 2:4], torch.sqrt(a[..., 2:4] ** 2 + floor.view(1, -1, 1) ** 2))
     assert (b[..., 2:4] >= floor.view(1, -1, 1) - 1e-6).all()
+
+
+def test_the_noise_level_reads_white_position_error_and_not_smooth_motion():
+    """`noise_channels`: a parabola (constant acceleration) has no third difference; white error of
+    sigma reads about log(1 + sqrt(20) sigma / 1 cm) on its axis, the other axis untouched."""
+    from deeptrack_train.model import noise_channels
+
+    t = torch.arange(16, dtype=torch.float64) * 0.2
+    smooth = torch.stack([0.3 * t * t, 20.0 * t + 1.5 * t * t], 1).unsqueeze(0).repeat(400, 1, 1)
+    assert noise_channels(smooth).abs().max() < 1e-4
+    noisy = smooth.clone()
+    noisy[..., 1] += torch.randn(400, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.05
+    n = noise_channels(noisy)
+    assert n[:, 0].abs().max() < 1e-4
+    want = torch.log1p(torch.tensor(20.0).sqrt() * 0.05 / 0.01)
+    assert abs(float(n[:, 1].mean()) - float(want)) < 0.1
+
+
+def test_the_noise_input_goes_to_the_decoder_and_starts_where_its_base_model_is():
+    from deeptrack_train.finetune import with_noise_input
+
+    base = build("deeptrack", nbr_frame="own", kinematic_prior=True, velocity_inputs=True).eval()
+    m = with_noise_input(base)
+    ego, nbr, mask = inputs()
+    ego = ego - ego[:, -1:, :]
+    with torch.no_grad():
+        assert (m(ego, nbr, mask) - base(ego, nbr, mask)).abs().max() == 0.0
+        enc = m.ego_enc(ego)
+    assert enc.shape[1] == base.ego_enc.out_dim + 2 and m.nbr_enc.out_dim == base.nbr_enc.out_dim
+    assert torch.equal(enc[:, -2:], base.ego_enc(ego)[:, -2:])  # the prior's velocity stays last
+    # once its decoder weights move, the level changes the prediction
+    with torch.no_grad():
+        m.dec.lstm.weight_ih_l0[:, -2:] = 0.5
+        assert (m(ego, nbr, mask) - base(ego, nbr, mask)).abs().max() > 1e-3
+        idx = mask.flatten().nonzero().squeeze(1)
+        sparse = m.forward_sparse(ego, nbr.reshape(-1, 16, 2)[idx], idx)
+        assert (m(ego, nbr, mask) - sparse).abs().max() < 1e-5
+
+
+def test_a_model_with_the_noise_input_is_refused_by_the_exporter(tmp_path):
+    import pytest
+
+    from deeptrack_train.export import export_onnx, export_parts
+    from deeptrack_train.finetune import with_noise_input
+
+    m = with_noise_input(build("deeptrack", nbr_frame="own", kinematic_prior=True, velocity_inputs=True))
+    for export in (export_onnx, export_parts):
+        with pytest.raises(ValueError, match="Python-only trial"):
+            export(m, tmp_path / "m.onnx", {})
+    assert not list(tmp_path.iterdir())
