@@ -2,7 +2,9 @@
 # The larger replay runs of the model card: starts the release daemon on a loopback port, replays the
 # real US-101 files and a 300 s window of an unseen-layout SUMO test scene (the interchange family,
 # EIDM/CACC drivers: never used in training) at --speed max, twice for the SUMO window, and evaluates
-# the same window offline in Python.
+# the same window offline in Python. The daemon serves the network alone (mixture and fallback off:
+# what the offline evaluation scores; with the mixture on, the served predictions are a blend learned
+# live, and the second SUMO run would start from what the first one learned).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-rust.sh
@@ -14,7 +16,7 @@ HOLDOUT=training/data/sumo/test/interchange_s201.csv
 [ -f "$HOLDOUT" ] || $PY -m deeptrack_train.sumo_scenes --plan test --out training/data/sumo/test --jobs 2
 cargo build --release --locked --bin deeptrack
 BIN=target/release/deeptrack
-$BIN serve --listen 127.0.0.1:18080 > "$OUT/daemon.log" 2>&1 &
+DEEPTRACK_MIXTURE_ENABLED=false DEEPTRACK_FALLBACK_ENABLED=false $BIN serve --listen 127.0.0.1:18080 > "$OUT/daemon.log" 2>&1 &
 PID=$!
 trap 'kill $PID 2>/dev/null || true' EXIT
 for _ in $(seq 50); do curl -sf 127.0.0.1:18080/readyz >/dev/null && break; sleep 0.2; done

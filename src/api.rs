@@ -197,6 +197,12 @@ pub struct Status {
     pub last_published_tick: i64,
     pub tick_delay_s: f64,
     pub max_lead_s: f64,
+    /// `scene.stale_timeout_s`: a vehicle not heard for this long (wall time) no longer holds the
+    /// clock, so after a pause in a recording longer than `max_lead_s`, `deeptrack replay` waits
+    /// this long before the next frame (the daemon then re-anchors at once). None from a daemon
+    /// older than this field.
+    #[serde(default)]
+    pub stale_timeout_s: Option<f64>,
     pub authenticated: bool,
     pub uptime_s: f64,
     pub interface: crate::model::Interface,

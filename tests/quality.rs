@@ -135,6 +135,9 @@ async fn live_scores_equal_the_replay_on_real_us101_tracks() {
     assert!(us101().is_dir(), "{} is missing", us101().display());
     let d = start(test_config()).await;
     let r = replay::run(&args(&d.base, us101())).await.unwrap();
+    // the recording pauses five times for 50-80 s: closed and waited at, so the daemon takes
+    // every update (2,180 were refused after the pauses before)
+    assert_eq!(r.n_rejected, 0, "{r:?}");
     live_equals_replay(&r);
 }
 

@@ -131,6 +131,7 @@ pub async fn get_status(State(state): State<Arc<AppState>>) -> Response {
         last_published_tick: last_tick,
         tick_delay_s: s.tick_delay_s,
         max_lead_s: s.max_lead_s,
+        stale_timeout_s: Some(s.stale_timeout_s),
         authenticated: state.auth.required,
         uptime_s: state.started.elapsed().as_secs_f64(),
         interface: i.clone(),

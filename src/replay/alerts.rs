@@ -61,6 +61,15 @@ pub struct AlertTruth {
 }
 
 impl AlertTruth {
+    /// The same truth on the timeline of the recording's rows after [`plan::close_pauses`].
+    pub fn moved(&self, closed: &super::plan::Closed) -> AlertTruth {
+        let mut a = self.clone();
+        for c in &mut a.conflicts {
+            c.t = closed.time(c.t);
+        }
+        a
+    }
+
     /// Braking read with the daemon's own thresholds (the defaults without a config).
     pub fn new(
         conflicts: Vec<Conflict>,

@@ -145,10 +145,19 @@ pub fn load(args: &ReplayArgs) -> Result<Recording> {
 
 /// Runs a replay against a daemon and scores it: connect, send while collecting the stream, score.
 pub async fn run(args: &ReplayArgs) -> Result<Report> {
-    let rec = load(args)?;
+    let mut rec = load(args)?;
     let client = Client::new(&args.url, args.token.clone())?;
     // a replay starts on an empty scene
     let status = client.status_on_empty_scene().await?;
+    let closed = plan::close_pauses(&mut rec.rows, status.max_lead_s);
+    if !closed.shifts.is_empty() {
+        tracing::info!(
+            n_pauses = closed.shifts.len(),
+            "the recording's pauses longer than the daemon's scene.max_lead_s ({} s) are closed to a few seconds",
+            status.max_lead_s
+        );
+    }
+    let alert_truth = args.alert_truth.as_ref().map(|a| a.moved(&closed));
     if args.fresh {
         client.reset_mixture().await?;
     }
@@ -168,6 +177,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     let how = stream::How {
         speed: args.speed,
         sender: &args.send,
+        pause: stream::Pause::of(&status),
     };
     let sent_at = stream::send(&mut tx, &frames, &how, &plan, &pace, &bar).await?;
     bar.finish_and_clear();
@@ -179,7 +189,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         .await
         .unwrap_or(Ok(stream::Acks::default()))?;
     let n_ticks_missed = missed(&ticks, &pace.due());
-    warn_rejected(&acks, &frames, status.max_lead_s);
+    warn_rejected(&acks, &frames, how.pause.is_some());
     let live = match (&quality_before, client.quality().await) {
         (b, Some(a)) => live_delta(b.as_ref(), &a),
         _ => None,
@@ -191,8 +201,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
     };
     let scores = Scores::of(ticks.iter().map(|(_, t)| t), &truth, &plan, &owners);
     let observed = score::observed(ticks.iter().map(|(_, t)| t), &plan);
-    let alert_score = args
-        .alert_truth
+    let alert_score = alert_truth
         .as_ref()
         .map(|a| alerts::score(ticks.iter().map(|(_, t)| t), &rec.rows, a, &plan));
     let timing = Timing {
@@ -235,24 +244,25 @@ async fn collected(
     Ok(ticks)
 }
 
-/// Warns of the updates the daemon rejected and, where the recording pauses for longer than the
-/// daemon's lead window, why: it refuses what follows a pause until its clock re-anchors.
-fn warn_rejected(acks: &stream::Acks, frames: &[plan::Frame], lead: f64) {
+/// Warns of the updates the daemon rejected and, where the recording pauses and the daemon does
+/// not report its `scene.stale_timeout_s` (older than that field), why: the replay could not wait
+/// at the pauses ([`stream::Pause`]), and the daemon refuses what follows one until its clock
+/// re-anchors.
+fn warn_rejected(acks: &stream::Acks, frames: &[plan::Frame], waited: bool) {
     let Some(e) = &acks.first_error else {
         return;
     };
     tracing::warn!(first = %e, n_rejected = acks.rejected, "the daemon rejected updates");
     let pauses = frames
         .windows(2)
-        .filter(|w| w[1].at - w[0].at > lead)
+        .filter(|w| w[1].at - w[0].at > 1.0)
         .count();
-    if pauses > 0 {
+    if pauses > 0 && !waited {
         tracing::warn!(
             n_pauses = pauses,
-            "the recording pauses longer than the daemon's scene.max_lead_s ({lead} s): after each \
-             pause the daemon refuses updates (time_ahead) until a majority of vehicles re-anchors \
-             its clock to the new time; at --speed max no wall time passes for its quiet fallback \
-             to move the clock"
+            "the daemon does not report its scene.stale_timeout_s: the replay did not wait at the \
+             recording's pauses, and after one the daemon refuses updates (time_ahead) until its \
+             clock re-anchors"
         );
     }
 }

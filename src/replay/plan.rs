@@ -132,6 +132,52 @@ impl Plan {
     }
 }
 
+/// The pauses of a recording closed by [`close_pauses`]: from each listed recording time on,
+/// rows were moved this many seconds earlier (cumulative, in order).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Closed {
+    pub shifts: Vec<(f64, f64)>,
+}
+
+impl Closed {
+    /// Where recording time `t` lies after the closing (the times of other files of the same
+    /// recording, e.g. its conflicts, move with its rows).
+    pub fn time(&self, t: f64) -> f64 {
+        let k = self.shifts.partition_point(|&(from, _)| from <= t);
+        t - k.checked_sub(1).map_or(0.0, |k| self.shifts[k].1)
+    }
+}
+
+/// Closes every pause of the recording (a span with no row at all) longer than the daemon's lead
+/// window `lead_s` to between `lead_s - 2` and `lead_s - 1` s, by whole seconds (which keeps the
+/// tick grid's phase): the rows after it move earlier. No vehicle is seen across such a pause
+/// (the daemon evicts a track after its stale timeout), so what it predicts is unchanged, but
+/// updates more than `lead_s` ahead of its clock are refused until it re-anchors, and faster than
+/// real time no wall time passes for its clock to get there: the replay of US-101's last 900 s
+/// lost 1,911 of its 10,152 updates after its four pauses of 50-80 s. `lead_s` below 3 s: nothing
+/// is closed.
+pub fn close_pauses(rows: &mut [Row], lead_s: f64) -> Closed {
+    let mut times: Vec<f64> = rows.iter().map(|r| r.t).filter(|t| t.is_finite()).collect();
+    times.sort_unstable_by(f64::total_cmp);
+    times.dedup();
+    let mut closed = Closed::default();
+    if !(lead_s >= 3.0) {
+        return closed;
+    }
+    let mut total = 0.0;
+    for w in times.windows(2) {
+        let gap = w[1] - w[0];
+        if gap > lead_s {
+            total += (gap - (lead_s - 1.0)).ceil();
+            closed.shifts.push((w[1], total));
+        }
+    }
+    for r in rows.iter_mut() {
+        r.t = closed.time(r.t);
+    }
+    closed
+}
+
 /// One ingest message.
 #[derive(Debug)]
 pub struct Frame {
@@ -145,5 +191,68 @@ pub struct Frame {
 impl Frame {
     pub fn text(&self) -> Result<String> {
         serde_json::to_string(&self.updates).context("serializing updates")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(id: i64, t: f64) -> Row {
+        Row {
+            id,
+            t,
+            x: 1.0,
+            y: 2.0,
+            lane: 1,
+            heading: None,
+            speed: None,
+            length: None,
+            class: None,
+            world: None,
+        }
+    }
+
+    #[test]
+    fn pauses_longer_than_the_lead_window_close_by_whole_seconds_and_nothing_else_moves() {
+        // 10 Hz from 0 to 1 s, a 52.8 s pause, 1 s more, a 4.5 s gap (under the lead), 1 s more
+        let mut times: Vec<f64> = (0..=10).map(|k| k as f64 * 0.1).collect();
+        times.extend((0..=10).map(|k| 53.8 + k as f64 * 0.1));
+        times.extend((0..=10).map(|k| 59.3 + k as f64 * 0.1));
+        let mut rows: Vec<Row> = times.iter().rev().map(|&t| row(7, t)).collect(); // any order
+        let closed = close_pauses(&mut rows, 5.0);
+        // 52.8 s -> 3.8 s: 49 whole seconds out; the later gap stays; each row moved by its span
+        assert_eq!(closed.shifts, vec![(53.8, 49.0)]);
+        let mut got: Vec<f64> = rows.iter().map(|r| r.t).collect();
+        got.sort_unstable_by(f64::total_cmp);
+        let want: Vec<f64> = times
+            .iter()
+            .map(|&t| if t >= 53.8 { t - 49.0 } else { t })
+            .collect();
+        assert_eq!(got, want);
+        let gaps: Vec<f64> = got
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .filter(|g| *g > 0.2)
+            .collect();
+        assert_eq!(gaps.len(), 2);
+        assert!(
+            (3.0..=4.0).contains(&gaps[0]) && (gaps[1] - 4.5).abs() < 1e-9,
+            "{gaps:?}"
+        );
+        // other times of the recording (its conflicts) map the same way
+        assert_eq!(closed.time(0.5), 0.5);
+        assert_eq!(closed.time(55.0), 6.0);
+        // two pauses add up; a lead under 3 s closes nothing
+        let mut two = vec![row(1, 0.0), row(1, 20.0), row(2, 100.0)];
+        let c = close_pauses(&mut two, 5.0);
+        assert_eq!(c.shifts, vec![(20.0, 16.0), (100.0, 92.0)]);
+        assert_eq!(
+            two.iter().map(|r| r.t).collect::<Vec<_>>(),
+            vec![0.0, 4.0, 8.0]
+        );
+        let mut none = vec![row(1, 0.0), row(1, 20.0)];
+        assert_eq!(close_pauses(&mut none, 2.5), Closed::default());
+        assert_eq!(none[1].t, 20.0);
     }
 }

@@ -193,10 +193,50 @@ pub async fn read_acks(mut rx: SplitStream<Socket>, pace: Arc<Pace>) -> Acks {
     acks
 }
 
-/// How frames go out: at what speed (None: as fast as the daemon takes them), in what form.
+/// How frames go out: at what speed (None: as fast as the daemon takes them), in what form, and
+/// how long to wait at a pause in the recording.
 pub struct How<'a> {
     pub speed: Option<f64>,
     pub sender: &'a super::standards::Sender,
+    pub pause: Option<Pause>,
+}
+
+/// The wall time the sender lets pass at a pause in the recording: where no row comes for longer
+/// than the daemon's `stale_timeout_s`, the vehicles before the pause must stop counting for its
+/// clock (they count while heard within `stale_timeout_s` of wall time) or they hold it back and
+/// the updates after the pause run more than `max_lead_s` ahead of it and are refused. In real
+/// time the pause itself lets that pass; faster, the sender waits a little longer than
+/// `stale_timeout_s` (and [`super::plan::close_pauses`] has shortened pauses longer than
+/// `max_lead_s` to a few seconds, which the daemon's quiet fallback partly covers meanwhile).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pause {
+    /// A pause in the recording longer than this (s) is waited at.
+    pub longer_than_s: f64,
+    pub wait: Duration,
+}
+
+impl Pause {
+    /// The wait for a daemon of `status`; None from one that does not say its `stale_timeout_s`.
+    pub fn of(status: &Status) -> Option<Pause> {
+        let stale = status
+            .stale_timeout_s
+            .filter(|s| s.is_finite() && *s >= 0.0)?;
+        Some(Pause {
+            longer_than_s: stale,
+            // at most a minute: a daemon's absurd setting does not hold the replay for good
+            wait: Duration::from_secs_f64((stale + 0.5).min(60.0)),
+        })
+    }
+
+    /// The wall time still to wait before a frame `gap_s` after the previous one, which the
+    /// speed spaces `natural` apart: none unless the gap is a pause.
+    fn extra(&self, gap_s: f64, natural: Duration) -> Duration {
+        if gap_s > self.longer_than_s {
+            self.wait.saturating_sub(natural)
+        } else {
+            Duration::ZERO
+        }
+    }
 }
 
 /// Sends the frames at `speed`, each held back (at most 2 s) while too many are unacknowledged,
@@ -214,10 +254,22 @@ pub async fn send(
 ) -> Result<Vec<(f64, Instant)>> {
     let start = Instant::now();
     let t_first = frames.first().map_or(0.0, |f| f.at);
-    let mut sent_at = Vec::with_capacity(frames.len());
+    let mut sent_at: Vec<(f64, Instant)> = Vec::with_capacity(frames.len());
+    // wall time the pauses added to the speed's schedule
+    let mut paused = Duration::ZERO;
     for f in frames {
+        if let (Some(p), Some(&(at, sent))) = (&how.pause, sent_at.last()) {
+            let natural = how
+                .speed
+                .map_or(Duration::ZERO, |s| Duration::from_secs_f64((f.at - at) / s));
+            let extra = p.extra(f.at - at, natural);
+            if !extra.is_zero() {
+                paused += extra;
+                tokio::time::sleep_until((sent + natural + extra).into()).await;
+            }
+        }
         if let Some(s) = how.speed {
-            let due = start + Duration::from_secs_f64((f.at - t_first) / s);
+            let due = start + paused + Duration::from_secs_f64((f.at - t_first) / s);
             tokio::time::sleep_until(due.into()).await;
         }
         let wait_until = Instant::now() + Duration::from_secs(2);
@@ -237,6 +289,43 @@ pub async fn send(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pause_longer_than_the_stale_timeout_is_waited_at_a_little_longer() {
+        let status = |lead: f64, stale: Option<f64>| {
+            let mut s: Status = serde_json::from_value(serde_json::json!({
+                "version": "x", "model_version": "m", "interface_version": "i", "clock_s": null,
+                "clock_mode": "live", "tracked": 0, "next_tick": null, "last_published_tick": -1,
+                "tick_delay_s": 0.1, "max_lead_s": lead, "authenticated": false, "uptime_s": 0.0,
+                "interface": serde_json::to_value(crate::grid::tests_support::iface()).unwrap(),
+            }))
+            .unwrap();
+            s.stale_timeout_s = stale;
+            s
+        };
+        // a daemon older than the field: no wait (the replay warns of the refusals instead)
+        assert_eq!(Pause::of(&status(5.0, None)), None);
+        assert_eq!(Pause::of(&status(5.0, Some(f64::NAN))), None);
+        let p = Pause::of(&status(5.0, Some(2.0))).unwrap();
+        assert_eq!(
+            (p.longer_than_s, p.wait),
+            (2.0, Duration::from_millis(2500))
+        );
+        assert_eq!(
+            Pause::of(&status(5.0, Some(1e9))).unwrap().wait,
+            Duration::from_secs(60)
+        );
+        // at --speed max (no natural spacing) a closed pause of 3.8 s waits 2.5 s, a 0.1 s step
+        // or a gap of two dropped frames nothing
+        assert_eq!(p.extra(3.8, Duration::ZERO), Duration::from_millis(2500));
+        assert_eq!(p.extra(0.1, Duration::ZERO), Duration::ZERO);
+        assert_eq!(p.extra(0.3, Duration::ZERO), Duration::ZERO);
+        // in real time the pause itself is longer than the wait: nothing added
+        assert_eq!(p.extra(3.8, Duration::from_millis(3800)), Duration::ZERO);
+        // at 10x a 3 s pause is 0.3 s of wall time: 2.2 s more
+        let at_10x = p.extra(3.0, Duration::from_millis(300));
+        assert_eq!(at_10x, Duration::from_millis(2200));
+    }
 
     #[test]
     fn the_smaller_sane_budget_paces_and_absurd_ones_are_ignored() {
