@@ -198,9 +198,8 @@ pub struct Status {
     pub tick_delay_s: f64,
     pub max_lead_s: f64,
     /// `scene.stale_timeout_s`: a vehicle not heard for this long (wall time) no longer holds the
-    /// clock, so after a pause in a recording longer than `max_lead_s`, `deeptrack replay` waits
-    /// this long before the next frame (the daemon then re-anchors at once). None from a daemon
-    /// older than this field.
+    /// clock, so at a pause in a recording longer than this, `deeptrack replay` waits a little
+    /// longer than it before the next frame. None from a daemon older than this field.
     #[serde(default)]
     pub stale_timeout_s: Option<f64>,
     pub authenticated: bool,

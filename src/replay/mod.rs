@@ -189,7 +189,7 @@ pub async fn run(args: &ReplayArgs) -> Result<Report> {
         .await
         .unwrap_or(Ok(stream::Acks::default()))?;
     let n_ticks_missed = missed(&ticks, &pace.due());
-    warn_rejected(&acks, &frames, how.pause.is_some());
+    warn_rejected(&acks, closed.shifts.len(), how.pause.is_some());
     let live = match (&quality_before, client.quality().await) {
         (b, Some(a)) => live_delta(b.as_ref(), &a),
         _ => None,
@@ -244,19 +244,15 @@ async fn collected(
     Ok(ticks)
 }
 
-/// Warns of the updates the daemon rejected and, where the recording pauses and the daemon does
-/// not report its `scene.stale_timeout_s` (older than that field), why: the replay could not wait
-/// at the pauses ([`stream::Pause`]), and the daemon refuses what follows one until its clock
-/// re-anchors.
-fn warn_rejected(acks: &stream::Acks, frames: &[plan::Frame], waited: bool) {
+/// Warns of the updates the daemon rejected and, where pauses of the recording were closed
+/// ([`plan::close_pauses`]) but the daemon does not report its `scene.stale_timeout_s` (older than
+/// that field), why: the replay could not wait at them ([`stream::Pause`]), and the daemon refuses
+/// what follows one until its clock re-anchors.
+fn warn_rejected(acks: &stream::Acks, pauses: usize, waited: bool) {
     let Some(e) = &acks.first_error else {
         return;
     };
     tracing::warn!(first = %e, n_rejected = acks.rejected, "the daemon rejected updates");
-    let pauses = frames
-        .windows(2)
-        .filter(|w| w[1].at - w[0].at > 1.0)
-        .count();
     if pauses > 0 && !waited {
         tracing::warn!(
             n_pauses = pauses,
