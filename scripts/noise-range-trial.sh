@@ -11,7 +11,8 @@
 #                  level (`finetune --add-noise-input`, `model.noise_channels`); Python only (neither
 #                  the exporter nor the daemon reads that input), so it stops at the offline figures
 #                  of its MSE stage beside 0.3.1 and the first trial's (which must have run before),
-#                  under training/runs/noise_input; about 8 minutes
+#                  under training/runs/noise_input, and how far the decoder's weights on the level
+#                  moved against its other inputs; about 12 minutes
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-python.sh
@@ -35,6 +36,8 @@ FT="$PY -m deeptrack_train.finetune --threads 2 $NOISE"
 if [ -n "${NOISE_INPUT:-}" ]; then
   N=training/runs/noise_input
   $FT --add-noise-input true --base "$BASE" --out $N/ft --steps 3000 --eval-every 250 --lr 1e-4
+  $PY -c "import sys, torch; w = torch.load(sys.argv[1], weights_only=False)['state_dict']['dec.lstm.weight_ih_l0']
+print(f'decoder input weights, mean |w|: noise level {w[:, -2:].abs().mean():.4f}, other inputs {w[:, :-2].abs().mean():.4f}')" $N/ft/best.pt
   exec $PY -m deeptrack_train.evaluate --deeptrack $N/ft/best.pt --extra "v0.3.1=$BASE" "noise_range=$R/ft/best.pt" \
     --out $N/eval --max-sumo 50000
 fi

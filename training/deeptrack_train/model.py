@@ -49,10 +49,9 @@ NOISE_UNIT_M = 0.01  # the tracker noise level's unit: a centimetre of third dif
 def noise_channels(hist: torch.Tensor) -> torch.Tensor:
     """[N, T, 2] history -> [N, 2] its tracker noise level per axis, log(1 + rms / 1 cm) of the third
     differences: white position error sigma gives sigma * sqrt(20), where smooth motion and a smooth
-    drift give almost none. Medians across / along the road (models/README.md, "The noise level told"):
-    clean SUMO 0 / 0.88, with the tracker noise model 1.66 / 2.02, real US-101 1.1-1.2 / 1.9, the I-80
-    minute 0.64 / 1.76. The network reads from it how far to trust the history's accelerations (issue
-    22: "give the network the noise level it can estimate from its own history")."""
+    drift give almost none (what each data set reads: models/README.md, "The noise level told"). The
+    network reads from it how far to trust the history's accelerations (issue 22: "give the network
+    the noise level it can estimate from its own history")."""
     d3 = hist[:, 3:, :] - 3 * hist[:, 2:-1, :] + 3 * hist[:, 1:-2, :] - hist[:, :-3, :]
     return torch.log1p(torch.sqrt((d3 * d3).mean(1) + 1e-12) / NOISE_UNIT_M)
 
@@ -309,10 +308,9 @@ class TrajectoryModel(nn.Module):
         """Interaction + decoder; with the kinematic prior, mu = v * t + residual. With the noise input,
         the ego encoding's two noise channels (before the velocity's two) go to the decoder alone."""
         if self.noise:
-            tail = 2 if self.kinematic else 0
-            noise = e[:, e.shape[1] - tail - 2:e.shape[1] - tail]
-            e_in = torch.cat([e[:, :e.shape[1] - tail - 2], e[:, e.shape[1] - tail:]], 1)
-            pred = self.dec(torch.cat([self.inter(e_in, grid, mask), noise], 1))
+            c = self.nbr_enc.out_dim - (2 if self.kinematic else 0)  # where the noise channels start
+            e_in = torch.cat([e[:, :c], e[:, c + 2:]], 1)
+            pred = self.dec(torch.cat([self.inter(e_in, grid, mask), e[:, c:c + 2]], 1))
         else:
             pred = self.dec(self.inter(e, grid, mask))
         mu, sig = pred[..., :2], calibrated_sigma(pred[..., 2:4], self.sigma_scale, self.sigma_floor)
