@@ -32,8 +32,14 @@ pub fn steps(horizon_s: f64, dt: f64, len: usize) -> usize {
 }
 
 /// The pairs worth a conflict check: same carriageway, same or adjacent lane, at most
-/// `conflict_range_m` apart along the road at t0; at most `max_pairs` (the rest are counted).
-pub fn pairs(s: &[Subject], cfg: &AlertsConfig) -> (Vec<(usize, usize)>, u64) {
+/// `conflict_range_m` apart along the road at t0, and kept by `keep` (the cheap tests that rule a
+/// pair out without a step); at most `max_pairs` (the rest are counted), so the cap bounds the
+/// pairs whose steps are walked.
+pub fn pairs(
+    s: &[Subject],
+    cfg: &AlertsConfig,
+    keep: impl Fn(usize, usize) -> bool,
+) -> (Vec<(usize, usize)>, u64) {
     let mut order: Vec<usize> = (0..s.len()).collect();
     order.sort_unstable_by(|&a, &b| {
         let key = |i: usize| (s[i].carriageway, s[i].origin.1);
@@ -47,7 +53,7 @@ pub fn pairs(s: &[Subject], cfg: &AlertsConfig) -> (Vec<(usize, usize)>, u64) {
             {
                 break;
             }
-            if (i64::from(sa.lane) - i64::from(sb.lane)).abs() > 1 {
+            if (i64::from(sa.lane) - i64::from(sb.lane)).abs() > 1 || !keep(a, b) {
                 continue;
             }
             if out.len() < cfg.max_pairs {
@@ -94,6 +100,75 @@ impl Across {
     /// largest ones'. Most pairs of adjacent lanes are ruled out so, without a step.
     pub fn apart(&self, b: &Across, cfg: &AlertsConfig, clear_sigmas: f64) -> bool {
         let out = (b.lo - self.hi).max(self.lo - b.hi) - cfg.width_m;
+        out > 0.0 && out * out > clear_sigmas * clear_sigmas * (self.var + b.var)
+    }
+}
+
+/// How a subject's front moves along the road within the conflict horizon: its mean as a constant
+/// speed (`mean_speed`, from now to the horizon's point) and the largest departure of the mean from
+/// that line; its largest variance; the slowest and fastest it moves over one step (its measured
+/// speed included), which bound the closing speed of any pair it is in.
+#[derive(Debug, Clone, Copy)]
+pub struct Along {
+    y0: f64,
+    mean_speed: f64,
+    off_line: f64,
+    horizon: f64,
+    var: f64,
+    slowest: f64,
+    fastest: f64,
+    length: f64,
+}
+
+impl Along {
+    pub fn of(s: &Subject, cfg: &AlertsConfig, dt: f64) -> Along {
+        let n = steps(cfg.conflict_horizon_s, dt, s.traj.len());
+        let horizon = n as f64 * dt;
+        let mean_speed = match n {
+            0 => 0.0,
+            _ => s.traj[n - 1].y / horizon,
+        };
+        let mut a = Along {
+            y0: s.origin.1,
+            mean_speed,
+            off_line: 0.0,
+            horizon,
+            var: 0.0,
+            slowest: s.vy,
+            fastest: s.vy,
+            length: s.length,
+        };
+        let mut prev = 0.0;
+        for (k, p) in s.traj[..n].iter().enumerate() {
+            let v = (p.y - prev) / dt;
+            (a.slowest, a.fastest) = (a.slowest.min(v), a.fastest.max(v));
+            a.off_line = a
+                .off_line
+                .max((p.y - mean_speed * (k + 1) as f64 * dt).abs());
+            a.var = a.var.max(p.sy * p.sy);
+            prev = p.y;
+        }
+        a
+    }
+
+    /// Whether no step of the pair (nor now) can pass [`conflict`]'s test along. The gap between
+    /// the fronts (b's minus a's) lies between its value now and its value at the horizon on the
+    /// two lines, widened by both departures from them. With `b` ahead, that range lies above the
+    /// box's far edge (b's length, widened by the fastest a can close on it, a's fastest step
+    /// against b's slowest, over `conflict_ttc_s`) by more than the sigmas the largest variances
+    /// allow; or the same with `a` ahead. Symmetric. Most pairs of a jam are ruled out so, without
+    /// a step.
+    pub fn apart(&self, b: &Along, cfg: &AlertsConfig, clear_sigmas: f64) -> bool {
+        let reach = |behind: &Along, ahead: &Along| {
+            (behind.fastest - ahead.slowest).max(0.0) * cfg.conflict_ttc_s
+        };
+        let now = b.y0 - self.y0;
+        let drift = (b.mean_speed - self.mean_speed) * self.horizon.max(b.horizon);
+        let wobble = self.off_line + b.off_line;
+        let (lo, hi) = (now + drift.min(0.0) - wobble, now + drift.max(0.0) + wobble);
+        let b_ahead = lo - b.length - reach(self, b);
+        let a_ahead = -hi - self.length - reach(b, self);
+        let out = b_ahead.max(a_ahead);
         out > 0.0 && out * out > clear_sigmas * clear_sigmas * (self.var + b.var)
     }
 }

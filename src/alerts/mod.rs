@@ -36,7 +36,7 @@ use std::collections::{HashMap, HashSet};
 
 use crate::api::Alert;
 use crate::config::AlertsConfig;
-use detect::{Across, Subject, Zone};
+use detect::{Across, Along, Subject, Zone};
 
 /// The kinds of alert.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -167,12 +167,14 @@ impl Alerts {
     /// The events of one tick's vehicles (`dt`: the step of their trajectories).
     pub fn find(&self, s: &[Subject], dt: f64) -> (Vec<Found>, u64) {
         let cfg = &self.cfg;
-        let (pairs, skipped) = detect::pairs(s, cfg);
         let across: Vec<Across> = s.iter().map(|v| Across::of(v, cfg, dt)).collect();
+        let along: Vec<Along> = s.iter().map(|v| Along::of(v, cfg, dt)).collect();
         let z = self.clear_sigmas;
+        let (pairs, skipped) = detect::pairs(s, cfg, |a, b| {
+            !across[a].apart(&across[b], cfg, z) && !along[a].apart(&along[b], cfg, z)
+        });
         let mut found: Vec<Found> = pairs
             .iter()
-            .filter(|&&(a, b)| !across[a].apart(&across[b], cfg, z))
             .filter_map(|&(a, b)| detect::conflict(&s[a], &s[b], cfg, dt, z))
             .collect();
         let mut decel = Vec::with_capacity(s.len());

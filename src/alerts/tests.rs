@@ -90,7 +90,10 @@ fn a_fast_vehicle_closing_on_a_stopped_one_is_a_conflict_with_its_time_to_collis
         subject("b/fast", 2, (5.0, 40.0), &fast, 25.0),
         subject("c/ahead", 2, (5.0, 400.0), &stopped, 0.0),
     ];
-    assert_eq!(detect::pairs(&far, &al.cfg).0, Vec::<(usize, usize)>::new());
+    assert_eq!(
+        detect::pairs(&far, &al.cfg, |_, _| true).0,
+        Vec::<(usize, usize)>::new()
+    );
 }
 
 #[test]
@@ -329,21 +332,21 @@ fn pairs_are_bounded_and_counted() {
         max_pairs: 100,
         ..Default::default()
     };
-    let (pairs, skipped) = detect::pairs(&s, &cfg);
+    let (pairs, skipped) = detect::pairs(&s, &cfg, |_, _| true);
     assert_eq!(pairs.len(), 100);
     // 40 vehicles 10 m apart, 120 m of range: each sees the next 12 (fewer at the end)
     let all: u64 = (0..40u64).map(|i| (39 - i).min(12)).sum();
     assert_eq!(pairs.len() as u64 + skipped, all);
 }
 
-/// The conflict check's shortcuts (ranges apart across, the normal tail, the strips' bound)
-/// only skip what cannot change its finding: the same findings as the check that integrates
-/// every step within 40 sigmas, over pairs of many offsets, speeds and spreads.
+/// The conflict check's shortcuts (ranges apart across or along, the normal tail, the strips'
+/// bound) only skip what cannot change its finding: the same findings as the check that
+/// integrates every step within 40 sigmas, over pairs of many offsets, speeds and spreads.
 #[test]
 fn the_conflict_shortcuts_change_no_finding() {
     let cfg = AlertsConfig::default();
     let z = gauss::upper_tail_z(cfg.clear_probability);
-    let (mut compared, mut found, mut apart) = (0, 0, 0);
+    let (mut compared, mut found, mut apart, mut apart_along) = (0, 0, 0, 0);
     for spread in [0.3, 1.0, 3.0] {
         let wide = |vx: f64, v: f64| -> Vec<Pt> {
             straight(vx, v)
@@ -357,7 +360,7 @@ fn the_conflict_shortcuts_change_no_finding() {
                 .collect()
         };
         for dx in [0.0, 1.0, 2.5, 3.66, 5.0] {
-            for dy in [-40.0, -12.0, -3.0, 6.0, 15.0, 30.0] {
+            for dy in [-110.0, -40.0, -12.0, -3.0, 6.0, 15.0, 30.0, 60.0, 110.0] {
                 for (va, vb, vxb) in [(25.0, 20.0, 0.0), (20.0, 28.0, -0.8), (30.0, 0.0, 0.3)] {
                     let (ta, tb) = (wide(0.0, va), wide(vxb, vb));
                     let a = subject("a/1", 2, (5.0, 100.0), &ta, va);
@@ -379,13 +382,25 @@ fn the_conflict_shortcuts_change_no_finding() {
                         apart += 1;
                         assert!(exact.is_none(), "ruled out, but {exact:?}");
                     }
+                    let (la, lb) = (
+                        detect::Along::of(&a, &cfg, DT),
+                        detect::Along::of(&b, &cfg, DT),
+                    );
+                    assert_eq!(la.apart(&lb, &cfg, z), lb.apart(&la, &cfg, z));
+                    if la.apart(&lb, &cfg, z) {
+                        apart_along += 1;
+                        assert!(exact.is_none(), "ruled out along, but {exact:?}");
+                    }
                     compared += 1;
                     found += usize::from(exact.is_some());
                 }
             }
         }
     }
-    // the grid holds findings and pairs ruled out across, not only one kind
-    assert_eq!(compared, 270);
-    assert!(found > 20 && apart > 20, "{found} found, {apart} apart");
+    // the grid holds findings and pairs ruled out across and along, not only one kind
+    assert_eq!(compared, 405);
+    assert!(
+        found > 20 && apart > 20 && apart_along > 20,
+        "{found} found, {apart} apart across, {apart_along} along"
+    );
 }
