@@ -229,7 +229,7 @@ impl Default for MixtureConfig {
         MixtureConfig {
             enabled: true,
             eta: 0.05,
-            share: 0.002,
+            share: 0.0005,
             prior_points: 200.0,
             max_gradient: 4.0,
             calibrate: true,
