@@ -31,6 +31,13 @@ pub fn steps(horizon_s: f64, dt: f64, len: usize) -> usize {
     ((horizon_s / dt).round() as usize).min(len)
 }
 
+/// The along-road speed of each step of a trajectory (relative to its origin: the first step is
+/// from the origin), m/s.
+fn step_speeds(traj: &[Pt], dt: f64) -> impl Iterator<Item = f64> + '_ {
+    let prev = std::iter::once(0.0).chain(traj.iter().map(|p| p.y));
+    traj.iter().zip(prev).map(move |(p, y0)| (p.y - y0) / dt)
+}
+
 /// The pairs worth a conflict check: same carriageway, same or adjacent lane, at most
 /// `conflict_range_m` apart along the road at t0, and kept by `keep` (the cheap tests that rule a
 /// pair out without a step); at most `max_pairs` (the rest are counted), so the cap bounds the
@@ -138,15 +145,13 @@ impl Along {
             fastest: s.vy,
             length: s.length,
         };
-        let mut prev = 0.0;
-        for (k, p) in s.traj[..n].iter().enumerate() {
-            let v = (p.y - prev) / dt;
+        let steps = &s.traj[..n];
+        for ((k, p), v) in steps.iter().enumerate().zip(step_speeds(steps, dt)) {
             (a.slowest, a.fastest) = (a.slowest.min(v), a.fastest.max(v));
             a.off_line = a
                 .off_line
                 .max((p.y - mean_speed * (k + 1) as f64 * dt).abs());
             a.var = a.var.max(p.sy * p.sy);
-            prev = p.y;
         }
         a
     }
@@ -279,11 +284,7 @@ pub fn predicted_braking(s: &Subject, cfg: &AlertsConfig, dt: f64) -> (f64, f64)
     let n = steps(cfg.braking_horizon_s, dt, s.traj.len());
     let mut v = Vec::with_capacity(n + 1);
     v.push(s.vy);
-    let mut prev = 0.0;
-    for p in &s.traj[..n] {
-        v.push((p.y - prev) / dt);
-        prev = p.y;
-    }
+    v.extend(step_speeds(&s.traj[..n], dt));
     let w = ((1.0 / dt).round() as usize).max(1);
     let (mut best, mut first) = ((0.0f64, 0.0), None);
     for k in 0..v.len().saturating_sub(w) {
