@@ -10,7 +10,8 @@ if [ ! -x training/.venv/bin/python ]; then
   "$PY" -m venv training/.venv
 fi
 training/.venv/bin/python -m pip install -q --upgrade pip
-training/.venv/bin/python -m pip install -q --require-hashes -r training/requirements.lock
+# no wheel cache: torch and its CUDA wheels are ~3 GB, and a cache would hold them twice on disk
+training/.venv/bin/python -m pip install -q --no-cache-dir --require-hashes -r training/requirements.lock
 # the project itself, without resolving anything more
 training/.venv/bin/python -m pip install -q --no-deps -e training
 echo "venv ready: training/.venv ($(training/.venv/bin/python -c 'import torch; print("torch", torch.__version__)'))"
