@@ -88,14 +88,16 @@ pub fn resample<'a>(
     } else {
         (0.0, 0.0)
     };
-    let hist = (g - (h - 1)..=g)
-        .map(|k| {
-            let tk = k as f64 * iface.dt_s;
+    let times = (g - (h - 1)..=g).map(|k| k as f64 * iface.dt_s);
+    let hist = times
+        .clone()
+        .zip(tr.positions_at(times, iface.time_eps_s))
+        .map(|(tk, p)| {
             if tk > last.t + iface.time_eps_s {
                 let w = tk - last.t;
                 (last.x + vel.0 * w, last.y + vel.1 * w)
             } else {
-                tr.position_at(tk, iface.time_eps_s).expect("covered")
+                p.expect("covered")
             }
         })
         .collect();

@@ -97,6 +97,42 @@ impl Track {
     /// sample within `eps` of `tq` is returned exactly, so that the result does not depend on how the
     /// sensor clock is offset (a tick time and a sample time that should coincide may differ by an ulp).
     pub fn position_at(&self, tq: f64, eps: f64) -> Option<(f64, f64)> {
+        self.position_after(|| self.partition(tq), tq, eps)
+    }
+
+    /// Positions at the rising times `tqs`, each exactly as [`Track::position_at`] gives it, with
+    /// one search for the first time and a walk on from there: a vehicle's resampled history is
+    /// 16 such times every tick, and searching each took a third or more of the resampling.
+    pub fn positions_at<'a, I>(
+        &'a self,
+        tqs: I,
+        eps: f64,
+    ) -> impl Iterator<Item = Option<(f64, f64)>> + 'a
+    where
+        I: IntoIterator<Item = f64>,
+        I::IntoIter: 'a,
+    {
+        let mut k: Option<usize> = None;
+        tqs.into_iter().map(move |tq| {
+            let n = self.samples.len();
+            let mut at = k.unwrap_or_else(|| self.partition(tq));
+            while at < n && self.samples[at].t <= tq {
+                at += 1;
+            }
+            debug_assert_eq!(at, self.partition(tq), "times must rise");
+            k = Some(at);
+            self.position_after(|| at, tq, eps)
+        })
+    }
+
+    /// [`Track::position_at`] with `partition`: the number of samples at or before `tq`, asked
+    /// for only when `tq` lies between two samples.
+    fn position_after(
+        &self,
+        partition: impl FnOnce() -> usize,
+        tq: f64,
+        eps: f64,
+    ) -> Option<(f64, f64)> {
         let first = self.samples.front()?;
         let last = self.samples.back()?;
         if tq <= first.t + eps {
@@ -106,7 +142,7 @@ impl Track {
             return Some((last.x, last.y));
         }
         // the last sample with t <= tq, and the next one
-        let j = self.partition(tq) - 1;
+        let j = partition() - 1;
         let (a, b) = (&self.samples[j], &self.samples[j + 1]);
         if tq - a.t <= eps {
             return Some((a.x, a.y));
@@ -163,6 +199,28 @@ mod tests {
         // a time an ulp away from a sample gives the sample itself
         assert_eq!(tr.position_at(0.5 + 1e-12, 1e-6).unwrap().1, 10.0);
         assert_eq!(tr.position_at(0.5 - 1e-12, 1e-6).unwrap().1, 10.0);
+    }
+
+    #[test]
+    fn the_walk_gives_what_each_search_gives() {
+        let mut tr = Track::new(64);
+        for k in 0..40 {
+            // uneven steps, as a tracker's are
+            let t = 0.1 * k as f64 + 0.013 * ((k * 7) % 5) as f64;
+            tr.push(s(t, (t * 3.1).sin() * 20.0 + 5.0 * t), 10.0)
+                .unwrap();
+        }
+        // rising times from before the first sample to after the last, some an ulp from samples
+        let mut times: Vec<f64> = (-5..50).map(|k| 0.09 * k as f64).collect();
+        times.extend(tr.samples().map(|x| x.t + 1e-12));
+        times.sort_by(f64::total_cmp);
+        let walked: Vec<_> = tr.positions_at(times.iter().copied(), 1e-6).collect();
+        let searched: Vec<_> = times.iter().map(|&t| tr.position_at(t, 1e-6)).collect();
+        assert_eq!(walked.len(), times.len());
+        assert_eq!(walked, searched);
+        assert!(Track::new(4)
+            .positions_at([0.0, 1.0], 1e-6)
+            .all(|p| p.is_none()));
     }
 
     #[test]
