@@ -128,6 +128,8 @@ struct Active {
     last: Found,
     first_tick: bool,
     event_seen: bool,
+    /// Found this tick (a flag, not a set of cloned keys: a jam holds a thousand alerts).
+    found_now: bool,
 }
 
 /// Ongoing unalerted events remembered (so one is counted once); beyond, forgotten.
@@ -232,17 +234,15 @@ impl Alerts {
         carriageway: impl Fn(u16) -> Option<String>,
     ) -> (Vec<Alert>, Tally) {
         let mut tally = Tally::default();
-        let mut seen = HashSet::new();
         let mut happening = HashSet::new();
         for f in found {
-            seen.insert(f.key.clone());
             if f.happening {
                 happening.insert(f.key.clone());
             }
             self.absorb(t0, f, &mut tally);
         }
         self.unalerted.retain(|k| happening.contains(k));
-        let out = self.age(&seen, &carriageway, &mut tally);
+        let out = self.age(&carriageway, &mut tally);
         (out, tally)
     }
 
@@ -260,6 +260,7 @@ impl Alerts {
                 tally.events.push((f.key.kind, Some(t0 - a.raised_t)));
             }
             a.last = f;
+            a.found_now = true;
             return;
         }
         if f.probability < cfg.raise_probability {
@@ -287,6 +288,7 @@ impl Alerts {
             event_seen: f.happening,
             first_tick: true,
             last: f,
+            found_now: true,
         };
         self.active.insert(active.last.key.clone(), active);
     }
@@ -295,14 +297,13 @@ impl Alerts {
     /// cleared ones published once and forgotten.
     fn age(
         &mut self,
-        seen: &HashSet<Key>,
         carriageway: &impl Fn(u16) -> Option<String>,
         tally: &mut Tally,
     ) -> Vec<Alert> {
         let mut out = Vec::with_capacity(self.active.len());
         let clear_ticks = self.cfg.clear_ticks;
         self.active.retain(|k, a| {
-            if !seen.contains(k) {
+            if !std::mem::take(&mut a.found_now) {
                 a.below += 1;
             }
             let state = match (a.below >= clear_ticks, a.first_tick) {
