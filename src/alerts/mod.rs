@@ -122,6 +122,8 @@ pub struct Tally {
 #[derive(Debug)]
 struct Active {
     id: String,
+    /// The number in `id`: alerts are published in the order they were raised.
+    n: u64,
     raised_t: f64,
     /// Ticks in a row below `clear_probability`.
     below: u32,
@@ -283,6 +285,7 @@ impl Alerts {
         tally.raised.push(kind);
         let active = Active {
             id,
+            n: self.next_id - 1,
             raised_t: t0,
             below: 0,
             event_seen: f.happening,
@@ -300,7 +303,7 @@ impl Alerts {
         carriageway: &impl Fn(u16) -> Option<String>,
         tally: &mut Tally,
     ) -> Vec<Alert> {
-        let mut out = Vec::with_capacity(self.active.len());
+        let mut out: Vec<(u64, Alert)> = Vec::with_capacity(self.active.len());
         let clear_ticks = self.cfg.clear_ticks;
         self.active.retain(|k, a| {
             if !std::mem::take(&mut a.found_now) {
@@ -312,22 +315,15 @@ impl Alerts {
                 (false, false) => "active",
             };
             a.first_tick = false;
-            out.push(publish(a, state, carriageway));
+            out.push((a.n, publish(a, state, carriageway)));
             if state != "cleared" {
                 tally.active[k.kind as usize] += 1;
             }
             state != "cleared"
         });
-        out.sort_by_key(|a| id_number(&a.id));
-        out
+        out.sort_unstable_by_key(|(n, _)| *n);
+        out.into_iter().map(|(_, a)| a).collect()
     }
-}
-
-fn id_number(id: &str) -> u64 {
-    id.rsplit('-')
-        .next()
-        .and_then(|n| n.parse().ok())
-        .unwrap_or(0)
 }
 
 /// Severity: `critical` when the event is at most 1.5 s away (or happening), `warning` within
