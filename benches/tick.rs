@@ -38,8 +38,10 @@ fn benches(c: &mut Criterion) {
                 let mut job = sc.snapshot(g);
                 job.g += next;
                 next += 1;
-                let r = run_job(&model, &job, &pl).unwrap();
-                serde_json::to_string(&r).unwrap()
+                let (r, lesson) = run_job(&model, &job, &pl).unwrap();
+                let text = serde_json::to_string(&r).unwrap();
+                pl.learn(&job, &lesson);
+                text
             })
         });
     }

@@ -179,8 +179,10 @@ fn main() -> anyhow::Result<()> {
                 job.g += next / 2;
                 next += 1;
                 n_pred = job.inputs.len();
-                let r = run_job(m, &job, [&pl, &pl_quiet][which]).unwrap();
+                let pl = [&pl, &pl_quiet][which];
+                let (r, lesson) = run_job(m, &job, pl).unwrap();
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
+                pl.learn(&job, &lesson);
             });
             let t_grid = median(budget / 2.0, || {
                 std::hint::black_box(sc.snapshot(g));
@@ -199,13 +201,16 @@ fn main() -> anyhow::Result<()> {
             let t_infer_idle = median_after_idle(15, 0.09, || {
                 std::hint::black_box(m.predict(&job.inputs).unwrap());
             });
-            let r = run_job(m, &job, &pl).unwrap();
-            // what follows inference (kinematic baselines, clamps, live scoring, the mixture), alone
+            let (r, _) = run_job(m, &job, &pl).unwrap();
+            // what follows inference (kinematic baselines, clamps, the mixture, alerts, and the
+            // learning after publication), alone
             let preds = m.predict(&job.inputs).unwrap();
             let mut job2 = sc.snapshot(g);
             let t_pipeline = median(budget / 2.0, || {
                 job2.g += 1;
-                std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl));
+                let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl);
+                pl.learn(&job2, &lesson);
+                std::hint::black_box(r);
             });
             let stages = pipeline_stages(&m.iface, &mut job2, &preds, &pl, budget / 4.0);
             let t_json = median(budget / 2.0, || {
@@ -218,13 +223,15 @@ fn main() -> anyhow::Result<()> {
             let pl_off = Pipeline::new(&off, &m.iface, None, None);
             let t_pipeline_off = median(budget / 2.0, || {
                 job2.g += 1;
-                std::hint::black_box(deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off));
+                let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off);
+                pl_off.learn(&job2, &lesson);
+                std::hint::black_box(r);
             });
             let t_pipeline_quiet = median(budget / 2.0, || {
                 job2.g += 1;
-                std::hint::black_box(deeptrack::pipeline::serve(
-                    &m.iface, &job2, &preds, &pl_quiet,
-                ));
+                let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_quiet);
+                pl_quiet.learn(&job2, &lesson);
+                std::hint::black_box(r);
             });
             println!(
                 "{{\"kind\": \"tick\", \"graph\": \"{name}\", \"vehicles\": {n}, \"predicted\": {n_pred}, \"tick_ms\": {:.2}, \"tick_no_alerts_ms\": {:.2}, \"resample_grid_ms\": {:.3}, \"inference_ms\": {:.2}, \"inference_after_idle_ms\": {:.2}, \"json_ms\": {:.2}, \"pipeline_ms\": {:.3}, \"pipeline_no_mixture_ms\": {:.3}, \"pipeline_no_alerts_ms\": {:.3}, \"pipeline_stages_ms\": {stages}, \"occupied_slots_per_vehicle\": {occ:.2}, \"tick_x_floor\": {:.2}, \"inference_x_floor\": {:.2}}}",
@@ -272,12 +279,19 @@ fn pipeline_stages(
     let t_publication = median(budget, || {
         std::hint::black_box(publication(iface, job, &served, None, Vec::new()));
     });
+    let (_, lesson) = deeptrack::pipeline::serve(iface, job, preds, pl);
+    // after the tick: each run is the next tick, so every horizon finds its records
+    let t_learn = median(budget, || {
+        job.g += 1;
+        pl.learn(job, &lesson);
+    });
     format!(
-        "{{\"candidates\": {:.3}, \"choose\": {:.3}, \"alerts\": {:.3}, \"publication\": {:.3}}}",
+        "{{\"candidates\": {:.3}, \"choose\": {:.3}, \"alerts\": {:.3}, \"publication\": {:.3}, \"learn_after\": {:.3}}}",
         t_candidates * 1e3,
         t_choose * 1e3,
         t_alerts * 1e3,
-        t_publication * 1e3
+        t_publication * 1e3,
+        t_learn * 1e3
     )
 }
 
@@ -301,8 +315,9 @@ fn tick_beside(
             let mut job = sc.snapshot(g);
             job.g += next / 2;
             next += 1;
-            let r = run_job(models[which], &job, &pls[which]).unwrap();
+            let (r, lesson) = run_job(models[which], &job, &pls[which]).unwrap();
             std::hint::black_box(serde_json::to_string(&r).unwrap());
+            pls[which].learn(&job, &lesson);
         });
         let job = sc.snapshot(g);
         let (i, i_other) = median_pair(budget, |which| {

@@ -77,8 +77,9 @@ fn main() -> anyhow::Result<()> {
                 let mut job = sc.snapshot(g);
                 job.g += next;
                 next += 1;
-                let r = run_job(&model, &job, &pl).unwrap();
+                let (r, lesson) = run_job(&model, &job, &pl).unwrap();
                 std::hint::black_box(Published::new(Arc::new(r)));
+                pl.learn(&job, &lesson);
             });
             best[k] = best[k].min(tick);
         }
@@ -89,7 +90,7 @@ fn main() -> anyhow::Result<()> {
     let mut placed = 0.0;
     for (k, with) in [None, with_map.clone()].into_iter().enumerate() {
         let pl = Pipeline::new(&serving, &model.iface, None, with);
-        let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?);
+        let r = Arc::new(run_job(&model, &sc.snapshot(g), &pl)?.0);
         json[k] = median(budget, || {
             std::hint::black_box(Published::new(r.clone()));
         });
@@ -126,7 +127,9 @@ fn main() -> anyhow::Result<()> {
                 std::hint::black_box(model.predict(&job.inputs).unwrap());
             }),
             median(budget, || {
-                std::hint::black_box(serve(&model.iface, &job, &preds, &pl));
+                let (r, lesson) = serve(&model.iface, &job, &preds, &pl);
+                pl.learn(&job, &lesson);
+                std::hint::black_box(r);
             }),
         ];
     }

@@ -8,7 +8,7 @@ fn main() -> anyhow::Result<()> {
     let (mut scene, last) = deeptrack::synth::loaded_scene(n, &model.iface);
     let job = scene.snapshot(last);
     let pl = deeptrack::pipeline::Pipeline::new(&Default::default(), &model.iface, None, None);
-    let tick = deeptrack::pipeline::run_job(&model, &job, &pl)?;
+    let (tick, _) = deeptrack::pipeline::run_job(&model, &job, &pl)?;
     let full = serde_json::to_string(&tick)?.len();
     println!(
         "{} vehicles predicted; full message {:.0} kB",

@@ -5,8 +5,10 @@
 # WebSocket for RUN_SECONDS (default 20; not SECONDS, bash's own counter). The tick, inference and
 # stage means come from the daemon's own histograms (deeptrack_tick_duration_seconds,
 # deeptrack_inference_duration_seconds, deeptrack_tick_stage_duration_seconds) between a scrape after
-# a 5 s warm-up and one at the end. Builds before e665492 time the model and the whole pipeline as
-# "inference" and have no stages.
+# a 5 s warm-up and one at the end; learn_mean_ms is what each tick leaves to do after its
+# publication (deeptrack_learning_duration_seconds; 0 from a build that learns inside the tick), and
+# busy_over_inference the tick and that together over the model stage. Builds before e665492 time the
+# model and the whole pipeline as "inference" and have no stages.
 #   scripts/realtime-tick.sh
 #   BASE=/work/base BASE_BIN=/work/base/target/release/deeptrack scripts/realtime-tick.sh
 # BASE: a checkout of another commit (its models/ and default config) and BASE_BIN its release daemon,
@@ -38,15 +40,19 @@ one() { # one() LABEL DIR BIN: start, warm up, measure, stop
   sleep 5
   read -r t0 n0 < <(scrape deeptrack_tick_duration_seconds)
   read -r i0 m0 < <(scrape deeptrack_inference_duration_seconds)
+  read -r l0 k0 < <(scrape deeptrack_learning_duration_seconds)
   stages > /tmp/realtime-stages0.txt
   wait $load
   read -r t1 n1 < <(scrape deeptrack_tick_duration_seconds)
   read -r i1 m1 < <(scrape deeptrack_inference_duration_seconds)
+  read -r l1 k1 < <(scrape deeptrack_learning_duration_seconds)
   stages > /tmp/realtime-stages1.txt
   kill $pid; wait $pid 2>/dev/null || true
   awk -v l="$1" -v st="$(stage_means /tmp/realtime-stages0.txt /tmp/realtime-stages1.txt)" -v t0="$t0" -v t1="$t1" -v n0="$n0" -v n1="$n1" -v i0="$i0" -v i1="$i1" -v m0="$m0" -v m1="$m1" \
-    'BEGIN {printf "{\"daemon\": \"%s\", \"ticks\": %d, \"tick_mean_ms\": %.2f, \"inference_mean_ms\": %.2f, \"tick_over_inference\": %.3f, \"stages_ms\": %s}\n",
-      l, n1 - n0, 1e3 * (t1 - t0) / (n1 - n0), 1e3 * (i1 - i0) / (m1 - m0), ((t1 - t0) / (n1 - n0)) / ((i1 - i0) / (m1 - m0)), st}'
+    -v l0="${l0:-0}" -v l1="${l1:-0}" -v k0="${k0:-0}" -v k1="${k1:-0}" \
+    'BEGIN {tick = (t1 - t0) / (n1 - n0); inf = (i1 - i0) / (m1 - m0); learn = (k1 > k0 ? (l1 - l0) / (k1 - k0) : 0);
+      printf "{\"daemon\": \"%s\", \"ticks\": %d, \"tick_mean_ms\": %.2f, \"inference_mean_ms\": %.2f, \"tick_over_inference\": %.3f, \"learn_mean_ms\": %.3f, \"busy_over_inference\": %.3f, \"stages_ms\": %s}\n",
+      l, n1 - n0, 1e3 * tick, 1e3 * inf, tick / inf, 1e3 * learn, (tick + learn) / inf, st}'
   sed 's/^/  load: /' /tmp/realtime-load.txt
 }
 for r in $(seq "$ROUNDS"); do

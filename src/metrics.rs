@@ -26,10 +26,11 @@ pub enum Stage {
     Model,
     /// Each vehicle's kinematic state, the kinematic experts, plausibility clamps.
     Candidates,
-    /// Live scoring, the mixture's learning and its served trajectories.
+    /// The served trajectories: the mixture's with the weights learned so far, or the fallback's
+    /// choice (the learning is after the tick: `deeptrack_learning_duration_seconds`).
     Choose,
     Alerts,
-    /// The counters and the published tick (not serialized: its first reader does that).
+    /// The published tick (not serialized: its first reader does that).
     Publication,
     /// The latest tick's index and its store (the tick ends there, before the broadcast to
     /// stream clients, whose first reader may run at once on this core to serialize it).
@@ -74,6 +75,8 @@ pub struct Metrics {
     /// Per [`Stage`], in [`Stage::ALL`]'s order.
     pub tick_stages: Vec<Histogram>,
     pub inference_duration: Histogram,
+    /// After each published tick, off its latency: what the tick leaves to learn and count.
+    pub learning_duration: Histogram,
     pub inference_batch_size: Histogram,
     pub update_to_prediction: Histogram,
     pub track_updates: IntCounterVec,
@@ -120,6 +123,10 @@ const TICK_DURATION: Def = Def(
 const INFERENCE_DURATION: Def = Def(
     "deeptrack_inference_duration_seconds",
     "Model inference per tick (the network alone)",
+);
+const LEARNING_DURATION: Def = Def(
+    "deeptrack_learning_duration_seconds",
+    "After each published tick: live scoring, the mixture's and the fallback's learning, the tick's counters",
 );
 const TICK_STAGE_DURATION: Def = Def(
     "deeptrack_tick_stage_duration_seconds",
@@ -459,6 +466,7 @@ impl Metrics {
             tick_duration: r.hist(TICK_DURATION, MS_BUCKETS),
             tick_stages: r.stages(),
             inference_duration: r.hist(INFERENCE_DURATION, MS_BUCKETS),
+            learning_duration: r.hist(LEARNING_DURATION, STAGE_BUCKETS),
             inference_batch_size: r.hist(INFERENCE_BATCH_SIZE, &batch),
             update_to_prediction: r.hist(UPDATE_TO_PREDICTION, MS_BUCKETS),
             track_updates: r.counters(TRACK_UPDATES, "result", UPDATE_RESULTS),

@@ -1,9 +1,13 @@
 //! What a tick computes after its snapshot, as stages in the order data flows:
 //! inference ([`run_job`]) → [`candidates`] (each vehicle's kinematic state once, the network's and
-//! the three kinematic experts' trajectories, plausibility clamps, coasting) → [`Pipeline::choose`] (live scoring
-//! of what this tick observes, the mixture's learning or the fallback decision, the served
-//! trajectories) → [`Pipeline::raise`] (the alerts of the served trajectories, [`crate::alerts`])
-//! → [`Pipeline::count`] (metrics) → [`publication`] (the published tick). The worker ([`crate::publish`]) runs them.
+//! the three kinematic experts' trajectories, plausibility clamps, coasting) → [`Pipeline::choose`]
+//! (the served trajectories: the mixture's, or the fallback's choice) → [`Pipeline::raise`] (the
+//! alerts of the served trajectories, [`crate::alerts`]) → [`publication`] (the published tick).
+//! The worker ([`crate::publish`]) runs them, publishes the tick, and only then runs
+//! [`Pipeline::learn`] on what the tick left ([`Lesson`]): live scoring of what this tick observes,
+//! the mixture's and the fallback's learning, the record of this tick's predictions, the counters.
+//! Nothing a client reads waits for the learning; the next tick serves what it learned (a tick,
+//! 0.1 s, later than when it learned before publishing).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -51,8 +55,21 @@ pub struct Candidates {
     pub clamps: [u64; Violations::LABELS.len()],
 }
 
-/// Runs the model for one job, then every later stage.
-pub fn run_job(model: &Model, job: &TickJob, pl: &Pipeline) -> anyhow::Result<TickResult> {
+/// What a tick leaves to do once it is published: its experts' and served trajectories to score
+/// and record, and its alerts' counts.
+pub struct Lesson {
+    pub c: Candidates,
+    pub served: Vec<Served>,
+    pub tally: Option<Tally>,
+}
+
+/// Runs the model for one job, then every later stage up to the published tick; the worker hands
+/// the [`Lesson`] to [`Pipeline::learn`] after publishing.
+pub fn run_job(
+    model: &Model,
+    job: &TickJob,
+    pl: &Pipeline,
+) -> anyhow::Result<(TickResult, Lesson)> {
     let t = Instant::now();
     let preds = model.predict(&job.inputs)?;
     if !job.inputs.is_empty() {
@@ -64,24 +81,24 @@ pub fn run_job(model: &Model, job: &TickJob, pl: &Pipeline) -> anyhow::Result<Ti
     Ok(serve(&model.iface, job, &preds, pl))
 }
 
-/// Everything of a tick after inference (`bench_infer` times it on its own).
+/// Everything of a tick after inference up to the published tick (`bench_infer` times it on its
+/// own).
 pub fn serve(
     iface: &Interface,
     job: &TickJob,
     preds: &[Vec<Gaussian>],
     pl: &Pipeline,
-) -> TickResult {
+) -> (TickResult, Lesson) {
     let t = Instant::now();
     let c = candidates(iface, job, preds, pl);
     let t = pl.lap(Stage::Candidates, t);
     let served = pl.choose(job, &c, iface.dt_s);
     let t = pl.lap(Stage::Choose, t);
-    let alerts = pl.raise(job, &c, &served, iface.dt_s);
+    let (alerts, tally) = pl.raise(job, &c, &served, iface.dt_s);
     let t = pl.lap(Stage::Alerts, t);
-    pl.count(job, &c, &served);
     let published = publication(iface, job, &served, pl.site.as_deref(), alerts);
     pl.lap(Stage::Publication, t);
-    published
+    (published, Lesson { c, served, tally })
 }
 
 /// What one vehicle is served: a trajectory relative to its position at t0, and where it came
@@ -161,29 +178,17 @@ impl Pipeline {
         }
     }
 
-    /// Scores the predictions whose horizons this tick observes (the mixture learns from them),
-    /// lets the fallback decide, and builds what each vehicle is served: the mixture of its experts'
-    /// trajectories (`mixture.enabled`), else the fallback's choice (the network falls back to cv
-    /// where it was not finite); records this tick's predictions for scoring.
+    /// What each vehicle is served: the mixture of its experts' trajectories with the weights
+    /// learned so far (`mixture.enabled`), else the fallback's choice (the network falls back to
+    /// cv where it was not finite).
     pub fn choose(&self, job: &TickJob, c: &Candidates, dt: f64) -> Vec<Served> {
         let n = job.ids.len();
-        let mut q = lock(&self.quality);
-        let truth: HashMap<u64, (f64, f64)> = (0..n)
-            .filter(|&i| job.coasted_s.get(i).copied().unwrap_or(0.0) == 0.0)
-            .map(|i| (job.serials[i], job.origins[i]))
-            .collect();
-        q.observe(job.g, &truth);
-        for s in q.decide() {
-            self.note_switch(&s);
-        }
-        if n > 0 {
-            q.fallback.count_tick();
-        }
-        let served: Vec<Served> = (0..n)
+        let q = lock(&self.quality);
+        (0..n)
             .map(|i| {
                 let t = &c.trajs[i];
+                let cw = job.carriageways.get(i).copied().unwrap_or(0);
                 if q.mixture.cfg.enabled {
-                    let cw = job.carriageways.get(i).copied().unwrap_or(0);
                     let regime = q.regime(cw, job.lanes[i], c.speeds[i]);
                     let mut traj = q.mixture.combine(regime, t, dt);
                     // the blend of plausible trajectories with weights that change along them
@@ -196,7 +201,6 @@ impl Pipeline {
                         expert,
                     };
                 }
-                let cw = job.carriageways.get(i).copied().unwrap_or(0);
                 let kind = match q.fallback.serving(q.lane_band(cw, job.lanes[i])) {
                     Kind::Network if !c.net_ok[i] => Kind::Cv,
                     k => k,
@@ -207,7 +211,45 @@ impl Pipeline {
                     expert: None,
                 }
             })
+            .collect()
+    }
+
+    /// What a published tick leaves ([`Lesson`]), after the tick (timed by
+    /// `deeptrack_learning_duration_seconds`, not in the tick's stages):
+    /// scores the predictions whose horizons this tick observes (the mixture learns from them),
+    /// lets the fallback decide, records this tick's predictions for scoring, and counts.
+    pub fn learn(&self, job: &TickJob, lesson: &Lesson) {
+        self.learn_holding(&mut lock(&self.quality), job, lesson);
+    }
+
+    /// [`Pipeline::learn`] with the scores already locked: the worker locks them before it
+    /// publishes the tick, so a client that has seen a tick and then reads `/v1/quality` sees what
+    /// that tick taught (a replay's live scores equal its own).
+    pub fn learn_holding(&self, q: &mut Quality, job: &TickJob, lesson: &Lesson) {
+        let t = Instant::now();
+        self.score(q, job, &lesson.c, &lesson.served);
+        if let Some(tally) = &lesson.tally {
+            self.count_alerts(tally);
+        }
+        self.count(job, &lesson.c, &lesson.served);
+        if let Some(m) = &self.metrics {
+            m.learning_duration.observe(t.elapsed().as_secs_f64());
+        }
+    }
+
+    fn score(&self, q: &mut Quality, job: &TickJob, c: &Candidates, served: &[Served]) {
+        let n = job.ids.len();
+        let truth: HashMap<u64, (f64, f64)> = (0..n)
+            .filter(|&i| job.coasted_s.get(i).copied().unwrap_or(0.0) == 0.0)
+            .map(|i| (job.serials[i], job.origins[i]))
             .collect();
+        q.observe(job.g, &truth);
+        for s in q.decide() {
+            self.note_switch(&s);
+        }
+        if n > 0 {
+            q.fallback.count_tick();
+        }
         let entries: Vec<quality::Entry> = (0..n)
             .map(|i| quality::Entry {
                 serial: job.serials[i],
@@ -234,14 +276,19 @@ impl Pipeline {
                     .set(i64::from(st.kind != Kind::Network));
             }
         }
-        served
     }
 
     /// The alerts of this tick's served trajectories: found, then raised, kept or cleared
-    /// ([`crate::alerts`]); their counters.
-    pub fn raise(&self, job: &TickJob, c: &Candidates, served: &[Served], dt: f64) -> Vec<Alert> {
+    /// ([`crate::alerts`]), and what to count of them.
+    pub fn raise(
+        &self,
+        job: &TickJob,
+        c: &Candidates,
+        served: &[Served],
+        dt: f64,
+    ) -> (Vec<Alert>, Option<Tally>) {
         let Some(alerts) = &self.alerts else {
-            return Vec::new();
+            return (Vec::new(), None);
         };
         let mut a = lock(alerts);
         let subjects: Vec<Subject> = (0..served.len())
@@ -274,8 +321,7 @@ impl Pipeline {
         };
         let (out, mut tally) = a.update(job.t0, found, name);
         tally.pairs_skipped = skipped;
-        self.count_alerts(&tally);
-        out
+        (out, Some(tally))
     }
 
     fn count_alerts(&self, t: &Tally) {
@@ -324,7 +370,7 @@ impl Pipeline {
     }
 
     /// The tick's counters: clamps, served models, coasted vehicles, sample ages.
-    pub fn count(&self, job: &TickJob, c: &Candidates, served: &[Served]) {
+    fn count(&self, job: &TickJob, c: &Candidates, served: &[Served]) {
         let Some(m) = &self.metrics else { return };
         for (b, n) in c.clamps.iter().enumerate() {
             if *n > 0 {

@@ -123,6 +123,13 @@ async fn http_ingest_reproduces_the_fixture() {
         let n = stage(s, "count");
         assert!(n == ticks || n == ticks + 1.0, "{s}: {n} of {ticks} ticks");
     }
+    // what a tick leaves to learn is learned once each tick, after its publication (outside the
+    // stages: a tick may be published and not yet learned from when scraped)
+    let learned = metric(&m, "deeptrack_learning_duration_seconds_count");
+    assert!(
+        learned == ticks || learned + 1.0 == ticks,
+        "learned from {learned} of {ticks} ticks"
+    );
     let predicting = metric(&m, "deeptrack_inference_duration_seconds_count");
     assert_eq!(stage("model", "count"), predicting);
     assert!(

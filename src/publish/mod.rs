@@ -4,7 +4,8 @@
 //! Tick jobs come in order over a bounded channel; a dedicated OS thread runs the model (tract is
 //! CPU-bound and must not block the async executor), then stores the tick as the latest result and
 //! broadcasts it to every stream client; its first reader serializes it, once, off the tick's
-//! path. The broadcast channel is bounded: a slow client lags and loses messages (counted) instead
+//! path. Then, before the next job, the thread learns from the published tick
+//! ([`crate::pipeline::Pipeline::learn`]). The broadcast channel is bounded: a slow client lags and loses messages (counted) instead
 //! of delaying the tick.
 
 use std::collections::HashMap;
@@ -45,6 +46,29 @@ impl Default for Latest {
             index: HashMap::new(),
             skipped: HashMap::new(),
             duration_s: None,
+        }
+    }
+}
+
+impl Latest {
+    /// A tick's result as the latest, indexed by vehicle (serialized by its first reader, off
+    /// the tick).
+    fn of(result: TickResult, job: &TickJob, metrics: &Metrics) -> Latest {
+        let index = result
+            .predictions
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.id.clone(), i))
+            .collect();
+        Latest {
+            published: Arc::new(Published::measured(
+                Arc::new(result),
+                metrics.ws_message_bytes.clone(),
+            )),
+            geojson: Default::default(),
+            index,
+            skipped: job.skipped.iter().cloned().collect(),
+            duration_s: Some(job.started.elapsed().as_secs_f64()),
         }
     }
 }
@@ -137,11 +161,11 @@ pub fn spawn_worker(
                 metrics.stage(Stage::Queue, queued.max(0.0));
                 health.set_busy(true);
                 let result = run_job(&model, &job, &pipeline);
-                health.set_busy(false);
                 let t_store = Instant::now();
-                let result = match result {
+                let (result, lesson) = match result {
                     Ok(r) => r,
                     Err(e) => {
+                        health.set_busy(false);
                         tracing::error!(tick = job.g, error = %e, "inference failed; tick dropped");
                         continue;
                     }
@@ -152,28 +176,12 @@ pub fn spawn_worker(
                         .observe(job.inputs.len() as f64);
                 }
                 metrics.predictions.inc_by(result.predictions.len() as u64);
-                let index = result
-                    .predictions
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| (p.id.clone(), i))
-                    .collect();
-                let skipped = job.skipped.iter().cloned().collect();
-                // serialized by its first reader, off the tick
-                let published = Arc::new(Published::measured(
-                    Arc::new(result),
-                    metrics.ws_message_bytes.clone(),
-                ));
-                let old = std::mem::replace(
-                    &mut *crate::sync::lock(&latest),
-                    Latest {
-                        published: published.clone(),
-                        geojson: Default::default(),
-                        index,
-                        skipped,
-                        duration_s: Some(job.started.elapsed().as_secs_f64()),
-                    },
-                );
+                let next = Latest::of(result, &job, &metrics);
+                let published = next.published.clone();
+                // held until the learning is done: a reader of the scores who has seen this
+                // tick sees what it taught
+                let mut scores = crate::sync::lock(&pipeline.quality);
+                let old = std::mem::replace(&mut *crate::sync::lock(&latest), next);
                 // The tick is published: to `GET` readers now, to stream readers by the send. Its
                 // first stream reader then serializes it, and on a one-core box the scheduler may
                 // run that reader at once, inside `send`: the reader's time, not the tick's, so the
@@ -191,6 +199,10 @@ pub fn spawn_worker(
                 metrics
                     .tick_duration
                     .observe(now.duration_since(job.started).as_secs_f64());
+                // published: what the tick leaves to learn waits for nobody now
+                pipeline.learn_holding(&mut scores, &job, &lesson);
+                drop(scores);
+                health.set_busy(false);
             }
         })
         .expect("spawning the inference thread")
