@@ -20,7 +20,7 @@ use crate::kinematic::{self, idm, Kind, Pt};
 use crate::metrics::{Metrics, Stage};
 use crate::model::{Gaussian, Interface, Model};
 use crate::plausible::{self, Violations};
-use crate::quality::{self, mixture::EXPERTS, Quality};
+use crate::quality::{self, mixture::Plan, mixture::EXPERTS, Quality};
 use crate::scene::TickJob;
 use crate::site::Site;
 use crate::sync::lock;
@@ -184,21 +184,28 @@ impl Pipeline {
     pub fn choose(&self, job: &TickJob, c: &Candidates, dt: f64) -> Vec<Served> {
         let n = job.ids.len();
         let q = lock(&self.quality);
+        // each regime's plan once this tick, for all its vehicles
+        let mut plans: HashMap<usize, Plan> = HashMap::new();
         (0..n)
             .map(|i| {
                 let t = &c.trajs[i];
                 let cw = job.carriageways.get(i).copied().unwrap_or(0);
                 if q.mixture.cfg.enabled {
                     let regime = q.regime(cw, job.lanes[i], c.speeds[i]);
-                    let mut traj = q.mixture.combine(regime, t, dt);
+                    let steps = t[0].len();
+                    let plan =
+                        (plans.entry(regime)).or_insert_with(|| q.mixture.plan(regime, steps, dt));
+                    if plan.steps() < steps {
+                        *plan = q.mixture.plan(regime, steps, dt);
+                    }
+                    let mut traj = plan.combine(t);
                     // the blend of plausible trajectories with weights that change along them
                     // is held to the same bounds
                     plausible::clamp(&mut traj, dt, c.reversing[i], &self.plausibility);
-                    let expert = Some(q.mixture.dominant(regime));
                     return Served {
                         traj,
                         model: "mixture",
-                        expert,
+                        expert: Some(plan.dominant),
                     };
                 }
                 let kind = match q.fallback.serving(q.lane_band(cw, job.lanes[i])) {

@@ -167,6 +167,33 @@ fn blend(t: f64) -> (usize, usize, f64) {
     ((a), (a + 1).min(HORIZONS - 1), u - a as f64)
 }
 
+/// One regime's mixture for one tick ([`Mixture::plan`]).
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Per step: the weights and the sigma scale.
+    steps: Vec<(Blend, f64)>,
+    /// The expert with the most weight along the road at 5 s.
+    pub dominant: Kind,
+}
+
+impl Plan {
+    /// The steps it covers.
+    pub fn steps(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// A vehicle's served trajectory from its experts' (as long as the plan, or shorter).
+    pub fn combine(&self, trajs: &[Vec<Pt>; EXPERTS]) -> Vec<Pt> {
+        (self.steps.iter().enumerate())
+            .take(trajs[0].len())
+            .map(|(k, (w, scale))| {
+                let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
+                mix(&pts, w, *scale)
+            })
+            .collect()
+    }
+}
+
 impl Mixture {
     /// A fresh mixture of `pools` carriageways of `per_pool` regimes each.
     pub fn new(cfg: &MixtureConfig, pools: usize, per_pool: usize, model_sha256: &str) -> Mixture {
@@ -225,17 +252,26 @@ impl Mixture {
         Kind::ALL[k]
     }
 
-    /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
-    pub fn combine(&self, regime: usize, trajs: &[Vec<Pt>; EXPERTS], dt: f64) -> Vec<Pt> {
+    /// What every vehicle of `regime` is mixed with this tick: the weights and the sigma scale at
+    /// each of `len` steps of `dt`, and the dominant expert. A tick works it out once a regime (a
+    /// few dozen), not once a vehicle (hundreds).
+    pub fn plan(&self, regime: usize, len: usize, dt: f64) -> Plan {
         // each horizon's blend of own and pooled weights once, not at every point
         let served: [Blend; HORIZONS] = std::array::from_fn(|h| self.served(regime, h));
-        (0..trajs[0].len())
-            .map(|k| {
-                let t = (k + 1) as f64 * dt;
-                let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
-                mix(&pts, &Self::weights_at(&served, t), self.scale_at(t))
-            })
-            .collect()
+        Plan {
+            steps: (0..len)
+                .map(|k| {
+                    let t = (k + 1) as f64 * dt;
+                    (Self::weights_at(&served, t), self.scale_at(t))
+                })
+                .collect(),
+            dominant: self.dominant(regime),
+        }
+    }
+
+    /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
+    pub fn combine(&self, regime: usize, trajs: &[Vec<Pt>; EXPERTS], dt: f64) -> Vec<Pt> {
+        self.plan(regime, trajs[0].len(), dt).combine(trajs)
     }
 
     /// One observed horizon `h` of a prediction of `regime`: its experts' points and the served
