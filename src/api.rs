@@ -91,17 +91,109 @@ pub struct TickResult {
     pub alerts: Vec<Alert>,
 }
 
+/// The kinds of alert (`docs/alerts.md`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum AlertKind {
+    Conflict,
+    HardBraking,
+    BrakingWave,
+    ZoneIntrusion,
+    WrongWay,
+}
+
+impl AlertKind {
+    pub const ALL: [AlertKind; 5] = [
+        AlertKind::Conflict,
+        AlertKind::HardBraking,
+        AlertKind::BrakingWave,
+        AlertKind::ZoneIntrusion,
+        AlertKind::WrongWay,
+    ];
+
+    /// Its name on the wire and in metric labels.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlertKind::Conflict => "conflict",
+            AlertKind::HardBraking => "hard_braking",
+            AlertKind::BrakingWave => "braking_wave",
+            AlertKind::ZoneIntrusion => "zone_intrusion",
+            AlertKind::WrongWay => "wrong_way",
+        }
+    }
+}
+
+/// Where an alert is in its life: `raised` (its first tick), `active`, `cleared` (its last).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AlertState {
+    Raised,
+    Active,
+    Cleared,
+}
+
+/// How soon an alert's event is (`alerts::severity`): `critical` within 1.5 s or happening,
+/// `warning` within 3 s, `info` beyond.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Severity {
+    Critical,
+    Warning,
+    Info,
+}
+
+impl AlertState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlertState::Raised => "raised",
+            AlertState::Active => "active",
+            AlertState::Cleared => "cleared",
+        }
+    }
+}
+
+impl Severity {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Severity::Critical => "critical",
+            Severity::Warning => "warning",
+            Severity::Info => "info",
+        }
+    }
+}
+
+/// The wire names, as `serde` writes them.
+macro_rules! display_as_str {
+    ($($t:ty),*) => {$(
+        impl std::fmt::Display for $t {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+    )*};
+}
+display_as_str!(AlertKind, AlertState, Severity);
+
 /// One alert (`src/alerts/`): raised once, updated while it lasts, cleared once, under one id.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, utoipa::ToSchema)]
 pub struct Alert {
     /// Stable for the alert's life: `"<kind>-<n>"`.
     pub id: String,
-    /// `conflict`, `hard_braking`, `braking_wave`, `zone_intrusion` or `wrong_way`.
-    pub kind: String,
-    /// `raised` (its first tick), `active`, `cleared` (its last).
-    pub state: String,
-    /// `critical`, `warning` or `info` (from the probability and the time to the event).
-    pub severity: String,
+    pub kind: AlertKind,
+    pub state: AlertState,
+    pub severity: Severity,
     /// Probability of the event within the alert's horizon, from the predicted Gaussians.
     pub probability: f64,
     /// Predicted seconds from this tick to the event (0: it is happening).

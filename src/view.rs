@@ -544,9 +544,9 @@ pub(crate) mod tests {
             ],
             alerts: vec![crate::api::Alert {
                 id: "conflict-7".into(),
-                kind: "conflict".into(),
-                state: "raised".into(),
-                severity: "warning".into(),
+                kind: crate::api::AlertKind::Conflict,
+                state: crate::api::AlertState::Raised,
+                severity: crate::api::Severity::Warning,
                 probability: 0.625,
                 time_to_event_s: 2.4,
                 vehicles: vec!["src/0".into(), "src/1".into()],

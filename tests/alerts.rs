@@ -4,7 +4,7 @@
 
 mod common;
 
-use deeptrack::api::{AlertsReply, TickResult};
+use deeptrack::api::{AlertKind, AlertState, AlertsReply, TickResult};
 use deeptrack::config::ZoneConfig;
 use serde_json::{json, Value};
 
@@ -71,14 +71,14 @@ async fn a_collision_course_and_a_closed_lane_are_alerted_seconds_ahead() {
             .find_map(|s| {
                 s.alerts
                     .iter()
-                    .find(|a| a.kind == kind)
+                    .find(|a| a.kind.as_str() == kind)
                     .map(|a| (s.t0, a.clone()))
             })
             .unwrap_or_else(|| panic!("no {kind} alert in {seen:?}"))
     };
     let (t_conflict, c) = first("conflict");
     assert_eq!(c.vehicles, ["fast", "stopped"]);
-    assert_eq!(c.state, "raised");
+    assert_eq!(c.state, AlertState::Raised);
     assert!(c.probability >= 0.5, "{c:?}");
     // the time to collision falls to 1.5 s at t = 5.52 s (37.5 m from the stopped one's rear at
     // 25 m/s): alerted at least 2 s before, and the alert says when (the network expects the
@@ -99,7 +99,7 @@ async fn a_collision_course_and_a_closed_lane_are_alerted_seconds_ahead() {
     let ids: std::collections::HashSet<&str> = seen
         .iter()
         .flat_map(|s| &s.alerts)
-        .filter(|a| a.kind == "conflict")
+        .filter(|a| a.kind == AlertKind::Conflict)
         .map(|a| a.id.as_str())
         .collect();
     assert_eq!(ids.len(), 1, "{ids:?}");
@@ -192,12 +192,15 @@ async fn a_hostile_sources_alerts_name_its_own_vehicles() {
         let (status, a) = alerts(&d.base, Some(READER)).await;
         assert_eq!(status, 200);
         raised = a.unwrap().alerts;
-        if raised.iter().any(|a| a.kind == "conflict") {
+        if raised.iter().any(|a| a.kind == AlertKind::Conflict) {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
-    let conflicts: Vec<_> = raised.iter().filter(|a| a.kind == "conflict").collect();
+    let conflicts: Vec<_> = raised
+        .iter()
+        .filter(|a| a.kind == AlertKind::Conflict)
+        .collect();
     assert_eq!(conflicts.len(), 1, "{raised:?}");
     assert_eq!(conflicts[0].vehicles, ["radar/car", "evil/ghost"]);
     assert!(

@@ -10,7 +10,7 @@ use std::collections::BTreeSet;
 use std::time::Duration;
 
 use common::*;
-use deeptrack::api::TickResult;
+use deeptrack::api::{AlertKind, TickResult};
 
 const FEED: &str = "page-test-feed-secret-0123456789";
 const READER: &str = "page-test-read-secret-0123456789";
@@ -298,7 +298,7 @@ async fn the_map_page_draws_and_lists_the_alerts() {
     }
     let mut tick = latest(&d.base).await;
     for _ in 0..100 {
-        if tick.alerts.iter().any(|a| a.kind == "conflict") && tick.t0 >= 3.99 {
+        if tick.alerts.iter().any(|a| a.kind == AlertKind::Conflict) && tick.t0 >= 3.99 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -307,7 +307,7 @@ async fn the_map_page_draws_and_lists_the_alerts() {
     let alert = tick
         .alerts
         .iter()
-        .find(|a| a.kind == "conflict")
+        .find(|a| a.kind == AlertKind::Conflict)
         .unwrap_or_else(|| panic!("no conflict in {:?}", tick.alerts))
         .clone();
     let hostile = format!("tracker/{HOSTILE_ID}");

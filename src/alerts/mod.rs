@@ -34,39 +34,12 @@ pub mod gauss;
 
 use std::collections::{HashMap, HashSet};
 
-use crate::api::Alert;
+use crate::api::{Alert, AlertState, Severity};
 use crate::config::AlertsConfig;
 use detect::{Across, Along, Subject, Zone};
 
-/// The kinds of alert.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Kind {
-    Conflict,
-    HardBraking,
-    BrakingWave,
-    ZoneIntrusion,
-    WrongWay,
-}
-
-impl Kind {
-    pub const ALL: [Kind; 5] = [
-        Kind::Conflict,
-        Kind::HardBraking,
-        Kind::BrakingWave,
-        Kind::ZoneIntrusion,
-        Kind::WrongWay,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Kind::Conflict => "conflict",
-            Kind::HardBraking => "hard_braking",
-            Kind::BrakingWave => "braking_wave",
-            Kind::ZoneIntrusion => "zone_intrusion",
-            Kind::WrongWay => "wrong_way",
-        }
-    }
-}
+/// The kinds of alert: the published type ([`crate::api::AlertKind`]).
+pub use crate::api::AlertKind as Kind;
 
 /// What makes two ticks' findings the same event: the kind and its subjects (a vehicle pair,
 /// a vehicle and a zone, a vehicle, a wave's lane and first vehicle).
@@ -236,14 +209,14 @@ impl Alerts {
         carriageway: impl Fn(u16) -> Option<String>,
     ) -> (Vec<Alert>, Tally) {
         let mut tally = Tally::default();
-        let mut happening = HashSet::new();
+        // an unalerted event is remembered while it happens (the keys borrowed, not cloned)
+        let happening: HashSet<&Key> = (found.iter().filter(|f| f.happening))
+            .map(|f| &f.key)
+            .collect();
+        self.unalerted.retain(|k| happening.contains(k));
         for f in found {
-            if f.happening {
-                happening.insert(f.key.clone());
-            }
             self.absorb(t0, f, &mut tally);
         }
-        self.unalerted.retain(|k| happening.contains(k));
         let out = self.age(&carriageway, &mut tally);
         (out, tally)
     }
@@ -310,16 +283,17 @@ impl Alerts {
                 a.below += 1;
             }
             let state = match (a.below >= clear_ticks, a.first_tick) {
-                (true, _) => "cleared",
-                (false, true) => "raised",
-                (false, false) => "active",
+                (true, _) => AlertState::Cleared,
+                (false, true) => AlertState::Raised,
+                (false, false) => AlertState::Active,
             };
             a.first_tick = false;
             out.push((a.n, publish(a, state, carriageway)));
-            if state != "cleared" {
+            let kept = state != AlertState::Cleared;
+            if kept {
                 tally.active[k.kind as usize] += 1;
             }
-            state != "cleared"
+            kept
         });
         out.sort_unstable_by_key(|(n, _)| *n);
         out.into_iter().map(|(_, a)| a).collect()
@@ -328,22 +302,22 @@ impl Alerts {
 
 /// Severity: `critical` when the event is at most 1.5 s away (or happening), `warning` within
 /// 3 s, `info` beyond.
-pub fn severity(time_to_event_s: f64) -> &'static str {
+pub fn severity(time_to_event_s: f64) -> Severity {
     match time_to_event_s {
-        t if t <= 1.5 => "critical",
-        t if t <= 3.0 => "warning",
-        _ => "info",
+        t if t <= 1.5 => Severity::Critical,
+        t if t <= 3.0 => Severity::Warning,
+        _ => Severity::Info,
     }
 }
 
-fn publish(a: &Active, state: &str, carriageway: &impl Fn(u16) -> Option<String>) -> Alert {
+fn publish(a: &Active, state: AlertState, carriageway: &impl Fn(u16) -> Option<String>) -> Alert {
     let f = &a.last;
     let r3 = |v: f64| crate::view::round_to(v, 3);
     Alert {
         id: a.id.clone(),
-        kind: f.key.kind.as_str().into(),
-        state: state.into(),
-        severity: severity(f.time_to_event_s).into(),
+        kind: f.key.kind,
+        state,
+        severity: severity(f.time_to_event_s),
         probability: r3(f.probability),
         time_to_event_s: r3(f.time_to_event_s),
         vehicles: f.vehicles.clone(),

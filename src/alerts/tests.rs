@@ -187,7 +187,7 @@ fn three_braking_vehicles_in_a_row_are_one_wave_that_keeps_its_id_upstream() {
             .collect();
         assert_eq!(waves.len(), 1, "{found:?}");
         let (out, _) = al.update(t0, found, |_| None);
-        let w: Vec<&Alert> = out.iter().filter(|a| a.kind == "braking_wave").collect();
+        let w: Vec<&Alert> = out.iter().filter(|a| a.kind == Kind::BrakingWave).collect();
         ids.push((w[0].id.clone(), w[0].vehicles.clone()));
     }
     assert_eq!(ids[0].1, ["v/1", "v/2", "v/3"], "downstream first");
@@ -265,15 +265,15 @@ fn one_event_is_one_alert_raised_kept_and_cleared_with_hysteresis() {
     // below the raise probability: nothing
     assert!(step(0.0, vec![conflict(0.4, false)]).0.is_empty());
     let (out, tally) = step(0.2, vec![conflict(0.6, false)]);
-    assert_eq!((out.len(), out[0].state.as_str()), (1, "raised"));
+    assert_eq!((out.len(), out[0].state), (1, AlertState::Raised));
     assert_eq!(tally.raised, [Kind::Conflict]);
-    assert_eq!(out[0].severity, "warning");
+    assert_eq!(out[0].severity, Severity::Warning);
     let id = out[0].id.clone();
     // dips between the two thresholds keep it, with the same id
     let (out, _) = step(0.4, vec![conflict(0.3, false)]);
     assert_eq!(
-        (out[0].id.as_str(), out[0].state.as_str()),
-        (id.as_str(), "active")
+        (out[0].id.as_str(), out[0].state),
+        (id.as_str(), AlertState::Active)
     );
     // the collision happens 1.0 s after the raise: lead time 1.0 s, counted once
     let (_, tally) = step(1.2, vec![conflict(1.0, true)]);
@@ -283,12 +283,12 @@ fn one_event_is_one_alert_raised_kept_and_cleared_with_hysteresis() {
     // gone: cleared after clear_ticks ticks, published once as cleared
     for k in 1..cfg.clear_ticks {
         let (out, _) = step(1.4 + 0.2 * k as f64, vec![]);
-        assert_eq!(out[0].state, "active");
+        assert_eq!(out[0].state, AlertState::Active);
     }
     let (out, tally) = step(9.0, vec![]);
     assert_eq!(
-        (out[0].id.as_str(), out[0].state.as_str()),
-        (id.as_str(), "cleared")
+        (out[0].id.as_str(), out[0].state),
+        (id.as_str(), AlertState::Cleared)
     );
     assert_eq!(tally.active, [0; 5]);
     assert!(step(9.2, vec![]).0.is_empty());
@@ -403,4 +403,40 @@ fn the_conflict_shortcuts_change_no_finding() {
         found > 20 && apart > 20 && apart_along > 20,
         "{found} found, {apart} apart across, {apart_along} along"
     );
+}
+
+#[test]
+fn the_wire_names_are_the_metric_labels_and_the_severity_bands() {
+    // serde writes each variant under the name its metrics label and the page read (`as_str`)
+    let wire = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+    let kinds: Vec<String> = Kind::ALL.iter().map(|k| wire(json(k))).collect();
+    assert_eq!(
+        kinds,
+        [
+            "conflict",
+            "hard_braking",
+            "braking_wave",
+            "zone_intrusion",
+            "wrong_way"
+        ]
+    );
+    for k in Kind::ALL {
+        assert_eq!(wire(json(&k)), k.as_str());
+        let back: Kind = serde_json::from_value(json(&k)).unwrap();
+        assert_eq!(back, k);
+    }
+    for s in [AlertState::Raised, AlertState::Active, AlertState::Cleared] {
+        assert_eq!(wire(json(&s)), s.to_string());
+    }
+    assert!(serde_json::from_str::<Kind>("\"collision\"").is_err());
+    // the bands: at most 1.5 s critical, at most 3 s warning, beyond info
+    let bands = [0.0, 1.5, 1.6, 3.0, 3.1].map(|t| wire(json(&severity(t))));
+    assert_eq!(
+        bands,
+        ["critical", "critical", "warning", "warning", "info"]
+    );
+}
+
+fn json<T: serde::Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).unwrap()
 }

@@ -29,7 +29,7 @@ use serde::Serialize;
 
 use super::plan::Plan;
 use crate::alerts::detect::Zone;
-use crate::api::TickResult;
+use crate::api::{AlertKind, TickResult};
 use crate::recording::Row;
 
 /// An alert matches an event at most this long after its last tick (it was cleared just before),
@@ -150,7 +150,7 @@ pub struct AlertScore {
 /// One alert as the stream showed it: its subjects and when it was raised and last seen
 /// (recording time).
 struct Seen {
-    kind: String,
+    kind: AlertKind,
     vehicles: Vec<String>,
     zone: Option<String>,
     raised: f64,
@@ -168,7 +168,7 @@ fn seen_alerts<'t>(
         let t = tick.t0 - plan.base;
         for a in &tick.alerts {
             let e = by_id.entry(a.id.clone()).or_insert_with(|| Seen {
-                kind: a.kind.clone(),
+                kind: a.kind,
                 vehicles: a
                     .vehicles
                     .iter()
@@ -237,9 +237,12 @@ pub fn score<'t>(
         ..Default::default()
     };
     for a in &seen {
-        *s.raised.entry(a.kind.clone()).or_insert(0) += 1;
+        *s.raised.entry(a.kind.as_str().to_string()).or_insert(0) += 1;
     }
-    let conflicts: Vec<&Seen> = seen.iter().filter(|a| a.kind == "conflict").collect();
+    let conflicts: Vec<&Seen> = seen
+        .iter()
+        .filter(|a| a.kind == AlertKind::Conflict)
+        .collect();
     let mut leads = Vec::new();
     for c in truth
         .conflicts
@@ -331,7 +334,10 @@ pub fn braking_events(rows: &[Row], mps2: f64, min_speed: f64) -> Vec<(String, f
 
 fn score_braking(s: &mut AlertScore, seen: &[Seen], rows: &[Row], truth: &AlertTruth) {
     let events = braking_events(rows, truth.braking_mps2, truth.braking_min_speed_mps);
-    let alerts: Vec<&Seen> = seen.iter().filter(|a| a.kind == "hard_braking").collect();
+    let alerts: Vec<&Seen> = seen
+        .iter()
+        .filter(|a| a.kind == AlertKind::HardBraking)
+        .collect();
     let of = |a: &Seen, v: &str| a.vehicles.len() == 1 && a.vehicles[0] == v;
     let mut leads = Vec::new();
     for (v, t) in &events {
@@ -371,7 +377,7 @@ fn score_zones(s: &mut AlertScore, seen: &[Seen], rows: &[Row], truth: &AlertTru
         let lead = seen
             .iter()
             .filter(|a| {
-                a.kind == "zone_intrusion"
+                a.kind == AlertKind::ZoneIntrusion
                     && a.zone.as_deref() == Some(&z)
                     && a.vehicles == [v.clone()]
             })
@@ -435,7 +441,7 @@ mod tests {
     fn braking_alerts_are_scored_by_their_vehicle_and_time() {
         let rows = braking(1, 6.0);
         let seen = |v: &str, raised: f64, last: f64| Seen {
-            kind: "hard_braking".into(),
+            kind: AlertKind::HardBraking,
             vehicles: vec![v.into()],
             zone: None,
             raised,
