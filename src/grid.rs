@@ -154,14 +154,15 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
         ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
     });
     let sorted: Vec<(u16, f64)> = by_y.iter().map(|&i| key(&parts[i])).collect();
+    // best candidate per slot: (distance to centre, dy, id, index); one buffer for every ego
+    let mut best: Vec<Option<(f64, f64, &str, usize)>> = vec![None; iface.n_slots()];
     parts
         .iter()
         .map(|ego| {
             let (ox, oy) = ego.origin();
             let cw = ego.carriageway;
             let mut inp = ModelInput::empty(iface);
-            // best candidate per slot: (distance to centre, dy, id, index)
-            let mut best: Vec<Option<(f64, f64, &str, usize)>> = vec![None; iface.n_slots()];
+            best.fill(None);
             let (lo_y, hi_y) = (oy - iface.half_range_m, oy + iface.half_range_m);
             let lo = sorted.partition_point(|&(c, y)| c < cw || (c == cw && y <= lo_y));
             let hi = sorted.partition_point(|&(c, y)| c < cw || (c == cw && y < hi_y));
