@@ -182,7 +182,7 @@ impl Plan {
         self.steps.len()
     }
 
-    /// A vehicle's served trajectory from its experts' (as long as the plan, or shorter).
+    /// A vehicle's served trajectory from its experts' (each as long as the plan, or shorter).
     pub fn combine(&self, trajs: &[Vec<Pt>; EXPERTS]) -> Vec<Pt> {
         (self.steps.iter().enumerate())
             .take(trajs[0].len())
@@ -267,11 +267,6 @@ impl Mixture {
                 .collect(),
             dominant: self.dominant(regime),
         }
-    }
-
-    /// The served trajectory of one vehicle of `regime` from its experts' (same length, step `dt`).
-    pub fn combine(&self, regime: usize, trajs: &[Vec<Pt>; EXPERTS], dt: f64) -> Vec<Pt> {
-        self.plan(regime, trajs[0].len(), dt).combine(trajs)
     }
 
     /// One observed horizon `h` of a prediction of `regime`: its experts' points and the served
