@@ -5,7 +5,9 @@
 # WebSocket for RUN_SECONDS (default 20; not SECONDS, bash's own counter). The tick, inference and
 # stage means come from the daemon's own histograms (deeptrack_tick_duration_seconds,
 # deeptrack_inference_duration_seconds, deeptrack_tick_stage_duration_seconds) between a scrape after
-# a 5 s warm-up and one at the end; learn_mean_ms is what each tick leaves to do after its
+# a 5 s warm-up and one RUN_SECONDS later, while the load still runs: every tick between them
+# predicts (predicted_ticks = ticks; until 2026-12-25 the second scrape came after the load ended,
+# and the few empty ticks of its last second lowered the tick mean by about 3 %); learn_mean_ms is what each tick leaves to do after its
 # publication (deeptrack_learning_duration_seconds; 0 from a build that learns inside the tick), and
 # busy_over_inference the tick and that together over the model stage. Builds before e665492 time the
 # model and the whole pipeline as "inference" and have no stages.
@@ -35,24 +37,25 @@ one() { # one() LABEL DIR BIN: start, warm up, measure, stop
   local pid=$!
   for _ in $(seq 300); do curl -sf "http://127.0.0.1:$PORT/healthz" >/dev/null && break; sleep 0.1; done
   taskset -c "$LOAD_CORE" target/release/examples/load --url "ws://127.0.0.1:$PORT" \
-    --vehicles "$VEHICLES" --lanes "$LANES" --seconds $((SECONDS_RUN + 5)) > /tmp/realtime-load.txt &
+    --vehicles "$VEHICLES" --lanes "$LANES" --seconds $((SECONDS_RUN + 8)) > /tmp/realtime-load.txt &
   local load=$!
   sleep 5
   read -r t0 n0 < <(scrape deeptrack_tick_duration_seconds)
   read -r i0 m0 < <(scrape deeptrack_inference_duration_seconds)
   read -r l0 k0 < <(scrape deeptrack_learning_duration_seconds)
   stages > /tmp/realtime-stages0.txt
-  wait $load
+  sleep "$SECONDS_RUN"
   read -r t1 n1 < <(scrape deeptrack_tick_duration_seconds)
   read -r i1 m1 < <(scrape deeptrack_inference_duration_seconds)
   read -r l1 k1 < <(scrape deeptrack_learning_duration_seconds)
   stages > /tmp/realtime-stages1.txt
+  wait $load
   kill $pid; wait $pid 2>/dev/null || true
   awk -v l="$1" -v st="$(stage_means /tmp/realtime-stages0.txt /tmp/realtime-stages1.txt)" -v t0="$t0" -v t1="$t1" -v n0="$n0" -v n1="$n1" -v i0="$i0" -v i1="$i1" -v m0="$m0" -v m1="$m1" \
     -v l0="${l0:-0}" -v l1="${l1:-0}" -v k0="${k0:-0}" -v k1="${k1:-0}" \
     'BEGIN {tick = (t1 - t0) / (n1 - n0); inf = (i1 - i0) / (m1 - m0); learn = (k1 > k0 ? (l1 - l0) / (k1 - k0) : 0);
-      printf "{\"daemon\": \"%s\", \"ticks\": %d, \"tick_mean_ms\": %.2f, \"inference_mean_ms\": %.2f, \"tick_over_inference\": %.3f, \"learn_mean_ms\": %.3f, \"busy_over_inference\": %.3f, \"stages_ms\": %s}\n",
-      l, n1 - n0, 1e3 * tick, 1e3 * inf, tick / inf, 1e3 * learn, (tick + learn) / inf, st}'
+      printf "{\"daemon\": \"%s\", \"ticks\": %d, \"predicted_ticks\": %d, \"tick_mean_ms\": %.2f, \"inference_mean_ms\": %.2f, \"tick_over_inference\": %.3f, \"learn_mean_ms\": %.3f, \"busy_over_inference\": %.3f, \"stages_ms\": %s}\n",
+      l, n1 - n0, m1 - m0, 1e3 * tick, 1e3 * inf, tick / inf, 1e3 * learn, (tick + learn) / inf, st}'
   sed 's/^/  load: /' /tmp/realtime-load.txt
 }
 for r in $(seq "$ROUNDS"); do
