@@ -40,7 +40,7 @@ fn benches(c: &mut Criterion) {
                 next += 1;
                 let (r, lesson) = run_job(&model, &job, &pl).unwrap();
                 let text = serde_json::to_string(&r).unwrap();
-                pl.learn(&job, &lesson);
+                pl.learn(&job, lesson);
                 text
             })
         });

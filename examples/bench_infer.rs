@@ -182,7 +182,7 @@ fn main() -> anyhow::Result<()> {
                 let pl = [&pl, &pl_quiet][which];
                 let (r, lesson) = run_job(m, &job, pl).unwrap();
                 std::hint::black_box(serde_json::to_string(&r).unwrap());
-                pl.learn(&job, &lesson);
+                pl.learn(&job, lesson);
             });
             let t_grid = median(budget / 2.0, || {
                 std::hint::black_box(sc.snapshot(g));
@@ -209,7 +209,7 @@ fn main() -> anyhow::Result<()> {
             let t_pipeline = median(budget / 2.0, || {
                 job2.g += 1;
                 let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl);
-                pl.learn(&job2, &lesson);
+                pl.learn(&job2, lesson);
                 std::hint::black_box(r);
             });
             let stages = pipeline_stages(&m.iface, &mut job2, &preds, &pl, budget / 4.0);
@@ -224,13 +224,13 @@ fn main() -> anyhow::Result<()> {
             let t_pipeline_off = median(budget / 2.0, || {
                 job2.g += 1;
                 let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_off);
-                pl_off.learn(&job2, &lesson);
+                pl_off.learn(&job2, lesson);
                 std::hint::black_box(r);
             });
             let t_pipeline_quiet = median(budget / 2.0, || {
                 job2.g += 1;
                 let (r, lesson) = deeptrack::pipeline::serve(&m.iface, &job2, &preds, &pl_quiet);
-                pl_quiet.learn(&job2, &lesson);
+                pl_quiet.learn(&job2, lesson);
                 std::hint::black_box(r);
             });
             println!(
@@ -283,7 +283,7 @@ fn pipeline_stages(
     // after the tick: each run is the next tick, so every horizon finds its records
     let t_learn = median(budget, || {
         job.g += 1;
-        pl.learn(job, &lesson);
+        pl.learn_holding(&mut deeptrack::sync::lock(&pl.quality), job, &lesson);
     });
     format!(
         "{{\"candidates\": {:.3}, \"choose\": {:.3}, \"alerts\": {:.3}, \"publication\": {:.3}, \"learn_after\": {:.3}}}",
@@ -317,7 +317,7 @@ fn tick_beside(
             next += 1;
             let (r, lesson) = run_job(models[which], &job, &pls[which]).unwrap();
             std::hint::black_box(serde_json::to_string(&r).unwrap());
-            pls[which].learn(&job, &lesson);
+            pls[which].learn(&job, lesson);
         });
         let job = sc.snapshot(g);
         let (i, i_other) = median_pair(budget, |which| {

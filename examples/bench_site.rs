@@ -79,7 +79,7 @@ fn main() -> anyhow::Result<()> {
                 next += 1;
                 let (r, lesson) = run_job(&model, &job, &pl).unwrap();
                 std::hint::black_box(Published::new(Arc::new(r)));
-                pl.learn(&job, &lesson);
+                pl.learn(&job, lesson);
             });
             best[k] = best[k].min(tick);
         }
@@ -128,7 +128,7 @@ fn main() -> anyhow::Result<()> {
             }),
             median(budget, || {
                 let (r, lesson) = serve(&model.iface, &job, &preds, &pl);
-                pl.learn(&job, &lesson);
+                pl.learn(&job, lesson);
                 std::hint::black_box(r);
             }),
         ];

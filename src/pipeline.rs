@@ -38,6 +38,9 @@ pub struct Pipeline {
     pub site: Option<Arc<Site>>,
     /// The alert lifecycle (None: `alerts.enabled = false`); only the worker locks it.
     pub alerts: Option<Mutex<Alerts>>,
+    /// The trajectory buffers of the last tick learned from, for the next one's candidates and
+    /// served trajectories ([`Pipeline::learn`] gives them back).
+    pub spare: kinematic::Spare,
 }
 
 /// Every vehicle's expert trajectories of one tick, relative to its position at t0.
@@ -175,6 +178,7 @@ impl Pipeline {
             metrics,
             site,
             alerts,
+            spare: kinematic::Spare::default(),
         }
     }
 
@@ -186,7 +190,8 @@ impl Pipeline {
         let q = lock(&self.quality);
         // each regime's plan once this tick, for all its vehicles
         let mut plans: HashMap<usize, Plan> = HashMap::new();
-        (0..n)
+        let mut bufs = self.spare.draw();
+        let served = (0..n)
             .map(|i| {
                 let t = &c.trajs[i];
                 let cw = job.carriageways.get(i).copied().unwrap_or(0);
@@ -198,7 +203,8 @@ impl Pipeline {
                     if plan.steps() < steps {
                         *plan = q.mixture.plan(regime, steps, dt);
                     }
-                    let mut traj = plan.combine(t);
+                    let mut traj = bufs.take();
+                    plan.combine(t, &mut traj);
                     // the blend of plausible trajectories with weights that change along them
                     // is held to the same bounds
                     plausible::clamp(&mut traj, dt, c.reversing[i], &self.plausibility);
@@ -212,21 +218,35 @@ impl Pipeline {
                     Kind::Network if !c.net_ok[i] => Kind::Cv,
                     k => k,
                 };
+                let mut traj = bufs.take();
+                traj.extend_from_slice(&t[kind as usize]);
                 Served {
-                    traj: t[kind as usize].clone(),
+                    traj,
                     model: kind.as_str(),
                     expert: None,
                 }
             })
-            .collect()
+            .collect();
+        self.spare.put_back(bufs);
+        served
     }
 
     /// What a published tick leaves ([`Lesson`]), after the tick (timed by
     /// `deeptrack_learning_duration_seconds`, not in the tick's stages):
     /// scores the predictions whose horizons this tick observes (the mixture learns from them),
     /// lets the fallback decide, records this tick's predictions for scoring, and counts.
-    pub fn learn(&self, job: &TickJob, lesson: &Lesson) {
-        self.learn_holding(&mut lock(&self.quality), job, lesson);
+    /// Its trajectory buffers then go to the next tick ([`Pipeline::recycle`]).
+    pub fn learn(&self, job: &TickJob, lesson: Lesson) {
+        self.learn_holding(&mut lock(&self.quality), job, &lesson);
+        self.recycle(lesson);
+    }
+
+    /// Gives a learned tick's trajectories (its experts' and the served ones) to the next tick's
+    /// stages to fill again ([`kinematic::Spare`]).
+    pub fn recycle(&self, lesson: Lesson) {
+        let experts = lesson.c.trajs.into_iter().flatten();
+        self.spare
+            .give(experts.chain(lesson.served.into_iter().map(|s| s.traj)));
     }
 
     /// [`Pipeline::learn`] with the scores already locked: the worker locks them before it
@@ -421,17 +441,26 @@ pub fn candidates(
         clamps: [0; Violations::LABELS.len()],
     };
     let sigmas = kinematic::sigmas(dt, fut, &pl.kinematic);
+    let mut bufs = pl.spare.draw();
     for (i, steps) in preds.iter().enumerate() {
         let hist = &job.inputs[i].ego;
         let state = kinematic::State::of(hist, dt, &pl.kinematic);
         let rev = plausible::reversing(hist, dt, pl.plausibility.reverse_threshold_m);
-        let cv = kinematic::predict_on(Kind::Cv, &state, dt, &sigmas, &pl.kinematic);
+        let on = |kind: Kind, mut buf: Vec<Pt>| {
+            buf.extend(kinematic::points(kind, &state, dt, &sigmas, &pl.kinematic));
+            buf
+        };
+        let mut net = bufs.take();
+        net.extend(steps.iter().map(Pt::from));
+        let cv = on(Kind::Cv, bufs.take());
+        let mut behind = bufs.take();
+        behind.extend_from_slice(&cv);
         let leader = idm::leader(&job.inputs[i], iface);
         let mut t = [
-            steps.iter().map(Pt::from).collect::<Vec<_>>(),
-            cv.clone(),
-            kinematic::predict_on(Kind::Decay, &state, dt, &sigmas, &pl.kinematic),
-            idm::predict(cv, hist, leader, dt),
+            net,
+            cv,
+            on(Kind::Decay, bufs.take()),
+            idm::predict(behind, hist, leader, dt),
         ];
         let mut ok = true;
         for (k, traj) in t.iter_mut().enumerate() {
@@ -442,7 +471,8 @@ pub fn candidates(
             ok &= !(k == 0 && v.has(Violations::NON_FINITE));
         }
         if !ok {
-            t[0] = t[1].clone();
+            let [net, cv, ..] = &mut t;
+            net.clone_from(cv);
         }
         widen_coasted(&mut t, job.coasted_s.get(i).copied().unwrap_or(0.0), pl);
         c.speeds.push(state.speed());
@@ -451,6 +481,7 @@ pub fn candidates(
         c.net_ok.push(ok);
         c.trajs.push(t);
     }
+    pl.spare.put_back(bufs);
     c
 }
 

@@ -66,19 +66,19 @@ struct Params {
     v0: f64,
 }
 
+/// The points the fit reads: its accelerations are central differences.
+const TAIL: usize = FIT_POINTS + 2;
+
 /// The grid point that best explains the ego's last [`FIT_POINTS`] accelerations (the first on
-/// ties, as the baseline's strict comparison keeps it), from along-road positions `e` (ego) and `l`
-/// (leader) at step `dt`. What a fit point measures (speed, gap, closing speed, acceleration) does
-/// not depend on the grid point, so it is worked out once, not once per grid point.
-fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
-    let n = e.len();
+/// ties, as the baseline's strict comparison keeps it), from the last along-road positions `e`
+/// (ego) and `l` (leader) at step `dt`; `vmax`: the history's highest speed. What a fit point
+/// measures (speed, gap, closing speed, acceleration) does not depend on the grid point, so it is
+/// worked out once, not once per grid point.
+fn fit(e: &[f64; TAIL], l: &[f64; TAIL], dt: f64, vmax: f64) -> Params {
     let v_h = |k: usize| (e[k + 2] - e[k]) / (2.0 * dt);
-    let vmax = (0..n - 2).map(v_h).fold(v_now, f64::max);
-    let fit_from = n - 2 - FIT_POINTS;
     // (speed, gap, closing speed, measured acceleration) at each fit point; arrays, as the fit
     // runs for most vehicles of every tick
-    let points: [(f64, f64, f64, f64); FIT_POINTS] = std::array::from_fn(|i| {
-        let k = fit_from + i;
+    let points: [(f64, f64, f64, f64); FIT_POINTS] = std::array::from_fn(|k| {
         let acc = (e[k + 2] - 2.0 * e[k + 1] + e[k]) / (dt * dt);
         let vl = (l[k + 2] - l[k]) / (2.0 * dt);
         let gap = l[k + 1] - e[k + 1] - VEH_LEN_M;
@@ -129,20 +129,25 @@ fn fit(e: &[f64], l: &[f64], dt: f64, v_now: f64) -> Params {
 pub fn predict(cv: Vec<Pt>, hist: &[[f32; 2]], leader: Option<&[[f32; 2]]>, dt: f64) -> Vec<Pt> {
     let Some(lead) = leader else { return cv };
     let n = hist.len();
-    if n < FIT_POINTS + 2 || lead.len() != n {
+    if n < TAIL || lead.len() != n {
         return cv;
     }
-    let e: Vec<f64> = hist.iter().map(|p| p[1] as f64).collect();
-    let l: Vec<f64> = lead.iter().map(|p| p[1] as f64).collect();
-    if !e.iter().chain(&l).all(|y| y.is_finite()) {
+    if !hist.iter().chain(lead).all(|p| p[1].is_finite()) {
         return cv;
     }
+    // along-road positions in f64 (exact), on the stack: the fit runs for most vehicles a tick
+    let along = |h: &[[f32; 2]], k: usize| h[k][1] as f64;
+    let tail = |h: &[[f32; 2]]| -> [f64; TAIL] { std::array::from_fn(|i| along(h, n - TAIL + i)) };
+    let (e, l) = (tail(hist), tail(lead));
     // the one velocity rule (the last two points), as cv reads it
     let v_now = super::velocity(hist, dt).1;
     let vl = super::velocity(lead, dt).1;
-    let p = fit(&e, &l, dt, v_now);
+    let vmax = (0..n - 2)
+        .map(|k| (along(hist, k + 2) - along(hist, k)) / (2.0 * dt))
+        .fold(v_now, f64::max);
+    let p = fit(&e, &l, dt, vmax);
     let sqrt_ab = (p.a * B_MPS2).sqrt();
-    let (mut y, mut v, mut yl) = (0.0, v_now.max(0.0), l[n - 1]);
+    let (mut y, mut v, mut yl) = (0.0, v_now.max(0.0), l[TAIL - 1]);
     let h = dt / SUBSTEPS as f64;
     let mut out = cv;
     for pt in out.iter_mut() {

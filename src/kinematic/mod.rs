@@ -17,6 +17,9 @@
 use crate::config::KinematicConfig;
 
 pub mod idm;
+mod spare;
+
+pub use spare::{Buffers, Spare};
 
 /// One predicted point relative to the ego's position at `t0`, in f64.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -194,6 +197,17 @@ pub fn predict_on(
     sigmas: &[(f64, f64)],
     cfg: &KinematicConfig,
 ) -> Vec<Pt> {
+    points(kind, st, dt, sigmas, cfg).collect()
+}
+
+/// The points of [`predict_on`], for a caller that has a buffer to put them in.
+pub fn points<'a>(
+    kind: Kind,
+    st: &State,
+    dt: f64,
+    sigmas: &'a [(f64, f64)],
+    cfg: &KinematicConfig,
+) -> impl Iterator<Item = Pt> + 'a {
     let (vx, vy) = (st.vx, st.vy);
     let ay = if kind == Kind::Decay { st.ay } else { 0.0 };
     let tau = cfg.decay_tau_s.max(1e-3);
@@ -209,29 +223,27 @@ pub fn predict_on(
     let (step, step_lat) = ((-dt / tau).exp(), (-dt / tau_lat).exp());
     let at_stop = t_stop.map(|s| (s, (-s / tau).exp()));
     let (mut e, mut e_lat) = (1.0f64, 1.0f64);
-    (sigmas.iter().enumerate())
-        .map(|(k, &(sx, sy))| {
-            let t = (k + 1) as f64 * dt;
-            (e, e_lat) = (e * step, e_lat * step_lat);
-            let (x, y) = match kind {
-                Kind::Decay => {
-                    let (tl, el) = at_stop.filter(|&(s, _)| t > s).unwrap_or((t, e));
-                    (
-                        vx * tau_lat * (1.0 - e_lat),
-                        vy * tl + ay * tau * (tl - tau * (1.0 - el)),
-                    )
-                }
-                _ => (vx * t, vy * t),
-            };
-            Pt {
-                x,
-                y,
-                sx,
-                sy,
-                rho: 0.0,
+    (sigmas.iter().enumerate()).map(move |(k, &(sx, sy))| {
+        let t = (k + 1) as f64 * dt;
+        (e, e_lat) = (e * step, e_lat * step_lat);
+        let (x, y) = match kind {
+            Kind::Decay => {
+                let (tl, el) = at_stop.filter(|&(s, _)| t > s).unwrap_or((t, e));
+                (
+                    vx * tau_lat * (1.0 - e_lat),
+                    vy * tl + ay * tau * (tl - tau * (1.0 - el)),
+                )
             }
-        })
-        .collect()
+            _ => (vx * t, vy * t),
+        };
+        Pt {
+            x,
+            y,
+            sx,
+            sy,
+            rho: 0.0,
+        }
+    })
 }
 
 #[cfg(test)]

@@ -202,6 +202,7 @@ pub fn spawn_worker(
                 // published: what the tick leaves to learn waits for nobody now
                 pipeline.learn_holding(&mut scores, &job, &lesson);
                 drop(scores);
+                pipeline.recycle(lesson);
                 health.set_busy(false);
             }
         })

@@ -182,15 +182,17 @@ impl Plan {
         self.steps.len()
     }
 
-    /// A vehicle's served trajectory from its experts' (each as long as the plan, or shorter).
-    pub fn combine(&self, trajs: &[Vec<Pt>; EXPERTS]) -> Vec<Pt> {
-        (self.steps.iter().enumerate())
-            .take(trajs[0].len())
-            .map(|(k, (w, scale))| {
-                let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
-                mix(&pts, w, *scale)
-            })
-            .collect()
+    /// A vehicle's served trajectory from its experts' (each as long as the plan, or shorter),
+    /// appended to `out` (a tick's spare buffer, [`crate::kinematic::Spare`]).
+    pub fn combine(&self, trajs: &[Vec<Pt>; EXPERTS], out: &mut Vec<Pt>) {
+        out.extend(
+            (self.steps.iter().enumerate())
+                .take(trajs[0].len())
+                .map(|(k, (w, scale))| {
+                    let pts: [Pt; EXPERTS] = std::array::from_fn(|e| trajs[e][k]);
+                    mix(&pts, w, *scale)
+                }),
+        );
     }
 }
 
