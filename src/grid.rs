@@ -10,6 +10,7 @@
 
 use crate::kinematic;
 use crate::model::{Interface, ModelInput};
+use crate::spare::Buffers;
 use crate::tracks::Track;
 
 /// A vehicle's resampled state at one tick.
@@ -144,7 +145,12 @@ pub fn slot_of(dy: f64, dlane: i32, iface: &Interface) -> Option<(usize, f64)> {
 }
 
 /// Model inputs for every vehicle of `parts` (all vehicles taking part in the tick).
-pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInput> {
+/// `spare`: the inputs of the tick before, filled again (else new ones).
+pub fn build_inputs(
+    parts: &[Resampled<'_>],
+    iface: &Interface,
+    spare: &mut Buffers<ModelInput>,
+) -> Vec<ModelInput> {
     // sort indices by carriageway, then longitudinal position, so that each ego scans only the
     // vehicles of its own carriageway within +-half_range
     let key = |p: &Resampled| (p.carriageway, p.origin().1);
@@ -161,7 +167,13 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
         .map(|ego| {
             let (ox, oy) = ego.origin();
             let cw = ego.carriageway;
-            let mut inp = ModelInput::empty(iface);
+            let mut inp = match spare.pop() {
+                Some(mut used) => {
+                    used.reset(iface);
+                    used
+                }
+                None => ModelInput::empty(iface),
+            };
             best.fill(None);
             let (lo_y, hi_y) = (oy - iface.half_range_m, oy + iface.half_range_m);
             let lo = sorted.partition_point(|&(c, y)| c < cw || (c == cw && y <= lo_y));
@@ -191,9 +203,9 @@ pub fn build_inputs(parts: &[Resampled<'_>], iface: &Interface) -> Vec<ModelInpu
                 let Some((_, _, _, j)) = b else { continue };
                 inp.mask[slot] = 1.0;
                 inp.nbr_src[slot] = Some(*j as u32);
-                inp.nbr[slot] = (parts[*j].hist.iter())
-                    .map(|p| [(p.0 - ox) as f32, (p.1 - oy) as f32])
-                    .collect();
+                inp.nbr[slot].extend(
+                    (parts[*j].hist.iter()).map(|p| [(p.0 - ox) as f32, (p.1 - oy) as f32]),
+                );
             }
             inp
         })
@@ -292,7 +304,7 @@ mod tests {
             resample("ego", &tracks[0].1, 21, &i, 0.0).unwrap_err(),
             Skip::NotAtTick
         );
-        let inputs = build_inputs(&parts, &i);
+        let inputs = build_inputs(&parts, &i, &mut Default::default());
         let e = &inputs[0];
         assert_eq!(e.ego[15], [0.0, 0.0]);
         assert!(
@@ -307,5 +319,19 @@ mod tests {
             "nearest to the centre wins"
         );
         assert!((e.nbr[5][15][0] + 3.66).abs() < 1e-4);
+        // the next tick fills the inputs of this one again, each for another vehicle (the last
+        // given is taken first): the same inputs as fresh ones, in the allocations given
+        let spare = crate::spare::Spare::default();
+        let used: Vec<ModelInput> = inputs.to_vec();
+        let mut given: Vec<*const [f32; 2]> = used.iter().map(|x| x.ego.as_ptr()).collect();
+        spare.give(used);
+        let mut b = spare.draw();
+        let again = build_inputs(&parts, &i, &mut b);
+        assert_eq!(again, inputs, "a filled input equals a fresh one");
+        let mut got: Vec<*const [f32; 2]> = again.iter().map(|x| x.ego.as_ptr()).collect();
+        given.sort();
+        got.sort();
+        assert_eq!(got, given, "in the allocations of the tick before");
+        assert!(b.pop().is_none(), "every spare input was taken");
     }
 }

@@ -33,6 +33,7 @@ pub mod replay;
 pub mod scene;
 pub mod server;
 pub mod site;
+pub mod spare;
 pub mod sync;
 pub mod synth;
 pub mod tracks;

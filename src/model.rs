@@ -145,6 +145,20 @@ impl ModelInput {
         }
     }
 
+    /// Makes a used input [`ModelInput::empty`] again, keeping its allocations (a snapshot fills
+    /// the inputs of the tick before, [`crate::spare`]).
+    pub fn reset(&mut self, iface: &Interface) {
+        let (h, s) = (iface.hist_len, iface.n_slots());
+        self.ego.clear();
+        self.ego.resize(h, [0.0; 2]);
+        self.nbr.resize_with(s, Vec::new);
+        self.nbr.iter_mut().for_each(Vec::clear);
+        self.mask.clear();
+        self.mask.resize(s, 0.0);
+        self.nbr_src.clear();
+        self.nbr_src.resize(s, None);
+    }
+
     /// The shape the graphs take: `hist_len` ego points, `n_slots` slots, and `hist_len` points
     /// in every occupied slot (an unoccupied one may be empty).
     pub fn fits(&self, iface: &Interface) -> bool {
@@ -1196,7 +1210,7 @@ mod tests {
                 coasted_s: 0.0,
             })
             .collect();
-        build_inputs(&parts, iface)
+        build_inputs(&parts, iface, &mut Default::default())
     }
 
     /// A snapshot allocates only the occupied slots' histories, and an input fits the graphs

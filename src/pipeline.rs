@@ -18,11 +18,12 @@ use crate::api::{Alert, MapPoint, NotPredicted, Point, Prediction, TickResult};
 use crate::config::{AlertPredictor, Config, KinematicConfig, PlausibilityConfig};
 use crate::kinematic::{self, idm, Kind, Pt};
 use crate::metrics::{Metrics, Stage};
-use crate::model::{Gaussian, Interface, Model};
+use crate::model::{Gaussian, Interface, Model, ModelInput};
 use crate::plausible::{self, Violations};
 use crate::quality::{self, mixture::Plan, mixture::EXPERTS, Quality};
 use crate::scene::TickJob;
 use crate::site::Site;
+use crate::spare::Spare;
 use crate::sync::lock;
 use crate::view::round_to;
 
@@ -40,7 +41,10 @@ pub struct Pipeline {
     pub alerts: Option<Mutex<Alerts>>,
     /// The trajectory buffers of the last tick learned from, for the next one's candidates and
     /// served trajectories ([`Pipeline::learn`] gives them back).
-    pub spare: kinematic::Spare,
+    pub spare: Spare<Vec<Pt>>,
+    /// The model inputs of the last tick learned from, for the scene's next snapshot (it holds
+    /// the other handle: [`crate::scene::Scene::share_inputs`]).
+    pub inputs: Arc<Spare<ModelInput>>,
 }
 
 /// Every vehicle's expert trajectories of one tick, relative to its position at t0.
@@ -178,7 +182,8 @@ impl Pipeline {
             metrics,
             site,
             alerts,
-            spare: kinematic::Spare::default(),
+            spare: Spare::default(),
+            inputs: Arc::default(),
         }
     }
 
@@ -242,7 +247,7 @@ impl Pipeline {
     }
 
     /// Gives a learned tick's trajectories (its experts' and the served ones) to the next tick's
-    /// stages to fill again ([`kinematic::Spare`]).
+    /// stages to fill again ([`Spare`]).
     pub fn recycle(&self, lesson: Lesson) {
         let experts = lesson.c.trajs.into_iter().flatten();
         self.spare

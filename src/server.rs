@@ -302,6 +302,7 @@ fn spawn_core(
         crate::pipeline::Pipeline::new(&cfg, &model.iface, Some(metrics.clone()), site.clone());
     let state = api::new_state(Parts {
         quality: pipeline.quality.clone(),
+        inputs: pipeline.inputs.clone(),
         cfg,
         iface: model.iface.clone(),
         jobs: jobs_tx,

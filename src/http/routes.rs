@@ -474,11 +474,14 @@ pub struct Parts {
     pub shutdown: watch::Receiver<bool>,
     pub quality: Shared<Quality>,
     pub site: Option<Arc<crate::site::Site>>,
+    /// The model inputs the worker gives back to the scene ([`crate::pipeline::Pipeline::inputs`]).
+    pub inputs: Arc<crate::spare::Spare<crate::model::ModelInput>>,
 }
 
 /// Creates the shared state.
 pub fn new_state(p: Parts) -> Arc<AppState> {
-    let scene = Scene::new(&p.cfg, p.iface.clone());
+    let mut scene = Scene::new(&p.cfg, p.iface.clone());
+    scene.share_inputs(p.inputs.clone());
     let feed = Feed::new(
         &p.cfg,
         scene,

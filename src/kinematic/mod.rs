@@ -17,9 +17,6 @@
 use crate::config::KinematicConfig;
 
 pub mod idm;
-mod spare;
-
-pub use spare::{Buffers, Spare};
 
 /// One predicted point relative to the ego's position at `t0`, in f64.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

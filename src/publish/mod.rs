@@ -203,6 +203,7 @@ pub fn spawn_worker(
                 pipeline.learn_holding(&mut scores, &job, &lesson);
                 drop(scores);
                 pipeline.recycle(lesson);
+                pipeline.inputs.give(job.inputs);
                 health.set_busy(false);
             }
         })

@@ -183,7 +183,7 @@ impl Plan {
     }
 
     /// A vehicle's served trajectory from its experts' (each as long as the plan, or shorter),
-    /// appended to `out` (a tick's spare buffer, [`crate::kinematic::Spare`]).
+    /// appended to `out` (a tick's spare buffer, [`crate::spare::Spare`]).
     pub fn combine(&self, trajs: &[Vec<Pt>; EXPERTS], out: &mut Vec<Pt>) {
         out.extend(
             (self.steps.iter().enumerate())

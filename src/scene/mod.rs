@@ -34,12 +34,14 @@ mod stitch;
 pub mod unplaced;
 
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::config::Config;
 use crate::grid::{self, Skip};
 use crate::ingest::{Reject, Update};
 use crate::model::{Interface, ModelInput};
+use crate::spare::Spare;
 use crate::tracks::{Sample, Track};
 use clock::{ClockConfig, SceneClock, Window};
 
@@ -204,6 +206,8 @@ pub struct Scene {
     fresh_scans: u64,
     pub last_update_wall: Instant,
     counters: Counters,
+    /// The model inputs the worker gave back, filled again by the next snapshot.
+    inputs: Arc<Spare<ModelInput>>,
 }
 
 impl Scene {
@@ -238,6 +242,7 @@ impl Scene {
             fresh_scans: 0,
             last_update_wall: Instant::now(),
             counters: Counters::default(),
+            inputs: Arc::default(),
         }
     }
 
@@ -372,6 +377,11 @@ impl Scene {
         self.counters.evicted_stale += gone.len() as u64;
     }
 
+    /// Fills the model inputs the worker gives back to `spare` in later snapshots.
+    pub fn share_inputs(&mut self, spare: Arc<Spare<ModelInput>>) {
+        self.inputs = spare;
+    }
+
     /// Resamples every track for tick `g` and builds the model inputs.
     pub fn snapshot(&mut self, g: i64) -> TickJob {
         let started = Instant::now();
@@ -387,7 +397,9 @@ impl Scene {
                 Err(s) => skipped.push((id.clone(), s)),
             }
         }
-        let inputs = grid::build_inputs(&parts, &self.iface);
+        let mut spare = self.inputs.draw();
+        let inputs = grid::build_inputs(&parts, &self.iface, &mut spare);
+        self.inputs.put_back(spare);
         let now = self.clock.now().unwrap_or(g as f64 * self.iface.dt_s);
         skipped.extend(self.unplaced.current(now - self.stale_timeout));
         let wrong_way = self.unplaced.wrong_way(now - unplaced::WRONG_WAY_S);

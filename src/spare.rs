@@ -1,31 +1,39 @@
-//! Trajectory buffers handed from one tick to the next.
+//! Buffers handed from one tick to the next.
 //!
-//! A tick builds five trajectories a vehicle (the network's, the three kinematic experts' and the
-//! served one), all of the same length, and drops the tick before's as many. glibc's malloc serves
-//! such a batch slowly: after thousands of frees its bins are sorted again at the next
-//! allocations (`unlink_chunk`, `malloc_consolidate` under the candidates stage in the profile of
-//! docs/benchmarks.md). So the worker gives a published tick's buffers back once it has learned
-//! from them ([`Spare::give`]) and the next tick's stages draw from them ([`Spare::draw`]). The
-//! spare holds one tick's buffers at most: what is given replaces what was left.
+//! A tick allocates per vehicle: its model input (the ego's history, the slot mask and about nine
+//! neighbour histories) and five trajectories (the network's, the three kinematic experts' and the
+//! served one), all of the sizes the tick before dropped. glibc's malloc serves such a batch
+//! slowly: after thousands of frees its bins are sorted again at the next allocations
+//! (`unlink_chunk`, `malloc_consolidate` under the stages in the profiles of docs/benchmarks.md).
+//! So the worker gives a learned tick's buffers back ([`Spare::give`]) and the next tick's stages
+//! fill them again ([`Spare::draw`]). A spare holds one tick's buffers at most: what is given
+//! replaces what was left.
 
 use std::sync::Mutex;
 
-use super::Pt;
+use crate::kinematic::Pt;
 use crate::sync::lock;
 
-/// The buffers the last learned tick left (see the module doc).
-#[derive(Debug, Default)]
-pub struct Spare(Mutex<Vec<Vec<Pt>>>);
+/// The buffers the last learned tick left (see the module doc). Shared by the stage that fills
+/// them and the worker that gives them back (the model inputs': the scene on the ingest side).
+#[derive(Debug)]
+pub struct Spare<T>(Mutex<Vec<T>>);
 
-impl Spare {
+impl<T> Default for Spare<T> {
+    fn default() -> Self {
+        Spare(Mutex::new(Vec::new()))
+    }
+}
+
+impl<T> Spare<T> {
     /// Every spare buffer, for one stage to take from without locking again; what it does not
     /// take goes back with [`Spare::put_back`].
-    pub fn draw(&self) -> Buffers {
+    pub fn draw(&self) -> Buffers<T> {
         Buffers(std::mem::take(&mut *lock(&self.0)))
     }
 
     /// Returns what a stage drew and did not take.
-    pub fn put_back(&self, b: Buffers) {
+    pub fn put_back(&self, b: Buffers<T>) {
         let mut s = lock(&self.0);
         if s.is_empty() {
             *s = b.0;
@@ -35,13 +43,13 @@ impl Spare {
     }
 
     /// A learned tick's buffers, in place of those left (dropped here, after the tick).
-    pub fn give(&self, bufs: impl IntoIterator<Item = Vec<Pt>>) {
-        let given: Vec<Vec<Pt>> = bufs.into_iter().collect();
+    pub fn give(&self, bufs: impl IntoIterator<Item = T>) {
+        let given: Vec<T> = bufs.into_iter().collect();
         let old = std::mem::replace(&mut *lock(&self.0), given);
         drop(old);
     }
 
-    /// Buffers held (for tests).
+    /// Buffers held.
     pub fn len(&self) -> usize {
         lock(&self.0).len()
     }
@@ -52,13 +60,26 @@ impl Spare {
 }
 
 /// Buffers drawn for one stage.
-#[derive(Debug, Default)]
-pub struct Buffers(Vec<Vec<Pt>>);
+#[derive(Debug)]
+pub struct Buffers<T>(Vec<T>);
 
-impl Buffers {
+impl<T> Default for Buffers<T> {
+    fn default() -> Self {
+        Buffers(Vec::new())
+    }
+}
+
+impl<T> Buffers<T> {
+    /// A spare buffer as the last tick left it (the caller clears it), if one is left.
+    pub fn pop(&mut self) -> Option<T> {
+        self.0.pop()
+    }
+}
+
+impl Buffers<Vec<Pt>> {
     /// An empty trajectory: a spare one cleared, else a new one.
     pub fn take(&mut self) -> Vec<Pt> {
-        match self.0.pop() {
+        match self.pop() {
             Some(mut v) => {
                 v.clear();
                 v
