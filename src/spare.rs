@@ -32,13 +32,13 @@ impl<T> Spare<T> {
         Buffers(std::mem::take(&mut *lock(&self.0)))
     }
 
-    /// Returns what a stage drew and did not take.
+    /// Returns what a stage drew and did not take, unless a newer tick's buffers were given
+    /// meanwhile (the worker gives while the scene draws): those are kept and these dropped, so
+    /// the spare still holds one tick's.
     pub fn put_back(&self, b: Buffers<T>) {
         let mut s = lock(&self.0);
         if s.is_empty() {
             *s = b.0;
-        } else {
-            s.extend(b.0);
         }
     }
 
